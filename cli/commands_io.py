@@ -1,0 +1,58 @@
+"""Commands for sequences: ``info`` and ``synth``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .main import app
+
+
+@app.command()
+def info(
+    seq: Path = typer.Argument(..., help="Sequence folder."),
+    layout: Optional[str] = typer.Option(None, help="Force a layout: kitti, plain, euroc, generic, video."),
+    as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
+) -> None:
+    """Describe a stereo sequence: layout, frames, size, intrinsics, baseline, ground truth."""
+    from ecsv_recon.io.readers import open_sequence
+
+    sequence = open_sequence(seq, layout)
+    sequence.frame(0)  # read one pair: catches unreadable images and size mismatches now
+    s = sequence.summary()
+    if as_json:
+        typer.echo(json.dumps(s, indent=2))
+        return
+    typer.echo(f"sequence   {s['root']}")
+    typer.echo(f"layout     {s['layout']}")
+    typer.echo(f"frames     {s['frames']}  ({s['duration_s']:.2f} s)")
+    typer.echo(f"image      {s['image_size'][0]}x{s['image_size'][1]}")
+    typer.echo(f"intrinsics fx={s['fx']:.4f} fy={s['fy']:.4f} cx={s['cx']:.4f} cy={s['cy']:.4f}")
+    typer.echo(f"baseline   {s['baseline_m']:.4f} m")
+    typer.echo(f"rectified  {'yes' if s['rectified'] else 'no'}")
+    typer.echo(f"GT poses   {'yes' if s['gt_poses'] else 'no'}")
+    typer.echo(f"GT depth   {'yes' if s['gt_depth'] else 'no'}")
+    for note in s["notes"]:
+        typer.echo(f"note       {note}")
+
+
+@app.command()
+def synth(
+    out: Path = typer.Argument(..., help="Output folder (generic layout)."),
+    preset: str = typer.Option("street", help="tiny, street (forward driving) or room (handheld orbit)."),
+    seed: int = typer.Option(0, help="Random seed: the same seed gives the same files."),
+    frames: Optional[int] = typer.Option(None, help="Override the preset's frame count."),
+) -> None:
+    """Render a synthetic stereo sequence with exact GT depth, poses and mesh."""
+    from ecsv_recon.errors import UserError
+    from ecsv_recon.synth import PRESETS, get_preset, render_sequence
+
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
+    if frames is not None and frames < 1:
+        raise UserError("--frames must be at least 1")
+    render_sequence(out, get_preset(preset, frames=frames), seed)
+    typer.echo(f"wrote {out}")

@@ -1,0 +1,3 @@
+"""Commands of the poses stage (see the issue tracker)."""
+
+from .main import app  # noqa: F401

@@ -1,0 +1,30 @@
+"""Exceptions for errors the user can fix (bad input, bad config, unwritable output).
+
+Anything raised as :class:`UserError` is shown by the CLI as one line, exit code 2,
+with no traceback. Every other exception is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class UserError(Exception):
+    """An error caused by the input or the environment, explained in one line."""
+
+    def __init__(self, message: str, path: str | Path | None = None) -> None:
+        self.path = Path(path) if path is not None else None
+        self.message = message
+        super().__init__(f"{self.path}: {message}" if self.path is not None else message)
+
+
+class InputError(UserError):
+    """A sequence, calibration, pose or image file that cannot be used as it is."""
+
+
+class ConfigError(UserError):
+    """A config file or override with an unknown key or a value of the wrong type."""
+
+
+class OutputError(UserError):
+    """An output location that cannot be written (permissions, full disk, old run dir)."""

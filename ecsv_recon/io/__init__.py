@@ -1,0 +1,1 @@
+"""Reading and writing: sequences, images, atomic files."""

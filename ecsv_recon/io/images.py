@@ -1,0 +1,69 @@
+"""Image reading and writing with clear errors.
+
+Images come back as uint8 ``(H, W)`` grey or ``(H, W, 3)`` RGB. 16-bit frames are scaled
+to 8 bits (not truncated); an alpha channel is dropped.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from .atomic import atomic_path
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read one frame as uint8 grey ``(H, W)`` or RGB ``(H, W, 3)``.
+
+    Raises:
+        InputError: the file is missing, not an image, or truncated.
+    """
+    path = Path(path)
+    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
+    if data is None:
+        raise InputError("image file not found", path)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise InputError("not a readable image (corrupt, truncated or not an image)", path)
+    if img.dtype == np.uint16:
+        img = (img.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+    elif img.dtype in (np.float32, np.float64):
+        img = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise InputError(f"unsupported pixel type {img.dtype}", path)
+    if img.ndim == 3:
+        if img.shape[2] == 1:
+            img = img[:, :, 0]
+        elif img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+        elif img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        else:
+            raise InputError(f"unsupported channel count {img.shape[2]}", path)
+    return np.ascontiguousarray(img)
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    """uint8 ``(H, W)`` grey view of an ``(H, W)`` or ``(H, W, 3)`` RGB image."""
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def to_rgb(img: np.ndarray) -> np.ndarray:
+    """uint8 ``(H, W, 3)`` RGB of a grey or RGB image (grey replicated)."""
+    return np.repeat(img[:, :, None], 3, axis=2) if img.ndim == 2 else img
+
+
+def write_image(path: str | Path, img: np.ndarray) -> None:
+    """Write a grey/RGB uint8 or uint16 image atomically (format from the suffix)."""
+    path = Path(path)
+    out = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    with atomic_path(path) as tmp:
+        ok, buf = cv2.imencode(path.suffix, out)
+        if not ok:
+            raise InputError("could not encode image", path)
+        buf.tofile(tmp)

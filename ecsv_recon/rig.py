@@ -1,0 +1,172 @@
+"""The stereo rig: two pinhole cameras and the right-from-left extrinsic.
+
+See :mod:`ecsv_recon.geometry` for the conventions (metres, pixel centres, ``T_rl``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .errors import InputError
+from .geometry import invert_pose, is_rigid
+
+RIG_FORMAT = "ecsv-recon-rig/1"
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """A calibrated stereo pair.
+
+    Attributes:
+        K_left, K_right: ``(3, 3)`` intrinsics in pixels.
+        width, height: image size in pixels (both views).
+        T_rl: ``(4, 4)`` right-from-left transform: ``X_right = T_rl @ X_left`` (metres).
+        dist_left, dist_right: OpenCV distortion coefficients (empty if none).
+        rectified: True if the pair is row-aligned (``T_rl`` a pure x shift,
+            equal intrinsics), so that disparity is along image rows.
+    """
+
+    K_left: np.ndarray
+    K_right: np.ndarray
+    width: int
+    height: int
+    T_rl: np.ndarray
+    dist_left: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    dist_right: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rectified: bool = True
+
+    @property
+    def baseline(self) -> float:
+        """Distance between the optical centres in metres."""
+        return float(np.linalg.norm(self.T_rl[:3, 3]))
+
+    @property
+    def focal(self) -> float:
+        """Horizontal focal length of the left camera in pixels (``f`` in ``D = f B / d``)."""
+        return float(self.K_left[0, 0])
+
+    @property
+    def T_lr(self) -> np.ndarray:
+        """Left-from-right transform."""
+        return invert_pose(self.T_rl)
+
+    def scaled(self, width: int, height: int) -> "StereoRig":
+        """The same rig for images resized to ``width x height`` (pixel-centre exact)."""
+        sx, sy = width / self.width, height / self.height
+        return StereoRig(
+            _scale_K(self.K_left, sx, sy),
+            _scale_K(self.K_right, sx, sy),
+            width,
+            height,
+            self.T_rl.copy(),
+            self.dist_left.copy(),
+            self.dist_right.copy(),
+            self.rectified,
+        )
+
+    def validate(self, source: str | Path) -> "StereoRig":
+        """Raise :class:`InputError` naming ``source`` if the rig is not usable."""
+        for name, K in (("left", self.K_left), ("right", self.K_right)):
+            if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+                raise InputError(f"{name} intrinsics are not a finite 3x3 matrix", source)
+            if K[0, 0] <= 0 or K[1, 1] <= 0:
+                raise InputError(
+                    f"{name} focal length must be positive (fx={K[0, 0]:g}, fy={K[1, 1]:g})",
+                    source,
+                )
+        if self.width <= 0 or self.height <= 0:
+            raise InputError(f"image size {self.width}x{self.height} is not positive", source)
+        if not is_rigid(self.T_rl, tol=1e-3):
+            raise InputError("right-from-left extrinsic is not a finite rigid transform", source)
+        b = self.baseline
+        if not math.isfinite(b) or b <= 1e-6:
+            raise InputError(f"stereo baseline is {b:g} m; it must be positive", source)
+        # The right camera sits at C_r = -R^T t in left coordinates; for a rectified rig
+        # (and for any rig the stereo network can use) it must be to the right.
+        c_right = self.T_lr[:3, 3]
+        if self.rectified and c_right[0] <= 0:
+            raise InputError(
+                "the right camera is to the left of the left camera "
+                f"(x = {c_right[0]:.3f} m): left and right views look swapped",
+                source,
+            )
+        return self
+
+    def to_dict(self) -> dict:
+        """Plain-data form written to ``rig.yaml``."""
+        return {
+            "format": RIG_FORMAT,
+            "image_size": [int(self.width), int(self.height)],
+            "rectified": bool(self.rectified),
+            "left": {"K": self.K_left.tolist(), "dist": self.dist_left.tolist()},
+            "right": {"K": self.K_right.tolist(), "dist": self.dist_right.tolist()},
+            "T_right_left": self.T_rl.tolist(),
+            "baseline_m": self.baseline,
+        }
+
+    @staticmethod
+    def from_dict(data: dict, source: str | Path) -> "StereoRig":
+        """Inverse of :meth:`to_dict`; raises :class:`InputError` naming ``source``."""
+        try:
+            w, h = (int(x) for x in data["image_size"])
+            rig = StereoRig(
+                np.asarray(data["left"]["K"], dtype=np.float64),
+                np.asarray(data["right"]["K"], dtype=np.float64),
+                w,
+                h,
+                np.asarray(data["T_right_left"], dtype=np.float64),
+                np.asarray(data["left"].get("dist", []) or [], dtype=np.float64),
+                np.asarray(data["right"].get("dist", []) or [], dtype=np.float64),
+                bool(data.get("rectified", True)),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"malformed rig file ({type(exc).__name__}: {exc})", source) from None
+        if rig.T_rl.shape != (4, 4):
+            raise InputError("T_right_left must be a 4x4 matrix", source)
+        return rig.validate(source)
+
+    def save(self, path: str | Path) -> None:
+        """Write ``rig.yaml`` atomically."""
+        from .io.atomic import atomic_write_text
+
+        atomic_write_text(path, yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    @staticmethod
+    def load(path: str | Path) -> "StereoRig":
+        """Read a ``rig.yaml`` written by :meth:`save` (or by hand)."""
+        path = Path(path)
+        if not path.is_file():
+            raise InputError("rig file not found", path)
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise InputError(f"not valid YAML ({str(exc).splitlines()[0]})", path) from None
+        if not isinstance(data, dict):
+            raise InputError("rig file must be a YAML mapping", path)
+        return StereoRig.from_dict(data, path)
+
+    @staticmethod
+    def rectified_pair(
+        fx: float, fy: float, cx: float, cy: float, baseline: float, width: int, height: int
+    ) -> "StereoRig":
+        """A rectified rig: equal intrinsics, right camera ``baseline`` metres along +x."""
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+        T = np.eye(4)
+        T[0, 3] = -baseline
+        return StereoRig(K, K.copy(), int(width), int(height), T)
+
+
+def _scale_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics after resizing by ``(sx, sy)`` under the pixel-centre convention."""
+    K = K.copy()
+    K[0, 0] *= sx
+    K[0, 1] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return K

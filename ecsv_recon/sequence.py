@@ -1,0 +1,140 @@
+"""The stereo sequence type: a rig, lazily read frames, timestamps and optional ground truth.
+
+Frames are read on demand (never all in memory). Poses are camera-to-world ``T_wc`` of
+the left camera (see :mod:`ecsv_recon.geometry`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+
+from .errors import InputError
+from .io.images import read_image
+from .rig import StereoRig
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    """One stereo pair: uint8 images ``(H, W)`` or ``(H, W, 3)`` RGB, same size."""
+
+    index: int
+    timestamp: float
+    left: np.ndarray
+    right: np.ndarray
+
+
+class FrameSource(Protocol):
+    """Random access to raw stereo pairs (before any rectification)."""
+
+    def __len__(self) -> int: ...
+
+    def read(self, index: int) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def describe(self, index: int) -> str:
+        """Where frame ``index`` comes from (for error messages)."""
+        ...
+
+
+@dataclass
+class ImagePairSource:
+    """Stereo pairs from two lists of image files."""
+
+    left_paths: list[Path]
+    right_paths: list[Path]
+
+    def __len__(self) -> int:
+        return len(self.left_paths)
+
+    def read(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        return read_image(self.left_paths[index]), read_image(self.right_paths[index])
+
+    def describe(self, index: int) -> str:
+        return str(self.right_paths[index])
+
+
+@dataclass
+class StereoSequence:
+    """A calibrated stereo video.
+
+    Attributes:
+        root: folder (or file) the sequence was read from.
+        layout: reader name (``kitti``, ``plain``, ``euroc``, ``generic``, ``video``).
+        rig: the (rectified, if the reader rectifies) stereo rig the rest of the tool sees.
+        source: raw frame access.
+        timestamps: ``(N,)`` seconds, strictly increasing.
+        gt_poses: ``(N, 4, 4)`` ground-truth ``T_wc`` of the left camera, or None.
+        gt_depth_paths: per-frame ``.npy`` float32 z-depth (metres, 0 = none), or None.
+        transform: optional per-pair transform applied after reading (rectification).
+    """
+
+    root: Path
+    layout: str
+    rig: StereoRig
+    source: FrameSource
+    timestamps: np.ndarray
+    gt_poses: np.ndarray | None = None
+    gt_depth_paths: list[Path] | None = None
+    transform: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def frame(self, index: int) -> StereoFrame:
+        """Read frame ``index`` (checked against the rig's image size)."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
+        left, right = self.source.read(index)
+        if left.shape[:2] != right.shape[:2]:
+            raise InputError(
+                f"left and right frames differ in size ({left.shape[1]}x{left.shape[0]} vs "
+                f"{right.shape[1]}x{right.shape[0]})",
+                self.source.describe(index),
+            )
+        if self.transform is not None:
+            left, right = self.transform(left, right)
+        h, w = left.shape[:2]
+        if (w, h) != (self.rig.width, self.rig.height):
+            raise InputError(
+                f"frame size {w}x{h} differs from the sequence's {self.rig.width}x{self.rig.height}",
+                self.source.describe(index),
+            )
+        return StereoFrame(index, float(self.timestamps[index]), left, right)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self.frame(i)
+
+    def gt_depth(self, index: int) -> np.ndarray | None:
+        """Ground-truth left z-depth ``(H, W)`` float32 in metres (0 = none), or None."""
+        if self.gt_depth_paths is None:
+            return None
+        return np.load(self.gt_depth_paths[index]).astype(np.float32)
+
+    @property
+    def has_gt_poses(self) -> bool:
+        return self.gt_poses is not None
+
+    def summary(self) -> dict:
+        """Plain-data description for ``ecsv-recon info``."""
+        K = self.rig.K_left
+        return {
+            "root": str(self.root),
+            "layout": self.layout,
+            "frames": len(self),
+            "image_size": [self.rig.width, self.rig.height],
+            "fx": float(K[0, 0]),
+            "fy": float(K[1, 1]),
+            "cx": float(K[0, 2]),
+            "cy": float(K[1, 2]),
+            "baseline_m": round(self.rig.baseline, 6),
+            "rectified": self.rig.rectified,
+            "duration_s": float(self.timestamps[-1] - self.timestamps[0]) if len(self) else 0.0,
+            "gt_poses": self.gt_poses is not None,
+            "gt_depth": self.gt_depth_paths is not None,
+            "notes": list(self.notes),
+        }
