@@ -21,6 +21,7 @@ app = typer.Typer(
 # Each module adds its commands to ``app`` on import (heavy imports stay inside commands).
 from . import commands_io  # noqa: E402,F401
 from . import commands_poses  # noqa: E402,F401
+from . import commands_traj  # noqa: E402,F401
 from . import commands_depth  # noqa: E402,F401
 from . import commands_fuse  # noqa: E402,F401
 

@@ -1,0 +1,3 @@
+"""Commands of the trajectory evaluator."""
+
+from .main import app  # noqa: F401

@@ -1,0 +1,1 @@
+"""Pipeline presets (YAML), installed as the package ``ecsv_recon_configs``."""

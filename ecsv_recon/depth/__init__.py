@@ -1,0 +1,1 @@
+"""ecsv_recon.depth."""
