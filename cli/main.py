@@ -22,6 +22,7 @@ app = typer.Typer(
 from . import commands_io  # noqa: E402,F401
 from . import commands_poses  # noqa: E402,F401
 from . import commands_traj  # noqa: E402,F401
+from . import commands_backbone  # noqa: E402,F401
 from . import commands_depth  # noqa: E402,F401
 from . import commands_fuse  # noqa: E402,F401
 
