@@ -249,12 +249,21 @@ def _hash01(cells: np.ndarray, salt: np.ndarray) -> np.ndarray:
     return (h & 0xFFFF) / 65536.0
 
 
-def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0) -> Path:
-    """Render ``preset`` with ``seed`` into ``out`` (generic layout plus GT). Returns ``out``."""
-    rng = np.random.default_rng(seed)
+def preset_rig(preset: SynthPreset) -> StereoRig:
+    """The rectified rig a preset renders with (field of view, baseline, size)."""
     fx = preset.width / 2 / np.tan(np.deg2rad(preset.hfov_deg) / 2)
-    rig = StereoRig.rectified_pair(fx, fx, (preset.width - 1) / 2, (preset.height - 1) / 2,
-                                   preset.baseline, preset.width, preset.height)
+    return StereoRig.rectified_pair(fx, fx, (preset.width - 1) / 2, (preset.height - 1) / 2,
+                                    preset.baseline, preset.width, preset.height)
+
+
+def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0, rig: StereoRig | None = None) -> Path:
+    """Render ``preset`` with ``seed`` into ``out`` (generic layout plus GT). Returns ``out``.
+
+    ``rig``: render with this rig instead of the preset's (e.g. an unrectified one: the
+    right view is rendered through ``rig.K_right`` at ``T_wc @ rig.T_lr``; no distortion).
+    """
+    rng = np.random.default_rng(seed)
+    rig = rig or preset_rig(preset)
     poses = camera_path(preset, rng)
     if preset.scene == "street":
         scene = street_scene(float(poses[-1][2, 3]), rng)
@@ -264,8 +273,8 @@ def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0) -> Path
     lefts, rights, depths, depths_r = [], [], [], []
     for T_wc in poses:
         T_wr = T_wc @ rig.T_lr
-        left, d_l = renderer.cast(rig.K_left, T_wc, preset.width, preset.height, preset.supersample)
-        right, d_r = renderer.cast(rig.K_right, T_wr, preset.width, preset.height, preset.supersample)
+        left, d_l = renderer.cast(rig.K_left, T_wc, rig.width, rig.height, preset.supersample)
+        right, d_r = renderer.cast(rig.K_right, T_wr, rig.width, rig.height, preset.supersample)
         lefts.append(left)
         rights.append(right)
         depths.append(d_l)

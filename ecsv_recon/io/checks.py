@@ -1,0 +1,89 @@
+"""Sanity checks of a stereo pair that calibration files cannot tell: swapped views and
+pairs that claim to be rectified but are not (vertical epipolar error)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..sequence import StereoSequence
+from .images import to_gray
+
+
+@dataclass(frozen=True)
+class PairCheck:
+    """Statistics of ORB matches between the left and right image of one frame.
+
+    ``median_dy``: median |y_left - y_right| in pixels (0 for a rectified pair);
+    ``share_negative``: share of matches with x_left < x_right (near 0 for a correct pair).
+    """
+
+    matches: int
+    median_dy: float
+    share_negative: float
+
+
+def check_pair(left: np.ndarray, right: np.ndarray, max_features: int = 2000) -> PairCheck:
+    """Match ORB features between ``left`` and ``right`` (mutual best + ratio test)."""
+    orb = cv2.ORB_create(max_features)
+    kl, dl = orb.detectAndCompute(to_gray(left), None)
+    kr, dr = orb.detectAndCompute(to_gray(right), None)
+    if dl is None or dr is None or len(kl) < 10 or len(kr) < 10:
+        return PairCheck(0, float("nan"), float("nan"))
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    good = []
+    for pair in matcher.knnMatch(dl, dr, k=2):
+        if len(pair) == 2 and pair[0].distance < 0.75 * pair[1].distance:
+            good.append(pair[0])
+    if len(good) < 10:
+        return PairCheck(len(good), float("nan"), float("nan"))
+    pl = np.array([kl[m.queryIdx].pt for m in good])
+    pr = np.array([kr[m.trainIdx].pt for m in good])
+    dy = np.abs(pl[:, 1] - pr[:, 1])
+    # Judge left/right order on matches that are row-consistent (ignores outliers).
+    rowish = dy < max(2.0, float(np.median(dy)) * 2)
+    dx = pl[rowish, 0] - pr[rowish, 0]
+    share_neg = float(np.mean(dx < -0.5)) if dx.size else float("nan")
+    return PairCheck(len(good), float(np.median(dy)), share_neg)
+
+
+def validate_stereo_order(seq: StereoSequence, frames: int = 3, max_dy: float = 1.5) -> list[str]:
+    """Check a few frames of a rectified sequence; return warnings, raise on a clear fault.
+
+    Raises:
+        InputError: the views look swapped, or the "rectified" pair has a vertical
+            epipolar error above ``max_dy`` pixels.
+    """
+    warnings: list[str] = []
+    if not seq.rig.rectified:
+        return warnings
+    n = len(seq)
+    picks = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(frames, n))})
+    checks = []
+    for i in picks:
+        frame = seq.frame(i)
+        c = check_pair(frame.left, frame.right)
+        if c.matches >= 30:
+            checks.append(c)
+    if not checks:
+        warnings.append("too few features to check the stereo pair's order and rectification")
+        return warnings
+    dy = float(np.median([c.median_dy for c in checks]))
+    neg = float(np.median([c.share_negative for c in checks]))
+    where = seq.source.describe(picks[0])
+    if dy > max_dy:
+        raise InputError(
+            f"the pair is declared rectified but matched features differ by {dy:.1f} px vertically "
+            "(unrectified input? give the real calibration with rectified: false)",
+            where,
+        )
+    if neg > 0.5:
+        raise InputError(
+            f"{neg:.0%} of matched features lie further right in the left image than in the right: "
+            "left and right views look swapped",
+            where,
+        )
+    return warnings
