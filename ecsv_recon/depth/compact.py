@@ -1,0 +1,193 @@
+"""The project's compact stereo network: 2D correlation at 1/4, 2D aggregation, soft-argmin,
+16-channel refinement at full resolution. Small enough (~0.4M parameters) that test-time
+training runs on a CPU.
+
+Convention
+----------
+- Inputs ``left``, ``right``: ``(B, 3, H, W)`` float in ``[0, 1]`` (grey replicated to 3
+  channels), a rectified pair, any ``H, W`` (padded internally to a multiple of 8 at the
+  bottom / right with edge values, cropped back).
+- Output: ``(B, 1, H, W)`` disparity of the **left** view in pixels at the input
+  resolution, ``d = x_left - x_right > 0`` (strictly positive: ``softplus + 1e-3``), so
+  ``D = f * B / d`` is finite. ``max_disparity`` = 4 * ``disparities`` pixels (192 px).
+- No normalisation layers and no dropout: train and eval mode compute the same function,
+  batch size 1 is fine and the forward pass is deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+DISP_EPS = 1e-3  # smallest disparity the network returns (pixels)
+
+
+@dataclass(frozen=True)
+class CompactConfig:
+    """Architecture hyper-parameters (stored in the weights file)."""
+
+    feat_channels: int = 32
+    disparities: int = 48  # candidates at 1/4 resolution -> 4 * 48 = 192 px at input res
+    agg_channels: int = 64
+    agg_low_channels: int = 96
+    refine_channels: int = 16
+
+
+def _conv(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1, act: bool = True) -> nn.Module:
+    pad = dilation * (k - 1) // 2
+    layers: list[nn.Module] = [nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation)]
+    if act:
+        layers.append(nn.LeakyReLU(0.1, inplace=False))
+    return nn.Sequential(*layers)
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.c1 = _conv(c, c)
+        self.c2 = _conv(c, c, act=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.leaky_relu(x + self.c2(self.c1(x)), 0.1)
+
+
+class FeatureNet(nn.Module):
+    """``(B, 3, H, W)`` -> ``(B, C, H/4, W/4)`` unit-length feature vectors."""
+
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            _conv(3, 24, 5, stride=2),
+            _conv(24, c, 3, stride=2),
+            _ResBlock(c),
+            _ResBlock(c),
+            _conv(c, c, act=False),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+def correlation_volume(fl: torch.Tensor, fr: torch.Tensor, disparities: int) -> torch.Tensor:
+    """Cosine correlation ``C[b, d, y, x] = <fl[:, :, y, x], fr[:, :, y, x - d]>``.
+
+    Args:
+        fl, fr: ``(B, C, h, w)`` left / right features.
+        disparities: number of candidates ``d = 0 .. disparities - 1``.
+    Returns:
+        ``(B, disparities, h, w)``; 0 where ``x - d < 0``.
+    """
+    fl = F.normalize(fl, dim=1)
+    fr = F.normalize(fr, dim=1)
+    w = fl.shape[-1]
+    vols = []
+    for d in range(disparities):
+        if d == 0:
+            vols.append((fl * fr).sum(1))
+        elif d < w:
+            c = (fl[..., d:] * fr[..., : w - d]).sum(1)
+            vols.append(F.pad(c, (d, 0)))
+        else:
+            vols.append(fl.new_zeros(fl.shape[0], *fl.shape[2:]))
+    return torch.stack(vols, 1)
+
+
+def warp_right_to_left(right: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sample ``right`` at ``x - d`` (bilinear, border padding): the right image in the left view.
+
+    Args:
+        right: ``(B, C, H, W)``.
+        disparity: ``(B, 1, H, W)`` left-view disparity in pixels.
+    Returns:
+        warped ``(B, C, H, W)`` and a ``(B, 1, H, W)`` float mask, 1 where ``x - d`` lies
+        inside the right image (pixel centres at integer coordinates).
+    """
+    b, _, h, w = right.shape
+    xs = torch.arange(w, dtype=right.dtype, device=right.device).view(1, 1, w).expand(b, h, w)
+    ys = torch.arange(h, dtype=right.dtype, device=right.device).view(1, h, 1).expand(b, h, w)
+    xr = xs - disparity[:, 0]
+    gx = (2.0 * xr + 1.0) / w - 1.0  # align_corners=False: pixel centre u -> (2u+1)/W - 1
+    gy = (2.0 * ys + 1.0) / h - 1.0
+    grid = torch.stack([gx, gy], -1)
+    warped = F.grid_sample(right, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    inside = ((xr >= -0.5) & (xr <= w - 0.5)).to(right.dtype).unsqueeze(1)
+    return warped, inside
+
+
+class CompactStereoNet(nn.Module):
+    """2D correlation stereo network (see the module docstring for the conventions)."""
+
+    PAD_MULTIPLE = 8
+
+    def __init__(self, config: CompactConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or CompactConfig()
+        self.config = cfg
+        self.max_disparity = float(4 * cfg.disparities)
+        c, a, al, r, nd = cfg.feat_channels, cfg.agg_channels, cfg.agg_low_channels, cfg.refine_channels, cfg.disparities
+        self.features = FeatureNet(c)
+        self.agg_in = nn.Sequential(_conv(nd + c, a), _conv(a, a))
+        self.agg_down = nn.Sequential(_conv(a, al, stride=2), _conv(al, al))
+        self.agg_up = _conv(al, a)
+        self.agg_out = nn.Sequential(_conv(a, a), _conv(a, nd, act=False))
+        self.cost_gain = nn.Parameter(torch.tensor(10.0))
+        self.refine = nn.Sequential(
+            _conv(3 + 1 + 1, r),
+            _conv(r, r, dilation=1),
+            _conv(r, r, dilation=2),
+            _conv(r, r, dilation=4),
+            _conv(r, r, dilation=8),
+            _conv(r, r, dilation=1),
+            _conv(r, 1, act=False),
+        )
+        self.register_buffer("_candidates", torch.arange(nd, dtype=torch.float32).view(1, nd, 1, 1), persistent=False)
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """``(B,3,H,W)``, ``(B,3,H,W)`` in [0,1] -> ``(B,1,H,W)`` left disparity (pixels, > 0)."""
+        _check_pair(left, right)
+        h, w = left.shape[-2:]
+        m = self.PAD_MULTIPLE
+        ph, pw = (-h) % m, (-w) % m
+        if ph or pw:
+            left = F.pad(left, (0, pw, 0, ph), mode="replicate")
+            right = F.pad(right, (0, pw, 0, ph), mode="replicate")
+        disp = self._forward_padded(left, right)
+        return disp[..., :h, :w]
+
+    def coarse_disparity(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """Soft-argmin disparity at 1/4 resolution in quarter-resolution pixels ``(B,1,H/4,W/4)``
+        (inputs must already be multiples of 8)."""
+        x = left - 0.45
+        y = right - 0.45
+        f = self.features(torch.cat([x, y], 0))
+        fl, fr = f[: left.shape[0]], f[left.shape[0]:]
+        cost = correlation_volume(fl, fr, self.config.disparities)
+        a0 = self.agg_in(torch.cat([cost, fl], 1))
+        a1 = self.agg_down(a0)
+        a1 = F.interpolate(a1, size=a0.shape[-2:], mode="bilinear", align_corners=False)
+        a = a0 + self.agg_up(a1)
+        logits = self.agg_out(a) + self.cost_gain * cost
+        prob = torch.softmax(logits, 1)
+        return (prob * self._candidates).sum(1, keepdim=True)
+
+    def _forward_padded(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        coarse = self.coarse_disparity(left, right)
+        up = 4.0 * F.interpolate(coarse, size=left.shape[-2:], mode="bilinear", align_corners=False)
+        warped, _ = warp_right_to_left(right, up)
+        err = (warped - left).abs().mean(1, keepdim=True)
+        res = self.refine(torch.cat([left - 0.45, up / self.max_disparity * 4.0, err], 1))
+        return F.softplus(up + res) + DISP_EPS
+
+    def describe(self) -> dict:
+        """Architecture name and config (stored with the weights)."""
+        return {"arch": "compact", "config": asdict(self.config)}
+
+
+def _check_pair(left: torch.Tensor, right: torch.Tensor) -> None:
+    if left.ndim != 4 or left.shape[1] != 3:
+        raise ValueError(f"left must be (B, 3, H, W), got {tuple(left.shape)}")
+    if right.shape != left.shape:
+        raise ValueError(f"right {tuple(right.shape)} must match left {tuple(left.shape)}")

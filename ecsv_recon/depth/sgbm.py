@@ -1,0 +1,97 @@
+"""OpenCV StereoSGBM wrapped with the backbone interface (a non-learned baseline).
+
+``forward(left, right)`` takes ``(B, 3, H, W)`` tensors in ``[0, 1]`` and returns
+``(B, 1, H, W)`` left disparity in pixels, strictly positive. It has no parameters and no
+gradient: it is for comparisons (and as an initial ``D^0``), not for test-time training.
+
+Choices (documented in docs/backbone.md):
+- Both images are converted to grey uint8 and padded on the left by ``num_disparities``
+  replicated columns, so the left border gets a disparity too (cropped back afterwards).
+- ``num_disparities`` is ``max_disparity`` rounded up to a multiple of 16.
+- Pixels SGBM leaves invalid (uniqueness / speckle / left-right check) are filled along the
+  row with the smaller of the nearest valid disparities to the left and right (background
+  fill), rows without any valid pixel with the image's median; then clamped to
+  ``>= 1e-3``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from .compact import DISP_EPS, _check_pair
+
+
+class SGBMStereo(nn.Module):
+    """StereoSGBM (semi-global block matching) behind the backbone interface."""
+
+    def __init__(self, max_disparity: int = 192, block_size: int = 5) -> None:
+        super().__init__()
+        self.num_disparities = int(16 * int(np.ceil(max_disparity / 16)))
+        self.max_disparity = float(self.num_disparities)
+        self.block_size = int(block_size)
+        b = self.block_size
+        self._matcher = cv2.StereoSGBM_create(
+            minDisparity=0,
+            numDisparities=self.num_disparities,
+            blockSize=b,
+            P1=8 * b * b,
+            P2=32 * b * b,
+            disp12MaxDiff=1,
+            uniquenessRatio=10,
+            speckleWindowSize=100,
+            speckleRange=2,
+            preFilterCap=63,
+            mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        )
+
+    @torch.no_grad()
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """``(B,3,H,W)`` pair in [0,1] -> ``(B,1,H,W)`` left disparity (pixels, > 0), no grad."""
+        _check_pair(left, right)
+        out = [self.disparity_numpy(_to_grey_u8(l), _to_grey_u8(r)) for l, r in zip(left, right)]
+        return torch.from_numpy(np.stack(out)[:, None]).to(device=left.device, dtype=left.dtype)
+
+    def disparity_numpy(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Grey uint8 ``(H, W)`` pair -> ``(H, W)`` float32 filled left disparity (pixels)."""
+        pad = self.num_disparities
+        lp = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        rp = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        raw = self._matcher.compute(lp, rp)[:, pad:].astype(np.float32) / 16.0
+        return np.maximum(fill_invalid(raw, raw > 0), DISP_EPS).astype(np.float32)
+
+
+def fill_invalid(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Fill invalid pixels of ``(H, W)`` disparity row-wise with the smaller of the nearest
+    valid values on the left and right (occlusions take the background); rows with no valid
+    pixel get the median of all valid pixels (1.0 if there is none)."""
+    h, w = disp.shape
+    out = disp.astype(np.float32).copy()
+    if not valid.any():
+        out[:] = 1.0
+        return out
+    median = float(np.median(disp[valid]))
+    idx = np.arange(w)
+    for y in range(h):
+        v = valid[y]
+        if v.all():
+            continue
+        if not v.any():
+            out[y] = median
+            continue
+        row = disp[y]
+        left_idx = np.maximum.accumulate(np.where(v, idx, -1))
+        right_idx = np.minimum.accumulate(np.where(v, idx, w)[::-1])[::-1]
+        lv = np.where(left_idx >= 0, row[np.clip(left_idx, 0, w - 1)], np.inf)
+        rv = np.where(right_idx < w, row[np.clip(right_idx, 0, w - 1)], np.inf)
+        out[y] = np.where(v, row, np.minimum(lv, rv))
+    return out
+
+
+def _to_grey_u8(img: torch.Tensor) -> np.ndarray:
+    """``(3, H, W)`` tensor in [0, 1] -> ``(H, W)`` uint8 grey (ITU-R 601 weights)."""
+    a = img.detach().float().cpu().clamp(0, 1).numpy()
+    grey = 0.299 * a[0] + 0.587 * a[1] + 0.114 * a[2]
+    return (grey * 255.0 + 0.5).astype(np.uint8)
