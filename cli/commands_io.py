@@ -18,11 +18,13 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
 ) -> None:
     """Describe a stereo sequence: layout, frames, size, intrinsics, baseline, ground truth."""
+    from ecsv_recon.io.checks import validate_stereo_order
     from ecsv_recon.io.readers import open_sequence
 
     sequence = open_sequence(seq, layout)
     sequence.frame(0)  # read one pair: catches unreadable images and size mismatches now
     s = sequence.summary()
+    s["notes"] += validate_stereo_order(sequence)
     if as_json:
         typer.echo(json.dumps(s, indent=2))
         return

@@ -317,12 +317,14 @@ def _attach_rectification(seq: StereoSequence, source: Path) -> np.ndarray:
     raw = seq.rig
     size = (raw.width, raw.height)
     R = raw.T_rl[:3, :3]
-    t = raw.T_rl[:3, 3]
+    t = raw.T_rl[:3, 3].reshape(3, 1).copy()
+    d_l = raw.dist_left if raw.dist_left.size else np.zeros(5)
+    d_r = raw.dist_right if raw.dist_right.size else np.zeros(5)
     R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(
-        raw.K_left, raw.dist_left, raw.K_right, raw.dist_right, size, R, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0
+        raw.K_left, d_l, raw.K_right, d_r, size, R, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0
     )
-    maps_l = cv2.initUndistortRectifyMap(raw.K_left, raw.dist_left, R1, P1, size, cv2.CV_32FC1)
-    maps_r = cv2.initUndistortRectifyMap(raw.K_right, raw.dist_right, R2, P2, size, cv2.CV_32FC1)
+    maps_l = cv2.initUndistortRectifyMap(raw.K_left, d_l, R1, P1, size, cv2.CV_32FC1)
+    maps_r = cv2.initUndistortRectifyMap(raw.K_right, d_r, R2, P2, size, cv2.CV_32FC1)
     baseline = -P2[0, 3] / P2[0, 0]
     seq.rig = StereoRig.rectified_pair(P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2], baseline, *size).validate(source)
 

@@ -1,0 +1,5 @@
+"""``python -m ecsv_recon_cli``."""
+
+from .main import main
+
+main()

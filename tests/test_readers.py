@@ -1,0 +1,149 @@
+"""Readers for the five layouts, built from real shared data and the synthetic renderer."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from ecsv_recon.geometry import invert_pose, make_pose
+from ecsv_recon.io.checks import check_pair
+from ecsv_recon.io.readers import detect_layout, open_sequence
+from ecsv_recon.rig import StereoRig
+from ecsv_recon.synth import get_preset, render_sequence
+from ecsv_recon_cli.main import main
+
+
+def test_plain_layout_shared_kitti_clip(kitti_clip, capsys):
+    seq = open_sequence(kitti_clip)
+    assert seq.layout == "plain" and len(seq) == 51
+    assert seq.rig.baseline == pytest.approx(0.5372, abs=1e-4)
+    assert (seq.rig.width, seq.rig.height) == (1226, 370)
+    assert seq.gt_poses.shape == (51, 4, 4)
+    np.testing.assert_allclose(seq.gt_poses[0], np.eye(4), atol=1e-6)
+    f = seq.frame(50)
+    assert f.left.shape == (370, 1226) and f.left.dtype == np.uint8
+    main(["info", str(kitti_clip), "--json"])
+    info = json.loads(capsys.readouterr().out)
+    assert info["frames"] == 51 and round(info["baseline_m"], 3) == 0.537 and info["gt_poses"]
+
+
+def _make_kitti_layout(src: Path, dst: Path, frames: int = 3) -> Path:
+    for a, b in (("image_l", "image_0"), ("image_r", "image_1")):
+        (dst / b).mkdir(parents=True)
+        for i in range(frames):
+            os.symlink((src / a / f"{i:06d}.png").resolve(), dst / b / f"{i:06d}.png")
+    rows = (src / "calib.txt").read_text().split("\n")
+    labelled = [f"P{k}: {r}" for k, r in enumerate(rows[:2])] + [f"P2: {rows[0]}", f"P3: {rows[1]}", "Tr: " + " ".join(["0"] * 12)]
+    (dst / "calib.txt").write_text("\n".join(labelled) + "\n")
+    (dst / "times.txt").write_text("".join(l + "\n" for l in (src / "times.txt").read_text().split()[:frames]))
+    poses_dir = dst.parent.parent / "poses"
+    poses_dir.mkdir(parents=True)
+    (poses_dir / f"{dst.name}.txt").write_text("\n".join((src / "poses.txt").read_text().splitlines()[:frames]))
+    return dst
+
+
+def test_kitti_layout_labelled_calib_and_devkit_poses(kitti_clip, tmp_path):
+    root = _make_kitti_layout(kitti_clip, tmp_path / "sequences" / "06")
+    assert detect_layout(root) == "kitti"
+    seq = open_sequence(root)
+    assert len(seq) == 3 and seq.rig.baseline == pytest.approx(0.5372, abs=1e-4)
+    assert seq.gt_poses is not None and seq.gt_poses.shape == (3, 4, 4)
+    assert seq.timestamps[1] == pytest.approx(0.1044989)
+
+
+def test_generic_layout_synthetic(tiny_seq):
+    seq = open_sequence(tiny_seq)
+    assert seq.layout == "generic" and len(seq) == 4
+    assert seq.gt_depth(0).shape == (120, 160)
+    assert seq.frame(3).left.shape == (120, 160, 3)
+
+
+def _unrectified_rig(width: int, height: int) -> StereoRig:
+    fx = 180.0
+    K0 = np.array([[fx, 0, width / 2 - 0.5], [0, fx, height / 2 - 0.5], [0, 0, 1]])
+    K1 = np.array([[fx * 1.02, 0, width / 2 + 3], [0, fx * 1.02, height / 2 - 2], [0, 0, 1]])
+    R = Rotation.from_euler("xyz", [1.5, -2.0, 1.0], degrees=True).as_matrix()
+    T_rl = invert_pose(make_pose(R, [0.3, 0.01, -0.005]))  # right camera 0.3 m to the right
+    return StereoRig(K0, K1, width, height, T_rl, rectified=False)
+
+
+def _write_euroc(seq_dir: Path, dst: Path, rig: StereoRig) -> Path:
+    src = open_sequence(seq_dir, layout="generic")
+    for cam, side, T_bs in (("cam0", "left", np.eye(4)), ("cam1", "right", rig.T_lr)):
+        data = dst / "mav0" / cam / "data"
+        data.mkdir(parents=True)
+        lines = ["#timestamp [ns],filename"]
+        for i, p in enumerate(getattr(src.source, f"{side}_paths")):
+            name = f"{int(1e9 + i * 5e7)}.png"
+            cv2.imwrite(str(data / name), cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2GRAY))
+            lines.append(f"{int(1e9 + i * 5e7)},{name}")
+        (dst / "mav0" / cam / "data.csv").write_text("\n".join(lines) + "\n")
+        K = rig.K_left if cam == "cam0" else rig.K_right
+        sensor = {
+            "sensor_type": "camera",
+            "T_BS": {"cols": 4, "rows": 4, "data": T_bs.reshape(-1).tolist()},
+            "rate_hz": 20,
+            "resolution": [rig.width, rig.height],
+            "camera_model": "pinhole",
+            "intrinsics": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],
+            "distortion_model": "radial-tangential",
+            "distortion_coefficients": [0.0, 0.0, 0.0, 0.0],
+        }
+        (dst / "mav0" / cam / "sensor.yaml").write_text("%YAML:1.0\n" + yaml.safe_dump(sensor))
+    return dst
+
+
+def test_euroc_layout_is_rectified_on_the_fly(tmp_path):
+    rig = _unrectified_rig(240, 180)
+    preset = get_preset("room", frames=2, width=240, height=180, supersample=1)
+    rendered = render_sequence(tmp_path / "render", preset, seed=3, rig=rig)
+    raw = open_sequence(rendered)  # generic with rectified: false is rectified too
+    root = _write_euroc(rendered, tmp_path / "euroc", rig)
+    seq = open_sequence(root)
+    assert seq.layout == "euroc" and len(seq) == 2
+    assert seq.rig.rectified and seq.rig.baseline == pytest.approx(rig.baseline, rel=1e-6)
+    f = seq.frame(0)
+    assert f.left.ndim == 2
+    before = check_pair(*open_sequence(rendered).source.read(0))
+    after = check_pair(f.left, f.right)
+    assert before.median_dy > 2.0  # the raw pair is visibly not row-aligned
+    assert after.median_dy < 0.6 and after.share_negative < 0.05
+    assert raw.rig.rectified and check_pair(*(lambda fr: (fr.left, fr.right))(raw.frame(0))).median_dy < 0.6
+
+
+def _write_video(path: Path, frames: list[np.ndarray], fps: float = 10.0) -> None:
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
+
+
+@pytest.mark.parametrize("side_by_side", [False, True])
+def test_video_layout(tiny_seq, tmp_path, side_by_side):
+    src = open_sequence(tiny_seq)
+    pairs = [src.source.read(i) for i in range(len(src))]
+    root = tmp_path / "video"
+    root.mkdir()
+    shutil.copy(tiny_seq / "rig.yaml", root / "rig.yaml")
+    if side_by_side:
+        _write_video(root / "stereo.avi", [np.hstack(p) for p in pairs])
+    else:
+        _write_video(root / "left.avi", [p[0] for p in pairs])
+        _write_video(root / "right.avi", [p[1] for p in pairs])
+    seq = open_sequence(root)
+    assert seq.layout == "video" and len(seq) == 4
+    assert seq.timestamps[1] == pytest.approx(0.1)
+    for i in (2, 0, 1):  # random access and sequential reads
+        f = seq.frame(i)
+        assert f.left.shape == (120, 160, 3)
+        assert np.abs(f.left.astype(int) - pairs[i][0]).mean() < 8  # MJPG is lossy
+        assert np.abs(f.right.astype(int) - pairs[i][1]).mean() < 8

@@ -1,0 +1,82 @@
+"""The synthetic renderer is the project's ground truth: check that it is exact and repeatable."""
+
+from __future__ import annotations
+
+import hashlib
+import time
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from ecsv_recon.geometry import backproject, transform_points
+from ecsv_recon.io.readers import open_sequence
+from ecsv_recon.synth import PRESETS, get_preset, render_sequence
+
+
+def _distance_to_mesh(mesh_path, points):
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(mesh_path))))
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+@pytest.mark.parametrize("which", ["left", "right"])
+def test_backprojected_gt_depth_lands_on_gt_mesh(tiny_seq, which):
+    seq = open_sequence(tiny_seq)
+    for i in (0, len(seq) - 1):
+        if which == "left":
+            depth, K, T_wc = seq.gt_depth(i), seq.rig.K_left, seq.gt_poses[i]
+        else:
+            depth = np.load(tiny_seq / "depth_right" / f"{i:06d}.npy")
+            K, T_wc = seq.rig.K_right, seq.gt_poses[i] @ seq.rig.T_lr
+        valid = depth > 0
+        assert valid.mean() > 0.5
+        pts = transform_points(T_wc, backproject(depth, K)[valid])
+        assert np.max(_distance_to_mesh(tiny_seq / "gt_mesh.ply", pts)) < 1e-4
+
+
+def test_left_right_gt_depths_agree_through_the_rig(tiny_seq):
+    """Left depth reprojected into the right view matches the right GT depth (non-occluded)."""
+    seq = open_sequence(tiny_seq)
+    d_l = seq.gt_depth(1)
+    d_r = np.load(tiny_seq / "depth_right" / "000001.npy")
+    pts_r = transform_points(seq.rig.T_rl, backproject(d_l, seq.rig.K_left))
+    uv = pts_r @ seq.rig.K_right.T
+    u, v = uv[..., 0] / uv[..., 2], uv[..., 1] / uv[..., 2]
+    ui, vi = np.rint(u).astype(int), np.rint(v).astype(int)
+    ok = (d_l > 0) & (ui >= 0) & (ui < seq.rig.width) & (vi >= 0) & (vi < seq.rig.height)
+    rel = np.abs(d_r[vi[ok], ui[ok]] - pts_r[..., 2][ok]) / pts_r[..., 2][ok]
+    assert np.median(rel) < 2e-3  # nearest-pixel sampling; occlusions only in the tail
+
+
+def _digest(folder):
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(folder).as_posix().encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_same_seed_same_files_other_seed_other_files(tmp_path):
+    preset = PRESETS["tiny"]
+    a = render_sequence(tmp_path / "a", preset, seed=5)
+    b = render_sequence(tmp_path / "b", preset, seed=5)
+    c = render_sequence(tmp_path / "c", preset, seed=6)
+    assert _digest(a) == _digest(b)
+    assert _digest(a) != _digest(c)
+
+
+def test_tiny_preset_is_fast(tmp_path):
+    start = time.perf_counter()
+    render_sequence(tmp_path / "t", PRESETS["tiny"], seed=0)
+    assert time.perf_counter() - start < 2.0  # well under a second on an idle machine
+
+
+def test_orbit_preset_looks_at_the_room(tmp_path):
+    seq = open_sequence(render_sequence(tmp_path / "room", get_preset("room", frames=3, width=96, height=72, supersample=1), seed=2))
+    for i in range(3):
+        assert (seq.gt_depth(i) > 0).all()  # a closed room: every ray hits something
+    # the camera moves along an arc: distinct positions, similar distance from the centre
+    centres = seq.gt_poses[:, :3, 3]
+    assert np.linalg.norm(centres[2] - centres[0]) > 0.05
