@@ -1,0 +1,311 @@
+"""Trajectory accuracy: association, alignment, APE, RPE (via evo) and KITTI errors (ours).
+
+Convention: both trajectories are camera-to-world ``T_wc``; the estimate is aligned onto
+the ground truth (``p_gt ~ s R p_est + t``). Errors are in metres and degrees.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import UserError
+from .io import Trajectory
+from .kitti import KittiErrors, kitti_relative_errors, short_segment_errors
+
+ALIGN_MODES = ("se3", "sim3", "origin", "none")
+ASSOCIATE_MODES = ("auto", "timestamp", "index")
+
+logging.getLogger("evo").setLevel(logging.ERROR)  # evo logs warnings we report ourselves
+
+
+@dataclass
+class Stats:
+    """Summary statistics of one error series (unit in the owning key)."""
+
+    rmse: float
+    mean: float
+    median: float
+    std: float
+    min: float
+    max: float
+    n: int
+
+    @classmethod
+    def of(cls, err: np.ndarray) -> Stats:
+        """Statistics of a 1-D error array (evo's definitions: std is the population std)."""
+        e = np.asarray(err, dtype=np.float64)
+        return cls(
+            rmse=float(np.sqrt(np.mean(e**2))),
+            mean=float(np.mean(e)),
+            median=float(np.median(e)),
+            std=float(np.std(e)),
+            min=float(np.min(e)),
+            max=float(np.max(e)),
+            n=int(e.size),
+        )
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class TrajectoryReport:
+    """Result of :func:`evaluate`; :meth:`to_dict` gives the JSON form (no per-pose arrays).
+
+    Counts: ``n_est = n_matched + est_without_pose + est_unmatched`` (and the same for GT).
+    Alignment: ``align_R`` (3, 3), ``align_t`` (3,) metres, ``align_scale``; the aligned
+    estimate is ``s R p + t``.
+    Per-pose arrays (for plots): ``timestamps`` (M,) s of the GT rows, ``ape_errors`` (M,) m,
+    ``gt_matched`` and ``est_aligned`` (M rows each).
+    """
+
+    est_name: str
+    gt_name: str
+    align: str
+    association: str
+    max_time_diff_s: float | None
+    n_est: int
+    n_gt: int
+    n_matched: int
+    est_without_pose: int
+    gt_without_pose: int
+    est_unmatched: int
+    gt_unmatched: int
+    gt_path_length_m: float
+    align_R: np.ndarray
+    align_t: np.ndarray
+    align_scale: float
+    ape_trans_m: Stats
+    ape_rot_deg: Stats
+    rpe_delta_frames: int
+    rpe_trans_m: Stats | None
+    rpe_rot_deg: Stats | None
+    rpe_delta_m: float | None
+    rpe_trans_m_per_delta_m: Stats | None
+    rpe_rot_deg_per_delta_m: Stats | None
+    kitti: KittiErrors
+    kitti_short: KittiErrors
+    notes: list[str] = field(default_factory=list)
+    timestamps: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
+    ape_errors: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
+    gt_matched: Trajectory | None = field(default=None, repr=False)
+    est_aligned: Trajectory | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (units in the keys)."""
+
+        def st(s: Stats | None) -> dict | None:
+            return None if s is None else s.to_dict()
+
+        return {
+            "est": self.est_name,
+            "gt": self.gt_name,
+            "align": self.align,
+            "association": self.association,
+            "max_time_diff_s": self.max_time_diff_s,
+            "counts": {
+                "est_rows": self.n_est,
+                "gt_rows": self.n_gt,
+                "matched": self.n_matched,
+                "est_without_pose": self.est_without_pose,
+                "gt_without_pose": self.gt_without_pose,
+                "est_unmatched": self.est_unmatched,
+                "gt_unmatched": self.gt_unmatched,
+            },
+            "gt_path_length_m": self.gt_path_length_m,
+            "alignment": {
+                "R": self.align_R.tolist(),
+                "t_m": self.align_t.tolist(),
+                "scale": self.align_scale,
+            },
+            "ape_translation_m": st(self.ape_trans_m),
+            "ape_rotation_deg": st(self.ape_rot_deg),
+            "rpe": {
+                "delta_frames": self.rpe_delta_frames,
+                "translation_m": st(self.rpe_trans_m),
+                "rotation_deg": st(self.rpe_rot_deg),
+                "delta_m": self.rpe_delta_m,
+                "translation_m_per_delta_m": st(self.rpe_trans_m_per_delta_m),
+                "rotation_deg_per_delta_m": st(self.rpe_rot_deg_per_delta_m),
+            },
+            "kitti": self.kitti.to_dict(),
+            "kitti_short_segments": self.kitti_short.to_dict(),
+            "notes": list(self.notes),
+        }
+
+
+def to_evo(traj: Trajectory):
+    """An evo ``PoseTrajectory3D`` of the (all valid) rows of ``traj``."""
+    from evo.core.trajectory import PoseTrajectory3D
+
+    return PoseTrajectory3D(poses_se3=list(traj.T_wc), timestamps=traj.timestamps.copy(), name=traj.name)
+
+
+def _associate(
+    est: Trajectory, gt: Trajectory, mode: str, max_time_diff: float, time_offset: float
+) -> tuple[Trajectory, Trajectory]:
+    """Matched rows with poses in both: ``(est_m, gt_m)`` of equal length."""
+    if mode == "index":
+        n = min(len(est), len(gt))
+        both = est.valid[:n] & gt.valid[:n]
+        idx = np.nonzero(both)[0]
+        return est.subset(idx), gt.subset(idx)
+    from evo.core import sync
+
+    e, g = est.subset(est.valid), gt.subset(gt.valid)
+    if len(e) == 0 or len(g) == 0:
+        return e.subset(np.zeros(0, dtype=int)), g.subset(np.zeros(0, dtype=int))
+    # Same call and order as evo_ape (reference first), so the matches are the same.
+    g_ev, e_ev = to_evo(g), to_evo(e)
+    try:
+        g_s, e_s = sync.associate_trajectories(g_ev, e_ev, max_diff=max_time_diff, offset_2=time_offset)
+    except sync.SyncException:
+        return e.subset(np.zeros(0, dtype=int)), g.subset(np.zeros(0, dtype=int))
+    ie = np.searchsorted(e.timestamps, e_s.timestamps)
+    ig = np.searchsorted(g.timestamps, g_s.timestamps)
+    return e.subset(ie), g.subset(ig)
+
+
+def evaluate(
+    est: Trajectory,
+    gt: Trajectory,
+    align: str = "se3",
+    associate: str = "auto",
+    max_time_diff: float = 0.01,
+    rpe_delta_frames: int = 1,
+    rpe_delta_m: float | None = None,
+    time_offset: float = 0.0,
+) -> TrajectoryReport:
+    """Evaluate ``est`` against ``gt``.
+
+    ``align``: ``se3`` (Umeyama, rigid), ``sim3`` (Umeyama with scale, for scale-free
+    estimates), ``origin`` (first matched poses coincide), ``none``.
+    ``associate``: ``timestamp`` (nearest within ``max_time_diff`` s, estimate times shifted
+    by ``time_offset`` s), ``index`` (row i with row i), ``auto`` (timestamp when both have
+    real timestamps, else index). Rows without a pose are dropped and counted.
+    RPE: over ``rpe_delta_frames`` matched poses, and over ``rpe_delta_m`` metres of path
+    when given. KITTI errors: on the aligned estimate (equal to the devkit's for se3,
+    origin and none; with sim3 the scale is corrected first).
+    Raises :class:`UserError` when fewer than 2 poses match or the alignment is degenerate.
+    """
+    from evo.core import metrics
+    from evo.core.geometry import GeometryException
+    from evo.core.units import Unit
+
+    if align not in ALIGN_MODES:
+        raise UserError(f"unknown alignment '{align}' (choose from {', '.join(ALIGN_MODES)})")
+    if associate not in ASSOCIATE_MODES:
+        raise UserError(f"unknown association '{associate}' (choose from {', '.join(ASSOCIATE_MODES)})")
+    if rpe_delta_frames < 1:
+        raise UserError("the RPE delta must be at least 1 frame")
+    mode = associate
+    if mode == "auto":
+        mode = "timestamp" if (est.timed and gt.timed) else "index"
+    est_name, gt_name = est.name or "estimate", gt.name or "ground truth"
+    notes: list[str] = []
+    e_m, g_m = _associate(est, gt, mode, max_time_diff, time_offset)
+    m = len(e_m)
+    n_est_bad, n_gt_bad = int((~est.valid).sum()), int((~gt.valid).sum())
+    if m < 2:
+        how = f"by timestamp within {max_time_diff} s" if mode == "timestamp" else "by index"
+        raise UserError(
+            f"only {m} pose(s) of '{est_name}' ({len(est)} rows, {n_est_bad} without pose) match "
+            f"'{gt_name}' ({len(gt)} rows, {n_gt_bad} without pose) {how}; need at least 2"
+        )
+    if mode == "index" and len(est) != len(gt):
+        notes.append(f"associated by index, but the estimate has {len(est)} rows and the GT {len(gt)}")
+    if n_est_bad:
+        notes.append(f"{n_est_bad} estimate rows have no pose and were dropped")
+
+    g_ev, e_ev = to_evo(g_m), to_evo(e_m)
+    e_al = copy.deepcopy(e_ev)
+    R, t, s = np.eye(3), np.zeros(3), 1.0
+    try:
+        if align in ("se3", "sim3"):
+            R, t, s = e_al.align(g_ev, correct_scale=(align == "sim3"))
+            R, t, s = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64), float(s)
+        elif align == "origin":
+            T = e_al.align_origin(g_ev)
+            R, t = T[:3, :3].copy(), T[:3, 3].copy()
+    except GeometryException:
+        raise UserError(
+            f"cannot {align}-align '{est_name}': its {m} matched positions are degenerate "
+            "(all on one line or one point); use --align origin or none"
+        ) from None
+    if align == "sim3" and not (np.isfinite(s) and s > 0):
+        raise UserError(f"sim3 alignment of '{est_name}' gave an invalid scale {s}")
+
+    ape_t = metrics.APE(metrics.PoseRelation.translation_part)
+    ape_t.process_data((g_ev, e_al))
+    ape_r = metrics.APE(metrics.PoseRelation.rotation_angle_deg)
+    ape_r.process_data((g_ev, e_al))
+
+    def rpe(rel, delta, unit):
+        r = metrics.RPE(rel, delta=delta, delta_unit=unit, all_pairs=False)
+        try:
+            r.process_data((g_ev, e_al))
+        except metrics.MetricsException:
+            return None
+        return Stats.of(r.error) if len(r.error) else None
+
+    rpe_t = rpe_r = None
+    if m > rpe_delta_frames:
+        rpe_t = rpe(metrics.PoseRelation.translation_part, rpe_delta_frames, Unit.frames)
+        rpe_r = rpe(metrics.PoseRelation.rotation_angle_deg, rpe_delta_frames, Unit.frames)
+    else:
+        notes.append(f"RPE over {rpe_delta_frames} frames needs more than {m} matched poses")
+    rpe_tm = rpe_rm = None
+    if rpe_delta_m is not None:
+        rpe_tm = rpe(metrics.PoseRelation.translation_part, float(rpe_delta_m), Unit.meters)
+        rpe_rm = rpe(metrics.PoseRelation.rotation_angle_deg, float(rpe_delta_m), Unit.meters)
+        if rpe_tm is None:
+            notes.append(f"no pose pairs {rpe_delta_m} m apart for the RPE")
+
+    T_al = np.stack(e_al.poses_se3)
+    est_aligned = Trajectory(e_m.timestamps, T_al, e_m.timed, est_name)
+    kitti = kitti_relative_errors(g_m.T_wc, T_al)
+    short = short_segment_errors(g_m.T_wc, T_al)
+    length = g_m.path_length()
+    if kitti.n_segments == 0:
+        notes.append(
+            f"GT path of the matched poses is {length:.1f} m, shorter than 100 m: no KITTI "
+            "benchmark segment; see the short-segment variant (not the benchmark metric)"
+        )
+
+    return TrajectoryReport(
+        est_name=est_name,
+        gt_name=gt_name,
+        align=align,
+        association=mode,
+        max_time_diff_s=max_time_diff if mode == "timestamp" else None,
+        n_est=len(est),
+        n_gt=len(gt),
+        n_matched=m,
+        est_without_pose=n_est_bad,
+        gt_without_pose=n_gt_bad,
+        est_unmatched=max(0, len(est) - n_est_bad - m),
+        gt_unmatched=max(0, len(gt) - n_gt_bad - m),
+        gt_path_length_m=length,
+        align_R=R,
+        align_t=t,
+        align_scale=s,
+        ape_trans_m=Stats.of(ape_t.error),
+        ape_rot_deg=Stats.of(ape_r.error),
+        rpe_delta_frames=rpe_delta_frames,
+        rpe_trans_m=rpe_t,
+        rpe_rot_deg=rpe_r,
+        rpe_delta_m=rpe_delta_m,
+        rpe_trans_m_per_delta_m=rpe_tm,
+        rpe_rot_deg_per_delta_m=rpe_rm,
+        kitti=kitti,
+        kitti_short=short,
+        notes=notes,
+        timestamps=g_m.timestamps.copy(),
+        ape_errors=np.asarray(ape_t.error, dtype=np.float64),
+        gt_matched=g_m,
+        est_aligned=est_aligned,
+    )

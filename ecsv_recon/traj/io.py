@@ -1,0 +1,321 @@
+"""Trajectories in memory and on disk: TUM, KITTI and EuRoC csv.
+
+Convention: a :class:`Trajectory` holds camera-to-world poses ``T_wc`` (left camera, the
+project convention of :mod:`ecsv_recon.geometry`) with timestamps in seconds. A row whose
+pose contains NaN means "no pose for this frame" (a tracker that lost track); readers keep
+such rows and evaluation drops them and counts them.
+
+File formats (one pose per line, ``#`` lines are comments):
+
+- ``tum``: ``t tx ty tz qx qy qz qw`` (seconds, metres, Hamilton quaternion, scalar last).
+- ``kitti``: 12 numbers, the row-major top 3x4 of ``T_wc``; no timestamps (they come from
+  an optional times file, one number per line, else the row index with ``timed=False``).
+  13 numbers: the first one is taken as the timestamp.
+- ``euroc``: csv ``#timestamp [ns], p_RS_R_x, p_RS_R_y, p_RS_R_z, q_RS_w, q_RS_x, q_RS_y,
+  q_RS_z[, ...]`` (nanoseconds, scalar first); extra columns (velocities, biases of the
+  EuRoC ground truth) are ignored. Note that EuRoC ground truth is the IMU body pose, not
+  the camera: evaluate with ``se3``/``sim3`` alignment only when that offset is negligible.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..errors import InputError, UserError
+from ..geometry import orthonormalize, rotation_error
+from ..io.atomic import atomic_write_text
+from ..io.posefiles import format_kitti_poses, read_timestamps
+
+FORMATS = ("tum", "kitti", "euroc")
+_EXTENSIONS = {".tum": "tum", ".kitti": "kitti", ".csv": "euroc"}
+#: tolerance on ``| |q| - 1 |`` and on ``max |R^T R - I|`` (rows printed with few digits pass)
+RIGID_TOL = 1e-2
+_SPLIT = re.compile(r"[,\s]+")
+
+
+@dataclass
+class Trajectory:
+    """Timestamped camera-to-world poses.
+
+    ``timestamps``: ``(N,)`` float64 seconds, strictly increasing.
+    ``T_wc``: ``(N, 4, 4)`` float64 camera-to-world (left camera); a row with NaN = no pose.
+    ``timed``: False when the timestamps are only frame indices (KITTI without a times
+    file); evaluation then associates by index.
+    ``name``: label for tables and plots (the file stem when read from a file).
+    """
+
+    timestamps: np.ndarray
+    T_wc: np.ndarray
+    timed: bool = True
+    name: str = ""
+    source: Path | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self.timestamps = np.asarray(self.timestamps, dtype=np.float64).reshape(-1)
+        self.T_wc = np.asarray(self.T_wc, dtype=np.float64)
+        n = self.timestamps.shape[0]
+        if self.T_wc.shape != (n, 4, 4):
+            raise ValueError(f"T_wc must have shape ({n}, 4, 4), got {self.T_wc.shape}")
+        if not np.all(np.isfinite(self.timestamps)):
+            raise ValueError("timestamps must be finite")
+
+    @classmethod
+    def from_poses(cls, T_wc: np.ndarray, timestamps: np.ndarray | None = None, name: str = "") -> Trajectory:
+        """Wrap ``(N, 4, 4)`` poses; without timestamps the frame index is used (``timed=False``)."""
+        T_wc = np.asarray(T_wc, dtype=np.float64)
+        if timestamps is None:
+            return cls(np.arange(len(T_wc), dtype=np.float64), T_wc, timed=False, name=name)
+        return cls(np.asarray(timestamps, dtype=np.float64), T_wc, timed=True, name=name)
+
+    def __len__(self) -> int:
+        return int(self.timestamps.shape[0])
+
+    @property
+    def valid(self) -> np.ndarray:
+        """``(N,)`` bool: True where the row holds a finite pose."""
+        return np.all(np.isfinite(self.T_wc.reshape(len(self), 16)), axis=1)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """``(N, 3)`` camera centres in world coordinates (metres)."""
+        return self.T_wc[:, :3, 3]
+
+    def subset(self, idx: np.ndarray) -> Trajectory:
+        """Rows selected by an index array or a boolean mask (a copy)."""
+        return Trajectory(self.timestamps[idx].copy(), self.T_wc[idx].copy(), self.timed, self.name, self.source)
+
+    def path_length(self) -> float:
+        """Summed distance between consecutive valid camera centres (metres)."""
+        p = self.positions[self.valid]
+        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def detect_format(path: str | Path) -> str:
+    """Guess ``tum``/``kitti``/``euroc`` from the extension, else from the first data row."""
+    path = Path(path)
+    ext = _EXTENSIONS.get(path.suffix.lower())
+    first = None
+    try:
+        with open(path) as fh:
+            for line in fh:
+                s = line.strip()
+                if s and not s.startswith("#"):
+                    first = s
+                    break
+    except OSError as exc:
+        raise InputError(f"cannot read trajectory ({exc.strerror or exc})", path) from None
+    if first is None:
+        raise InputError("no pose rows", path)
+    ncols = len([c for c in _SPLIT.split(first) if c])
+    if ext == "euroc" or "," in first:
+        if ncols >= 8:
+            return "euroc"
+    elif ext is not None:
+        return ext
+    elif ncols == 8:
+        return "tum"
+    elif ncols in (12, 13):
+        return "kitti"
+    raise InputError(
+        f"cannot tell the trajectory format from a first row of {ncols} columns "
+        "(expected 8 for TUM, 12 for KITTI, >= 8 comma-separated for EuRoC); pass the format",
+        path,
+    )
+
+
+def read_trajectory(path: str | Path, fmt: str | None = None, times: str | Path | None = None) -> Trajectory:
+    """Read a trajectory file (``fmt``: ``tum``, ``kitti``, ``euroc`` or None to detect).
+
+    ``times``: for KITTI, a file with one timestamp (s) per pose row.
+    Raises :class:`InputError` naming the file and line for non-numeric values, a wrong
+    number of columns, a non-unit quaternion or non-rigid rotation, inf values or
+    timestamps that do not strictly increase.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("trajectory file does not exist", path)
+    fmt = detect_format(path) if fmt is None else fmt.lower()
+    if fmt not in FORMATS:
+        raise UserError(f"unknown trajectory format '{fmt}' (choose from {', '.join(FORMATS)})")
+    if times is not None and fmt != "kitti":
+        raise UserError(f"a times file only applies to KITTI poses, not {fmt}: {path}")
+    rows = _parse_rows(path, fmt)
+    if fmt == "kitti":
+        traj = _kitti_from_rows(path, rows, times)
+    else:
+        traj = _quat_from_rows(path, rows, fmt)
+    traj.name = path.stem
+    traj.source = path
+    return traj
+
+
+def _parse_rows(path: Path, fmt: str) -> list[tuple[int, list[str]]]:
+    """Split data lines into fields, checking the column count; ``(lineno, fields)``."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read trajectory ({exc})", path) from None
+    out = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        if fmt == "euroc" and not out and s[0].isalpha():  # a header without '#'
+            continue
+        fields = [f for f in (s.split(",") if fmt == "euroc" else s.split())]
+        fields = [f.strip() for f in fields]
+        n = len(fields)
+        ok = {"tum": n == 8, "kitti": n in (12, 13), "euroc": n >= 8}[fmt]
+        if not ok:
+            want = {"tum": "8", "kitti": "12", "euroc": "at least 8"}[fmt]
+            raise InputError(f"line {lineno}: expected {want} columns for {fmt.upper()}, found {n}", path)
+        out.append((lineno, fields))
+    if not out:
+        raise InputError("no pose rows", path)
+    return out
+
+
+def _floats(path: Path, lineno: int, fields: list[str]) -> np.ndarray:
+    try:
+        vals = np.array([float(f) for f in fields], dtype=np.float64)
+    except ValueError:
+        raise InputError(f"line {lineno}: pose row is not numeric", path) from None
+    if np.any(np.isinf(vals)):
+        raise InputError(f"line {lineno}: pose row contains inf", path)
+    return vals
+
+
+def _check_times(path: Path, t: np.ndarray, linenos: list[int]) -> None:
+    if np.any(np.isnan(t)):
+        i = int(np.nonzero(np.isnan(t))[0][0])
+        raise InputError(f"line {linenos[i]}: timestamp is NaN", path)
+    bad = np.nonzero(np.diff(t) <= 0)[0]
+    if bad.size:
+        raise InputError(f"line {linenos[bad[0] + 1]}: timestamps are not strictly increasing", path)
+
+
+def _quat_from_rows(path: Path, rows: list[tuple[int, list[str]]], fmt: str) -> Trajectory:
+    n = len(rows)
+    t = np.empty(n)
+    T = np.full((n, 4, 4), np.nan)
+    linenos = [r[0] for r in rows]
+    for i, (lineno, fields) in enumerate(rows):
+        if fmt == "euroc":
+            try:
+                t[i] = int(fields[0]) * 1e-9  # exact integer nanoseconds
+            except ValueError:
+                t[i] = _floats(path, lineno, fields[:1])[0] * 1e-9
+            vals = _floats(path, lineno, fields[1:8])
+            p, q = vals[:3], vals[[4, 5, 6, 3]]  # w x y z -> x y z w
+        else:
+            vals = _floats(path, lineno, fields)
+            t[i], p, q = vals[0], vals[1:4], vals[4:8]
+        if np.any(np.isnan(vals)):
+            continue  # no pose for this frame
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > RIGID_TOL:
+            raise InputError(f"line {lineno}: quaternion is not unit length (|q| = {norm:.6g})", path)
+        T[i] = np.eye(4)
+        T[i, :3, :3] = Rotation.from_quat(q / norm).as_matrix()
+        T[i, :3, 3] = p
+    _check_times(path, t, linenos)
+    return Trajectory(t, T, timed=True)
+
+
+def _kitti_from_rows(path: Path, rows: list[tuple[int, list[str]]], times: str | Path | None) -> Trajectory:
+    n = len(rows)
+    T = np.full((n, 4, 4), np.nan)
+    stamps = np.empty(n)
+    linenos = [r[0] for r in rows]
+    prefixed = len(rows[0][1]) == 13  # some tools prefix a timestamp
+    for i, (lineno, fields) in enumerate(rows):
+        if len(fields) != len(rows[0][1]):
+            raise InputError(
+                f"line {lineno}: {len(fields)} columns, but the first row has {len(rows[0][1])}", path
+            )
+        vals = _floats(path, lineno, fields)
+        if prefixed:
+            stamps[i], vals = vals[0], vals[1:]
+        if np.any(np.isnan(vals)):
+            continue
+        M = np.eye(4)
+        M[:3, :] = vals.reshape(3, 4)
+        err = rotation_error(M[:3, :3])
+        if err > RIGID_TOL:
+            raise InputError(f"line {lineno}: not a rigid pose (rotation error {err:.3g})", path)
+        M[:3, :3] = orthonormalize(M[:3, :3])
+        T[i] = M
+    if times is not None:
+        t = read_timestamps(times, n)
+        return Trajectory(t, T, timed=True)
+    if prefixed:
+        _check_times(path, stamps, linenos)
+        return Trajectory(stamps, T, timed=True)
+    return Trajectory(np.arange(n, dtype=np.float64), T, timed=False)
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def format_trajectory(traj: Trajectory, fmt: str, drop_invalid: bool | None = None) -> str:
+    """File text of ``traj`` in ``fmt``; ``drop_invalid`` defaults to True except for KITTI.
+
+    KITTI keeps invalid rows as ``nan`` rows so that rows stay associated by index.
+    """
+    fmt = fmt.lower()
+    if fmt not in FORMATS:
+        raise UserError(f"unknown trajectory format '{fmt}' (choose from {', '.join(FORMATS)})")
+    if drop_invalid is None:
+        drop_invalid = fmt != "kitti"
+    tr = traj.subset(traj.valid) if drop_invalid else traj
+    if fmt == "kitti":
+        return format_kitti_poses(tr.T_wc)
+    valid = tr.valid
+    quats = np.full((len(tr), 4), np.nan)
+    if valid.any():
+        q = Rotation.from_matrix(tr.T_wc[valid, :3, :3]).as_quat()  # x y z w
+        q[q[:, 3] < 0] *= -1.0  # one sign, for reproducible files
+        quats[valid] = q
+    lines = []
+    if fmt == "euroc":
+        lines.append("#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []\n")
+    for t, T, q in zip(tr.timestamps, tr.T_wc, quats):
+        p = T[:3, 3]
+        if fmt == "tum":
+            lines.append(f"{t:.9f} " + " ".join(f"{v:.9f}" for v in (*p, *q)) + "\n")
+        else:
+            ns = int(round(t * 1e9))
+            lines.append(f"{ns}," + ",".join(f"{v:.9f}" for v in (*p, q[3], q[0], q[1], q[2])) + "\n")
+    return "".join(lines)
+
+
+def write_trajectory(
+    path: str | Path,
+    traj: Trajectory,
+    fmt: str | None = None,
+    *,
+    drop_invalid: bool | None = None,
+    times_path: str | Path | None = None,
+) -> Path:
+    """Write ``traj`` atomically as ``fmt`` (None: from the extension, ``.txt`` = TUM).
+
+    ``drop_invalid``: leave out rows without a pose (default: yes, except for KITTI, whose
+    rows are matched by index and get ``nan`` rows instead). ``times_path``: also write
+    the timestamps (one per line), the companion of a KITTI file.
+    """
+    path = Path(path)
+    if fmt is None:
+        fmt = _EXTENSIONS.get(path.suffix.lower(), "tum")
+    atomic_write_text(path, format_trajectory(traj, fmt, drop_invalid))
+    if times_path is not None:
+        tr = traj.subset(traj.valid) if (drop_invalid if drop_invalid is not None else fmt != "kitti") else traj
+        atomic_write_text(times_path, "".join(f"{t:.9f}\n" for t in tr.timestamps))
+    return path
