@@ -1,0 +1,207 @@
+"""Preprocessing for test-time training: frame pairs, DIS optical flow and consistency masks.
+
+Convention
+----------
+- Flow ``F_ab`` is ``(H, W, 2)`` float32 in pixels, ``(du, dv)`` with ``u`` along columns,
+  defined at the pixel centres of image ``a``: pixel ``x`` of ``a`` moves to
+  ``f = x + F_ab(x)`` in image ``b`` (pixel centres at integer coordinates, see
+  :mod:`ecsv_recon.geometry`).
+- The **valid mask** ``M_ab`` is True where the flow is *consistent*: the flow-displaced
+  pixel lies inside image ``b`` and the forward-backward error
+  ``|F_ab(x) + F_ba(x + F_ab(x))|`` is below ``fb_threshold`` (1 px). This is the set the
+  losses average over (the paper's text says "marked 1 if the error *exceeds* 1 px"; the
+  losses must run over the consistent pixels, see ``docs/depth_ttt.md``).
+- Flow is computed on grey images at the working resolution (default 384x112).
+
+Pairs: left-right ``(i_l, i_r)`` for every frame; temporal ``(i_l, j_l)`` from
+:func:`consecutive_pairs` (KITTI-like forward motion) or :func:`hierarchical_pairs`
+(CVDE's scheme for slow hand-held video). Both directions of every pair are computed.
+Results are cached per pair in ``<work_dir>/flow/<method>_<W>x<H>/`` as compressed npz.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import ConfigError
+from ..io.atomic import atomic_path, atomic_write_text
+from ..io.images import to_gray
+
+DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+PAIR_SCHEMES = ("consecutive", "hierarchical")
+
+
+# ----------------------------------------------------------------------------- pairs
+def consecutive_pairs(n: int) -> list[tuple[int, int]]:
+    """Temporal pairs ``(i-1, i)`` for ``i = 1..n-1``."""
+    return [(i - 1, i) for i in range(1, n)]
+
+
+def hierarchical_pairs(n: int) -> list[tuple[int, int]]:
+    """CVDE's hierarchical sampling: at level ``l`` the frames ``0, 2^l, 2*2^l, ...`` and
+    each consecutive pair among them, for ``l = 0 .. floor(log2(n-1))``.
+
+    Level 0 gives all ``(i-1, i)``; higher levels add pairs 2, 4, 8, ... frames apart, so
+    slow motion still gets pairs with enough parallax. Sorted, no duplicates.
+    """
+    if n < 2:
+        return []
+    pairs: set[tuple[int, int]] = set()
+    for level in range(int(math.floor(math.log2(n - 1))) + 1):
+        stride = 2**level
+        idx = list(range(0, n, stride))
+        pairs.update(zip(idx[:-1], idx[1:]))
+    return sorted(pairs)
+
+
+def make_pairs(n: int, scheme: str) -> list[tuple[int, int]]:
+    """Pairs for ``scheme`` in :data:`PAIR_SCHEMES`."""
+    if scheme == "consecutive":
+        return consecutive_pairs(n)
+    if scheme == "hierarchical":
+        return hierarchical_pairs(n)
+    raise ConfigError(f"unknown pair scheme {scheme!r}; use one of {', '.join(PAIR_SCHEMES)}")
+
+
+# ----------------------------------------------------------------------------- flow
+def dis_flow(a: np.ndarray, b: np.ndarray, preset: str = "medium") -> np.ndarray:
+    """DIS optical flow from image ``a`` to ``b`` (uint8 grey or RGB, same size).
+
+    Returns ``(H, W, 2)`` float32 pixels (see the module's Convention).
+    """
+    if preset not in DIS_PRESETS:
+        raise ConfigError(f"unknown DIS preset {preset!r}; use one of {', '.join(DIS_PRESETS)}")
+    ga, gb = to_gray(a), to_gray(b)
+    if ga.shape != gb.shape:
+        raise ValueError(f"flow images differ in size: {ga.shape} vs {gb.shape}")
+    dis = cv2.DISOpticalFlow_create(DIS_PRESETS[preset])
+    flow = dis.calc(np.ascontiguousarray(ga), np.ascontiguousarray(gb), None)
+    return flow.astype(np.float32)
+
+
+def fb_consistency(flow_ab: np.ndarray, flow_ba: np.ndarray, threshold: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Forward-backward check of ``flow_ab`` against ``flow_ba``.
+
+    Returns:
+        ``mask`` ``(H, W)`` bool (True = consistent and landing inside ``b``) and
+        ``error`` ``(H, W)`` float32 forward-backward error in pixels (inf outside).
+    """
+    h, w = flow_ab.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    fu = u + flow_ab[..., 0]
+    fv = v + flow_ab[..., 1]
+    inside = (fu >= 0) & (fu <= w - 1) & (fv >= 0) & (fv <= h - 1)
+    back = cv2.remap(flow_ba, fu, fv, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    err = np.linalg.norm(flow_ab + back, axis=-1).astype(np.float32)
+    err[~inside] = np.inf
+    return (err < threshold) & inside, err
+
+
+@dataclass
+class PairFlow:
+    """Flow between images ``a`` and ``b`` in both directions with their valid masks."""
+
+    flow_ab: np.ndarray  # (H, W, 2) float32
+    flow_ba: np.ndarray  # (H, W, 2) float32
+    mask_ab: np.ndarray  # (H, W) bool
+    mask_ba: np.ndarray  # (H, W) bool
+
+    @staticmethod
+    def compute(a: np.ndarray, b: np.ndarray, preset: str = "medium", fb_threshold: float = 1.0) -> "PairFlow":
+        """Flow both ways and the forward-backward masks."""
+        fab = dis_flow(a, b, preset)
+        fba = dis_flow(b, a, preset)
+        mab, _ = fb_consistency(fab, fba, fb_threshold)
+        mba, _ = fb_consistency(fba, fab, fb_threshold)
+        return PairFlow(fab, fba, mab, mba)
+
+    def reversed(self) -> "PairFlow":
+        """The same flows seen from ``b``."""
+        return PairFlow(self.flow_ba, self.flow_ab, self.mask_ba, self.mask_ab)
+
+
+class FlowCache:
+    """Per-pair flow cache in ``root``: ``lr_IIIIII.npz`` and ``t_IIIIII_JJJJJJ.npz``.
+
+    The folder name carries the method and resolution (``dis-medium-fb1_384x112``); a
+    ``source.json`` records which sequence the flows belong to, and a cache written for
+    another source is ignored (recomputed).
+    """
+
+    def __init__(self, work_dir: str | Path, size: tuple[int, int], preset: str, fb_threshold: float, source: str) -> None:
+        w, h = size
+        self.root = Path(work_dir) / "flow" / f"dis-{preset}-fb{fb_threshold:g}_{w}x{h}"
+        self.preset = preset
+        self.fb_threshold = fb_threshold
+        self.hits = 0
+        self.misses = 0
+        meta = {"source": source, "size": [w, h], "preset": preset, "fb_threshold": fb_threshold}
+        meta_path = self.root / "source.json"
+        self._valid = False
+        if meta_path.is_file():
+            try:
+                self._valid = json.loads(meta_path.read_text()) == meta
+            except (OSError, json.JSONDecodeError):
+                self._valid = False
+        if not self._valid:
+            self.root.mkdir(parents=True, exist_ok=True)
+            for old in self.root.glob("*.npz"):
+                old.unlink()
+            atomic_write_text(meta_path, json.dumps(meta))
+            self._valid = True
+
+    @staticmethod
+    def key_lr(i: int) -> str:
+        return f"lr_{i:06d}"
+
+    @staticmethod
+    def key_t(i: int, j: int) -> str:
+        return f"t_{i:06d}_{j:06d}"
+
+    def get(self, key: str, a: np.ndarray, b: np.ndarray) -> PairFlow:
+        """Cached flow for ``key`` or compute it from images ``a``, ``b`` and store it."""
+        path = self.root / f"{key}.npz"
+        if path.is_file():
+            try:
+                with np.load(path) as z:
+                    pf = PairFlow(z["flow_ab"], z["flow_ba"], z["mask_ab"].astype(bool), z["mask_ba"].astype(bool))
+                if pf.flow_ab.shape[:2] == a.shape[:2]:
+                    self.hits += 1
+                    return pf
+            except (OSError, KeyError, ValueError):
+                pass  # unreadable cache entry: recompute
+        pf = PairFlow.compute(a, b, self.preset, self.fb_threshold)
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, flow_ab=pf.flow_ab, flow_ba=pf.flow_ba, mask_ab=pf.mask_ab, mask_ba=pf.mask_ba)
+        self.misses += 1
+        return pf
+
+
+def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize a uint8 image to ``size = (W, H)`` (area filter when shrinking)."""
+    w, h = size
+    if img.shape[1] == w and img.shape[0] == h:
+        return img
+    interp = cv2.INTER_AREA if w < img.shape[1] else cv2.INTER_LINEAR
+    return cv2.resize(img, (w, h), interpolation=interp)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"384x112"`` -> ``(384, 112)``; raises :class:`ConfigError` otherwise."""
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"size {text!r} is not WIDTHxHEIGHT (e.g. 384x112)") from None
+    if w < 16 or h < 16:
+        raise ConfigError(f"size {text!r} is too small (at least 16x16)")
+    return w, h

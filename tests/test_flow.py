@@ -1,0 +1,72 @@
+"""DIS flow, forward-backward masks, pair sampling and the flow cache."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ecsv_recon.io.readers import open_sequence
+from ecsv_recon.ttt.flow import (
+    FlowCache, PairFlow, consecutive_pairs, fb_consistency, hierarchical_pairs, make_pairs, parse_size,
+)
+from ecsv_recon.errors import ConfigError
+
+
+def test_pairs():
+    assert consecutive_pairs(4) == [(0, 1), (1, 2), (2, 3)]
+    assert consecutive_pairs(1) == []
+    assert hierarchical_pairs(5) == [(0, 1), (0, 2), (0, 4), (1, 2), (2, 3), (2, 4), (3, 4)]
+    hp = hierarchical_pairs(51)
+    assert len(hp) == len(set(hp)) and all(i < j for i, j in hp)
+    assert (0, 32) in hp and (48, 50) in hp and len(hp) == 50 + 25 + 12 + 6 + 3 + 1
+    with pytest.raises(ConfigError):
+        make_pairs(5, "random")
+    assert parse_size("384x112") == (384, 112)
+    with pytest.raises(ConfigError):
+        parse_size("384")
+
+
+def test_fb_consistency_hand():
+    h, w = 8, 10
+    fab = np.zeros((h, w, 2), np.float32)
+    fab[..., 0] = 2.0
+    fba = np.zeros((h, w, 2), np.float32)
+    fba[..., 0] = -2.0
+    fba[:, 5] = [0.0, 0.0]  # break the backward flow at column 5 of b -> column 3 of a fails
+    mask, err = fb_consistency(fab, fba)
+    assert not mask[:, 8:].any()  # lands outside b
+    assert not mask[:, 3].any() and err[0, 3] == pytest.approx(2.0)
+    assert mask[:, [0, 1, 2, 6, 7]].all()
+
+
+def test_dis_flow_on_synthetic_matches_gt(short_street):
+    from ecsv_recon.geometry import backproject, project, transform_points
+
+    seq = open_sequence(short_street)
+    f = seq.frame(3)
+    pf = PairFlow.compute(f.left, f.right)
+    d = seq.gt_depth(3)
+    uv, _ = project(transform_points(seq.rig.T_rl, backproject(d, seq.rig.K_left)), seq.rig.K_right)
+    u = np.arange(d.shape[1])[None]
+    gt_du = uv[..., 0] - u
+    m = pf.mask_ab & (d > 0) & np.isfinite(gt_du)
+    assert m.mean() > 0.4
+    err = np.abs(pf.flow_ab[..., 0] - gt_du)[m]
+    assert np.median(err) < 0.5
+    assert pf.mask_ab.shape == d.shape and pf.flow_ab.dtype == np.float32
+    assert np.array_equal(pf.reversed().flow_ab, pf.flow_ba)
+
+
+def test_cache_reuses_and_keys(tmp_path, tiny_seq):
+    seq = open_sequence(tiny_seq)
+    a, b = seq.frame(0).left, seq.frame(1).left
+    c = FlowCache(tmp_path, (160, 120), "medium", 1.0, "seqA")
+    p1 = c.get(c.key_t(0, 1), a, b)
+    assert c.misses == 1 and (c.root / "t_000000_000001.npz").is_file()
+    c2 = FlowCache(tmp_path, (160, 120), "medium", 1.0, "seqA")
+    p2 = c2.get(c2.key_t(0, 1), a, b)
+    assert c2.hits == 1 and np.array_equal(p1.flow_ab, p2.flow_ab) and np.array_equal(p1.mask_ba, p2.mask_ba)
+    assert "dis-medium-fb1_160x120" in str(c.root)
+    c3 = FlowCache(tmp_path, (160, 120), "medium", 1.0, "seqB")  # another sequence: cache dropped
+    assert not any(c3.root.glob("*.npz"))
+    assert not list(c3.root.glob(".*tmp*"))
