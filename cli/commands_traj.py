@@ -1,3 +1,84 @@
-"""Commands of the trajectory evaluator."""
+"""Commands of the trajectory evaluator: ``eval-traj``."""
 
-from .main import app  # noqa: F401
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .main import app
+
+
+@app.command("eval-traj")
+def eval_traj(
+    est: Path = typer.Argument(..., help="Estimated trajectory (TUM, KITTI or EuRoC csv)."),
+    gt: Path = typer.Argument(..., help="Ground-truth trajectory (TUM, KITTI or EuRoC csv)."),
+    align: str = typer.Option("se3", help="se3 (rigid Umeyama), sim3 (with scale), origin, none."),
+    est_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
+    gt_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
+    est_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for a KITTI estimate, one per line."),
+    gt_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for KITTI ground truth, one per line."),
+    associate: str = typer.Option("auto", help="timestamp, index, or auto (timestamp when both have times)."),
+    max_diff: float = typer.Option(0.01, help="Largest timestamp difference (s) for a match."),
+    delta: int = typer.Option(1, help="RPE delta in frames."),
+    delta_m: Optional[float] = typer.Option(None, help="Also the RPE over this path length (m)."),
+    plot: Optional[Path] = typer.Option(None, help="Write a trajectory figure (PNG)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON."),
+) -> None:
+    """Compare an estimated trajectory with ground truth: APE, RPE and KITTI relative errors."""
+    from ecsv_recon.io.atomic import atomic_write_text
+    from ecsv_recon.traj.evaluate import evaluate
+    from ecsv_recon.traj.io import read_trajectory
+
+    e = read_trajectory(est, est_format, est_times)
+    g = read_trajectory(gt, gt_format, gt_times)
+    report = evaluate(e, g, align=align, associate=associate, max_time_diff=max_diff,
+                      rpe_delta_frames=delta, rpe_delta_m=delta_m)
+    for line in format_report(report):
+        typer.echo(line)
+    if json_out is not None:
+        atomic_write_text(json_out, json.dumps(report.to_dict(), indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
+    if plot is not None:
+        from ecsv_recon.traj.plot import plot_trajectories
+
+        plot_trajectories(plot, g, {e.name or "estimate": e}, reports={e.name or "estimate": report})
+        typer.echo(f"wrote {plot}")
+
+
+def format_report(r) -> list[str]:
+    """Compact text table of a :class:`~ecsv_recon.traj.evaluate.TrajectoryReport`."""
+
+    def row(name: str, s, unit: str) -> str:
+        if s is None:
+            return f"{name:<24} n/a"
+        return (f"{name:<24} {s.rmse:9.4f} {s.mean:9.4f} {s.median:9.4f} {s.std:9.4f} {s.max:9.4f}"
+                f"  {unit} (n={s.n})")
+
+    def num(v, fmt: str = ".3f") -> str:
+        return "n/a" if v is None else format(v, fmt)
+
+    lines = [
+        f"estimate   {r.est_name}   ground truth {r.gt_name}",
+        f"matched    {r.n_matched} of {r.n_est} estimate / {r.n_gt} GT rows by {r.association}"
+        + (f" (<= {r.max_time_diff_s} s)" if r.max_time_diff_s is not None else ""),
+        f"dropped    estimate: {r.est_without_pose} without pose, {r.est_unmatched} unmatched;"
+        f" GT: {r.gt_without_pose} without pose, {r.gt_unmatched} unmatched",
+        f"GT path    {r.gt_path_length_m:.2f} m",
+        f"alignment  {r.align}: scale {r.align_scale:.6f}, |t| {float((r.align_t ** 2).sum() ** 0.5):.4f} m",
+        f"{'':<24} {'rmse':>9} {'mean':>9} {'median':>9} {'std':>9} {'max':>9}",
+        row("APE translation", r.ape_trans_m, "m"),
+        row("APE rotation", r.ape_rot_deg, "deg"),
+        row(f"RPE trans ({r.rpe_delta_frames} fr)", r.rpe_trans_m, "m"),
+        row(f"RPE rot ({r.rpe_delta_frames} fr)", r.rpe_rot_deg, "deg"),
+    ]
+    if r.rpe_delta_m is not None:
+        lines.append(row(f"RPE trans ({r.rpe_delta_m:g} m)", r.rpe_trans_m_per_delta_m, "m"))
+        lines.append(row(f"RPE rot ({r.rpe_delta_m:g} m)", r.rpe_rot_deg_per_delta_m, "deg"))
+    for k in (r.kitti, r.kitti_short):
+        lines.append(f"{k.label}: t_rel {num(k.t_rel_pct)} %  r_rel {num(k.r_rel_deg_per_100m, '.4f')} deg/100m"
+                     f"  ({k.n_segments} segments)")
+    lines += [f"note       {n}" for n in r.notes]
+    return lines
