@@ -1,0 +1,289 @@
+"""Metric stereo poses with ORB-SLAM3 (PyPI ``pyorbslam3``, GPL-3.0) in a subprocess.
+
+ORB-SLAM3 ``exit()``s on a missing settings key and can segfault on some settings, so it
+runs in a child process (:mod:`ecsv_recon.poses._orbslam3_worker`). Frames are read here
+one at a time, converted to grey and streamed through a pipe by a writer thread (the
+next frame is read while the child tracks the current one); images are never all in
+memory. A crash becomes a :class:`RuntimeError` carrying the tail of the child's log.
+
+Frames: pyorbslam3 returns ``pose_cw`` (world-to-camera) and ``pose_wc`` (its inverse)
+of the left camera in the map frame; we use ``pose_wc`` and re-express each map
+(segment) relative to its first tracked frame. Only ``state == OK`` is trusted
+(``RECENTLY_LOST`` can carry ``pose_valid=True`` with a garbage pose). A LOST or
+NOT_INITIALIZED state between OK frames means ORB-SLAM3 started a new map: the next OK
+frame starts a new segment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError, UserError
+from ..progress import NullProgress, Progress
+from ..rig import StereoRig
+from ..sequence import StereoSequence
+from ._orbslam3_worker import HEADER
+from .result import PoseResult, rebase_segments, segments_from_runs
+from .vocab import resolve_vocabulary
+
+NEW_MAP_STATES = {"LOST", "NOT_INITIALIZED", "SYSTEM_NOT_READY", "NO_IMAGES_YET"}
+
+
+def settings_yaml(rig: StereoRig, fps: float, n_features: int = 1200, th_depth: float = 40.0,
+                  ini_fast: int = 20, min_fast: int = 7) -> str:
+    """ORB-SLAM3 settings (legacy key form) for a rectified stereo rig.
+
+    Images reach ORB-SLAM3 rectified and undistorted (the readers rectify), so the
+    distortion is zero and ``Camera.bf = fx * baseline``.
+    """
+    K = rig.K_left
+    vals = {
+        "Camera.type": '"PinHole"',
+        "Camera.fx": K[0, 0], "Camera.fy": K[1, 1], "Camera.cx": K[0, 2], "Camera.cy": K[1, 2],
+        "Camera.k1": 0.0, "Camera.k2": 0.0, "Camera.p1": 0.0, "Camera.p2": 0.0, "Camera.k3": 0.0,
+        "Camera.width": int(rig.width), "Camera.height": int(rig.height),
+        "Camera.fps": float(fps), "Camera.bf": K[0, 0] * rig.baseline, "Camera.RGB": 0,
+        "ThDepth": float(th_depth),
+        "ORBextractor.nFeatures": int(n_features), "ORBextractor.scaleFactor": 1.2,
+        "ORBextractor.nLevels": 8, "ORBextractor.iniThFAST": int(ini_fast),
+        "ORBextractor.minThFAST": int(min_fast),
+        "Viewer.KeyFrameSize": 0.6, "Viewer.KeyFrameLineWidth": 2.0, "Viewer.GraphLineWidth": 1.0,
+        "Viewer.PointSize": 2.0, "Viewer.CameraSize": 0.7, "Viewer.CameraLineWidth": 3.0,
+        "Viewer.ViewpointX": 0.0, "Viewer.ViewpointY": -100.0, "Viewer.ViewpointZ": -0.1,
+        "Viewer.ViewpointF": 2000.0,
+    }
+    lines = ["%YAML:1.0", "---"]
+    for key, v in vals.items():
+        if isinstance(v, str):
+            lines.append(f"{key}: {v}")
+        elif isinstance(v, int):
+            lines.append(f"{key}: {v}")
+        else:
+            lines.append(f"{key}: {float(v):.9f}")
+    return "\n".join(lines) + "\n"
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return np.ascontiguousarray(img, dtype=np.uint8)
+
+
+def _log_tail(path: Path, n: int = 15) -> str:
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    return "\n".join(lines[-n:])
+
+
+def _check_rig(seq: StereoSequence) -> None:
+    rig = seq.rig
+    if not rig.rectified:
+        raise InputError("orbslam3 needs a rectified rig (the readers rectify EuRoC-style input)", seq.root)
+    t = rig.T_rl[:3, 3]
+    if np.abs(rig.T_rl[:3, :3] - np.eye(3)).max() > 1e-6 or abs(t[1]) > 1e-6 * max(1, abs(t[0])) or abs(t[2]) > 1e-6 * max(1, abs(t[0])):
+        raise InputError("orbslam3 expects a rectified rig whose right camera is a pure x shift", seq.root)
+
+
+def run_orbslam3(
+    seq: StereoSequence,
+    *,
+    vocab: Path | None = None,
+    progress: Progress | None = None,
+    work_dir: Path | None = None,
+    n_features: int = 1200,
+    th_depth: float = 40.0,
+    timeout_s: float = 120.0,
+    python: str | None = None,
+) -> PoseResult:
+    """Track ``seq`` with ORB-SLAM3 STEREO.
+
+    Args:
+        vocab: DBoW2 text vocabulary (default: the shipped one, see :mod:`.vocab`).
+        work_dir: where the settings YAML and ``orbslam3.log`` go (default: a temp dir,
+            removed afterwards).
+        n_features: ORB features per image; th_depth: ORB-SLAM3's close/far threshold in
+            baselines.
+        timeout_s: abort if the child sends nothing for this long (seconds).
+        python: interpreter for the child (default: this one).
+    Returns:
+        :class:`PoseResult` with timings ``start`` (spawn + vocabulary load), ``track``,
+        ``shutdown`` and ``total``.
+    Raises:
+        UserError: no frames / not enough frames tracked to say anything.
+        RuntimeError: the ORB-SLAM3 process crashed (message has its log tail).
+    """
+    progress = progress or NullProgress()
+    n = len(seq)
+    if n < 1:
+        raise InputError("sequence has no frames", seq.root)
+    _check_rig(seq)
+    vocab_path = resolve_vocabulary(vocab)
+    t_start = time.perf_counter()
+    tmp = None
+    if work_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="ecsv-orbslam3-")
+        work_dir = Path(tmp.name)
+    work_dir = Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    fps = 1.0 / float(np.median(np.diff(seq.timestamps))) if n > 1 else 10.0
+    settings = work_dir / "orbslam3_settings.yaml"
+    settings.write_text(settings_yaml(seq.rig, fps, n_features, th_depth))
+    log_path = work_dir / "orbslam3.log"
+    try:
+        return _run(seq, vocab_path, settings, log_path, progress, timeout_s, python or sys.executable, t_start)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_start) -> PoseResult:
+    n = len(seq)
+    env = dict(os.environ)
+    env.setdefault("OMP_NUM_THREADS", "2")
+    log = open(log_path, "wb")
+    proc = subprocess.Popen(
+        [python, "-m", "ecsv_recon.poses._orbslam3_worker", str(vocab_path), str(settings)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env,
+        cwd=str(Path(__file__).resolve().parents[2]),
+    )
+    lines: queue.Queue = queue.Queue()
+
+    def reader() -> None:
+        for raw in proc.stdout:
+            lines.put(raw)
+        lines.put(None)
+
+    write_error: list[BaseException] = []
+
+    def writer() -> None:
+        try:
+            for i in range(n):
+                fr = seq.frame(i)
+                left, right = _grey(fr.left), _grey(fr.right)
+                h, w = left.shape
+                proc.stdin.write(HEADER.pack(b"FRM1", i, 0, float(fr.timestamp), h, w))
+                proc.stdin.write(left.tobytes())
+                proc.stdin.write(right.tobytes())
+            proc.stdin.write(HEADER.pack(b"END0", 0, 0, 0.0, 0, 0))
+            proc.stdin.flush()
+        except (BrokenPipeError, OSError) as exc:
+            write_error.append(exc)
+        except BaseException as exc:  # e.g. InputError from a bad image: re-raised below
+            write_error.append(exc)
+        finally:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+
+    threading.Thread(target=reader, daemon=True).start()
+
+    def fail(why: str) -> RuntimeError:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        log.close()
+        for exc in write_error:
+            if isinstance(exc, UserError):
+                raise exc
+        rc = proc.returncode
+        sig = f" (signal {-rc})" if rc is not None and rc < 0 else f" (exit code {rc})"
+        return RuntimeError(f"ORB-SLAM3 process {why}{sig}; log {log_path}:\n{_log_tail(log_path)}")
+
+    def next_msg(what: str) -> dict:
+        try:
+            raw = lines.get(timeout=timeout_s)
+        except queue.Empty:
+            raise fail(f"sent nothing for {timeout_s:.0f} s while {what}") from None
+        if raw is None:
+            raise fail(f"ended while {what}")
+        try:
+            return json.loads(raw)
+        except ValueError:
+            raise fail(f"sent a malformed line while {what}") from None
+
+    progress.start("orbslam3: loading vocabulary", None)
+    ready = next_msg("loading the vocabulary and settings")
+    progress.end()
+    t_ready = time.perf_counter()
+    wt = threading.Thread(target=writer, daemon=True)
+    wt.start()
+    T_wc = np.full((n, 4, 4), np.nan)
+    valid = np.zeros(n, dtype=bool)
+    states = ["NOT_PROCESSED"] * n
+    progress.start("orbslam3: tracking", n)
+    recent: deque = deque(maxlen=20)
+    slam_s = 0.0
+    for _ in range(n):
+        msg = next_msg("tracking")
+        i = int(msg["i"])
+        states[i] = msg["state"]
+        if msg["state"] == "OK" and msg.get("pose_valid") and "T_wc" in msg:
+            T = np.array(msg["T_wc"], dtype=np.float64).reshape(4, 4)
+            if np.all(np.isfinite(T)):
+                T_wc[i] = T
+                valid[i] = True
+        recent.append(msg["track_s"])
+        slam_s += float(msg["track_s"])
+        progress.advance(1, ms_per_frame=1000 * float(np.mean(recent)))
+    progress.end()
+    t_tracked = time.perf_counter()
+    done = next_msg("shutting down")
+    wt.join(timeout=5)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    log.close()
+    for exc in write_error:
+        if not isinstance(exc, (BrokenPipeError, OSError)):
+            raise exc
+    t_end = time.perf_counter()
+
+    # segments: a new map starts at the first OK frame after a LOST / NOT_INITIALIZED
+    breaks = np.zeros(n, dtype=bool)
+    pending = False
+    seen_ok = False
+    for i, s in enumerate(states):
+        if s in NEW_MAP_STATES and seen_ok:
+            pending = True
+        if valid[i]:
+            breaks[i] = pending or not seen_ok
+            pending = False
+            seen_ok = True
+    segments = segments_from_runs(valid, breaks)
+    T_out = rebase_segments(T_wc, valid, segments)
+    notes = ["metric scale from the stereo baseline; poses relative to the first tracked frame"]
+    if len(segments) > 1:
+        notes.append(f"tracking was lost: {len(segments)} segments (maps) with unrelated frames; "
+                     "each is relative to its own first frame")
+    n_ok = int(valid.sum())
+    if n_ok == 0:
+        notes.append("no frame was tracked (state OK): 0 frames posed")
+    n_rl = sum(s == "RECENTLY_LOST" for s in states)
+    if n_rl:
+        notes.append(f"{n_rl} frames RECENTLY_LOST (not trusted, marked invalid)")
+    timings = {
+        "start": t_ready - t_start,
+        "vocab_load": float(ready.get("load_s", 0.0)),
+        "track": t_tracked - t_ready,
+        "shutdown": t_end - t_tracked,
+        "slam_track_calls": slam_s,
+        "total": t_end - t_start,
+    }
+    return PoseResult("orbslam3", T_out, valid, states, segments, timings, notes)
