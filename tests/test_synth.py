@@ -9,7 +9,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from ecsv_recon.geometry import backproject, transform_points
+from ecsv_recon.geometry import backproject, project, transform_points
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.synth import PRESETS, get_preset, render_sequence
 
@@ -41,9 +41,9 @@ def test_left_right_gt_depths_agree_through_the_rig(tiny_seq):
     d_l = seq.gt_depth(1)
     d_r = np.load(tiny_seq / "depth_right" / "000001.npy")
     pts_r = transform_points(seq.rig.T_rl, backproject(d_l, seq.rig.K_left))
-    uv = pts_r @ seq.rig.K_right.T
-    u, v = uv[..., 0] / uv[..., 2], uv[..., 1] / uv[..., 2]
-    ui, vi = np.rint(u).astype(int), np.rint(v).astype(int)
+    uv, _ = project(pts_r, seq.rig.K_right)
+    uv = np.nan_to_num(uv, nan=-1.0)
+    ui, vi = np.rint(uv[..., 0]).astype(int), np.rint(uv[..., 1]).astype(int)
     ok = (d_l > 0) & (ui >= 0) & (ui < seq.rig.width) & (vi >= 0) & (vi < seq.rig.height)
     rel = np.abs(d_r[vi[ok], ui[ok]] - pts_r[..., 2][ok]) / pts_r[..., 2][ok]
     assert np.median(rel) < 2e-3  # nearest-pixel sampling; occlusions only in the tail
