@@ -26,7 +26,13 @@ from .rig import StereoRig
 
 @dataclass(frozen=True)
 class SynthPreset:
-    """Rendering settings. ``path`` is ``drive`` (forward, KITTI-like) or ``orbit`` (handheld)."""
+    """Rendering settings.
+
+    ``path``: ``drive`` (forward, KITTI-like), ``orbit`` (handheld arc in a room), or the
+    degenerate ``static`` (camera does not move) and ``rotate`` (pure rotation in place,
+    ``step`` degrees per frame). ``blackout``: inclusive frame range rendered all black
+    (both views), e.g. a covered lens, to make SLAM lose track.
+    """
 
     name: str
     width: int
@@ -39,6 +45,7 @@ class SynthPreset:
     step: float = 0.5  # metres per frame (drive) or degrees per frame (orbit)
     supersample: int = 2
     fps: float = 10.0
+    blackout: tuple[int, int] | None = None
 
 
 PRESETS: dict[str, SynthPreset] = {
@@ -151,7 +158,11 @@ def camera_path(preset: SynthPreset, rng: np.random.Generator) -> np.ndarray:
     poses = []
     phase = rng.uniform(0, 2 * np.pi)
     for i in range(n):
-        if preset.path == "drive":
+        if preset.path == "static":
+            poses.append(np.eye(4))
+        elif preset.path == "rotate":
+            poses.append(make_pose(_rot_y(np.deg2rad(preset.step * i)), [0.0, 0.0, 0.0]))
+        elif preset.path == "drive":
             yaw = 0.03 * np.sin(0.15 * i + phase)
             t = [0.25 * np.sin(0.1 * i + phase), 0.02 * np.sin(0.7 * i), preset.step * i]
             poses.append(make_pose(_rot_y(yaw), t))
@@ -266,15 +277,17 @@ def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0, rig: St
     rig = rig or preset_rig(preset)
     poses = camera_path(preset, rng)
     if preset.scene == "street":
-        scene = street_scene(float(poses[-1][2, 3]), rng)
+        scene = street_scene(max(float(poses[-1][2, 3]), 20.0), rng)
     else:
         scene = room_scene(rng)
     renderer = Renderer(scene)
     lefts, rights, depths, depths_r = [], [], [], []
-    for T_wc in poses:
+    for i, T_wc in enumerate(poses):
         T_wr = T_wc @ rig.T_lr
         left, d_l = renderer.cast(rig.K_left, T_wc, rig.width, rig.height, preset.supersample)
         right, d_r = renderer.cast(rig.K_right, T_wr, rig.width, rig.height, preset.supersample)
+        if preset.blackout is not None and preset.blackout[0] <= i <= preset.blackout[1]:
+            left, right = np.zeros_like(left), np.zeros_like(right)
         lefts.append(left)
         rights.append(right)
         depths.append(d_l)

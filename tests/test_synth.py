@@ -80,3 +80,16 @@ def test_orbit_preset_looks_at_the_room(tmp_path):
     # the camera moves along an arc: distinct positions, similar distance from the centre
     centres = seq.gt_poses[:, :3, 3]
     assert np.linalg.norm(centres[2] - centres[0]) > 0.05
+
+
+def test_degenerate_paths_and_blackout(tmp_path):
+    import cv2
+
+    static = open_sequence(render_sequence(tmp_path / "s", get_preset("tiny", path="static", blackout=(1, 2)), seed=0))
+    np.testing.assert_allclose(static.gt_poses, np.tile(np.eye(4), (4, 1, 1)))
+    assert static.frame(1).left.max() == 0 and static.frame(2).right.max() == 0
+    assert static.frame(3).left.max() > 0
+    rot = open_sequence(render_sequence(tmp_path / "r", get_preset("tiny", path="rotate", step=10.0), seed=0))
+    np.testing.assert_allclose(rot.gt_poses[:, :3, 3], 0, atol=1e-12)
+    yaw = np.degrees(np.arctan2(rot.gt_poses[3][0, 2], rot.gt_poses[3][0, 0]))
+    assert yaw == pytest.approx(30.0)
