@@ -47,6 +47,9 @@ def synth(
     preset: str = typer.Option("street", help="tiny, street (forward driving) or room (handheld orbit)."),
     seed: int = typer.Option(0, help="Random seed: the same seed gives the same files."),
     frames: Optional[int] = typer.Option(None, help="Override the preset's frame count."),
+    size: Optional[str] = typer.Option(None, help="Override the image size, WxH (e.g. 320x240)."),
+    path: Optional[str] = typer.Option(None, help="Camera path: drive, orbit, static or rotate."),
+    blackout: Optional[str] = typer.Option(None, help="Render frames A..B (inclusive) black, as A:B."),
 ) -> None:
     """Render a synthetic stereo sequence with exact GT depth, poses and mesh."""
     from ecsv_recon.errors import UserError
@@ -56,5 +59,15 @@ def synth(
         raise UserError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
     if frames is not None and frames < 1:
         raise UserError("--frames must be at least 1")
-    render_sequence(out, get_preset(preset, frames=frames), seed)
+    if path is not None and path not in ("drive", "orbit", "static", "rotate"):
+        raise UserError(f"unknown --path '{path}' (choose from drive, orbit, static, rotate)")
+    width = height = None
+    try:
+        if size is not None:
+            width, height = (int(x) for x in size.lower().split("x"))
+        black = tuple(int(x) for x in blackout.split(":")) if blackout else None
+    except ValueError:
+        raise UserError("--size must be WxH and --blackout A:B, with integers") from None
+    chosen = get_preset(preset, frames=frames, width=width, height=height, path=path, blackout=black)
+    render_sequence(out, chosen, seed)
     typer.echo(f"wrote {out}")
