@@ -18,6 +18,26 @@ app = typer.Typer(
     add_completion=False,
 )
 
+
+
+def _version(value: bool) -> None:
+    if value:
+        from ecsv_recon import __version__
+
+        typer.echo(f"ecsv-recon {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    """Metric, temporally consistent depth, poses and meshes from stereo video.
+
+    Add --debug anywhere to see tracebacks of user errors.
+    """
+
+
 # Each module adds its commands to ``app`` on import (heavy imports stay inside commands).
 from . import commands_io  # noqa: E402,F401
 from . import commands_poses  # noqa: E402,F401
