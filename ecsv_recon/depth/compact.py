@@ -154,8 +154,21 @@ class CompactStereoNet(nn.Module):
         if ph or pw:
             left = F.pad(left, (0, pw, 0, ph), mode="replicate")
             right = F.pad(right, (0, pw, 0, ph), mode="replicate")
-        disp = self._forward_padded(left, right)
+        disp, _ = self._forward_padded(left, right)
         return disp[..., :h, :w]
+
+    def forward_with_coarse(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Like :meth:`forward`, plus the soft-argmin disparity before refinement, upsampled to
+        the input resolution (pixels), both ``(B, 1, H, W)``: used for deep supervision."""
+        _check_pair(left, right)
+        h, w = left.shape[-2:]
+        m = self.PAD_MULTIPLE
+        ph, pw = (-h) % m, (-w) % m
+        if ph or pw:
+            left = F.pad(left, (0, pw, 0, ph), mode="replicate")
+            right = F.pad(right, (0, pw, 0, ph), mode="replicate")
+        disp, up = self._forward_padded(left, right)
+        return disp[..., :h, :w], up[..., :h, :w]
 
     def coarse_disparity(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """Soft-argmin disparity at 1/4 resolution in quarter-resolution pixels ``(B,1,H/4,W/4)``
@@ -173,13 +186,13 @@ class CompactStereoNet(nn.Module):
         prob = torch.softmax(logits, 1)
         return (prob * self._candidates).sum(1, keepdim=True)
 
-    def _forward_padded(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    def _forward_padded(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         coarse = self.coarse_disparity(left, right)
         up = 4.0 * F.interpolate(coarse, size=left.shape[-2:], mode="bilinear", align_corners=False)
         warped, _ = warp_right_to_left(right, up)
         err = (warped - left).abs().mean(1, keepdim=True)
         res = self.refine(torch.cat([left - 0.45, up / self.max_disparity * 4.0, err], 1))
-        return F.softplus(up + res) + DISP_EPS
+        return F.softplus(up + res) + DISP_EPS, up
 
     def describe(self) -> dict:
         """Architecture name and config (stored with the weights)."""

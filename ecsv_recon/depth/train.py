@@ -1,0 +1,286 @@
+"""Pretraining of the compact backbone on synthetic stereo pairs (supervised disparity).
+
+:func:`train_backbone` is what ``ecsv-recon train-backbone`` runs. The data are pairs from
+:class:`~ecsv_recon.depth.synthdata.SynthStereoSource` (split ``train``; the held-out
+``val`` split is disjoint by construction). No real image is used, in particular none of
+the frames used for reported evaluation (the KITTI clip, the two GT pairs).
+
+Per step: a batch of random crops with random scale, photometric augmentation and grey
+conversion (KITTI odometry is grey), loss = smooth-L1 of the final disparity + 0.5 *
+smooth-L1 of the soft-argmin disparity before refinement, over pixels with GT (sky and
+disparities beyond ``max_disparity`` are ignored); optionally plus ``photo_weight`` times a
+self-supervised SSIM + L1 right-to-left warping term. Adam with warm-up and cosine decay.
+
+Deterministic for a seed; a checkpoint (``OUT.ckpt``) every ``ckpt_every`` steps lets an
+interrupted run resume; the weights with the best validation EPE are written to ``OUT``
+(float16) with ``OUT`` ``.json`` beside it (command, steps, seed, metrics).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..io.atomic import atomic_path, atomic_write_text
+from ..progress import NullProgress, Progress
+from . import save_weights
+from .compact import CompactStereoNet, warp_right_to_left
+from .synthdata import StereoSample, SynthStereoSource
+
+
+@dataclass
+class TrainConfig:
+    """Training hyper-parameters (all recorded in the output JSON)."""
+
+    steps: int = 4000
+    seed: int = 0
+    batch: int = 4
+    crop: tuple[int, int] = (256, 96)  # (W, H)
+    lr: float = 1e-3
+    lr_min: float = 2e-5
+    warmup: int = 150
+    pairs: int = 1200  # distinct training pairs (rendered progressively, one per step)
+    initial_pairs: int = 48
+    val_pairs: int = 24
+    val_every: int = 250
+    ckpt_every: int = 100
+    coarse_weight: float = 0.5
+    photo_weight: float = 0.0
+    grey_prob: float = 0.5
+    num_threads: int | None = 2
+    command: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- augmentation
+
+
+def augment(sample: StereoSample, crop: tuple[int, int], rng: np.random.Generator, grey_prob: float = 0.5):
+    """Random scale, crop and photometric changes of one pair.
+
+    Returns:
+        left, right ``(3, h, w)`` float32 in [0, 1] and disparity ``(1, h, w)`` float32
+        (pixels of the augmented image; 0 = no GT).
+    """
+    cw, ch = crop
+    h0, w0 = sample.left.shape[:2]
+    smin = max(cw / w0, ch / h0) * 1.001
+    sx = rng.uniform(max(0.76, smin), 1.2)
+    sy = max(sx * rng.uniform(0.95, 1.05), ch / h0 * 1.001)
+    w1, h1 = int(round(w0 * sx)), int(round(h0 * sy))
+    w1, h1 = max(w1, cw), max(h1, ch)
+    interp = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
+    left = cv2.resize(sample.left, (w1, h1), interpolation=interp)
+    right = cv2.resize(sample.right, (w1, h1), interpolation=interp)
+    disp = cv2.resize(sample.disparity, (w1, h1), interpolation=cv2.INTER_NEAREST) * (w1 / w0)
+    x0 = int(rng.integers(0, w1 - cw + 1))
+    y0 = int(rng.integers(0, h1 - ch + 1))
+    sl = np.s_[y0:y0 + ch, x0:x0 + cw]
+    l = left[sl].astype(np.float32) / 255.0
+    r = right[sl].astype(np.float32) / 255.0
+    d = disp[sl].astype(np.float32)
+    grey = rng.random() < grey_prob
+    # photometric: shared gamma / contrast / brightness, slight per-view differences
+    gamma = rng.uniform(0.75, 1.3)
+    contrast = rng.uniform(0.6, 1.3)
+    bright = rng.uniform(-0.15, 0.15)
+    colour = rng.uniform(0.85, 1.15, 3).astype(np.float32)
+    out = []
+    for img in (l, r):
+        img = img * (colour * rng.uniform(0.95, 1.05, 3).astype(np.float32))
+        if grey:
+            img = np.repeat((0.299 * img[..., :1] + 0.587 * img[..., 1:2] + 0.114 * img[..., 2:]), 3, axis=2)
+        img = np.clip(img, 0, 1) ** (gamma * rng.uniform(0.97, 1.03))
+        img = (img - 0.5) * contrast + 0.5 + bright + rng.uniform(-0.02, 0.02)
+        if rng.random() < 0.25:
+            img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.0))
+        sigma = rng.uniform(0.0, 0.03)
+        img = img + rng.normal(0, sigma, img.shape).astype(np.float32)
+        out.append(np.clip(img, 0, 1).transpose(2, 0, 1).astype(np.float32))
+    return out[0], out[1], d[None]
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM with 3x3 mean windows, ``(B, C, H, W)``."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    mx, my = F.avg_pool2d(x, 3, 1, 1), F.avg_pool2d(y, 3, 1, 1)
+    sx = F.avg_pool2d(x * x, 3, 1, 1) - mx * mx
+    sy = F.avg_pool2d(y * y, 3, 1, 1) - my * my
+    sxy = F.avg_pool2d(x * y, 3, 1, 1) - mx * my
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sx + sy + c2))
+
+
+def photometric_loss(left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
+    """Self-supervised ``0.85 * (1 - SSIM) / 2 + 0.15 * L1`` between ``left`` and ``right``
+    warped into the left view with ``disparity``, over pixels that land inside the right image."""
+    warped, inside = warp_right_to_left(right, disparity)
+    e = 0.85 * (1 - _ssim(warped, left)).clamp(0, 2) / 2 + 0.15 * (warped - left).abs()
+    e = e.mean(1, keepdim=True)
+    return (e * inside).sum() / inside.sum().clamp_min(1.0)
+
+
+def supervised_loss(pred: torch.Tensor, gt: torch.Tensor, max_disparity: float) -> torch.Tensor:
+    """Smooth-L1 (beta 1 px) over pixels with ``0 < gt < max_disparity``."""
+    valid = (gt > 0) & (gt < max_disparity)
+    if not valid.any():
+        return pred.sum() * 0.0
+    return F.smooth_l1_loss(pred[valid], gt[valid], beta=1.0)
+
+
+def disparity_errors(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict[str, float]:
+    """EPE (mean absolute error, px) and D1 (share with error > 3 px and > 5 % of GT) over
+    ``valid``, plus the share with error > 1 px."""
+    e = np.abs(pred[valid] - gt[valid])
+    if e.size == 0:
+        return {"epe": float("nan"), "d1": float("nan"), "bad1": float("nan"), "pixels": 0}
+    d1 = (e > 3.0) & (e > 0.05 * gt[valid])
+    return {"epe": float(e.mean()), "d1": float(d1.mean()), "bad1": float((e > 1.0).mean()), "pixels": int(e.size)}
+
+
+def evaluate_synthetic(model: torch.nn.Module, source: SynthStereoSource, indices) -> dict[str, float]:
+    """EPE / D1 of ``model`` on pairs of ``source`` at their rendered size (GT < max_disparity)."""
+    from . import image_to_tensor
+
+    errs, d1s, n = 0.0, 0.0, 0
+    with torch.no_grad():
+        for i in indices:
+            s = source[i]
+            d = model(image_to_tensor(s.left), image_to_tensor(s.right))[0, 0].numpy()
+            valid = (s.disparity > 0) & (s.disparity < model.max_disparity)
+            m = disparity_errors(d, s.disparity, valid)
+            errs += m["epe"] * m["pixels"]
+            d1s += m["d1"] * m["pixels"]
+            n += m["pixels"]
+    return {"epe": errs / max(n, 1), "d1": d1s / max(n, 1)}
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _lr_at(step: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (0.1 + 0.9 * step / cfg.warmup)
+    t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
+                   progress: Progress | None = None) -> dict:
+    """Train :class:`CompactStereoNet` from scratch (or resume ``out.ckpt``) and write the
+    best-validation weights to ``out`` with a JSON record ``out.with_suffix('.json')``.
+
+    Args:
+        out: weights file to write (``.pt``).
+        cfg: hyper-parameters; ``cfg.seed`` fixes initialisation, data and sampling.
+        data_dir: where rendered pairs are cached (default: ``out``'s folder /
+            ``backbone_data``); reusing it skips rendering.
+    Returns:
+        The JSON record (also written).
+    """
+    progress = progress or NullProgress()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    data_dir = Path(data_dir) if data_dir is not None else out.parent / "backbone_data"
+    ckpt_path = out.with_name(out.name + ".ckpt")
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    model = CompactStereoNet()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    rng = np.random.default_rng([cfg.seed, 12345])
+    start, best, history = 0, float("inf"), []
+    if ckpt_path.is_file():
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if ck["config"]["seed"] == cfg.seed and ck["step"] < cfg.steps:
+            if ck["config"]["steps"] != cfg.steps:
+                progress.warn(f"{ckpt_path}: resuming a {ck['config']['steps']}-step run as a {cfg.steps}-step run "
+                              "(the learning-rate schedule changes from here on)")
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optim"])
+            rng.bit_generator.state = ck["rng"]
+            start, best, history = ck["step"], ck["best"], ck["history"]
+        else:
+            progress.warn(f"{ckpt_path}: checkpoint is for another seed or already done; starting afresh")
+    train_src = SynthStereoSource(cfg.seed, "train", data_dir)
+    val_src = SynthStereoSource(cfg.seed, "val", data_dir)
+    val_idx = list(range(cfg.val_pairs))
+    for i in range(min(cfg.pairs, cfg.initial_pairs + start)):
+        train_src[i]  # make sure the pool exists on disk (cached after the first run)
+    progress.start("train-backbone", total=cfg.steps)
+    if start:
+        progress.advance(start)
+    t0 = time.perf_counter()
+    model.train()
+    run_loss = None
+    for step in range(start, cfg.steps):
+        pool = min(cfg.pairs, cfg.initial_pairs + step + 1)
+        idx = rng.integers(0, pool, cfg.batch)
+        ls, rs, ds = zip(*[augment(train_src[int(i)], cfg.crop, rng, cfg.grey_prob) for i in idx])
+        left, right, gt = (torch.from_numpy(np.stack(a)) for a in (ls, rs, ds))
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, cfg)
+        pred, coarse = model.forward_with_coarse(left, right)
+        loss = supervised_loss(pred, gt, model.max_disparity) + cfg.coarse_weight * supervised_loss(coarse, gt, model.max_disparity)
+        if cfg.photo_weight > 0:
+            loss = loss + cfg.photo_weight * photometric_loss(left, right, pred)
+        if not torch.isfinite(loss):
+            progress.warn(f"step {step}: non-finite loss, step skipped")
+            opt.zero_grad(set_to_none=True)
+        else:
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            opt.step()
+            lv = float(loss.detach())
+            run_loss = lv if run_loss is None else 0.98 * run_loss + 0.02 * lv
+        done = step + 1
+        metrics = {"loss": float(run_loss or float("nan")), "lr": _lr_at(step, cfg)}
+        if done % cfg.val_every == 0 or done == cfg.steps:
+            model.eval()
+            val = evaluate_synthetic(model, val_src, val_idx)
+            model.train()
+            history.append({"step": done, "loss": metrics["loss"], "val_epe": val["epe"], "val_d1": val["d1"],
+                            "elapsed_s": time.perf_counter() - t0})
+            metrics["val_epe"] = val["epe"]
+            if val["epe"] < best:
+                best = val["epe"]
+                record = _record(cfg, done, best, history)
+                save_weights(model, out, meta=record)
+                atomic_write_text(out.with_suffix(".json"), json.dumps(record, indent=2) + "\n")
+        if done % cfg.ckpt_every == 0 or done == cfg.steps:
+            with atomic_path(ckpt_path) as tmp:
+                torch.save({"model": model.state_dict(), "optim": opt.state_dict(), "rng": rng.bit_generator.state,
+                            "step": done, "best": best, "history": history, "config": asdict(cfg)}, tmp)
+        progress.advance(1, **metrics)
+    progress.end()
+    record = _record(cfg, cfg.steps, best, history)
+    if out.is_file():
+        atomic_write_text(out.with_suffix(".json"), json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def _record(cfg: TrainConfig, step: int, best: float, history: list) -> dict:
+    best_step = min(history, key=lambda h: h["val_epe"])["step"] if history else None
+    return {
+        "command": cfg.command,
+        "arch": "compact",
+        "seed": cfg.seed,
+        "steps": cfg.steps,
+        "steps_done": step,
+        "best_step": best_step,
+        "val_epe_px": best,
+        "val_pairs": cfg.val_pairs,
+        "config": {k: v for k, v in asdict(cfg).items() if k not in ("command",)},
+        "history": history,
+    }
