@@ -1,1 +1,1 @@
-"""ecsv_recon.export."""
+"""Files for other tools: poses, COLMAP text model, nerfstudio transforms, meshes, report."""

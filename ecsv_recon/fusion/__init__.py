@@ -1,1 +1,1 @@
-"""ecsv_recon.fusion."""
+"""Multi-view depth consistency and TSDF fusion (see ``docs/pipeline.md``)."""

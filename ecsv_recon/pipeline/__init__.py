@@ -1,1 +1,8 @@
-"""ecsv_recon.pipeline."""
+"""The end-to-end pipeline: ingest -> poses -> flow -> initial depth -> TTT -> consistency
+-> fusion -> export/report, resumable in a run directory (see ``docs/pipeline.md``)."""
+
+from .rundir import RunDir
+from .runner import RunSummary, StageReport, run_pipeline
+from .stages import STAGES
+
+__all__ = ["RunDir", "RunSummary", "StageReport", "run_pipeline", "STAGES"]

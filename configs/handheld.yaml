@@ -1,0 +1,22 @@
+# Slow hand-held rigs: small baseline, short range, small motion between frames.
+ingest:
+  width: null           # keep the source size
+  height: null
+poses:
+  backend: orbslam3
+depth:
+  backend: compact
+  num_disparities: 96
+ttt:
+  enabled: true
+consistency:
+  neighbours: 6         # slow motion: neighbours overlap a lot, ask for more agreement
+  min_views: 3
+  rel_tol: 0.02
+fusion:
+  voxel_size: null
+  depth_max: null
+  max_rel_error: 0.05
+  trunc_voxels: 5.0
+export:
+  mesh_formats: [ply]

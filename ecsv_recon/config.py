@@ -1,0 +1,398 @@
+"""Typed pipeline configuration: one dataclass per concern, loaded from YAML presets.
+
+A preset is ``configs/<name>.yaml`` (installed as the package ``ecsv_recon_configs``) or
+the path of any YAML file. Keys not given keep the dataclass defaults. Overrides
+``section.key=value`` (from ``--set``) are parsed as YAML scalars and applied on top.
+An unknown key or a value of the wrong type is a :class:`~ecsv_recon.errors.ConfigError`
+naming the key and the file (or ``--set``).
+
+``None`` for a size or range value means "derive it from the sequence" (see
+:mod:`ecsv_recon.fusion.tsdf` for the rules); :func:`resolved_dict` of a run shows the
+values actually used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+import yaml
+
+from .errors import ConfigError
+
+
+@dataclass
+class IngestConfig:
+    """Which frames to read and at what size they are processed."""
+
+    layout: str | None = None
+    """Force a reader layout (kitti, plain, euroc, generic, video); None detects it."""
+    start: int = 0
+    """First frame index."""
+    end: int | None = None
+    """One past the last frame index (None = to the end)."""
+    stride: int = 1
+    """Take every stride-th frame."""
+    width: int | None = None
+    """Processing width in pixels (None = source width). Depth, TTT and fusion run at this size."""
+    height: int | None = None
+    """Processing height in pixels (None = source height)."""
+
+
+@dataclass
+class PosesConfig:
+    """Camera poses."""
+
+    backend: str = "gt"
+    """gt (from the sequence), orbslam3, or colmap-rig."""
+    source_resolution: bool = True
+    """Estimate poses on the source-resolution frames (True) or on the processing-size ones."""
+    options: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments passed to the pose backend."""
+
+
+@dataclass
+class FlowConfig:
+    """Optical flow between the frame pairs TTT uses (computed by the TTT module)."""
+
+    enabled: bool = True
+
+
+@dataclass
+class DepthConfig:
+    """Initial stereo depth."""
+
+    backend: str = "sgbm"
+    """sgbm (OpenCV semi-global matching) or a network name known to ecsv_recon.depth."""
+    weights: str | None = None
+    """Network weights file (None = the backbone's default)."""
+    num_disparities: int = 64
+    """SGBM disparity search range in pixels (rounded up to a multiple of 16)."""
+    block_size: int = 5
+    """SGBM matching block size (odd)."""
+    min_depth: float = 0.1
+    """Depths below this (metres) are dropped."""
+
+
+@dataclass
+class TTTSection:
+    """Test-time training. Every key besides ``enabled`` maps onto ``ecsv_recon.ttt.TTTConfig``."""
+
+    enabled: bool = True
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ConsistencyConfig:
+    """Multi-view geometric consistency check (see :mod:`ecsv_recon.fusion.consistency`)."""
+
+    neighbours: int = 4
+    """K: number of nearest frames (by frame index) each frame is checked against."""
+    min_views: int = 2
+    """k: a pixel is kept when at least this many neighbours agree."""
+    rel_tol: float = 0.03
+    """Depths agree when ``|D_proj - D_nb| <= rel_tol * D_nb``."""
+    max_depth: float | None = None
+    """Pixels beyond this depth are dropped (None = fusion's depth_max)."""
+    cloud_stride: int = 1
+    """Pixel stride for ``cloud.ply`` (2 keeps a quarter of the kept pixels)."""
+
+
+@dataclass
+class FusionConfig:
+    """TSDF fusion in an Open3D VoxelBlockGrid."""
+
+    voxel_size: float | None = None
+    """Voxel edge in metres (None: depth_max / 256, at least 1 cm)."""
+    trunc_voxels: float = 4.0
+    """Truncation distance in voxels."""
+    depth_min: float = 0.1
+    """Depths below this (metres) are not integrated."""
+    depth_max: float | None = None
+    """Depths beyond this are not integrated (None: where 1 px of disparity error is
+    ``max_rel_error`` of depth, ``f*B*max_rel_error``, capped by the 98th depth percentile)."""
+    max_rel_error: float = 0.05
+    """Relative depth error accepted at depth_max for 1 px disparity error (see depth_max)."""
+    use_consistency: bool = True
+    """Integrate only pixels kept by the consistency check."""
+    weight_threshold: float = 1.0
+    """Minimum integration weight for a surface voxel in mesh extraction."""
+    min_component_share: float = 0.002
+    """Remove connected mesh pieces with fewer triangles than this share of the largest."""
+    min_component_triangles: int = 50
+    """Remove pieces with fewer triangles than this (whichever threshold is larger)."""
+    block_count: int = 40000
+    """Initial hash-map capacity in 16^3 blocks (grows as needed)."""
+    device: str = "cpu"
+    """cpu or cuda (the grid's Open3D device)."""
+
+
+@dataclass
+class ExportConfig:
+    """Files written for other tools."""
+
+    mesh_formats: list[str] = field(default_factory=lambda: ["ply"])
+    """Mesh files: any of ply, obj, glb."""
+    colmap: bool = True
+    nerfstudio: bool = True
+    report: bool = True
+    depth_previews: int = 4
+    """Frames shown in the report's depth previews."""
+
+
+@dataclass
+class Config:
+    """The whole pipeline configuration."""
+
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    poses: PosesConfig = field(default_factory=PosesConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    ttt: TTTSection = field(default_factory=TTTSection)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+    preset: str = "default"
+    """Name (or path) of the preset this config came from."""
+
+
+SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset")
+
+
+def preset_names() -> list[str]:
+    """Names of the bundled presets (``configs/*.yaml``)."""
+    root = importlib.resources.files("ecsv_recon_configs")
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
+
+
+def preset_path(name_or_path: str | Path) -> Path:
+    """Path of a bundled preset by name, or the given YAML path."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        if not p.is_file():
+            raise ConfigError("config file not found", p)
+        return p
+    root = importlib.resources.files("ecsv_recon_configs")
+    cand = root / f"{name_or_path}.yaml"
+    if not cand.is_file():
+        raise ConfigError(
+            f"unknown config preset '{name_or_path}' (bundled: {', '.join(preset_names())}; or give a .yaml path)"
+        )
+    return Path(str(cand))
+
+
+def load_config(preset: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Defaults, then the preset file (name or path), then ``key=value`` overrides.
+
+    Raises:
+        ConfigError: unreadable YAML, unknown key, wrong type (naming key and source).
+    """
+    cfg = Config()
+    if preset is not None:
+        path = preset_path(preset)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"not valid YAML ({str(exc).splitlines()[0]})", path) from None
+        if not isinstance(data, dict):
+            raise ConfigError("a config file must be a YAML mapping of sections", path)
+        data.pop("preset", None)
+        cfg = merge(cfg, data, source=str(path))
+        cfg.preset = str(preset)
+    for item in overrides or []:
+        cfg = apply_override(cfg, item)
+    return cfg
+
+
+def apply_override(cfg: Config, item: str) -> Config:
+    """Apply one ``section.key=value`` override (value parsed as YAML)."""
+    if "=" not in item:
+        raise ConfigError(f"override '{item}' must look like section.key=value", "--set")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError:
+        value = raw
+    parts = key.split(".")
+    if len(parts) < 2:
+        raise ConfigError(f"override key '{key}' must be section.key (e.g. fusion.voxel_size)", "--set")
+    nested: Any = value
+    for p in reversed(parts):
+        nested = {p: nested}
+    return merge(cfg, nested, source="--set")
+
+
+def merge(cfg: Config, data: dict, source: str) -> Config:
+    """A new config with ``data`` (nested mapping by section) applied; type-checked."""
+    out = dataclasses.replace(cfg)
+    for section, values in data.items():
+        if section not in SECTIONS:
+            raise ConfigError(f"unknown section '{section}' (known: {', '.join(SECTIONS)})", source)
+        if values is None:
+            continue
+        if not isinstance(values, dict):
+            raise ConfigError(f"section '{section}' must be a mapping", source)
+        current = getattr(out, section)
+        if section == "ttt":
+            setattr(out, section, _merge_ttt(current, values, source))
+        else:
+            setattr(out, section, _merge_section(current, values, section, source))
+    return out
+
+
+def _merge_section(obj: Any, values: dict, section: str, source: str) -> Any:
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    updates = {}
+    for key, value in values.items():
+        full = f"{section}.{key}"
+        if key not in names:
+            raise ConfigError(f"unknown key '{full}' (known: {', '.join(sorted(names))})", source)
+        updates[key] = check_type(value, hints[key], full, source)
+    return dataclasses.replace(obj, **updates)
+
+
+def _merge_ttt(obj: TTTSection, values: dict, source: str) -> TTTSection:
+    params = dict(obj.params)
+    enabled = obj.enabled
+    known = ttt_config_fields()
+    for key, value in values.items():
+        full = f"ttt.{key}"
+        if key == "enabled":
+            enabled = check_type(value, bool, full, source)
+        elif key == "params" and isinstance(value, dict):  # as written by resolved_dict
+            for k, v in value.items():
+                params[k] = _check_ttt_key(k, v, known, source)
+        else:
+            params[key] = _check_ttt_key(key, value, known, source)
+    return TTTSection(enabled, params)
+
+
+def _check_ttt_key(key: str, value: Any, known: dict[str, Any] | None, source: str) -> Any:
+    if known is None:  # the TTT module does not define TTTConfig (yet): keep as given
+        return value
+    if key not in known:
+        raise ConfigError(f"unknown key 'ttt.{key}' (known: enabled, {', '.join(sorted(known))})", source)
+    return check_type(value, known[key], f"ttt.{key}", source)
+
+
+def ttt_config_fields() -> dict[str, Any] | None:
+    """Field name -> type of ``ecsv_recon.ttt.TTTConfig``, or None when it does not exist."""
+    try:
+        from . import ttt
+
+        cls = getattr(ttt, "TTTConfig", None)
+    except Exception:  # noqa: BLE001 - a broken optional module must not break config loading
+        return None
+    if cls is None or not dataclasses.is_dataclass(cls):
+        return None
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:  # noqa: BLE001
+        hints = {}
+    return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(cls)}
+
+
+def make_ttt_config(section: TTTSection) -> Any:
+    """``ecsv_recon.ttt.TTTConfig(**section.params)``.
+
+    Raises:
+        ConfigError: the TTT module has no TTTConfig.
+    """
+    from . import ttt
+
+    cls = getattr(ttt, "TTTConfig", None)
+    if cls is None:
+        raise ConfigError("ecsv_recon.ttt.TTTConfig is not available in this build; run with --no-ttt")
+    return cls(**section.params)
+
+
+def check_type(value: Any, tp: Any, key: str, source: str) -> Any:
+    """Return ``value`` (ints promoted to float where a float is expected) or raise ConfigError."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return check_type(value, a, key, source)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise ConfigError(f"'{key}' must be {_type_name(tp)}, got {value!r}", source)
+    if origin is list:
+        (inner,) = typing.get_args(tp) or (Any,)
+        if not isinstance(value, list):
+            raise ConfigError(f"'{key}' must be a list, got {value!r}", source)
+        return [check_type(v, inner, key, source) for v in value]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"'{key}' must be a mapping, got {value!r}", source)
+        return dict(value)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"'{key}' must be a list, got {value!r}", source)
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(check_type(v, args[0], key, source) for v in value)
+        if len(args) != len(value):
+            raise ConfigError(f"'{key}' must have {len(args)} items, got {value!r}", source)
+        return tuple(check_type(v, a, key, source) for v, a in zip(value, args))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"'{key}' must be true or false, got {value!r}", source)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"'{key}' must be a number, got {value!r}", source)
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"'{key}' must be an integer, got {value!r}", source)
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"'{key}' must be a string, got {value!r}", source)
+        return value
+    if isinstance(tp, type) and not isinstance(value, tp):
+        raise ConfigError(f"'{key}' must be {_type_name(tp)}, got {value!r}", source)
+    return value
+
+
+def _type_name(tp: Any) -> str:
+    if isinstance(tp, type):
+        return {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false"}.get(
+            tp.__name__, tp.__name__
+        )
+    return str(tp).replace("typing.", "")
+
+
+def to_dict(cfg: Config) -> dict:
+    """Plain-data form of a config (what ``config.yaml`` in a run dir holds)."""
+    d = dataclasses.asdict(cfg)
+    return d
+
+
+def from_dict(data: dict, source: str) -> Config:
+    """Inverse of :func:`to_dict` (type-checked)."""
+    data = dict(data)
+    preset = data.pop("preset", "default")
+    cfg = merge(Config(), data, source)
+    cfg.preset = str(preset)
+    return cfg
+
+
+def dump_yaml(cfg: Config) -> str:
+    """YAML text of :func:`to_dict`."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)

@@ -1,0 +1,75 @@
+"""Mesh files: PLY (binary, vertex colours), OBJ and binary glTF (GLB), written atomically.
+
+All three are read back by Open3D and trimesh (tests/test_export.py). Coordinates are
+the run's world frame (the first camera's frame for SLAM poses), metres.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def save_mesh(mesh, path: str | Path) -> None:
+    """Write a legacy Open3D mesh atomically (format from the suffix: .ply, .obj, .glb)."""
+    import open3d as o3d
+
+    from ..errors import OutputError
+    from ..io.atomic import atomic_path
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        if path.suffix.lower() == ".glb":
+            _write_glb(mesh, tmp)
+        else:
+            ok = o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
+                                            write_vertex_normals=False, write_vertex_colors=True)
+            if not ok:
+                raise OutputError("Open3D could not write the mesh", path)
+        if path.suffix.lower() == ".obj":  # Open3D writes a .mtl beside the temporary name
+            for side in tmp.parent.glob(tmp.stem + ".mtl"):
+                side.unlink()
+
+
+def _write_glb(mesh, path: Path) -> None:
+    """Minimal binary glTF 2.0: positions, RGB vertex colours (float), uint32 indices."""
+    import json
+    import struct
+
+    v = np.asarray(mesh.vertices, np.float32)
+    f = np.asarray(mesh.triangles, np.uint32).reshape(-1)
+    c = np.asarray(mesh.vertex_colors, np.float32) if mesh.has_vertex_colors() else None
+    blobs = [v.tobytes(), f.tobytes()] + ([c.tobytes()] if c is not None else [])
+    offsets, buf = [], b""
+    for b in blobs:
+        offsets.append(len(buf))
+        buf += b + b"\x00" * ((4 - len(b) % 4) % 4)
+    views = [{"buffer": 0, "byteOffset": offsets[0], "byteLength": len(blobs[0]), "target": 34962},
+             {"buffer": 0, "byteOffset": offsets[1], "byteLength": len(blobs[1]), "target": 34963}]
+    accessors = [
+        {"bufferView": 0, "componentType": 5126, "count": len(v), "type": "VEC3",
+         "min": v.min(0).tolist() if len(v) else [0, 0, 0], "max": v.max(0).tolist() if len(v) else [0, 0, 0]},
+        {"bufferView": 1, "componentType": 5125, "count": int(f.size), "type": "SCALAR"},
+    ]
+    attrs = {"POSITION": 0}
+    if c is not None:
+        views.append({"buffer": 0, "byteOffset": offsets[2], "byteLength": len(blobs[2]), "target": 34962})
+        accessors.append({"bufferView": 2, "componentType": 5126, "count": len(c), "type": "VEC3"})
+        attrs["COLOR_0"] = 2
+    gltf = {
+        "asset": {"version": "2.0", "generator": "ecsv-recon"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": attrs, "indices": 1, "mode": 4}]}],
+        "buffers": [{"byteLength": len(buf)}],
+        "bufferViews": views,
+        "accessors": accessors,
+    }
+    js = json.dumps(gltf, separators=(",", ":")).encode()
+    js += b" " * ((4 - len(js) % 4) % 4)
+    out = struct.pack("<III", 0x46546C67, 2, 12 + 8 + len(js) + 8 + len(buf))
+    out += struct.pack("<II", len(js), 0x4E4F534A) + js
+    out += struct.pack("<II", len(buf), 0x004E4942) + buf
+    path.write_bytes(out)

@@ -1,0 +1,253 @@
+"""Multi-view geometric consistency of per-frame depth maps.
+
+For frame ``i`` with depth ``D_i`` and pose ``T_wc_i``, each pixel is back-projected to 3D
+(:func:`ecsv_recon.geometry.backproject`), moved into each of the ``K`` nearest frames
+``j`` (by frame index, among frames with a valid pose) with ``inv(T_wc_j) @ T_wc_i``, and
+projected with the same intrinsics. The neighbour *agrees* when the projected pixel lands
+inside image ``j`` (nearest pixel centre), ``D_j`` there is valid, and
+``|z_ij - D_j| <= rel_tol * D_j`` (``z_ij`` the z of the moved point in camera ``j``).
+A pixel is kept when at least ``min(min_views, number of neighbours)`` neighbours agree.
+
+Outputs per frame (run dir, :func:`run_consistency`): ``masks/NNNNNN.png`` (uint8 255 =
+kept), ``scores/NNNNNN.npy`` (float32: agreeing / neighbours it projected into, NaN
+where it projected into none), and a coloured, filtered point cloud ``cloud.ply`` in
+world coordinates (binary PLY, float xyz + uchar rgb), written in chunks so memory does
+not grow with the number of frames.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import backproject, invert_pose
+from ..io.atomic import atomic_path, atomic_write_text
+from ..progress import NullProgress, Progress
+
+CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+
+
+def neighbour_indices(i: int, candidates: np.ndarray, k: int) -> list[int]:
+    """The ``k`` entries of ``candidates`` (sorted frame indices) nearest to ``i``, not ``i``."""
+    others = candidates[candidates != i]
+    if others.size == 0 or k <= 0:
+        return []
+    order = np.argsort(np.abs(others - i) + 1e-3 * (others > i), kind="stable")  # ties: earlier first
+    return sorted(int(x) for x in others[order[:k]])
+
+
+def check_frame(
+    depth: np.ndarray,
+    T_wc: np.ndarray,
+    neighbours: list[tuple[np.ndarray, np.ndarray]],
+    K: np.ndarray,
+    rel_tol: float,
+    min_views: int,
+    max_depth: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Consistency of one depth map against its neighbours.
+
+    Args:
+        depth: ``(H, W)`` float32 z-depth (m), 0 / non-finite = none.
+        T_wc: ``(4, 4)`` pose of this frame.
+        neighbours: ``(depth_j, T_wc_j)`` of the neighbour frames (same size and ``K``).
+        K: ``(3, 3)`` intrinsics.
+        rel_tol: relative depth tolerance.
+        min_views: agreeing neighbours needed (capped at ``len(neighbours)``).
+        max_depth: pixels deeper than this are never kept.
+    Returns:
+        ``mask (H, W) bool``, ``agree (H, W) uint8`` count, ``score (H, W) float32``
+        (agree / neighbours seen, NaN where none was seen).
+    """
+    h, w = depth.shape
+    valid = np.isfinite(depth) & (depth > 0)
+    if max_depth is not None:
+        valid &= depth <= max_depth
+    agree = np.zeros((h, w), np.uint8)
+    seen = np.zeros((h, w), np.uint8)
+    idx = np.flatnonzero(valid)
+    if idx.size and neighbours:
+        pts = backproject(np.where(valid, depth, 0).astype(np.float64), K).reshape(-1, 3)[idx]
+        for d_j, T_j in neighbours:
+            T_ji = invert_pose(T_j) @ T_wc
+            q = pts @ T_ji[:3, :3].T + T_ji[:3, 3]
+            z = q[:, 2]
+            front = z > 1e-6
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = K[0, 0] * q[:, 0] / z + K[0, 1] * q[:, 1] / z + K[0, 2]
+                v = K[1, 1] * q[:, 1] / z + K[1, 2]
+            ui = np.rint(u)
+            vi = np.rint(v)
+            inside = front & (ui >= 0) & (ui <= w - 1) & (vi >= 0) & (vi <= h - 1)
+            sel = np.flatnonzero(inside)
+            dj = d_j[vi[sel].astype(np.intp), ui[sel].astype(np.intp)]
+            ok_j = np.isfinite(dj) & (dj > 0)
+            sel, dj = sel[ok_j], dj[ok_j]
+            seen.reshape(-1)[idx[sel]] += 1
+            good = np.abs(z[sel] - dj) <= rel_tol * dj
+            agree.reshape(-1)[idx[sel[good]]] += 1
+    need = max(1, min(min_views, len(neighbours)))
+    mask = valid & (agree >= need) if neighbours else valid.copy()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        score = np.where(seen > 0, agree / np.maximum(seen, 1), np.nan).astype(np.float32)
+    return mask, agree, score
+
+
+@dataclass
+class ConsistencySummary:
+    """Totals of :func:`run_consistency`."""
+
+    frames: int
+    valid_pixels: int
+    kept_pixels: int
+    cloud_points: int
+    neighbours: int
+    min_views: int
+    rel_tol: float
+    max_depth: float | None
+    kept_depth_percentiles: list[float]
+    """2nd, 50th and 98th percentile of the kept depths (m)."""
+
+    @property
+    def kept_share(self) -> float:
+        """Kept / valid-depth pixels."""
+        return self.kept_pixels / self.valid_pixels if self.valid_pixels else 0.0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["kept_share"] = self.kept_share
+        return d
+
+
+def run_consistency(
+    frame_ids: list[int],
+    read_depth: Callable[[int], np.ndarray],
+    read_colour: Callable[[int], np.ndarray],
+    poses: np.ndarray,
+    K: np.ndarray,
+    out_dir: str | Path,
+    neighbours: int = 4,
+    min_views: int = 2,
+    rel_tol: float = 0.03,
+    max_depth: float | None = None,
+    cloud_stride: int = 1,
+    progress: Progress | None = None,
+    cloud_path: str | Path | None = None,
+) -> ConsistencySummary:
+    """Check every frame in ``frame_ids`` against its neighbours; write masks, scores, cloud.
+
+    Args:
+        frame_ids: frames with a valid pose (sorted); others get no outputs.
+        read_depth: ``i -> (H, W)`` float32 metres.
+        read_colour: ``i -> (H, W, 3)`` or ``(H, W)`` uint8.
+        poses: ``(N, 4, 4)`` ``T_wc`` indexed by frame id.
+        out_dir: gets ``masks/``, ``scores/``, ``summary.json`` (and ``cloud.ply`` unless
+            ``cloud_path`` names another place).
+    Returns:
+        The totals (also in ``summary.json``).
+    """
+    progress = progress or NullProgress()
+    out = Path(out_dir)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    (out / "scores").mkdir(parents=True, exist_ok=True)
+    ids = np.array(sorted(frame_ids), dtype=np.int64)
+    cache: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def depth_of(i: int) -> np.ndarray:
+        if i in cache:
+            cache.move_to_end(i)
+            return cache[i]
+        d = read_depth(i).astype(np.float32)
+        cache[i] = d
+        while len(cache) > 2 * neighbours + 2:
+            cache.popitem(last=False)
+        return d
+
+    import cv2
+
+    total_valid = total_kept = total_pts = 0
+    kept_sample: list[np.ndarray] = []
+    raw_path = out / ".cloud.raw"
+    progress.start("consistency", len(ids))
+    with open(raw_path, "wb") as raw:
+        for i in ids:
+            i = int(i)
+            d = depth_of(i)
+            nbs = [(depth_of(j), poses[j]) for j in neighbour_indices(i, ids, neighbours)]
+            mask, _, score = check_frame(d, poses[i], nbs, K, rel_tol, min_views, max_depth)
+            valid = np.isfinite(d) & (d > 0)
+            total_valid += int(valid.sum())
+            total_kept += int(mask.sum())
+            kd = d[mask]
+            kept_sample.append(kd[:: max(1, kd.size // 2000)])
+            with atomic_path(out / "masks" / f"{i:06d}.png") as tmp:
+                cv2.imwrite(str(tmp), mask.astype(np.uint8) * 255)
+            with atomic_path(out / "scores" / f"{i:06d}.npy") as tmp:
+                np.save(tmp, score)
+            sub = np.zeros_like(mask)
+            sub[::cloud_stride, ::cloud_stride] = True
+            sel = mask & sub
+            if sel.any():
+                pts_c = backproject(np.where(sel, d, 0).astype(np.float64), K)[sel]
+                pts_w = pts_c @ poses[i][:3, :3].T + poses[i][:3, 3]
+                col = read_colour(i)
+                col = col[sel] if col.ndim == 3 else np.repeat(col[sel][:, None], 3, axis=1)
+                rec = np.empty(len(pts_w), CLOUD_DTYPE)
+                rec["x"], rec["y"], rec["z"] = pts_w[:, 0], pts_w[:, 1], pts_w[:, 2]
+                rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+                raw.write(rec.tobytes())
+                total_pts += len(rec)
+            progress.advance(1, kept=float(mask.sum()) / max(1, int(valid.sum())))
+    write_ply_from_raw(Path(cloud_path) if cloud_path else out / "cloud.ply", raw_path, total_pts)
+    os.unlink(raw_path)
+    progress.end()
+    ks = np.concatenate(kept_sample) if kept_sample else np.zeros(0)
+    q = [float(x) for x in np.percentile(ks, [2, 50, 98])] if ks.size else [float("nan")] * 3
+    summary = ConsistencySummary(len(ids), total_valid, total_kept, total_pts, neighbours, min_views,
+                                 rel_tol, max_depth, q)
+    atomic_write_text(out / "summary.json", json.dumps(summary.to_dict(), indent=2))
+    return summary
+
+
+def write_ply_from_raw(path: Path, raw_path: Path, count: int) -> None:
+    """Binary little-endian PLY of ``count`` :data:`CLOUD_DTYPE` records stored in ``raw_path``."""
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment ecsv-recon consistent cloud (world frame, metres)\n"
+        f"element vertex {count}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    ).encode("ascii")
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh, open(raw_path, "rb") as src:
+        fh.write(header)
+        while chunk := src.read(1 << 22):
+            fh.write(chunk)
+
+
+def write_cloud_ply(path: str | Path, points: np.ndarray, colours: np.ndarray | None = None) -> None:
+    """Write ``(M, 3)`` points (+ ``(M, 3)`` uint8 colours) as a binary PLY, atomically."""
+    rec = np.empty(len(points), CLOUD_DTYPE)
+    rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
+    c = colours if colours is not None else np.full((len(points), 3), 200, np.uint8)
+    rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    path = Path(path)
+    raw = path.parent / f".{path.stem}.raw"
+    raw.write_bytes(rec.tobytes())
+    try:
+        write_ply_from_raw(path, raw, len(rec))
+    finally:
+        raw.unlink(missing_ok=True)
+
+
+def read_cloud_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a PLY written by this module: ``(M, 3)`` float32 points, ``(M, 3)`` uint8 colours."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    rec = np.frombuffer(data[end:], CLOUD_DTYPE)
+    pts = np.stack([rec["x"], rec["y"], rec["z"]], 1)
+    col = np.stack([rec["red"], rec["green"], rec["blue"]], 1)
+    return pts, col

@@ -1,0 +1,213 @@
+"""TSDF fusion of metric depth maps into a coloured mesh (Open3D tensor ``VoxelBlockGrid``).
+
+Conventions (see :mod:`ecsv_recon.geometry`): depth maps are ``(H, W)`` float32 z-depth
+in metres, 0 = none; poses are ``T_wc`` camera-to-world of the left camera. Open3D's
+``integrate`` takes the *world-to-camera* extrinsic ``inv(T_wc)``; we pass depth in
+metres with ``depth_scale = 1.0`` (Open3D's default 1000 would read millimetres) and our
+own ``depth_max`` (Open3D's default 3 m would clip almost everything outdoors).
+
+Default parameters from the rig (:func:`default_fusion_params`):
+
+- ``depth_max``: a rectified stereo rig's depth error for a disparity error ``e`` px is
+  ``dD = D^2 e / (f B)``, so the relative error ``dD / D = D e / (f B)`` reaches
+  ``max_rel_error`` at ``D = f B max_rel_error / e``. With ``e = 0.25`` px (sub-pixel
+  matching) and 5 % this is ``0.2 f B``; KITTI at 384 px width: f = 221.5 px, B = 0.537 m
+  gives 23.8 m. The value is capped by the 98th percentile of the observed depths (so a
+  short-range scene does not allocate empty space).
+- ``voxel_size = max(0.01, depth_max / 256)`` (KITTI 384 px: 9.3 cm).
+- truncation ``= trunc_voxels * voxel_size`` (4 voxels by default).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..progress import NullProgress, Progress
+
+DISPARITY_ERROR_PX = 0.25
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Resolved fusion parameters (metres)."""
+
+    voxel_size: float
+    trunc_voxels: float
+    depth_min: float
+    depth_max: float
+    weight_threshold: float = 1.0
+    min_component_share: float = 0.002
+    min_component_triangles: int = 50
+    block_count: int = 40000
+    device: str = "cpu"
+
+    @property
+    def truncation(self) -> float:
+        """Truncation distance in metres."""
+        return self.voxel_size * self.trunc_voxels
+
+
+def stereo_depth_max(focal: float, baseline: float, max_rel_error: float = 0.05,
+                     disparity_error_px: float = DISPARITY_ERROR_PX) -> float:
+    """Depth (m) at which ``disparity_error_px`` of disparity error is ``max_rel_error`` of depth."""
+    return float(focal * baseline * max_rel_error / disparity_error_px)
+
+
+def default_fusion_params(
+    focal: float,
+    baseline: float,
+    depth_percentile_98: float | None = None,
+    voxel_size: float | None = None,
+    trunc_voxels: float = 4.0,
+    depth_min: float = 0.1,
+    depth_max: float | None = None,
+    max_rel_error: float = 0.05,
+    **kw,
+) -> FusionParams:
+    """Fill ``None`` parameters from the rig (``focal`` px, ``baseline`` m) and scene depth.
+
+    See the module docstring for the rules.
+    """
+    if depth_max is None:
+        depth_max = stereo_depth_max(focal, baseline, max_rel_error)
+        if depth_percentile_98 is not None and np.isfinite(depth_percentile_98) and depth_percentile_98 > 0:
+            depth_max = min(depth_max, float(depth_percentile_98))
+    if voxel_size is None:
+        voxel_size = max(0.01, depth_max / 256.0)
+    if voxel_size <= 0 or depth_max <= depth_min or trunc_voxels <= 0:
+        raise ConfigError(
+            f"fusion parameters out of range: voxel_size={voxel_size:g}, depth_min={depth_min:g}, "
+            f"depth_max={depth_max:g}, trunc_voxels={trunc_voxels:g}"
+        )
+    return FusionParams(float(voxel_size), float(trunc_voxels), float(depth_min), float(depth_max), **kw)
+
+
+class TSDFFusion:
+    """Incremental TSDF integration into a sparse voxel block grid.
+
+    ``integrate(depth, colour, K, T_wc)`` per frame, then ``extract_mesh()``.
+    """
+
+    def __init__(self, params: FusionParams) -> None:
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self.params = params
+        dev = params.device.lower()
+        if dev not in ("cpu", "cuda") and not dev.startswith(("cpu:", "cuda:")):
+            raise ConfigError(f"fusion.device must be cpu or cuda, got '{params.device}'")
+        if dev.startswith("cuda") and not o3c.cuda.is_available():
+            raise ConfigError("fusion.device is cuda but this Open3D build sees no CUDA device")
+        self._o3d = o3d
+        self._o3c = o3c
+        self.device = o3c.Device(dev.upper() if ":" in dev else f"{dev.upper()}:0")
+        self.grid = o3d.t.geometry.VoxelBlockGrid(
+            ("tsdf", "weight", "color"),
+            (o3c.float32, o3c.float32, o3c.float32),
+            ((1), (1), (3)),
+            params.voxel_size,
+            16,
+            params.block_count,
+            self.device,
+        )
+        self.frames = 0
+
+    def integrate(self, depth: np.ndarray, colour: np.ndarray | None, K: np.ndarray, T_wc: np.ndarray) -> None:
+        """Integrate one frame.
+
+        Args:
+            depth: ``(H, W)`` float32 metres, 0 / non-finite = none (masked pixels set to 0).
+            colour: ``(H, W, 3)`` or ``(H, W)`` uint8 of the same size, or None (grey 0.5).
+            K: ``(3, 3)`` intrinsics of this image size.
+            T_wc: ``(4, 4)`` camera-to-world pose.
+        """
+        o3d, o3c, p = self._o3d, self._o3c, self.params
+        d = np.where(np.isfinite(depth) & (depth >= p.depth_min), depth, 0).astype(np.float32)
+        if not np.any(d > 0):
+            self.frames += 1
+            return
+        if colour is None:
+            c = np.full(d.shape + (3,), 0.5, np.float32)
+        else:
+            c = colour.astype(np.float32) / 255.0
+            if c.ndim == 2:
+                c = np.repeat(c[:, :, None], 3, axis=2)
+        ext = o3c.Tensor(np.linalg.inv(T_wc), o3c.float64)
+        intr = o3c.Tensor(np.asarray(K, np.float64), o3c.float64)
+        di = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d))).to(self.device)
+        ci = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c))).to(self.device)
+        blocks = self.grid.compute_unique_block_coordinates(di, intr, ext, 1.0, p.depth_max, p.trunc_voxels)
+        self.grid.integrate(blocks, di, ci, intr, intr, ext, 1.0, p.depth_max, p.trunc_voxels)
+        self.frames += 1
+
+    def extract_mesh(self):
+        """Legacy ``open3d.geometry.TriangleMesh`` with vertex colours, small pieces removed."""
+        mesh = self.grid.extract_triangle_mesh(self.params.weight_threshold).to_legacy()
+        return remove_small_components(mesh, self.params.min_component_share, self.params.min_component_triangles)
+
+    def extract_points(self) -> np.ndarray:
+        """``(M, 3)`` surface points of the grid (for diagnostics)."""
+        return self.grid.extract_point_cloud(self.params.weight_threshold).point.positions.cpu().numpy()
+
+
+def remove_small_components(mesh, min_share: float, min_triangles: int):
+    """Drop connected triangle clusters smaller than ``max(min_triangles, min_share * largest)``."""
+    if len(mesh.triangles) == 0:
+        return mesh
+    ids, counts, _ = mesh.cluster_connected_triangles()
+    ids = np.asarray(ids)
+    counts = np.asarray(counts)
+    thr = max(min_triangles, min_share * counts.max())
+    keep_cluster = counts >= thr
+    if not keep_cluster.any():
+        keep_cluster[np.argmax(counts)] = True
+    mesh.remove_triangles_by_mask(~keep_cluster[ids])
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+@dataclass
+class FusionResult:
+    """Outcome of :func:`fuse_frames`."""
+
+    mesh: object  # open3d.geometry.TriangleMesh
+    params: FusionParams
+    frames: int
+    seconds: float
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else float("inf")
+
+
+def fuse_frames(
+    frames: Iterable[tuple[np.ndarray, np.ndarray | None, np.ndarray]],
+    K: np.ndarray,
+    params: FusionParams,
+    total: int | None = None,
+    progress: Progress | None = None,
+) -> FusionResult:
+    """Integrate ``(depth, colour, T_wc)`` triples (lazy iterable) and extract the mesh."""
+    progress = progress or NullProgress()
+    fusion = TSDFFusion(params)
+    progress.start("fusion", total)
+    t0 = time.perf_counter()
+    for depth, colour, T_wc in frames:
+        fusion.integrate(depth, colour, K, T_wc)
+        progress.advance(1)
+    t_int = time.perf_counter() - t0
+    mesh = fusion.extract_mesh()
+    progress.end()
+    return FusionResult(mesh, params, fusion.frames, t_int)
+
+
+def progress_frames(n: int, read: Callable[[int], tuple[np.ndarray, np.ndarray | None, np.ndarray]]):
+    """Generator over ``read(i)`` for ``i < n`` (keeps one frame in memory at a time)."""
+    for i in range(n):
+        yield read(i)

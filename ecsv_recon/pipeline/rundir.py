@@ -1,0 +1,190 @@
+"""The run directory: layout, version check and per-stage completion records.
+
+Layout of ``RUN/`` (relative paths are fixed; see ``docs/pipeline.md``)::
+
+    run.json                 format version, tool version, source
+    config.yaml              the resolved config of the last call
+    stages/<stage>.json      completion record of each finished stage
+    input/                   ingested frames at processing size (generic layout)
+    poses/                   poses.npz (T_wc, valid) + <backend>.{tum,kitti,frames.json,...}
+    ttt/                     flow cache, TTT checkpoints (TTT module's work dir)
+    depth/initial/ depth/ttt/   per-frame float32 z-depth .npy (metres, 0 = none)
+    consistency/             masks/*.png, scores/*.npy, summary.json
+    cloud.ply  mesh.ply      consistent cloud, fused mesh (world frame, metres)
+    export/                  poses.tum, poses.kitti, colmap/, transforms.json
+    report.html report.md    the report
+
+A completion record is written only after every output of the stage exists; it holds
+the stage's *key* (a hash of the stage name, its code version, its config and the
+digests of its inputs), the size and SHA-256 of each output and their combined digest.
+A stage is skipped when its key matches and its outputs still exist with their sizes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .. import RUN_FORMAT_VERSION, __version__
+from ..errors import OutputError
+from ..io.atomic import atomic_write_text
+
+RUN_FORMAT = "ecsv-recon-run"
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while b := fh.read(chunk):
+            h.update(b)
+    return h.hexdigest()
+
+
+def hash_json(obj: Any) -> str:
+    """Hex SHA-256 of the canonical JSON of ``obj``."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+@dataclass
+class StageRecord:
+    """Completion record of a stage (``stages/<name>.json``)."""
+
+    stage: str
+    key: str
+    code_version: str
+    config: Any
+    inputs: dict[str, str]
+    outputs: dict[str, list]  # relpath -> [size, sha256]
+    digest: str
+    seconds: float
+    finished_at: float
+    summary: dict
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class RunDir:
+    """A run directory, created (or reopened) with a version check.
+
+    Raises:
+        OutputError: the folder is not writable, holds other files and no ``run.json``, or
+            was written by an incompatible run-format version.
+    """
+
+    def __init__(self, root: str | Path, source: str | None = None) -> None:
+        self.root = Path(root)
+        meta_path = self.root / "run.json"
+        if self.root.exists() and not self.root.is_dir():
+            raise OutputError("output path exists and is not a folder", self.root)
+        if meta_path.is_file():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except (OSError, json.JSONDecodeError):
+                raise OutputError("run.json is unreadable; remove the run folder or choose another", meta_path) from None
+            version = meta.get("format_version") if isinstance(meta, dict) else None
+            if meta.get("format") != RUN_FORMAT or version != RUN_FORMAT_VERSION:
+                raise OutputError(
+                    f"run folder was written by an incompatible version (run format {version!r}, this "
+                    f"ecsv-recon {__version__} reads format {RUN_FORMAT_VERSION}); use a new -o folder "
+                    "or delete this one",
+                    self.root,
+                )
+            self.meta = meta
+        else:
+            if self.root.is_dir() and any(self.root.iterdir()):
+                raise OutputError(
+                    "folder is not empty and is not an ecsv-recon run folder (no run.json); "
+                    "choose a new or empty -o folder",
+                    self.root,
+                )
+            try:
+                self.root.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise OutputError(f"cannot create the run folder ({exc.strerror})", self.root) from None
+            self.meta = {"format": RUN_FORMAT, "format_version": RUN_FORMAT_VERSION,
+                         "created_by": __version__, "source": source, "created_at": time.time()}
+        if not os.access(self.root, os.W_OK):
+            raise OutputError("run folder is not writable", self.root)
+        if not meta_path.is_file():
+            atomic_write_text(meta_path, json.dumps(self.meta, indent=2))
+        (self.root / "stages").mkdir(exist_ok=True)
+
+    def path(self, *parts: str) -> Path:
+        """``RUN/<parts...>``."""
+        return self.root.joinpath(*parts)
+
+    def rel(self, path: Path) -> str:
+        return Path(path).resolve().relative_to(self.root.resolve()).as_posix()
+
+    # -- records -------------------------------------------------------------------------
+
+    def record_path(self, stage: str) -> Path:
+        return self.root / "stages" / f"{stage}.json"
+
+    def read_record(self, stage: str) -> StageRecord | None:
+        """The completion record of ``stage``, or None if absent or unreadable."""
+        p = self.record_path(stage)
+        if not p.is_file():
+            return None
+        try:
+            return StageRecord(**json.loads(p.read_text()))
+        except (OSError, json.JSONDecodeError, TypeError):
+            return None
+
+    def record_is_current(self, stage: str, key: str) -> StageRecord | None:
+        """The record if its key is ``key`` and every output still exists with its size."""
+        rec = self.read_record(stage)
+        if rec is None or rec.key != key:
+            return None
+        for rel, (size, _sha) in rec.outputs.items():
+            p = self.root / rel
+            try:
+                if p.stat().st_size != size:
+                    return None
+            except OSError:
+                return None
+        return rec
+
+    def write_record(self, stage: str, key: str, code_version: str, config: Any, inputs: dict[str, str],
+                     outputs: list[Path], seconds: float, summary: dict) -> StageRecord:
+        """Hash the outputs (all must exist) and write the record atomically."""
+        table: dict[str, list] = {}
+        for p in sorted(set(Path(o) for o in outputs)):
+            if not p.is_file():
+                raise OutputError("stage output missing after the stage finished", p)
+            table[self.rel(p)] = [p.stat().st_size, sha256_file(p)]
+        digest = hash_json(table)
+        rec = StageRecord(stage, key, code_version, config, inputs, table, digest, seconds, time.time(), summary)
+        atomic_write_text(self.record_path(stage), json.dumps(rec.to_dict(), indent=1, default=str))
+        return rec
+
+    def invalidate(self, stage: str) -> None:
+        """Remove ``stage``'s record so that it reruns."""
+        self.record_path(stage).unlink(missing_ok=True)
+
+
+def listing_digest(root: Path, small_limit: int = 1 << 16) -> str:
+    """Digest of a source folder: every file's relative path, size and mtime, and the
+    contents of small files (calibration, poses, timestamps)."""
+    entries = []
+    root = Path(root)
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        for name in sorted(filenames):
+            p = Path(dirpath) / name
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            item = [p.relative_to(root).as_posix(), st.st_size, st.st_mtime_ns]
+            if st.st_size <= small_limit and p.suffix.lower() in (".txt", ".yaml", ".yml", ".csv", ".json"):
+                item.append(sha256_file(p))
+            entries.append(item)
+    return hash_json(entries)

@@ -1,0 +1,569 @@
+"""The pipeline's stages as plain functions: each reads its inputs from the run directory,
+writes its outputs there atomically and returns a typed result listing its files.
+
+The runner (:mod:`ecsv_recon.pipeline.runner`) decides which stages run; each function
+here can also be called on its own from Python on a run directory whose upstream stages
+are complete. Frames are read one at a time (never all images in memory); per-frame
+depth, masks and scores live on disk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config, DepthConfig, IngestConfig, PosesConfig
+from ..errors import ConfigError, InputError
+from ..io.atomic import atomic_path, atomic_write_text
+from ..progress import NullProgress, Progress
+from ..sequence import StereoSequence
+from .rundir import RunDir
+
+STAGES = ("ingest", "poses", "flow", "depth", "ttt", "consistency", "fusion", "export")
+
+
+@dataclass
+class StageOutput:
+    """What a stage wrote (absolute paths) and a short JSON-able summary."""
+
+    files: list[Path]
+    summary: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+@dataclass
+class _SubsetSource:
+    base: object
+    indices: list[int]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def read(self, index: int):
+        return self.base.read(self.indices[index])
+
+    def describe(self, index: int) -> str:
+        return self.base.describe(self.indices[index])
+
+
+def subset_sequence(seq: StereoSequence, indices: list[int]) -> StereoSequence:
+    """A lazy view of ``seq`` with only frames ``indices`` (renumbered 0..M-1)."""
+    idx = np.asarray(indices, dtype=np.int64)
+    return dataclasses.replace(
+        seq,
+        source=_SubsetSource(seq.source, list(map(int, idx))),
+        timestamps=np.asarray(seq.timestamps)[idx],
+        gt_poses=None if seq.gt_poses is None else seq.gt_poses[idx],
+        gt_depth_paths=None if seq.gt_depth_paths is None else [seq.gt_depth_paths[i] for i in idx],
+        notes=list(seq.notes),
+    )
+
+
+def frame_indices(n: int, cfg: IngestConfig, source: Path) -> list[int]:
+    """Source frame indices selected by ``start``/``end``/``stride``."""
+    if cfg.stride < 1:
+        raise ConfigError(f"ingest.stride must be >= 1, got {cfg.stride}")
+    end = n if cfg.end is None else min(cfg.end, n)
+    idx = list(range(max(cfg.start, 0), end, cfg.stride))
+    if not idx:
+        raise InputError(f"no frames selected (sequence has {n}; start={cfg.start}, end={cfg.end})", source)
+    return idx
+
+
+def load_input(run: RunDir) -> StereoSequence:
+    """The ingested sequence (processing size, generic layout) of a run."""
+    from ..io.readers import open_sequence
+
+    return open_sequence(run.path("input"), "generic")
+
+
+def depth_path(run: RunDir, kind: str, i: int) -> Path:
+    """``RUN/depth/<kind>/NNNNNN.npy`` (kind: ``initial`` or ``ttt``)."""
+    return run.path("depth", kind, f"{i:06d}.npy")
+
+
+def _save_npy(path: Path, arr: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        np.save(tmp, arr)
+
+
+# ----------------------------------------------------------------------------- ingest
+
+
+@dataclass
+class IngestInfo:
+    """What :func:`ingest` wrote: ``RUN/input/`` (generic layout) and ``source.json``."""
+
+    source: str
+    layout: str
+    indices: list[int]
+    source_size: tuple[int, int]
+    size: tuple[int, int]
+    gt_poses: bool
+    gt_depth: bool
+    gt_mesh: str | None
+
+
+def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progress | None = None) -> StageOutput:
+    """Read the source sequence, select frames, resize to the processing size and write
+    ``RUN/input/`` (left/right PNGs, rig.yaml scaled with :meth:`StereoRig.scaled`,
+    times.txt, GT poses and depth if the source has them; GT depth resized nearest)."""
+    import cv2
+
+    from ..io.generic import write_generic_sequence
+    from ..io.readers import open_sequence
+
+    progress = progress or NullProgress()
+    source = Path(source)
+    seq = open_sequence(source, cfg.layout)
+    idx = frame_indices(len(seq), cfg, source)
+    sw, sh = seq.rig.width, seq.rig.height
+    w = cfg.width or (sw if cfg.height is None else int(round(sw * cfg.height / sh)))
+    h = cfg.height or (sh if cfg.width is None else int(round(sh * cfg.width / sw)))
+    rig = seq.rig.scaled(w, h) if (w, h) != (sw, sh) else seq.rig
+    out = run.path("input")
+
+    def resize(img: np.ndarray, nearest: bool = False) -> np.ndarray:
+        if img.shape[1] == w and img.shape[0] == h:
+            return img
+        interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if w < img.shape[1] else cv2.INTER_LINEAR)
+        return cv2.resize(img, (w, h), interpolation=interp)
+
+    progress.start("ingest", len(idx))
+
+    def frames():
+        for i in idx:
+            f = seq.frame(i)
+            progress.advance(1)
+            yield resize(f.left), resize(f.right)
+
+    depths = None
+    if seq.gt_depth_paths is not None:
+        depths = (resize(seq.gt_depth(i), nearest=True) for i in idx)
+    poses = None if seq.gt_poses is None else seq.gt_poses[idx]
+    write_generic_sequence(out, rig, frames(), np.asarray(seq.timestamps)[idx], poses, depths)
+    progress.end()
+    gt_mesh = source / "gt_mesh.ply"
+    info = IngestInfo(str(source.resolve()), seq.layout, idx, (sw, sh), (w, h), poses is not None,
+                      depths is not None, str(gt_mesh.resolve()) if gt_mesh.is_file() else None)
+    atomic_write_text(out / "source.json", json.dumps(dataclasses.asdict(info), indent=1))
+    files = [out / "rig.yaml", out / "times.txt", out / "source.json"]
+    files += [out / d / f"{k:06d}.png" for d in ("left", "right") for k in range(len(idx))]
+    if poses is not None:
+        files.append(out / "poses.txt")
+    if depths is not None:
+        files += [out / "depth" / f"{k:06d}.npy" for k in range(len(idx))]
+    return StageOutput(files, {"frames": len(idx), "size": [w, h], "source_size": [sw, sh], "layout": seq.layout,
+                               "gt_poses": poses is not None, "gt_depth": depths is not None, "notes": seq.notes})
+
+
+def ingest_info(run: RunDir) -> IngestInfo:
+    """Read ``RUN/input/source.json``."""
+    d = json.loads(run.path("input", "source.json").read_text())
+    d["source_size"] = tuple(d["source_size"])
+    d["size"] = tuple(d["size"])
+    return IngestInfo(**d)
+
+
+# ----------------------------------------------------------------------------- poses
+
+
+@dataclass
+class Poses:
+    """Poses of the run: ``T_wc (N, 4, 4)`` (NaN where invalid), ``valid (N,)``, used-for-
+    fusion mask ``use (N,)`` (the main tracked segment), backend name, segments, notes."""
+
+    T_wc: np.ndarray
+    valid: np.ndarray
+    use: np.ndarray
+    backend: str
+    segments: list[tuple[int, int]]
+    notes: list[str]
+
+
+def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | None = None) -> StageOutput:
+    """Poses from the sequence's ground truth (``gt``) or a pose backend of
+    :mod:`ecsv_recon.poses` (``orbslam3``, ``colmap-rig``), written to ``RUN/poses/``:
+    ``poses.npz`` (``T_wc``, ``valid``, ``use``) and the backend's files
+    (:func:`ecsv_recon.poses.result.write_pose_result`). Later stages use only frames with a
+    valid pose in the segment with the most valid frames (others are in another frame)."""
+    from ..poses.result import PoseResult, write_pose_result
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    info = ingest_info(run)
+    n = len(seq)
+    progress.start(f"poses ({cfg.backend})", n)
+    if cfg.backend == "gt":
+        if seq.gt_poses is None:
+            raise InputError("the sequence has no ground-truth poses; use --poses orbslam3 (or colmap-rig)",
+                             info.source)
+        result = PoseResult("gt", seq.gt_poses.copy(), np.ones(n, bool), ["OK"] * n, [(0, n - 1)],
+                            {"total": 0.0}, ["ground-truth poses from the sequence"])
+        progress.advance(n)
+    else:
+        try:
+            from ..poses import estimate_poses
+        except ImportError:
+            raise ConfigError(f"pose backend '{cfg.backend}' is not available in this build "
+                              "(ecsv_recon.poses.estimate_poses missing); use --poses gt") from None
+        if cfg.source_resolution and tuple(info.size) != tuple(info.source_size):
+            from ..io.readers import open_sequence
+
+            pseq = subset_sequence(open_sequence(info.source, info.layout), info.indices)
+        else:
+            pseq = seq
+        kwargs = dict(cfg.options)
+        try:
+            import inspect
+
+            if "progress" in inspect.signature(estimate_poses).parameters:
+                kwargs["progress"] = progress
+        except (TypeError, ValueError):
+            pass
+        result = estimate_poses(pseq, backend=cfg.backend, **kwargs)
+    files = list(write_pose_result(result, run.root, seq.timestamps).values())
+    valid = np.asarray(result.valid, bool) & np.all(np.isfinite(result.T_wc.reshape(n, -1)), axis=1)
+    use = valid.copy()
+    notes = list(result.notes)
+    main = result.main_segment() if result.segments else None
+    if main is not None and len(result.segments) > 1:
+        a, b = result.segments[main]
+        use[:a] = False
+        use[b + 1:] = False
+        notes.append(f"{len(result.segments)} tracked segments; fusing the largest (frames {a}-{b})")
+    T = np.where(valid[:, None, None], result.T_wc, np.nan)
+    npz = run.path("poses", "poses.npz")
+    with atomic_path(npz) as tmp:
+        np.savez(tmp, T_wc=T, valid=valid, use=use,
+                 segments=np.asarray(result.segments, np.int64).reshape(-1, 2))
+    meta = run.path("poses", "poses.json")
+    atomic_write_text(meta, json.dumps({"backend": result.backend, "notes": notes,
+                                        "segments": [list(s) for s in result.segments]}, indent=1))
+    progress.end()
+    lost = _lost_ranges(valid)
+    return StageOutput(files + [npz, meta], {"backend": result.backend, "frames": n, "posed": int(valid.sum()),
+                                             "used": int(use.sum()), "segments": len(result.segments),
+                                             "lost_ranges": lost, "notes": notes})
+
+
+def _lost_ranges(valid: np.ndarray) -> list[list[int]]:
+    out, start = [], None
+    for i, v in enumerate(list(valid) + [True]):
+        if not v and start is None:
+            start = i
+        elif v and start is not None:
+            out.append([start, i - 1])
+            start = None
+    return out
+
+
+def load_poses(run: RunDir) -> Poses:
+    """Read ``RUN/poses/poses.npz`` and ``poses.json``."""
+    with np.load(run.path("poses", "poses.npz")) as z:
+        T, valid, use, segs = z["T_wc"], z["valid"], z["use"], z["segments"]
+    meta = json.loads(run.path("poses", "poses.json").read_text())
+    return Poses(T, valid.astype(bool), use.astype(bool), meta["backend"], [tuple(map(int, s)) for s in segs],
+                 meta["notes"])
+
+
+# ----------------------------------------------------------------------------- depth
+
+
+def initial_depth(run: RunDir, cfg: DepthConfig, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
+    """Initial stereo depth ``D^0`` of every ingested frame: ``RUN/depth/initial/NNNNNN.npy``
+    (float32 z-depth in metres, ``f B / d`` at the processing size; 0 below ``min_depth``).
+
+    ``sgbm`` uses :class:`ecsv_recon.depth.sgbm.SGBMStereo` with ``num_disparities`` and
+    ``block_size`` from the config; other names go to :func:`ecsv_recon.depth.load_backbone`.
+    """
+    from ..depth import build_backbone, load_backbone, predict_disparity
+    from ..geometry import disparity_to_depth
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    if cfg.backend == "sgbm":
+        model = build_backbone("sgbm", max_disparity=cfg.num_disparities, block_size=cfg.block_size)
+    else:
+        model = load_backbone(cfg.backend, Path(cfg.weights) if cfg.weights else None, device)
+    f, B = seq.rig.focal, seq.rig.baseline
+    files = []
+    progress.start(f"depth ({cfg.backend})", len(seq))
+    t0 = time.perf_counter()
+    for i in range(len(seq)):
+        fr = seq.frame(i)
+        disp = predict_disparity(model, fr.left, fr.right)
+        d = disparity_to_depth(disp, f, B)
+        d[d < cfg.min_depth] = 0
+        p = depth_path(run, "initial", i)
+        _save_npy(p, d.astype(np.float32))
+        files.append(p)
+        progress.advance(1)
+    progress.end()
+    secs = time.perf_counter() - t0
+    return StageOutput(files, {"backend": cfg.backend, "frames": len(seq), "fps": len(seq) / max(secs, 1e-9)})
+
+
+def final_depth_kind(run: RunDir, ttt_enabled: bool) -> str:
+    """``ttt`` when TTT ran for this run, else ``initial``."""
+    return "ttt" if ttt_enabled and run.read_record("ttt") is not None else "initial"
+
+
+# ----------------------------------------------------------------------------- flow / TTT
+
+
+def _ttt_module():
+    from .. import ttt
+
+    missing = [n for n in ("run_ttt", "TTTConfig") if not hasattr(ttt, n)]
+    if missing:
+        raise ConfigError(f"test-time training is not available in this build (ecsv_recon.ttt lacks "
+                          f"{', '.join(missing)}); run with --no-ttt")
+    return ttt
+
+
+def compute_flow(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
+    """Optical flow (both directions, forward-backward masks) for every pair TTT uses, in
+    the TTT module's cache ``RUN/ttt/flow/`` (:class:`ecsv_recon.ttt.flow.FlowCache`)."""
+    from ..config import make_ttt_config
+    from ..io.images import to_gray
+    from ..ttt.flow import FlowCache, make_pairs
+
+    progress = progress or NullProgress()
+    tcfg = make_ttt_config(cfg.ttt)
+    seq = load_input(run)
+    size = (seq.rig.width, seq.rig.height)
+    preset = getattr(tcfg, "flow_preset", "medium")
+    fb = float(getattr(tcfg, "fb_threshold", 1.0))
+    scheme = getattr(tcfg, "pairs", "consecutive")
+    poses = load_poses(run)
+    ids = [int(i) for i in np.flatnonzero(poses.use)]
+    pairs = [(ids[a], ids[b]) for a, b in make_pairs(len(ids), scheme)]
+    cache = FlowCache(run.path("ttt"), size, preset, fb, str(run.path("input").resolve()))
+    progress.start("flow", len(ids) + len(pairs))
+    files = []
+    for i in ids:
+        fr = seq.frame(i)
+        cache.get(cache.key_lr(i), to_gray(fr.left), to_gray(fr.right))
+        files.append(cache.root / f"{cache.key_lr(i)}.npz")
+        progress.advance(1)
+    for i, j in pairs:
+        cache.get(cache.key_t(i, j), to_gray(seq.frame(i).left), to_gray(seq.frame(j).left))
+        files.append(cache.root / f"{cache.key_t(i, j)}.npz")
+        progress.advance(1)
+    progress.end()
+    return StageOutput(files, {"pairs": len(pairs), "frames": len(ids), "cache": run.rel(cache.root)})
+
+
+def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
+    """Fine-tune the stereo backbone on this sequence (:func:`ecsv_recon.ttt.run_ttt`) and
+    write the adapted depth ``RUN/depth/ttt/NNNNNN.npy`` (:func:`ecsv_recon.ttt.infer_depth`)."""
+    import inspect
+
+    from ..config import make_ttt_config
+    from ..depth import load_backbone
+
+    progress = progress or NullProgress()
+    ttt = _ttt_module()
+    if cfg.depth.backend == "sgbm":
+        raise ConfigError("TTT needs a learned backbone (depth.backend=compact), not sgbm; or run with --no-ttt")
+    tcfg = make_ttt_config(cfg.ttt)
+    seq = load_input(run)
+    poses = load_poses(run)
+    model = load_backbone(cfg.depth.backend, Path(cfg.depth.weights) if cfg.depth.weights else None, device)
+    T = poses.T_wc.copy()
+    kwargs = {}
+    params = inspect.signature(ttt.run_ttt).parameters
+    if "valid" in params:
+        kwargs["valid"] = poses.use
+    if "device" in params:
+        kwargs["device"] = device
+    result = ttt.run_ttt(seq, T, model, tcfg, run.path("ttt"), progress, **kwargs)
+    model = getattr(result, "model", model)
+    files: list[Path] = []
+    progress.start("ttt depth", len(seq))
+    infer = getattr(ttt, "infer_depth", None)
+    from ..depth import predict_disparity
+    from ..geometry import disparity_to_depth
+
+    for i in range(len(seq)):
+        fr = seq.frame(i)
+        if infer is not None:
+            d = np.asarray(infer(model, fr.left, fr.right, seq.rig), np.float32)
+        else:
+            d = disparity_to_depth(predict_disparity(model, fr.left, fr.right), seq.rig.focal, seq.rig.baseline)
+        d[~np.isfinite(d)] = 0
+        d[d < cfg.depth.min_depth] = 0
+        p = depth_path(run, "ttt", i)
+        _save_npy(p, d.astype(np.float32))
+        files.append(p)
+        progress.advance(1)
+    progress.end()
+    summary = {}
+    for k in ("epochs", "steps", "skipped_steps", "final_loss", "seconds"):
+        if hasattr(result, k):
+            v = getattr(result, k)
+            summary[k] = v if isinstance(v, (int, float, str)) else str(v)
+    return StageOutput(files, summary)
+
+
+# ----------------------------------------------------------------------------- consistency
+
+
+def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
+    """Multi-view consistency of the final depth (:mod:`ecsv_recon.fusion.consistency`):
+    ``RUN/consistency/{masks,scores}/``, ``summary.json`` and ``RUN/cloud.ply``."""
+    from ..fusion.consistency import run_consistency
+    from ..fusion.tsdf import stereo_depth_max
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    poses = load_poses(run)
+    kind = final_depth_kind(run, cfg.ttt.enabled)
+    c = cfg.consistency
+    max_depth = c.max_depth
+    if max_depth is None:
+        max_depth = cfg.fusion.depth_max or stereo_depth_max(seq.rig.focal, seq.rig.baseline, cfg.fusion.max_rel_error)
+    ids = [int(i) for i in np.flatnonzero(poses.use)]
+    if not ids:
+        raise InputError("no frame has a valid pose; nothing to fuse", run.path("poses"))
+    summary = run_consistency(
+        ids, lambda i: np.load(depth_path(run, kind, i)), lambda i: seq.frame(i).left, poses.T_wc,
+        seq.rig.K_left, run.path("consistency"), c.neighbours, c.min_views, c.rel_tol, max_depth,
+        c.cloud_stride, progress, cloud_path=run.path("cloud.ply"),
+    )
+    files = [run.path("cloud.ply"), run.path("consistency", "summary.json")]
+    files += [run.path("consistency", d, f"{i:06d}.{e}") for i in ids for d, e in (("masks", "png"), ("scores", "npy"))]
+    return StageOutput(files, {**summary.to_dict(), "depth": kind})
+
+
+def load_mask(run: RunDir, i: int) -> np.ndarray:
+    """Consistency mask of frame ``i`` as ``(H, W)`` bool."""
+    import cv2
+
+    m = cv2.imread(str(run.path("consistency", "masks", f"{i:06d}.png")), cv2.IMREAD_GRAYSCALE)
+    return m > 127
+
+
+# ----------------------------------------------------------------------------- fusion
+
+
+def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: Progress | None = None) -> StageOutput:
+    """TSDF fusion of the final depth (consistency-masked) into ``RUN/mesh.ply`` (+ the
+    other ``export.mesh_formats``); ``RUN/fusion/summary.json`` holds the resolved
+    parameters, timings and the mesh-vs-cloud agreement."""
+    from ..export.mesh import save_mesh
+    from ..fusion.tsdf import default_fusion_params, fuse_frames
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    poses = load_poses(run)
+    kind = final_depth_kind(run, cfg.ttt.enabled)
+    f = cfg.fusion
+    csum = json.loads(run.path("consistency", "summary.json").read_text())
+    p98 = csum.get("kept_depth_percentiles", [None] * 3)[2]
+    params = default_fusion_params(
+        seq.rig.focal, seq.rig.baseline, p98, f.voxel_size, f.trunc_voxels, f.depth_min, f.depth_max,
+        f.max_rel_error, weight_threshold=f.weight_threshold, min_component_share=f.min_component_share,
+        min_component_triangles=f.min_component_triangles, block_count=f.block_count, device=device or f.device,
+    )
+    ids = [int(i) for i in np.flatnonzero(poses.use)]
+
+    def frames():
+        for i in ids:
+            d = np.load(depth_path(run, kind, i))
+            if f.use_consistency:
+                d = np.where(load_mask(run, i), d, 0).astype(np.float32)
+            yield d, seq.frame(i).left, poses.T_wc[i]
+
+    res = fuse_frames(frames(), seq.rig.K_left, params, len(ids), progress)
+    files = []
+    formats = [fmt.lower().lstrip(".") for fmt in cfg.export.mesh_formats]
+    if "ply" not in formats:
+        formats.insert(0, "ply")
+    for fmt in formats:
+        if fmt not in ("ply", "obj", "glb"):
+            raise ConfigError(f"export.mesh_formats: unknown format '{fmt}' (ply, obj, glb)")
+        p = run.path(f"mesh.{fmt}")
+        save_mesh(res.mesh, p)
+        files.append(p)
+    agree = mesh_cloud_agreement(res.mesh, run.path("cloud.ply"), params.voxel_size)
+    summary = {
+        "vertices": len(res.mesh.vertices), "triangles": len(res.mesh.triangles), "frames": res.frames,
+        "integrate_fps": res.fps, "params": {**dataclasses.asdict(params), "truncation": params.truncation},
+        "depth": kind, "mesh_vs_cloud": agree,
+    }
+    sp = run.path("fusion", "summary.json")
+    atomic_write_text(sp, json.dumps(summary, indent=1))
+    files.append(sp)
+    return StageOutput(files, summary)
+
+
+def mesh_cloud_agreement(mesh, cloud_path: Path, voxel: float, max_points: int = 200_000) -> dict:
+    """Distances from mesh vertices to the nearest consistent-cloud point (m): median, 90th
+    percentile and the share within 1 and 2 voxels."""
+    from scipy.spatial import cKDTree
+
+    from ..fusion.consistency import read_cloud_ply
+
+    v = np.asarray(mesh.vertices)
+    pts, _ = read_cloud_ply(cloud_path)
+    if len(v) == 0 or len(pts) == 0:
+        return {"vertices": int(len(v)), "cloud_points": int(len(pts))}
+    if len(pts) > max_points:
+        pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
+    d, _ = cKDTree(pts).query(v, k=1, workers=1)
+    return {"median_m": float(np.median(d)), "p90_m": float(np.percentile(d, 90)),
+            "within_1_voxel": float(np.mean(d <= voxel)), "within_2_voxels": float(np.mean(d <= 2 * voxel)),
+            "cloud_points_used": int(len(pts))}
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
+    """Files for other tools and the report: ``RUN/export/poses_{tum,kitti}.txt``,
+    ``RUN/export/colmap/`` (text model), ``RUN/transforms.json`` (nerfstudio),
+    ``RUN/export/depth/`` (when :mod:`ecsv_recon.export.depth` provides an exporter),
+    ``RUN/report.{html,md,json}``."""
+    from ..export.colmap_text import write_colmap_text
+    from ..export.nerfstudio import write_transforms_json
+    from ..export.poses import write_pose_exports
+    from ..fusion.consistency import read_cloud_ply
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    poses = load_poses(run)
+    n = len(seq)
+    progress.start("export", 4)
+    files = write_pose_exports(run.path("export"), poses.T_wc, seq.timestamps, poses.valid)
+    progress.advance(1)
+    names = [f"{i:06d}.png" for i in range(n)]
+    if cfg.export.colmap:
+        pts, cols = read_cloud_ply(run.path("cloud.ply"))
+        files += write_colmap_text(run.path("export", "colmap"), seq.rig.K_left, seq.rig.width, seq.rig.height,
+                                   poses.T_wc, names, poses.use, pts, cols)
+    progress.advance(1)
+    if cfg.export.nerfstudio:
+        files.append(write_transforms_json(run.path("transforms.json"), seq.rig.K_left, seq.rig.width,
+                                           seq.rig.height, poses.T_wc, [f"input/left/{nm}" for nm in names],
+                                           poses.use, "cloud.ply"))
+    progress.advance(1)
+    summary: dict = {}
+    if cfg.export.report:
+        from .report_builder import build_report
+
+        rep_files, metrics = build_report(run, cfg)
+        files += rep_files
+        summary["metrics"] = metrics
+    progress.advance(1)
+    progress.end()
+    summary["files"] = [run.rel(f) for f in files]
+    return StageOutput(files, summary)
