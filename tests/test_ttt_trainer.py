@@ -1,0 +1,127 @@
+"""run_ttt with a tiny differentiable stand-in network: determinism, resume, NaN steps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ecsv_recon.io.readers import open_sequence
+from ecsv_recon.ttt import TTTConfig, infer_depth, run_ttt
+
+
+class StandIn(torch.nn.Module):
+    """Disparity = base * exp(small conv of the pair): positive, differentiable."""
+
+    def __init__(self, base: float = 8.0, nan_after: int | None = None) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.conv = torch.nn.Conv2d(6, 1, 3, padding=1)
+        torch.nn.init.normal_(self.conv.weight, std=0.05)
+        torch.nn.init.zeros_(self.conv.bias)
+        self.base = base
+        self.calls = 0
+        self.nan_after = nan_after
+
+    def forward(self, left, right):
+        self.calls += 1
+        out = self.base * torch.exp(self.conv(torch.cat([left, right], 1)))
+        if self.nan_after is not None and self.calls > self.nan_after:
+            out = out * float("nan")
+        return out
+
+
+SIZE = (104, 32)
+
+
+def cfg(**kw):
+    base = dict(epochs=2, size=SIZE, lr=1e-2, pairs_per_step=3, seed=3)
+    base.update(kw)
+    return TTTConfig(**base)
+
+
+def test_ttt_runs_deterministic_and_lowers_loss(short_street, tmp_path):
+    seq = open_sequence(short_street)
+    m1, m2 = StandIn(), StandIn()
+    r1 = run_ttt(seq, seq.gt_poses, m1, cfg(epochs=3), tmp_path / "a")
+    r2 = run_ttt(seq, seq.gt_poses, m2, cfg(epochs=3), tmp_path / "b")
+    assert [e["loss"] for e in r1.epochs] == [e["loss"] for e in r2.epochs]
+    for k in r1.state_dict:
+        assert torch.equal(r1.state_dict[k], r2.state_dict[k])
+    assert r1.epochs[-1]["loss"] < r1.epochs[0]["loss"]
+    assert all(e[k] is not None for e in r1.epochs for k in ("lr", "t", "ms", "c"))
+    assert r1.skipped_steps == 0 and r1.d0.shape == (12, SIZE[1], SIZE[0])
+    assert r1.temporal_pairs == [(i - 1, i) for i in range(1, 12)]
+    assert (tmp_path / "a" / "ttt" / "checkpoint.pt").is_file()
+    assert any((tmp_path / "a" / "flow").rglob("lr_000000.npz"))
+    # second run in the same folder reuses the flow cache
+    depth, disp = next(infer_depth(m1, seq, SIZE))
+    assert depth.shape == (SIZE[1], SIZE[0]) and depth.dtype == np.float32
+    rig = seq.rig.scaled(*SIZE)
+    assert np.allclose(depth, rig.focal * rig.baseline / disp, rtol=1e-5)
+
+
+class InterruptAt:
+    """A progress sink that raises KeyboardInterrupt at the first step of ``epoch``."""
+
+    def __init__(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def start(self, stage, total=None):
+        pass
+
+    def advance(self, n=1, **metrics):
+        if metrics.get("epoch") == self.epoch:
+            raise KeyboardInterrupt
+
+    def end(self):
+        pass
+
+    def warn(self, message):
+        pass
+
+
+def test_resume_equals_uninterrupted(short_street, tmp_path):
+    seq = open_sequence(short_street)
+    full = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3), tmp_path / "full")
+    with pytest.raises(KeyboardInterrupt):
+        run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3), tmp_path / "part", progress=InterruptAt(3))
+    ck = torch.load(tmp_path / "part" / "ttt" / "checkpoint.pt", weights_only=False)
+    assert ck["epoch"] == 1  # 0-based: epochs 1 and 2 are done
+    resumed = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3), tmp_path / "part")
+    assert resumed.resumed_from == 2 and len(resumed.epochs) == 3
+    assert resumed.epochs[-1]["loss"] == pytest.approx(full.epochs[-1]["loss"], rel=1e-5)
+    for k in full.state_dict:
+        assert torch.allclose(resumed.state_dict[k], full.state_dict[k], atol=1e-6)
+    # other settings do not resume from this checkpoint
+    other = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3, lam=0.2), tmp_path / "part")
+    assert other.resumed_from is None
+
+
+def test_nan_steps_are_skipped_and_never_written(short_street, tmp_path):
+    seq = open_sequence(short_street)
+    m = StandIn(nan_after=5)  # D^0 uses 3 calls (12 frames, batches of 4); then 2 good calls
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    r = run_ttt(seq, seq.gt_poses, m, cfg(epochs=1, losses=("t",)), tmp_path)
+    assert r.skipped_steps >= 1
+    for v in m.state_dict().values():
+        assert torch.isfinite(v).all()
+    changed = any(not torch.equal(before[k], v) for k, v in m.state_dict().items())
+    assert changed  # the steps before the NaN did update the weights
+
+
+def test_invalid_poses_excluded_and_config_checked(short_street, tmp_path):
+    seq = open_sequence(short_street)
+    T = seq.gt_poses.copy()
+    T[5] = np.nan
+    r = run_ttt(seq, T, StandIn(), cfg(epochs=1, losses=("t", "lr")), tmp_path)
+    assert (4, 5) not in r.temporal_pairs and (5, 6) not in r.temporal_pairs and len(r.temporal_pairs) == 9
+    assert r.notes
+    from ecsv_recon.errors import ConfigError, InputError
+
+    with pytest.raises(ConfigError):
+        run_ttt(seq, T, StandIn(), cfg(losses=("lr", "xx")), tmp_path)
+    with pytest.raises(InputError):
+        run_ttt(seq, None, StandIn(), cfg(losses=("t",)), tmp_path)
+    r2 = run_ttt(seq, None, StandIn(), cfg(epochs=1, losses=("lr", "c"), pairs="hierarchical"), tmp_path / "x")
+    assert r2.epochs[0]["t"] is None and r2.epochs[0]["lr"] is not None
