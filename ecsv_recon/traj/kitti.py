@@ -88,21 +88,24 @@ def segment_errors(
     dist = path_distances(T_gt)
     inv_gt = invert_pose(T_gt)
     inv_est = invert_pose(T_est)
-    out = []
     n = len(T_gt)
-    for first in range(0, n, step):
-        for L in lengths:
-            # first frame whose path distance exceeds dist[first] + L (devkit: strictly greater)
-            last = int(np.searchsorted(dist, dist[first] + L, side="right"))
-            if last >= n:
-                continue
-            d_gt = inv_gt[first] @ T_gt[last]
-            d_est = inv_est[first] @ T_est[last]
-            E = invert_pose(d_est) @ d_gt
-            c = 0.5 * (np.trace(E[:3, :3]) - 1.0)
-            r = float(np.arccos(np.clip(c, -1.0, 1.0)))
-            t = float(np.linalg.norm(E[:3, 3]))
-            out.append((first, float(L), t / L, r / L))
+    firsts = np.arange(0, n, step)
+    out = []
+    for L in lengths:
+        # first frame whose path distance exceeds dist[first] + L (devkit: strictly greater)
+        last = np.searchsorted(dist, dist[firsts] + L, side="right")
+        ok = last < n
+        f, l = firsts[ok], last[ok]
+        if f.size == 0:
+            continue
+        d_gt = inv_gt[f] @ T_gt[l]
+        d_est = inv_est[f] @ T_est[l]
+        E = invert_pose(d_est) @ d_gt
+        c = 0.5 * (np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0)
+        r = np.arccos(np.clip(c, -1.0, 1.0))
+        t = np.linalg.norm(E[:, :3, 3], axis=1)
+        out += [(int(a), float(L), float(b) / L, float(e) / L) for a, b, e in zip(f, t, r)]
+    out.sort(key=lambda s: s[0])  # devkit order: by first frame, then length
     return out
 
 

@@ -1,0 +1,59 @@
+"""eval-traj on the command line, its JSON, and the trajectory figure."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ecsv_recon_cli.main import main
+from ecsv_recon.traj.io import Trajectory, read_trajectory, write_trajectory
+from ecsv_recon.traj.plot import plot_trajectories
+from ecsv_recon.traj.synthetic import drive_trajectory
+
+
+def _noisy(gt: Trajectory, sigma: float, seed: int, name: str) -> Trajectory:
+    est = Trajectory(gt.timestamps, gt.T_wc.copy(), gt.timed, name)
+    est.T_wc[:, :3, 3] += np.random.default_rng(seed).normal(0, sigma, (len(gt), 3))
+    return est
+
+
+def test_eval_traj_cli_kitti_clip(tmp_path: Path, kitti_clip: Path, capsys) -> None:
+    gt = read_trajectory(kitti_clip / "poses.txt")
+    est = _noisy(gt, 0.03, 0, "est")
+    est.T_wc[7] = np.nan
+    write_trajectory(tmp_path / "est.kitti", est)
+    out_json, out_png = tmp_path / "r.json", tmp_path / "fig.png"
+    main(["eval-traj", str(tmp_path / "est.kitti"), str(kitti_clip / "poses.txt"), "--gt-format", "kitti",
+          "--delta", "2", "--delta-m", "10", "--json", str(out_json), "--plot", str(out_png)])
+    text = capsys.readouterr().out
+    assert "APE translation" in text and "matched    50 of 51" in text and "1 without pose" in text
+    assert "NOT the KITTI benchmark metric" in text
+    d = json.loads(out_json.read_text())
+    assert d["counts"]["matched"] == 50 and d["association"] == "index"
+    assert 0.03 < d["ape_translation_m"]["rmse"] < 0.07
+    assert d["rpe"]["delta_frames"] == 2
+    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_eval_traj_cli_bad_input_is_one_line(tmp_path: Path, capsys) -> None:
+    (tmp_path / "bad.tum").write_text("0 0 0 0 0 0 0 1\n0 1 0 0 0 0 0 1\n")
+    (tmp_path / "gt.tum").write_text("0 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n")
+    with pytest.raises(SystemExit) as ei:
+        main(["eval-traj", str(tmp_path / "bad.tum"), str(tmp_path / "gt.tum")])
+    assert ei.value.code == 2
+    err = capsys.readouterr().err
+    assert "bad.tum" in err and "line 2" in err and len(err.strip().splitlines()) == 1
+
+
+def test_plot_several_estimates(tmp_path: Path) -> None:
+    import matplotlib.image as mpimg
+
+    gt = drive_trajectory(n=80, length_m=60.0, seed=1)
+    ests = {"ours": _noisy(gt, 0.05, 1, "ours"), "baseline": _noisy(gt, 0.5, 2, "baseline")}
+    p = plot_trajectories(tmp_path / "traj.png", gt, ests, align="se3", title="test")
+    img = mpimg.imread(p)
+    assert img.shape[0] > 500 and img.shape[1] > 1000
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic: no temporary left behind
