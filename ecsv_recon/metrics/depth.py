@@ -1,0 +1,236 @@
+"""Depth quality metrics: photometric (the paper's), against GT depth / disparity, temporal.
+
+Convention
+----------
+- Depth maps ``(H, W)`` z-depth in metres, 0 or non-finite = no value; images uint8
+  ``(H, W)`` grey or ``(H, W, 3)`` RGB (converted to ``[0, 1]``), or float in ``[0, 1]``.
+- Pixel centres at integer coordinates (:mod:`ecsv_recon.geometry`); bilinear sampling.
+- **delta metrics, both conventions** (NOTES point 5): ``delta_acc_k`` is the usual
+  accuracy, the share of pixels with ``max(D/G, G/D) < 1.25^k`` (higher is better);
+  ``delta_exceed_k = 1 - delta_acc_k`` is the paper's tables' "delta_1.25^k", the share
+  whose ratio error *exceeds* ``1.25^k`` (lower is better).
+- **Photometric error** (NOTES point 6): the right image sampled where the left depth
+  projects each left pixel (through the rig's ``T_rl`` and ``K_right``) gives a picture in
+  the left view; L1 = mean ``|I_l - I_r(p)|``, L2 = mean ``(I_l - I_r(p))^2`` over pixels
+  that land inside the right image (and have depth), intensities in ``[0, 1]``, averaged
+  over colour channels. (L2 is the mean *squared* error: the paper's L2 values are below
+  its L1 values, which a root-mean-square could not be.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from ..geometry import backproject, project, transform_points
+from ..rig import StereoRig
+
+
+def _float_img(img: np.ndarray) -> np.ndarray:
+    a = np.asarray(img)
+    a = a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else a.astype(np.float32)
+    return a if a.ndim == 3 else a[..., None]
+
+
+def _remap(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear sample ``img`` ``(H, W, C)`` at ``uv`` ``(H', W', 2)``; NaN uv -> 0."""
+    m = np.nan_to_num(uv, nan=-1e4).astype(np.float32)
+    out = cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out if out.ndim == 3 else out[..., None]
+
+
+def _inside(uv: np.ndarray, w: int, h: int) -> np.ndarray:
+    u, v = uv[..., 0], uv[..., 1]
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+
+
+def _valid_depth(d: np.ndarray) -> np.ndarray:
+    return np.isfinite(d) & (d > 0)
+
+
+@dataclass(frozen=True)
+class PhotometricError:
+    """``l1``, ``l2`` (mean squared) and ``coverage`` (share of left pixels scored)."""
+
+    l1: float
+    l2: float
+    coverage: float
+
+
+def warp_right_to_left(right: np.ndarray, depth_left: np.ndarray, rig: StereoRig) -> tuple[np.ndarray, np.ndarray]:
+    """The right image resampled into the left view with the left depth.
+
+    Args:
+        right: right image ``(H, W[, 3])`` at the rig's size.
+        depth_left: ``(H, W)`` left z-depth (metres).
+        rig: the rig *at this resolution* (use :meth:`StereoRig.scaled`).
+
+    Returns:
+        ``warped`` ``(H, W, C)`` float32 in ``[0, 1]`` and ``valid`` ``(H, W)`` bool
+        (depth present and the projection inside the right image).
+    """
+    h, w = depth_left.shape
+    ok = _valid_depth(depth_left)
+    d = np.where(ok, depth_left, 1.0)
+    uv, z = project(transform_points(rig.T_rl, backproject(d, rig.K_left)), rig.K_right)
+    valid = ok & (z > 0) & _inside(uv, right.shape[1], right.shape[0])
+    return _remap(_float_img(right), uv), valid
+
+
+def photometric_error(left: np.ndarray, right: np.ndarray, depth_left: np.ndarray, rig: StereoRig) -> PhotometricError:
+    """The paper's photometric L1 / L2 of a left depth map (see the module Convention)."""
+    warped, valid = warp_right_to_left(right, depth_left, rig)
+    diff = (_float_img(left) - warped)[valid]
+    if diff.size == 0:
+        return PhotometricError(float("nan"), float("nan"), 0.0)
+    return PhotometricError(float(np.abs(diff).mean()), float((diff**2).mean()), float(valid.mean()))
+
+
+@dataclass(frozen=True)
+class DepthErrors:
+    """Errors against GT depth over pixels where both are valid (and within ``max_depth``)."""
+
+    abs_rel: float
+    sq_rel: float
+    rmse: float
+    rmse_log: float
+    delta_acc_1: float
+    delta_acc_2: float
+    delta_acc_3: float
+    delta_exceed_1: float
+    delta_exceed_2: float
+    delta_exceed_3: float
+    coverage: float
+    n: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def depth_errors(pred: np.ndarray, gt: np.ndarray, max_depth: float | None = None, min_depth: float = 1e-3) -> DepthErrors:
+    """AbsRel, SqRel, RMSE, RMSE(log) and delta at ``1.25^k`` in both conventions.
+
+    ``coverage``: share of GT-valid pixels where ``pred`` is valid too (the others are not
+    scored).
+    """
+    if pred.shape != gt.shape:
+        raise ValueError(f"prediction {pred.shape} and GT {gt.shape} differ in shape")
+    g_ok = _valid_depth(gt) & (gt > min_depth)
+    if max_depth is not None:
+        g_ok &= gt <= max_depth
+    ok = g_ok & _valid_depth(pred)
+    n = int(ok.sum())
+    if n == 0:
+        nan = float("nan")
+        return DepthErrors(nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, 0.0, 0)
+    p, g = pred[ok].astype(np.float64), gt[ok].astype(np.float64)
+    ratio = np.maximum(p / g, g / p)
+    acc = [float((ratio < 1.25**k).mean()) for k in (1, 2, 3)]
+    return DepthErrors(
+        abs_rel=float((np.abs(p - g) / g).mean()),
+        sq_rel=float(((p - g) ** 2 / g).mean()),
+        rmse=float(np.sqrt(((p - g) ** 2).mean())),
+        rmse_log=float(np.sqrt(((np.log(p) - np.log(g)) ** 2).mean())),
+        delta_acc_1=acc[0], delta_acc_2=acc[1], delta_acc_3=acc[2],
+        delta_exceed_1=1 - acc[0], delta_exceed_2=1 - acc[1], delta_exceed_3=1 - acc[2],
+        coverage=n / max(int(g_ok.sum()), 1),
+        n=n,
+    )
+
+
+@dataclass(frozen=True)
+class DisparityErrors:
+    """``epe`` (mean abs error, px), ``d1`` (share with error > 3 px and > 5 % of GT), ``n``."""
+
+    epe: float
+    d1: float
+    n: int
+
+
+def disparity_errors(pred: np.ndarray, gt: np.ndarray) -> DisparityErrors:
+    """EPE and KITTI's D1 over pixels with finite, positive GT disparity."""
+    ok = np.isfinite(gt) & (gt > 0) & np.isfinite(pred)
+    n = int(ok.sum())
+    if n == 0:
+        return DisparityErrors(float("nan"), float("nan"), 0)
+    err = np.abs(pred[ok] - gt[ok])
+    return DisparityErrors(float(err.mean()), float(((err > 3.0) & (err > 0.05 * gt[ok])).mean()), n)
+
+
+def temporal_inconsistency(
+    depth_i: np.ndarray,
+    depth_j: np.ndarray,
+    T_wc_i: np.ndarray,
+    T_wc_j: np.ndarray,
+    K: np.ndarray,
+    mask: np.ndarray | None = None,
+) -> tuple[float, int]:
+    """Mean relative depth disagreement of frame ``i`` reprojected into frame ``j``.
+
+    Each pixel of ``i`` is lifted with ``depth_i``, moved with ``Q = inv(T_wc_j) @ T_wc_i``
+    and projected with ``K``; at the projected pixel ``p`` the value
+    ``|z_i->j - D_j(p)| / D_j(p)`` (``D_j`` sampled bilinearly) is averaged over the pixels
+    in ``mask`` (e.g. the flow-consistent pixels of the pair, which do not depend on the
+    depth, so before/after comparisons use the same pixels) that land inside frame ``j``.
+
+    Returns ``(mean, n_pixels)``; NaN when no pixel qualifies.
+    """
+    h, w = depth_i.shape
+    ok = _valid_depth(depth_i)
+    if mask is not None:
+        ok &= mask
+    Q = np.linalg.inv(T_wc_j) @ T_wc_i
+    uv, z = project(transform_points(Q, backproject(np.where(ok, depth_i, 1.0), K)), K)
+    dj = _remap(np.where(_valid_depth(depth_j), depth_j, 0).astype(np.float32), uv)[..., 0]
+    valid = ok & (z > 0) & _inside(uv, w, h) & (dj > 0)
+    if not valid.any():
+        return float("nan"), 0
+    rel = np.abs(z[valid] - dj[valid]) / dj[valid]
+    return float(rel.mean()), int(valid.sum())
+
+
+def sequence_temporal_inconsistency(
+    depths: list[np.ndarray],
+    T_wc: np.ndarray,
+    K: np.ndarray,
+    masks: dict[int, np.ndarray] | None = None,
+) -> float:
+    """Pixel-weighted mean of :func:`temporal_inconsistency` over consecutive pairs ``(i-1, i)``.
+
+    ``masks[i-1]``: optional ``(H, W)`` bool mask of frame ``i-1`` for its pair with ``i``.
+    Pairs with a non-finite pose are skipped.
+    """
+    total, count = 0.0, 0
+    for i in range(1, len(depths)):
+        if not (np.all(np.isfinite(T_wc[i - 1])) and np.all(np.isfinite(T_wc[i]))):
+            continue
+        m, n = temporal_inconsistency(depths[i - 1], depths[i], T_wc[i - 1], T_wc[i], K, None if masks is None else masks.get(i - 1))
+        if n:
+            total += m * n
+            count += n
+    return total / count if count else float("nan")
+
+
+def edge_survival(pred: np.ndarray, gt: np.ndarray, ratio: float = 1.1, keep: float = 0.5) -> float:
+    """Share of GT depth-edge pixels whose edge survives in ``pred``.
+
+    A GT edge pixel is one whose right or lower neighbour differs in depth by a ratio of at
+    least ``ratio``; it survives when the prediction's log-depth step there is at least
+    ``keep`` times the GT's (same sign).
+    """
+    lg = np.log(np.where(_valid_depth(gt), gt, np.nan))
+    lp = np.log(np.where(_valid_depth(pred), pred, np.nan))
+    hits = total = 0
+    for sl_a, sl_b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                       ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
+        g = lg[sl_a] - lg[sl_b]
+        p = lp[sl_a] - lp[sl_b]
+        with np.errstate(invalid="ignore"):
+            edge = np.isfinite(g) & (np.abs(g) >= np.log(ratio))
+            ok = edge & np.isfinite(p) & (p * np.sign(g) >= keep * np.abs(g))
+        hits += int(ok.sum())
+        total += int(edge.sum())
+    return hits / total if total else float("nan")
