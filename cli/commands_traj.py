@@ -24,6 +24,9 @@ def eval_traj(
     max_diff: float = typer.Option(0.01, help="Largest timestamp difference (s) for a match."),
     delta: int = typer.Option(1, help="RPE delta in frames."),
     delta_m: Optional[float] = typer.Option(None, help="Also the RPE over this path length (m)."),
+    baseline: Optional[Path] = typer.Option(None, help="A second estimate (e.g. COLMAP) evaluated and plotted too."),
+    baseline_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
+    baseline_align: Optional[str] = typer.Option(None, help="Alignment of the baseline (default: --align; sim3 for mono COLMAP)."),
     plot: Optional[Path] = typer.Option(None, help="Write a trajectory figure (PNG)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON."),
 ) -> None:
@@ -32,19 +35,33 @@ def eval_traj(
     from ecsv_recon.traj.evaluate import evaluate
     from ecsv_recon.traj.io import read_trajectory
 
-    e = read_trajectory(est, est_format, est_times)
     g = read_trajectory(gt, gt_format, gt_times)
-    report = evaluate(e, g, align=align, associate=associate, max_time_diff=max_diff,
-                      rpe_delta_frames=delta, rpe_delta_m=delta_m)
-    for line in format_report(report):
-        typer.echo(line)
+    inputs = [read_trajectory(est, est_format, est_times)]
+    if baseline is not None:
+        inputs.append(read_trajectory(baseline, baseline_format))
+        if inputs[1].name == inputs[0].name:
+            inputs[1].name += " (baseline)"
+    reports = {}
+    for k, e in enumerate(inputs):
+        a = align if k == 0 or baseline_align is None else baseline_align
+        r = evaluate(e, g, align=a, associate=associate, max_time_diff=max_diff,
+                     rpe_delta_frames=delta, rpe_delta_m=delta_m)
+        reports[e.name or f"estimate {k + 1}"] = r
+        if k:
+            typer.echo("")
+        for line in format_report(r):
+            typer.echo(line)
     if json_out is not None:
-        atomic_write_text(json_out, json.dumps(report.to_dict(), indent=2) + "\n")
+        doc = next(iter(reports.values())).to_dict()
+        if baseline is not None:
+            doc = {"estimates": [r.to_dict() for r in reports.values()]}
+        atomic_write_text(json_out, json.dumps(doc, indent=2) + "\n")
         typer.echo(f"wrote {json_out}")
     if plot is not None:
         from ecsv_recon.traj.plot import plot_trajectories
 
-        plot_trajectories(plot, g, {e.name or "estimate": e}, reports={e.name or "estimate": report})
+        plot_trajectories(plot, g, {n: e for n, e in zip(reports, inputs)}, reports=reports,
+                          title=f"{', '.join(reports)} vs ground truth {g.name}")
         typer.echo(f"wrote {plot}")
 
 

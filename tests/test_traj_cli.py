@@ -57,3 +57,21 @@ def test_plot_several_estimates(tmp_path: Path) -> None:
     img = mpimg.imread(p)
     assert img.shape[0] > 500 and img.shape[1] > 1000
     assert not list(tmp_path.glob(".*tmp*"))  # atomic: no temporary left behind
+
+
+def test_eval_traj_cli_baseline_with_its_own_alignment(tmp_path: Path, capsys) -> None:
+    gt = drive_trajectory(n=60, length_m=40.0, seed=2)
+    ours = _noisy(gt, 0.02, 3, "orbslam3")
+    mono = _noisy(gt, 0.02, 4, "colmap")
+    mono.T_wc[:, :3, 3] *= 0.25  # scale-free baseline
+    for name, tr in (("gt", gt), ("orbslam3", ours), ("colmap", mono)):
+        write_trajectory(tmp_path / f"{name}.tum", tr)
+    main(["eval-traj", str(tmp_path / "orbslam3.tum"), str(tmp_path / "gt.tum"),
+          "--baseline", str(tmp_path / "colmap.tum"), "--baseline-align", "sim3",
+          "--json", str(tmp_path / "r.json"), "--plot", str(tmp_path / "f.png")])
+    d = json.loads((tmp_path / "r.json").read_text())
+    a, b = d["estimates"]
+    assert (a["est"], a["align"], b["est"], b["align"]) == ("orbslam3", "se3", "colmap", "sim3")
+    assert b["alignment"]["scale"] == pytest.approx(4.0, rel=0.02)
+    assert a["ape_translation_m"]["rmse"] < 0.06 and b["ape_translation_m"]["rmse"] < 0.06
+    assert (tmp_path / "f.png").stat().st_size > 10_000

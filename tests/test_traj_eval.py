@@ -197,17 +197,29 @@ def test_equals_evo_ape_kitti_on_shared_clip(tmp_path: Path, kitti_clip: Path) -
     _close(ours.ape_trans_m, _evo("evo_ape", ["kitti", str(kitti_clip / "poses.txt"), "est.kitti", "-as"], tmp_path))
 
 
-def test_equals_evo_ape_and_rpe_tum(tmp_path: Path) -> None:
+def _tum_pair(tmp_path: Path) -> tuple[Trajectory, Trajectory]:
     gt = drive_trajectory(n=150, length_m=90.0, seed=12)
     est = _noisy_copy(gt, 0.1, seed=13, dt=0.004)
     est = est.subset(np.r_[0:60, 70:150])  # a gap
     write_trajectory(tmp_path / "gt.tum", gt)
     write_trajectory(tmp_path / "est.tum", est)
-    g, e = read_trajectory(tmp_path / "gt.tum"), read_trajectory(tmp_path / "est.tum")
+    return read_trajectory(tmp_path / "est.tum"), read_trajectory(tmp_path / "gt.tum")
+
+
+def test_equals_evo_ape_and_rpe_tum(tmp_path: Path) -> None:
+    e, g = _tum_pair(tmp_path)
     r = evaluate(e, g, align="se3", rpe_delta_frames=3)
     assert r.n_matched == 140
     _close(r.ape_trans_m, _evo("evo_ape", ["tum", "gt.tum", "est.tum", "-a"], tmp_path))
-    _close(r.ape_rot_deg, _evo("evo_ape", ["tum", "gt.tum", "est.tum", "-a", "-r", "angle_deg"], tmp_path))
     _close(r.rpe_trans_m, _evo("evo_rpe", ["tum", "gt.tum", "est.tum", "-a", "-d", "3", "-u", "f"], tmp_path))
+
+
+@pytest.mark.slow
+def test_equals_evo_rotation_errors_tum(tmp_path: Path) -> None:
+    e, g = _tum_pair(tmp_path)
+    r = evaluate(e, g, align="sim3", rpe_delta_frames=3, rpe_delta_m=10.0)
+    _close(r.ape_rot_deg, _evo("evo_ape", ["tum", "gt.tum", "est.tum", "-as", "-r", "angle_deg"], tmp_path))
     _close(r.rpe_rot_deg,
-           _evo("evo_rpe", ["tum", "gt.tum", "est.tum", "-a", "-d", "3", "-u", "f", "-r", "angle_deg"], tmp_path))
+           _evo("evo_rpe", ["tum", "gt.tum", "est.tum", "-as", "-d", "3", "-u", "f", "-r", "angle_deg"], tmp_path))
+    _close(r.rpe_trans_m_per_delta_m,
+           _evo("evo_rpe", ["tum", "gt.tum", "est.tum", "-as", "-d", "10", "-u", "m"], tmp_path))

@@ -156,6 +156,9 @@ def _associate(
         return est.subset(idx), gt.subset(idx)
     from evo.core import sync
 
+    for tr in (est, gt):
+        if np.any(np.diff(tr.timestamps) <= 0):
+            raise UserError(f"timestamps of '{tr.name or 'trajectory'}' are not strictly increasing")
     e, g = est.subset(est.valid), gt.subset(gt.valid)
     if len(e) == 0 or len(g) == 0:
         return e.subset(np.zeros(0, dtype=int)), g.subset(np.zeros(0, dtype=int))
