@@ -123,7 +123,7 @@ def _load_weights_file(name: str, path: Path) -> torch.nn.Module:
         state = ckpt.get("state_dict", ckpt)
         state = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state.items()}
     ref = model.state_dict()
-    missing = [k for k in ref if k not in state]
+    missing = [k for k in ref if k not in state and not k.endswith("num_batches_tracked")]
     unexpected = [k for k in state if k not in ref]
     if missing or unexpected:
         raise InputError(
@@ -131,10 +131,11 @@ def _load_weights_file(name: str, path: Path) -> torch.nn.Module:
             f"{len(unexpected)} unexpected (e.g. {unexpected[:2]})",
             path,
         )
-    bad = [k for k in ref if tuple(ref[k].shape) != tuple(state[k].shape)]
+    bad = [k for k in ref if k in state and tuple(ref[k].shape) != tuple(state[k].shape)]
     if bad:
         raise InputError(f"weights do not fit backbone '{name}': shape mismatch at {bad[:3]}", path)
-    model.load_state_dict({k: v.to(ref[k].dtype) for k, v in state.items()})
+    full = {k: state[k].to(ref[k].dtype) if k in state else ref[k] for k in ref}
+    model.load_state_dict(full)
     return model
 
 

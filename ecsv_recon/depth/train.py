@@ -40,14 +40,14 @@ from .synthdata import StereoSample, SynthStereoSource
 class TrainConfig:
     """Training hyper-parameters (all recorded in the output JSON)."""
 
-    steps: int = 4000
+    steps: int = 2500
     seed: int = 0
     batch: int = 4
     crop: tuple[int, int] = (256, 96)  # (W, H)
     lr: float = 1e-3
     lr_min: float = 2e-5
-    warmup: int = 150
-    pairs: int = 1200  # distinct training pairs (rendered progressively, one per step)
+    warmup: int = 100
+    pairs: int = 320  # distinct training pairs (rendered progressively, one per step)
     initial_pairs: int = 48
     val_pairs: int = 24
     val_every: int = 250
@@ -202,7 +202,7 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
     start, best, history = 0, float("inf"), []
     if ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ck["config"]["seed"] == cfg.seed and ck["step"] < cfg.steps:
+        if ck["config"]["seed"] == cfg.seed and (ck["step"] < cfg.steps or ck["config"]["steps"] == cfg.steps):
             if ck["config"]["steps"] != cfg.steps:
                 progress.warn(f"{ckpt_path}: resuming a {ck['config']['steps']}-step run as a {cfg.steps}-step run "
                               "(the learning-rate schedule changes from here on)")
@@ -211,7 +211,7 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
             rng.bit_generator.state = ck["rng"]
             start, best, history = ck["step"], ck["best"], ck["history"]
         else:
-            progress.warn(f"{ckpt_path}: checkpoint is for another seed or already done; starting afresh")
+            progress.warn(f"{ckpt_path}: checkpoint is for another seed or a longer run; starting afresh")
     train_src = SynthStereoSource(cfg.seed, "train", data_dir)
     val_src = SynthStereoSource(cfg.seed, "val", data_dir)
     val_idx = list(range(cfg.val_pairs))
