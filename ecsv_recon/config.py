@@ -114,20 +114,22 @@ class FusionConfig:
     depth_min: float = 0.1
     """Depths below this (metres) are not integrated."""
     depth_max: float | None = None
-    """Depths beyond this are not integrated (None: where 1 px of disparity error is
-    ``max_rel_error`` of depth, ``f*B*max_rel_error``, capped by the 98th depth percentile)."""
+    """Depths beyond this are not integrated (None: where a 0.25 px disparity error is
+    ``max_rel_error`` of depth, ``f*B*max_rel_error/0.25``, capped by the 98th percentile of
+    the consistent depths)."""
     max_rel_error: float = 0.05
-    """Relative depth error accepted at depth_max for 1 px disparity error (see depth_max)."""
+    """Relative depth error accepted at depth_max for a 0.25 px disparity error (see depth_max)."""
     use_consistency: bool = True
     """Integrate only pixels kept by the consistency check."""
-    weight_threshold: float = 1.0
-    """Minimum integration weight for a surface voxel in mesh extraction."""
+    weight_threshold: float = 0.5
+    """Minimum integration weight (observations) of a surface voxel in mesh extraction; 0.5 keeps
+    surfaces seen once (the consistency masks already demand multi-view agreement)."""
     min_component_share: float = 0.002
     """Remove connected mesh pieces with fewer triangles than this share of the largest."""
     min_component_triangles: int = 50
     """Remove pieces with fewer triangles than this (whichever threshold is larger)."""
-    block_count: int = 40000
-    """Initial hash-map capacity in 16^3 blocks (grows as needed)."""
+    block_count: int = 1000
+    """Initial hash-map capacity in 16^3-voxel blocks (82 MB per 1000; grows as needed)."""
     device: str = "cpu"
     """cpu or cuda (the grid's Open3D device)."""
 
@@ -371,6 +373,12 @@ def check_type(value: Any, tp: Any, key: str, source: str) -> Any:
 
 
 def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) in (Union, types.UnionType):
+        names = [_type_name(a) for a in typing.get_args(tp) if a is not type(None)]
+        null = " or null" if type(None) in typing.get_args(tp) else ""
+        return " or ".join(names) + null
+    if typing.get_origin(tp) is list:
+        return "a list"
     if isinstance(tp, type):
         return {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false"}.get(
             tp.__name__, tp.__name__

@@ -116,7 +116,7 @@ class ConsistencySummary:
 
     @property
     def kept_share(self) -> float:
-        """Kept / valid-depth pixels."""
+        """Kept / valid-depth pixels (depth in ``(0, max_depth]``)."""
         return self.kept_pixels / self.valid_pixels if self.valid_pixels else 0.0
 
     def to_dict(self) -> dict:
@@ -182,6 +182,8 @@ def run_consistency(
             nbs = [(depth_of(j), poses[j]) for j in neighbour_indices(i, ids, neighbours)]
             mask, _, score = check_frame(d, poses[i], nbs, K, rel_tol, min_views, max_depth)
             valid = np.isfinite(d) & (d > 0)
+            if max_depth is not None:
+                valid &= d <= max_depth
             total_valid += int(valid.sum())
             total_kept += int(mask.sum())
             kd = d[mask]

@@ -41,10 +41,10 @@ class FusionParams:
     trunc_voxels: float
     depth_min: float
     depth_max: float
-    weight_threshold: float = 1.0
+    weight_threshold: float = 0.5
     min_component_share: float = 0.002
     min_component_triangles: int = 50
-    block_count: int = 40000
+    block_count: int = 1000
     device: str = "cpu"
 
     @property
@@ -111,7 +111,7 @@ class TSDFFusion:
             ("tsdf", "weight", "color"),
             (o3c.float32, o3c.float32, o3c.float32),
             ((1), (1), (3)),
-            params.voxel_size,
+            float(params.voxel_size),
             16,
             params.block_count,
             self.device,
@@ -142,8 +142,9 @@ class TSDFFusion:
         intr = o3c.Tensor(np.asarray(K, np.float64), o3c.float64)
         di = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d))).to(self.device)
         ci = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c))).to(self.device)
-        blocks = self.grid.compute_unique_block_coordinates(di, intr, ext, 1.0, p.depth_max, p.trunc_voxels)
-        self.grid.integrate(blocks, di, ci, intr, intr, ext, 1.0, p.depth_max, p.trunc_voxels)
+        dmax, trunc = float(p.depth_max), float(p.trunc_voxels)
+        blocks = self.grid.compute_unique_block_coordinates(di, intr, ext, 1.0, dmax, trunc)
+        self.grid.integrate(blocks, di, ci, intr, intr, ext, 1.0, dmax, trunc)
         self.frames += 1
 
     def extract_mesh(self):

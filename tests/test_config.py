@@ -1,0 +1,78 @@
+"""Config: presets, overrides, type errors naming key and file, round trip through a run dir."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from ecsv_recon.config import Config, apply_override, dump_yaml, from_dict, load_config, preset_names, to_dict
+from ecsv_recon.errors import ConfigError
+
+
+def test_bundled_presets_load_and_differ():
+    names = preset_names()
+    assert {"kitti", "handheld"} <= set(names)
+    k, h = load_config("kitti"), load_config("handheld")
+    assert (k.ingest.width, k.ingest.height) == (384, 112)
+    assert h.consistency.min_views == 3 and k.consistency.min_views == 2
+    assert k.preset == "kitti"
+
+
+def test_override_parses_yaml_scalars_and_promotes_int_to_float():
+    cfg = load_config("kitti", ["fusion.voxel_size=0.05", "fusion.depth_max=30", "ttt.enabled=false",
+                                "export.mesh_formats=[ply, glb]", "poses.backend=gt"])
+    assert cfg.fusion.voxel_size == 0.05
+    assert isinstance(cfg.fusion.depth_max, float) and cfg.fusion.depth_max == 30.0
+    assert cfg.ttt.enabled is False
+    assert cfg.export.mesh_formats == ["ply", "glb"]
+    assert cfg.poses.backend == "gt"
+    assert load_config(None, ["fusion.voxel_size=null"]).fusion.voxel_size is None
+
+
+def test_unknown_key_in_file_names_key_and_file(tmp_path):
+    p = tmp_path / "mine.yaml"
+    p.write_text("fusion:\n  voxel: 0.1\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config(p)
+    assert "fusion.voxel" in str(exc.value) and str(p) in str(exc.value)
+
+
+def test_wrong_type_in_file_names_key_and_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("consistency:\n  neighbours: four\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config(p)
+    msg = str(exc.value)
+    assert "consistency.neighbours" in msg and "integer" in msg and str(p) in msg
+
+
+@pytest.mark.parametrize("item, needle", [
+    ("fusion.voxel_size=abc", "fusion.voxel_size"),
+    ("fusion.use_consistency=3", "fusion.use_consistency"),
+    ("nosuch.key=1", "nosuch"),
+    ("fusion=1", "section.key"),
+    ("fusion.voxel_size", "section.key=value"),
+    ("ingest.stride=1.5", "ingest.stride"),
+])
+def test_bad_overrides(item, needle):
+    with pytest.raises(ConfigError) as exc:
+        apply_override(Config(), item)
+    assert needle in str(exc.value) and "--set" in str(exc.value)
+
+
+def test_unknown_preset_and_bad_yaml(tmp_path):
+    with pytest.raises(ConfigError, match="unknown config preset"):
+        load_config("nosuchpreset")
+    p = tmp_path / "broken.yaml"
+    p.write_text("fusion: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(p)
+    p.write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="mapping"):
+        load_config(p)
+
+
+def test_round_trip_through_yaml():
+    cfg = load_config("handheld", ["fusion.voxel_size=0.02", "ttt.enabled=false"])
+    back = from_dict(yaml.safe_load(dump_yaml(cfg)), "config.yaml")
+    assert to_dict(back) == to_dict(cfg)

@@ -1,0 +1,135 @@
+"""TSDF fusion: conventions (extrinsic direction, metres), accuracy on a synthetic scene with
+a GT mesh (F-score, Chamfer), defaults from the rig, SGBM depth figures."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from ecsv_recon.errors import ConfigError
+from ecsv_recon.fusion.evaluate import observed_gt_points, score_mesh
+from ecsv_recon.fusion.tsdf import (
+    FusionParams,
+    TSDFFusion,
+    default_fusion_params,
+    fuse_frames,
+    remove_small_components,
+    stereo_depth_max,
+)
+from ecsv_recon.geometry import invert_pose, make_pose
+from ecsv_recon.io.readers import open_sequence
+
+
+@pytest.fixture(scope="module")
+def street(short_street):
+    seq = open_sequence(short_street)
+    gt_mesh = o3d.io.read_triangle_mesh(str(seq.root / "gt_mesh.ply"))
+    return seq, gt_mesh
+
+
+def _rot(ax, ay, az):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xyz", [ax, ay, az]).as_matrix()
+
+
+def test_plane_lands_where_the_pose_says():
+    """A fronto-parallel plane at z = 4 m seen from a rotated, shifted camera: the mesh must
+    lie on that plane in the world (catches inverted extrinsics and millimetre scaling)."""
+    K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
+    T_wc = make_pose(_rot(0.1, -0.3, 0.05), [2.0, -1.0, 5.0])
+    depth = np.full((120, 160), 4.0, np.float32)
+    fusion = TSDFFusion(FusionParams(voxel_size=0.05, trunc_voxels=4, depth_min=0.1, depth_max=10.0))
+    for _ in range(2):
+        fusion.integrate(depth, None, K, T_wc)
+    mesh = fusion.extract_mesh()
+    v = np.asarray(mesh.vertices)
+    assert len(v) > 1000
+    v_cam = v @ invert_pose(T_wc)[:3, :3].T + invert_pose(T_wc)[:3, 3]
+    assert np.abs(v_cam[:, 2] - 4.0).max() < 0.03
+    u = 100.0 * v_cam[:, 0] / v_cam[:, 2] + 79.5
+    assert u.min() > -2 and u.max() < 162
+
+
+def test_depth_max_clips_and_nonfinite_depth_is_ignored():
+    K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
+    depth = np.full((120, 160), 4.0, np.float32)
+    depth[:, :80] = 8.0
+    depth[:10] = np.nan
+    fusion = TSDFFusion(FusionParams(0.05, 4, 0.1, 6.0))
+    fusion.integrate(depth, None, K, np.eye(4))
+    v = np.asarray(fusion.extract_mesh().vertices)
+    assert len(v) and v[:, 2].max() < 4.2
+
+
+def test_default_parameters_follow_the_stated_rule():
+    # KITTI at 384 px: f = 707.09 * 384 / 1226, B = 0.5372 m
+    f, B = 707.0912 * 384 / 1226, 0.5372
+    assert stereo_depth_max(f, B) == pytest.approx(f * B * 0.05 / 0.25)
+    p = default_fusion_params(f, B)
+    assert p.depth_max == pytest.approx(23.8, abs=0.1)
+    assert p.voxel_size == pytest.approx(p.depth_max / 256)
+    assert p.truncation == pytest.approx(4 * p.voxel_size)
+    assert default_fusion_params(f, B, depth_percentile_98=10.0).depth_max == 10.0  # capped by the scene
+    assert default_fusion_params(f, B, voxel_size=0.2).voxel_size == 0.2
+    assert default_fusion_params(100, 0.01).voxel_size == 0.01  # floor of 1 cm
+    with pytest.raises(ConfigError):
+        default_fusion_params(f, B, depth_max=0.05)
+
+
+def test_cuda_device_without_gpu_is_a_clear_error():
+    if o3d.core.cuda.is_available():
+        pytest.skip("a CUDA device exists")
+    with pytest.raises(ConfigError, match="CUDA"):
+        TSDFFusion(FusionParams(0.05, 4, 0.1, 5.0, device="cuda"))
+    with pytest.raises(ConfigError, match="cpu or cuda"):
+        TSDFFusion(FusionParams(0.05, 4, 0.1, 5.0, device="tpu"))
+
+
+def test_small_pieces_are_removed():
+    big = o3d.geometry.TriangleMesh.create_box(1, 1, 1).subdivide_midpoint(3)
+    small = o3d.geometry.TriangleMesh.create_tetrahedron(0.1).translate((5, 0, 0))
+    mesh = remove_small_components(big + small, 0.01, 10)
+    assert len(mesh.triangles) == len(big.triangles)
+
+
+@pytest.mark.parametrize("voxel", [0.05, 0.1])
+def test_gt_depth_and_poses_give_fscore_above_0_9(street, voxel):
+    seq, gt_mesh = street
+    K = seq.rig.K_left
+    params = default_fusion_params(seq.rig.focal, seq.rig.baseline, voxel_size=voxel, depth_max=12.0)
+    res = fuse_frames(((seq.gt_depth(i), seq.frame(i).left, seq.gt_poses[i]) for i in range(len(seq))), K, params)
+    gt_pts = observed_gt_points((seq.gt_depth(i) for i in range(len(seq))), seq.gt_poses, K, 12.0, voxel)
+    s = score_mesh(res.mesh, gt_mesh, gt_pts, 2 * voxel, n_samples=30_000)
+    print(f"GT depth, voxel {voxel}: P={s.precision:.3f} R={s.recall:.3f} F={s.fscore:.3f} "
+          f"Chamfer={s.chamfer:.4f} m")
+    assert s.fscore >= 0.9
+    assert s.chamfer < 1.5 * voxel
+    assert res.mesh.has_vertex_colors()
+    c = np.asarray(res.mesh.vertex_colors)
+    assert 0.05 < c.mean() < 0.95 and c.std() > 0.02  # colours come from the images
+
+
+def test_sgbm_depth_reports_numbers(street):
+    from ecsv_recon.depth import build_backbone, predict_disparity
+    from ecsv_recon.fusion.consistency import check_frame
+    from ecsv_recon.geometry import disparity_to_depth
+
+    seq, gt_mesh = street
+    K, voxel = seq.rig.K_left, 0.1
+    model = build_backbone("sgbm", max_disparity=64)
+    depths = [disparity_to_depth(predict_disparity(model, seq.frame(i).left, seq.frame(i).right),
+                                 seq.rig.focal, seq.rig.baseline) for i in range(len(seq))]
+    masked = []
+    for i, d in enumerate(depths):
+        nb = [(depths[j], seq.gt_poses[j]) for j in range(max(0, i - 2), min(len(seq), i + 3)) if j != i]
+        m, _, _ = check_frame(d, seq.gt_poses[i], nb, K, 0.03, 2, 12.0)
+        masked.append(np.where(m, d, 0).astype(np.float32))
+    params = default_fusion_params(seq.rig.focal, seq.rig.baseline, voxel_size=voxel, depth_max=12.0)
+    res = fuse_frames(((masked[i], seq.frame(i).left, seq.gt_poses[i]) for i in range(len(seq))), K, params)
+    gt_pts = observed_gt_points((seq.gt_depth(i) for i in range(len(seq))), seq.gt_poses, K, 12.0, voxel)
+    s = score_mesh(res.mesh, gt_mesh, gt_pts, 2 * voxel, n_samples=30_000)
+    print(f"SGBM depth, voxel {voxel}: P={s.precision:.3f} R={s.recall:.3f} F={s.fscore:.3f} "
+          f"Chamfer={s.chamfer:.4f} m")
+    assert np.isfinite(s.chamfer) and s.precision > 0.5  # SGBM + consistency: accurate where it keeps
