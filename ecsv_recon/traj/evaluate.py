@@ -138,6 +138,15 @@ class TrajectoryReport:
         }
 
 
+def _angles_deg(R: np.ndarray) -> np.ndarray:
+    """``(N,)`` rotation angles (deg) of ``(N, 3, 3)`` rotations, as evo's ``so3_log_angle``."""
+    from scipy.spatial.transform import Rotation
+
+    if len(R) == 0:
+        return np.zeros(0)
+    return np.degrees(Rotation.from_matrix(R).magnitude())
+
+
 def to_evo(traj: Trajectory):
     """An evo ``PoseTrajectory3D`` of the (all valid) rows of ``traj``."""
     from evo.core.trajectory import PoseTrajectory3D
@@ -242,33 +251,34 @@ def evaluate(
     if align == "sim3" and not (np.isfinite(s) and s > 0):
         raise UserError(f"sim3 alignment of '{est_name}' gave an invalid scale {s}")
 
+    T_al = np.stack(e_al.poses_se3)
     ape_t = metrics.APE(metrics.PoseRelation.translation_part)
     ape_t.process_data((g_ev, e_al))
-    ape_r = metrics.APE(metrics.PoseRelation.rotation_angle_deg)
-    ape_r.process_data((g_ev, e_al))
+    # Rotation angles: evo's formula (scipy rotation-vector norm of the error rotation), but
+    # batched: evo's per-pose so3_log took 81 % of evaluate() on 4541 poses (measured).
+    ape_rot = _angles_deg(np.einsum("nji,njk->nik", T_al[:, :3, :3], g_m.T_wc[:, :3, :3]))
 
-    def rpe(rel, delta, unit):
-        r = metrics.RPE(rel, delta=delta, delta_unit=unit, all_pairs=False)
+    def rpe(delta, unit) -> tuple[Stats | None, Stats | None]:
+        r = metrics.RPE(metrics.PoseRelation.translation_part, delta=delta, delta_unit=unit, all_pairs=False)
         try:
             r.process_data((g_ev, e_al))
         except metrics.MetricsException:
-            return None
-        return Stats.of(r.error) if len(r.error) else None
+            return None, None
+        if not len(r.error):
+            return None, None
+        return Stats.of(r.error), Stats.of(_angles_deg(np.stack(r.E)[:, :3, :3]))
 
     rpe_t = rpe_r = None
     if m > rpe_delta_frames:
-        rpe_t = rpe(metrics.PoseRelation.translation_part, rpe_delta_frames, Unit.frames)
-        rpe_r = rpe(metrics.PoseRelation.rotation_angle_deg, rpe_delta_frames, Unit.frames)
+        rpe_t, rpe_r = rpe(rpe_delta_frames, Unit.frames)
     else:
         notes.append(f"RPE over {rpe_delta_frames} frames needs more than {m} matched poses")
     rpe_tm = rpe_rm = None
     if rpe_delta_m is not None:
-        rpe_tm = rpe(metrics.PoseRelation.translation_part, float(rpe_delta_m), Unit.meters)
-        rpe_rm = rpe(metrics.PoseRelation.rotation_angle_deg, float(rpe_delta_m), Unit.meters)
+        rpe_tm, rpe_rm = rpe(float(rpe_delta_m), Unit.meters)
         if rpe_tm is None:
             notes.append(f"no pose pairs {rpe_delta_m} m apart for the RPE")
 
-    T_al = np.stack(e_al.poses_se3)
     est_aligned = Trajectory(e_m.timestamps, T_al, e_m.timed, est_name)
     kitti = kitti_relative_errors(g_m.T_wc, T_al)
     short = short_segment_errors(g_m.T_wc, T_al)
@@ -297,7 +307,7 @@ def evaluate(
         align_t=t,
         align_scale=s,
         ape_trans_m=Stats.of(ape_t.error),
-        ape_rot_deg=Stats.of(ape_r.error),
+        ape_rot_deg=Stats.of(ape_rot),
         rpe_delta_frames=rpe_delta_frames,
         rpe_trans_m=rpe_t,
         rpe_rot_deg=rpe_r,
