@@ -17,6 +17,7 @@ frame starts a new segment.
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import subprocess
@@ -38,7 +39,29 @@ from ._orbslam3_worker import HEADER
 from .result import PoseResult, rebase_segments, segments_from_runs
 from .vocab import resolve_vocabulary
 
+class OrbSlam3Crash(RuntimeError):
+    """The ORB-SLAM3 child process died; ``phase`` is ``start``, ``tracking`` or ``shutdown``."""
+
+    def __init__(self, message: str, phase: str) -> None:
+        super().__init__(message)
+        self.phase = phase
+
+
 NEW_MAP_STATES = {"LOST", "NOT_INITIALIZED", "SYSTEM_NOT_READY", "NO_IMAGES_YET"}
+
+
+MIN_LEVEL_SIZE = 48  # px: ORB-SLAM3's extractor needs room for its 19 px border per level
+
+
+def pyramid_levels(width: int, height: int, scale: float = 1.2, max_levels: int = 8) -> int:
+    """ORB pyramid levels whose smallest image keeps >= MIN_LEVEL_SIZE px on its short side.
+
+    ORB-SLAM3 aborts (``std::length_error``) when a level is smaller than its border.
+    """
+    short = min(width, height)
+    if short < MIN_LEVEL_SIZE:
+        return 0
+    return int(min(max_levels, 1 + math.floor(math.log(short / MIN_LEVEL_SIZE) / math.log(scale))))
 
 
 def settings_yaml(rig: StereoRig, fps: float, n_features: int = 1200, th_depth: float = 40.0,
@@ -46,7 +69,8 @@ def settings_yaml(rig: StereoRig, fps: float, n_features: int = 1200, th_depth: 
     """ORB-SLAM3 settings (legacy key form) for a rectified stereo rig.
 
     Images reach ORB-SLAM3 rectified and undistorted (the readers rectify), so the
-    distortion is zero and ``Camera.bf = fx * baseline``.
+    distortion is zero and ``Camera.bf = fx * baseline``. The pyramid depth follows the
+    image size (see :func:`pyramid_levels`).
     """
     K = rig.K_left
     vals = {
@@ -57,7 +81,7 @@ def settings_yaml(rig: StereoRig, fps: float, n_features: int = 1200, th_depth: 
         "Camera.fps": float(fps), "Camera.bf": K[0, 0] * rig.baseline, "Camera.RGB": 0,
         "ThDepth": float(th_depth),
         "ORBextractor.nFeatures": int(n_features), "ORBextractor.scaleFactor": 1.2,
-        "ORBextractor.nLevels": 8, "ORBextractor.iniThFAST": int(ini_fast),
+        "ORBextractor.nLevels": max(1, pyramid_levels(rig.width, rig.height)), "ORBextractor.iniThFAST": int(ini_fast),
         "ORBextractor.minThFAST": int(min_fast),
         "Viewer.KeyFrameSize": 0.6, "Viewer.KeyFrameLineWidth": 2.0, "Viewer.GraphLineWidth": 1.0,
         "Viewer.PointSize": 2.0, "Viewer.CameraSize": 0.7, "Viewer.CameraLineWidth": 3.0,
@@ -107,6 +131,7 @@ def run_orbslam3(
     n_features: int = 1200,
     th_depth: float = 40.0,
     timeout_s: float = 120.0,
+    retries: int = 1,
     python: str | None = None,
 ) -> PoseResult:
     """Track ``seq`` with ORB-SLAM3 STEREO.
@@ -118,19 +143,24 @@ def run_orbslam3(
         n_features: ORB features per image; th_depth: ORB-SLAM3's close/far threshold in
             baselines.
         timeout_s: abort if the child sends nothing for this long (seconds).
+        retries: reruns after a crash *during tracking* (ORB-SLAM3 is not deterministic
+            and rarely aborts mid-run); a crash while starting is never retried.
         python: interpreter for the child (default: this one).
     Returns:
         :class:`PoseResult` with timings ``start`` (spawn + vocabulary load), ``track``,
         ``shutdown`` and ``total``.
     Raises:
         UserError: no frames / not enough frames tracked to say anything.
-        RuntimeError: the ORB-SLAM3 process crashed (message has its log tail).
+        OrbSlam3Crash (a RuntimeError): the ORB-SLAM3 process crashed (message has its log tail).
     """
     progress = progress or NullProgress()
     n = len(seq)
-    if n < 1:
-        raise InputError("sequence has no frames", seq.root)
+    if n < 2:
+        raise InputError(f"pose estimation needs at least 2 frames (the sequence has {n})", seq.root)
     _check_rig(seq)
+    if pyramid_levels(seq.rig.width, seq.rig.height) < 1:
+        raise InputError(f"images of {seq.rig.width}x{seq.rig.height} px are too small for ORB-SLAM3 "
+                         f"(needs at least {MIN_LEVEL_SIZE} px on the short side)", seq.root)
     vocab_path = resolve_vocabulary(vocab)
     t_start = time.perf_counter()
     tmp = None
@@ -144,7 +174,22 @@ def run_orbslam3(
     settings.write_text(settings_yaml(seq.rig, fps, n_features, th_depth))
     log_path = work_dir / "orbslam3.log"
     try:
-        return _run(seq, vocab_path, settings, log_path, progress, timeout_s, python or sys.executable, t_start)
+        crashes: list[str] = []
+        for attempt in range(retries + 1):
+            try:
+                res = _run(seq, vocab_path, settings, log_path, progress, timeout_s, python or sys.executable,
+                           t_start if attempt == 0 else time.perf_counter())
+            except OrbSlam3Crash as exc:
+                if exc.phase != "tracking" or attempt == retries:
+                    raise
+                crashes.append(str(exc).splitlines()[0])
+                progress.warn(f"ORB-SLAM3 crashed ({crashes[-1]}); retrying")
+                continue
+            if crashes:
+                res.notes.append(f"ORB-SLAM3 crashed {len(crashes)} time(s) and was rerun "
+                                 f"(timings are of the last run): {crashes[0]}")
+            return res
+        raise AssertionError("unreachable")
     finally:
         if tmp is not None:
             tmp.cleanup()
@@ -192,17 +237,22 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
 
     threading.Thread(target=reader, daemon=True).start()
 
-    def fail(why: str) -> RuntimeError:
-        if proc.poll() is None:
+    phase = ["start"]
+
+    def fail(why: str) -> OrbSlam3Crash:
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
             proc.kill()
-        proc.wait()
+            proc.wait()
         log.close()
         for exc in write_error:
             if isinstance(exc, UserError):
                 raise exc
         rc = proc.returncode
         sig = f" (signal {-rc})" if rc is not None and rc < 0 else f" (exit code {rc})"
-        return RuntimeError(f"ORB-SLAM3 process {why}{sig}; log {log_path}:\n{_log_tail(log_path)}")
+        return OrbSlam3Crash(f"ORB-SLAM3 process {why}{sig}; last lines of its log {log_path}:\n"
+                             f"{_log_tail(log_path)}", phase[0])
 
     def next_msg(what: str) -> dict:
         try:
@@ -220,6 +270,7 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
     ready = next_msg("loading the vocabulary and settings")
     progress.end()
     t_ready = time.perf_counter()
+    phase[0] = "tracking"
     wt = threading.Thread(target=writer, daemon=True)
     wt.start()
     T_wc = np.full((n, 4, 4), np.nan)
@@ -242,7 +293,8 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
         progress.advance(1, ms_per_frame=1000 * float(np.mean(recent)))
     progress.end()
     t_tracked = time.perf_counter()
-    done = next_msg("shutting down")
+    phase[0] = "shutdown"
+    next_msg("shutting down")
     wt.join(timeout=5)
     try:
         proc.wait(timeout=30)
@@ -274,7 +326,8 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
                      "each is relative to its own first frame")
     n_ok = int(valid.sum())
     if n_ok == 0:
-        notes.append("no frame was tracked (state OK): 0 frames posed")
+        notes.append("no frame was tracked (state OK): 0 frames posed; ORB-SLAM3 initialises on a stereo "
+                     "pair with more than 500 matched ORB features (black or textureless frames?)")
     n_rl = sum(s == "RECENTLY_LOST" for s in states)
     if n_rl:
         notes.append(f"{n_rl} frames RECENTLY_LOST (not trusted, marked invalid)")

@@ -175,7 +175,10 @@ def write_pose_result(result: PoseResult, run_dir: Path, timestamps) -> dict[str
               "seconds": {k: float(v) for k, v in result.timings.items()}}
     atomic_write_text(paths["tum"], "# timestamp tx ty tz qx qy qz qw (T_wc, left camera)\n" + "".join(tum))
     atomic_write_text(paths["kitti"], "".join(kitti))
-    atomic_write_text(paths["frames"], json.dumps(frames, indent=1) + "\n")
+    rows = frames.pop("frames")
+    head = json.dumps(frames, indent=1)[:-2]  # one frame per line keeps the file readable
+    body = ",\n  ".join(json.dumps(r) for r in rows)
+    atomic_write_text(paths["frames"], f'{head},\n "frames": [\n  {body}\n ]\n}}\n')
     atomic_write_text(paths["timing"], json.dumps(timing, indent=2) + "\n")
     return paths
 

@@ -1,0 +1,199 @@
+"""The COLMAP baseline (pycolmap 4.2, CPU): SIFT extraction, sequential matching,
+incremental mapping.
+
+- ``colmap``: left images only, one PINHOLE camera with our intrinsics (kept fixed).
+  Monocular SfM has no scale: the result is only meaningful after Sim3 alignment.
+- ``colmap-rig``: left and right images as a two-camera rig (``RigConfig``) whose
+  right-from-left transform is our metric ``T_rl`` (kept fixed): metric scale.
+
+COLMAP's default initialisation looks for an initial pair with little forward motion
+and a large triangulation angle; under forward driving it finds none (measured: 0 frames
+registered on the KITTI 06 clip), so we use ``init_max_forward_motion=1.0`` and
+``init_min_tri_angle=4`` by default.
+
+Conventions: COLMAP puts the centre of the top-left pixel at (0.5, 0.5), ours at (0, 0),
+so ``cx_colmap = cx + 0.5``. ``image.cam_from_world`` is world-to-camera; we invert it and
+express every pose relative to the first registered frame. Frames COLMAP did not register
+(or that are outside the largest model) get state ``NOT_REGISTERED`` and no pose.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import invert_pose
+from ..progress import NullProgress, Progress
+from ..sequence import StereoSequence
+from .result import PoseResult, rebase_segments, segments_from_runs
+
+
+def _write_grey(path: Path, img: np.ndarray) -> None:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    if not cv2.imwrite(str(path), img):
+        raise InputError("cannot write a COLMAP input image", path)
+
+
+def run_colmap(
+    seq: StereoSequence,
+    *,
+    rig: bool = False,
+    progress: Progress | None = None,
+    work_dir: Path | None = None,
+    max_num_features: int = 4096,
+    overlap: int = 10,
+    init_max_forward_motion: float = 1.0,
+    init_min_tri_angle: float = 4.0,
+    num_threads: int = -1,
+    seed: int = 0,
+) -> PoseResult:
+    """Poses of ``seq`` with COLMAP incremental SfM.
+
+    Args:
+        rig: use both views as a stereo rig (metric); False: left images only (no scale).
+        work_dir: where images, ``database.db`` and the model go (default: temp dir).
+        max_num_features: SIFT features per image; overlap: sequential matching window.
+        init_max_forward_motion, init_min_tri_angle: initial-pair thresholds (see module).
+        num_threads: -1 = all cores.
+        seed: COLMAP's random seed (runs are repeatable for a given seed).
+    Returns:
+        :class:`PoseResult` with timings ``export``, ``extract``, ``match``, ``map`` and
+        ``total`` (seconds).
+    """
+    import pycolmap
+
+    progress = progress or NullProgress()
+    n = len(seq)
+    if n < 2:
+        raise InputError(f"COLMAP needs at least 2 frames (the sequence has {n})", seq.root)
+    name = "colmap-rig" if rig else "colmap"
+    tmp = None
+    if work_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="ecsv-colmap-")
+        work_dir = Path(tmp.name)
+    work = Path(work_dir)
+    old_level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 1  # COLMAP's INFO lines would flood the terminal
+    try:
+        t0 = time.perf_counter()
+        images = work / "images"
+        for sub in ("left", "right") if rig else ("left",):
+            (images / sub).mkdir(parents=True, exist_ok=True)
+        db_path = work / "database.db"
+        if db_path.exists():
+            db_path.unlink()  # a stale database would mix runs
+        progress.start(f"{name}: writing images", n)
+        for i in range(n):
+            fr = seq.frame(i)
+            _write_grey(images / "left" / f"{i:06d}.png", fr.left)
+            if rig:
+                _write_grey(images / "right" / f"{i:06d}.png", fr.right)
+            progress.advance(1)
+        progress.end()
+        t1 = time.perf_counter()
+
+        K = seq.rig.K_left
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = f"{K[0, 0]},{K[1, 1]},{K[0, 2] + 0.5},{K[1, 2] + 0.5}"
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.sift.max_num_features = int(max_num_features)
+        extraction.num_threads = int(num_threads)
+        progress.start(f"{name}: SIFT extraction", None)
+        names = [f"left/{i:06d}.png" for i in range(n)]
+        if rig:
+            names += [f"right/{i:06d}.png" for i in range(n)]
+        pycolmap.extract_features(
+            db_path, images, image_names=names,
+            camera_mode=pycolmap.CameraMode.PER_FOLDER if rig else pycolmap.CameraMode.SINGLE,
+            reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu,
+        )
+        if rig:
+            _apply_rig(pycolmap, db_path, seq)
+        progress.end()
+        t2 = time.perf_counter()
+
+        progress.start(f"{name}: sequential matching", None)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = int(num_threads)
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = int(overlap)
+        pairing.loop_detection = False
+        pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
+                                  device=pycolmap.Device.cpu)
+        progress.end()
+        t3 = time.perf_counter()
+
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = int(num_threads)
+        opts.random_seed = int(seed)
+        opts.mapper.random_seed = int(seed)
+        opts.mapper.init_max_forward_motion = float(init_max_forward_motion)
+        opts.mapper.init_min_tri_angle = float(init_min_tri_angle)
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
+        opts.ba_refine_sensor_from_rig = False
+        opts.min_model_size = 3
+        out = work / "sparse"
+        out.mkdir(exist_ok=True)
+        total_images = 2 * n if rig else n
+        progress.start(f"{name}: incremental mapping", total_images)
+        models = pycolmap.incremental_mapping(db_path, images, out, options=opts,
+                                              next_image_callback=lambda: progress.advance(1))
+        progress.end()
+        t4 = time.perf_counter()
+    finally:
+        pycolmap.logging.minloglevel = old_level
+        if tmp is not None:
+            tmp.cleanup()
+
+    T_wc = np.full((n, 4, 4), np.nan)
+    valid = np.zeros(n, dtype=bool)
+    notes: list[str] = []
+    if models:
+        best = max(models.values(), key=lambda m: m.num_reg_images())
+        if len(models) > 1:
+            sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+            notes.append(f"COLMAP built {len(models)} models (registered images {sizes}); "
+                         "only the largest is used")
+        for image in best.images.values():
+            if not image.name.startswith("left/") or not image.has_pose:
+                continue
+            i = int(Path(image.name).stem)
+            T_cw = np.eye(4)
+            T_cw[:3, :] = image.cam_from_world().matrix()
+            T_wc[i] = invert_pose(T_cw)
+            valid[i] = True
+    states = ["OK" if v else "NOT_REGISTERED" for v in valid]
+    segments = segments_from_runs(valid, np.zeros(n, dtype=bool))
+    segments = [(segments[0][0], segments[-1][1])] if segments else []  # one model = one frame
+    T_out = rebase_segments(T_wc, valid, segments)
+    if rig:
+        notes.insert(0, "metric scale from the fixed stereo rig; poses relative to the first registered frame")
+    else:
+        notes.insert(0, "monocular COLMAP: scale-free (arbitrary units); evaluate with Sim3 alignment")
+    if not valid.any():
+        notes.append("COLMAP registered no frame: 0 frames posed")
+    timings = {"export": t1 - t0, "extract": t2 - t1, "match": t3 - t2, "map": t4 - t3, "total": t4 - t0}
+    return PoseResult(name, T_out, valid, states, segments, timings, notes)
+
+
+def _apply_rig(pycolmap, db_path: Path, seq: StereoSequence) -> None:
+    """Declare the left/right cameras a rig with our metric ``T_rl`` (right from left)."""
+    left = pycolmap.RigConfigCamera()
+    left.ref_sensor = True
+    left.image_prefix = "left/"
+    right = pycolmap.RigConfigCamera()
+    right.image_prefix = "right/"
+    right.cam_from_rig = pycolmap.Rigid3d(np.asarray(seq.rig.T_rl[:3, :], dtype=np.float64))
+    config = pycolmap.RigConfig()
+    config.cameras = [left, right]
+    with pycolmap.Database.open(db_path) as db:
+        pycolmap.apply_rig_config([config], db)
