@@ -22,6 +22,7 @@ def eval_traj(
     gt_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for KITTI ground truth, one per line."),
     associate: str = typer.Option("auto", help="timestamp, index, or auto (timestamp when both have times)."),
     max_diff: float = typer.Option(0.01, help="Largest timestamp difference (s) for a match."),
+    time_offset: float = typer.Option(0.0, help="Seconds added to the estimate's timestamps before matching."),
     delta: int = typer.Option(1, help="RPE delta in frames."),
     delta_m: Optional[float] = typer.Option(None, help="Also the RPE over this path length (m)."),
     baseline: Optional[Path] = typer.Option(None, help="A second estimate (e.g. COLMAP) evaluated and plotted too."),
@@ -45,7 +46,7 @@ def eval_traj(
     for k, e in enumerate(inputs):
         a = align if k == 0 or baseline_align is None else baseline_align
         r = evaluate(e, g, align=a, associate=associate, max_time_diff=max_diff,
-                     rpe_delta_frames=delta, rpe_delta_m=delta_m)
+                     time_offset=time_offset, rpe_delta_frames=delta, rpe_delta_m=delta_m)
         reports[e.name or f"estimate {k + 1}"] = r
         if k:
             typer.echo("")

@@ -75,3 +75,18 @@ def test_eval_traj_cli_baseline_with_its_own_alignment(tmp_path: Path, capsys) -
     assert b["alignment"]["scale"] == pytest.approx(4.0, rel=0.02)
     assert a["ape_translation_m"]["rmse"] < 0.06 and b["ape_translation_m"]["rmse"] < 0.06
     assert (tmp_path / "f.png").stat().st_size > 10_000
+
+
+def test_eval_traj_cli_time_offset_and_euroc(tmp_path: Path, capsys) -> None:
+    gt = drive_trajectory(n=40, length_m=30.0, seed=5)
+    est = _noisy(gt, 0.01, 6, "est")
+    est.timestamps = est.timestamps + 100.0  # another clock
+    write_trajectory(tmp_path / "gt.csv", gt)  # EuRoC csv
+    write_trajectory(tmp_path / "est.tum", est)
+    main(["eval-traj", str(tmp_path / "est.tum"), str(tmp_path / "gt.csv"), "--time-offset", "-100",
+          "--json", str(tmp_path / "r.json")])
+    d = json.loads((tmp_path / "r.json").read_text())
+    assert d["counts"]["matched"] == 40 and d["association"] == "timestamp"
+    with pytest.raises(SystemExit) as ei:
+        main(["eval-traj", str(tmp_path / "est.tum"), str(tmp_path / "gt.csv")])
+    assert ei.value.code == 2 and "match" in capsys.readouterr().err

@@ -170,8 +170,7 @@ def _parse_rows(path: Path, fmt: str) -> list[tuple[int, list[str]]]:
             continue
         if fmt == "euroc" and not out and s[0].isalpha():  # a header without '#'
             continue
-        fields = [f for f in (s.split(",") if fmt == "euroc" else s.split())]
-        fields = [f.strip() for f in fields]
+        fields = [f.strip() for f in s.split(",")] if fmt == "euroc" else s.split()
         n = len(fields)
         ok = {"tum": n == 8, "kitti": n in (12, 13), "euroc": n >= 8}[fmt]
         if not ok:

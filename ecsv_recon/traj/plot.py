@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 from ..io.atomic import atomic_path
 from .evaluate import TrajectoryReport, evaluate
