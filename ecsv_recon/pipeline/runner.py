@@ -93,13 +93,14 @@ def _stage_config(cfg: Config, name: str, device: str) -> dict:
 
 
 def downstream(cfg: Config, names: list[str]) -> list[str]:
-    """``names`` and every stage that depends on them, in pipeline order."""
+    """``names`` and every enabled stage that depends on them, in pipeline order."""
     deps = _deps(cfg)
+    en = _enabled(cfg)
     hit = set(names)
     for s in S.STAGES:
         if any(d in hit for d in deps[s]):
             hit.add(s)
-    return [s for s in S.STAGES if s in hit]
+    return [s for s in S.STAGES if s in hit and (en[s] or s in names)]
 
 
 def run_pipeline(

@@ -1,0 +1,108 @@
+"""Exports read back by other tools: meshes (Open3D, trimesh), the COLMAP text model
+(pycolmap), nerfstudio transforms.json, pose files, the self-contained report."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from ecsv_recon.config import load_config
+from ecsv_recon.pipeline import run_pipeline
+
+
+@pytest.fixture(scope="module")
+def run(tiny_seq, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export") / "run"
+    cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "depth.backend=sgbm",
+                             "export.mesh_formats=[ply, obj, glb]", "export.depth_previews=2"])
+    run_pipeline(tiny_seq, out, cfg)
+    from ecsv_recon.io.readers import open_sequence
+
+    return out, open_sequence(tiny_seq)
+
+
+@pytest.mark.parametrize("fmt", ["ply", "obj", "glb"])
+def test_mesh_reads_back_in_open3d_and_trimesh(run, fmt):
+    import open3d as o3d
+    import trimesh
+
+    out, _ = run
+    ref = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    assert len(ref.triangles) > 100 and ref.has_vertex_colors()
+    path = out / f"mesh.{fmt}"
+    tm = trimesh.load(str(path), force="mesh", process=False)
+    assert len(tm.faces) == len(ref.triangles)
+    assert np.allclose(np.sort(tm.vertices, axis=0), np.sort(np.asarray(ref.vertices), axis=0), atol=1e-4)
+    if fmt in ("ply", "obj"):
+        m = o3d.io.read_triangle_mesh(str(path))
+        assert len(m.triangles) == len(ref.triangles)
+    if fmt in ("ply", "glb"):
+        c = np.asarray(tm.visual.vertex_colors)[:, :3] / 255.0
+        assert np.allclose(np.sort(c.mean(0)), np.sort(np.asarray(ref.vertex_colors).mean(0)), atol=0.01)
+
+
+def test_colmap_model_reads_back_with_camera_centres_equal_to_T_wc(run):
+    import pycolmap
+
+    out, seq = run
+    rec = pycolmap.Reconstruction(str(out / "export" / "colmap"))
+    assert rec.num_images() == len(seq) and rec.num_cameras() == 1 and rec.num_points3D() > 100
+    cam = next(iter(rec.cameras.values()))
+    K = seq.rig.K_left
+    assert cam.width == seq.rig.width and np.isclose(cam.focal_length_x, K[0, 0])
+    assert np.isclose(cam.principal_point_x, K[0, 2] + 0.5)  # COLMAP: pixel centres at +0.5
+    for img in rec.images.values():
+        i = int(img.name.split(".")[0])
+        assert np.allclose(img.projection_center(), seq.gt_poses[i][:3, 3], atol=1e-6)
+        R_cw = img.cam_from_world().rotation.matrix()
+        assert np.allclose(R_cw, seq.gt_poses[i][:3, :3].T, atol=1e-6)
+    # a 3D point projects where our convention says (pixel centres at integers + 0.5 shift)
+    p = next(iter(rec.points3D.values())).xyz
+    img = rec.images[1]
+    T_cw = np.linalg.inv(seq.gt_poses[int(img.name.split(".")[0])])
+    q = T_cw[:3, :3] @ p + T_cw[:3, 3]
+    uv_ours = (K @ q)[:2] / q[2]
+    uv_colmap = cam.img_from_cam(q[None] if hasattr(cam, "img_from_cam") else q)
+    assert np.allclose(np.asarray(uv_colmap).reshape(-1)[:2], uv_ours + 0.5, atol=1e-4)
+
+
+def test_transforms_json_is_opengl_convention(run):
+    from ecsv_recon.export.nerfstudio import read_transforms_json
+
+    out, seq = run
+    data, T = read_transforms_json(out / "transforms.json")
+    assert data["w"] == seq.rig.width and len(data["frames"]) == len(seq)
+    assert np.allclose(T, seq.gt_poses, atol=1e-9)
+    M = np.asarray(data["frames"][0]["transform_matrix"])
+    # OpenGL camera looks down -z: the camera's -z axis in the world is our optical axis
+    assert np.allclose(-M[:3, 2], seq.gt_poses[0][:3, 2]) and np.allclose(-M[:3, 1], seq.gt_poses[0][:3, 1])
+    for f in data["frames"]:
+        assert (out / f["file_path"]).is_file()
+    assert (out / data["ply_file_path"]).is_file()
+
+
+def test_pose_files_read_back(run):
+    from ecsv_recon.traj.io import read_trajectory
+
+    out, seq = run
+    tum = read_trajectory(out / "export" / "poses_tum.txt", "tum")
+    assert np.allclose(tum.T_wc, seq.gt_poses, atol=1e-6)
+    kitti = np.loadtxt(out / "export" / "poses_kitti.txt").reshape(-1, 3, 4)
+    assert np.allclose(kitti, seq.gt_poses[:, :3, :], atol=1e-8)
+
+
+def test_report_is_self_contained(run):
+    out, _ = run
+    html = (out / "report.html").read_text()
+    srcs = re.findall(r"src='([^']*)'", html) + re.findall(r'src="([^"]*)"', html)
+    assert len(srcs) >= 3 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    for needle in ("Stages", "Mesh vs ground-truth mesh", "Depth vs ground truth", "consistent pixels"):
+        assert needle in html
+    md = (out / "report.md").read_text()
+    for name in re.findall(r"\]\((report_assets/[^)]+)\)", md):
+        assert (out / name).is_file()
+    metrics = json.loads((out / "report.json").read_text())
+    assert 0 <= metrics["mesh"]["tau_2_voxel"]["fscore"] <= 1

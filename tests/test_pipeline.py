@@ -1,0 +1,142 @@
+"""The pipeline: a full run on a tiny synthetic scene, reuse of unchanged stages, --force,
+config changes rerunning only what depends on them, run-dir version checks, the CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+
+import numpy as np
+import pytest
+
+from ecsv_recon import RUN_FORMAT_VERSION
+from ecsv_recon.config import load_config
+from ecsv_recon.errors import OutputError
+from ecsv_recon.pipeline import RunDir, run_pipeline
+from ecsv_recon.pipeline.runner import downstream
+
+FAST = ["poses.backend=gt", "ttt.enabled=false", "depth.backend=sgbm", "export.report=false"]
+
+
+@pytest.fixture(scope="module")
+def first_run(tiny_seq, tmp_path_factory):
+    run = tmp_path_factory.mktemp("pipe") / "run"
+    cfg = load_config(None, FAST)
+    summary = run_pipeline(tiny_seq, run, cfg)
+    return tiny_seq, run, cfg, summary
+
+
+def _status(summary):
+    return {s.name: s.status for s in summary.stages}
+
+
+def test_first_run_produces_everything(first_run):
+    seq, run, cfg, s = first_run
+    assert _status(s) == {"ingest": "ran", "poses": "ran", "flow": "disabled", "depth": "ran", "ttt": "disabled",
+                          "consistency": "ran", "fusion": "ran", "export": "ran"}
+    assert s.frames == 4 and s.frames_posed == 4 and s.mesh_vertices > 100
+    for rel in ("mesh.ply", "cloud.ply", "transforms.json", "config.yaml", "run.json",
+                "export/poses_tum.txt", "export/poses_kitti.txt", "export/colmap/images.txt",
+                "consistency/masks/000003.png", "depth/initial/000000.npy", "stages/fusion.json"):
+        assert (run / rel).is_file(), rel
+    rec = json.loads((run / "stages" / "fusion.json").read_text())
+    assert rec["outputs"] and all(len(v) == 2 for v in rec["outputs"].values())
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["format_version"] == RUN_FORMAT_VERSION
+    # per-frame depth is on disk, in metres, at the processing size
+    d = np.load(run / "depth" / "initial" / "000000.npy")
+    assert d.shape == (120, 160) and d.dtype == np.float32 and 1.0 < np.median(d[d > 0]) < 60
+
+
+def test_second_call_reuses_every_stage_quickly(first_run):
+    seq, run, cfg, _ = first_run
+    t0 = time.perf_counter()
+    s = run_pipeline(seq, run, cfg)
+    dt = time.perf_counter() - t0
+    assert all(v in ("cached", "disabled") for v in _status(s).values())
+    assert dt < 3.0
+
+
+def test_force_reruns_the_stage_and_downstream(first_run):
+    seq, run, cfg, _ = first_run
+    s = run_pipeline(seq, run, cfg, force=["consistency"])
+    st = _status(s)
+    assert st["ingest"] == st["poses"] == st["depth"] == "cached"
+    assert st["consistency"] == st["fusion"] == st["export"] == "ran"
+
+
+def test_changed_key_reruns_only_dependants(first_run):
+    seq, run, _, _ = first_run
+    cfg = load_config(None, FAST + ["fusion.voxel_size=0.08"])
+    st = _status(run_pipeline(seq, run, cfg))
+    assert st["consistency"] == st["depth"] == "cached" and st["fusion"] == st["export"] == "ran"
+    cfg = load_config(None, FAST + ["fusion.voxel_size=0.08", "depth.block_size=7"])
+    st = _status(run_pipeline(seq, run, cfg))
+    assert st["poses"] == "cached" and st["depth"] == st["consistency"] == st["fusion"] == "ran"
+
+
+def test_missing_output_or_record_reruns_that_stage(first_run):
+    seq, run, cfg, _ = first_run
+    run_pipeline(seq, run, cfg)
+    (run / "mesh.ply").unlink()  # an output gone: fusion is redone
+    st = _status(run_pipeline(seq, run, cfg))
+    assert st["fusion"] == "ran" and st["consistency"] == "cached"
+    (run / "stages" / "depth.json").unlink()  # as after a kill before the record was written
+    st = _status(run_pipeline(seq, run, cfg))
+    assert st["depth"] == "ran"
+    assert st["consistency"] == "cached"  # same depth bytes -> same digest -> downstream reused
+
+
+def test_downstream_of():
+    cfg = load_config(None, ["ttt.enabled=false"])
+    assert downstream(cfg, ["depth"]) == ["depth", "consistency", "fusion", "export"]
+    assert downstream(cfg, ["poses"]) == ["poses", "consistency", "fusion", "export"]
+    cfg = load_config(None, [])
+    assert "ttt" in downstream(cfg, ["depth"])
+
+
+def test_run_dir_checks(tmp_path):
+    bad = tmp_path / "old"
+    bad.mkdir()
+    (bad / "run.json").write_text(json.dumps({"format": "ecsv-recon-run", "format_version": RUN_FORMAT_VERSION + 7}))
+    with pytest.raises(OutputError, match="incompatible version"):
+        RunDir(bad)
+    other = tmp_path / "photos"
+    other.mkdir()
+    (other / "holiday.jpg").write_bytes(b"x")
+    with pytest.raises(OutputError, match="not an ecsv-recon run folder"):
+        RunDir(other)
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(OutputError, match="not a folder"):
+        RunDir(f)
+
+
+def test_unknown_force_stage_and_missing_gt_poses(tiny_seq, tmp_path):
+    from ecsv_recon.errors import ConfigError, InputError
+
+    with pytest.raises(ConfigError, match="unknown stage"):
+        run_pipeline(tiny_seq, tmp_path / "r", load_config(None, FAST), force=["meshing"])
+    seq = tmp_path / "nogt"
+    shutil.copytree(tiny_seq, seq)
+    (seq / "poses.txt").unlink()
+    with pytest.raises(InputError, match="no ground-truth poses"):
+        run_pipeline(seq, tmp_path / "r2", load_config(None, FAST))
+
+
+def test_cli_fuse_end_to_end_and_errors(tiny_seq, tmp_path, capsys):
+    from ecsv_recon_cli.main import main
+
+    run = tmp_path / "cli_run"
+    main(["fuse", str(tiny_seq), "-o", str(run), "--poses", "gt", "--no-ttt", "--set", "depth.backend=sgbm",
+          "--set", "export.report=false"])
+    out = capsys.readouterr().out
+    assert "mesh" in out and (run / "mesh.ply").is_file() and not (run / "report.html").exists()
+    for args, needle in ((["--set", "fusion.voxel=1"], "fusion.voxel"), (["--config", "nosuch"], "nosuch"),
+                         (["--poses", "magic"], "magic"), (["--force", "x"], "unknown stage")):
+        with pytest.raises(SystemExit) as exc:
+            main(["fuse", str(tiny_seq), "-o", str(run), "--no-ttt", "--set", "depth.backend=sgbm"] + args)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert needle in err and "Traceback" not in err
