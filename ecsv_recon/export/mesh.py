@@ -22,6 +22,10 @@ def save_mesh(mesh, path: str | Path) -> None:
     with atomic_path(path) as tmp:
         if path.suffix.lower() == ".glb":
             _write_glb(mesh, tmp)
+        elif path.suffix.lower() == ".ply":
+            _write_ply(mesh, tmp)
+        elif len(mesh.vertices) == 0:
+            tmp.write_text("# ecsv-recon: empty mesh\n")
         else:
             ok = o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
                                             write_vertex_normals=False, write_vertex_colors=True)
@@ -30,6 +34,31 @@ def save_mesh(mesh, path: str | Path) -> None:
         if path.suffix.lower() == ".obj":  # Open3D writes a .mtl beside the temporary name
             for side in tmp.parent.glob(tmp.stem + ".mtl"):
                 side.unlink()
+
+
+def _write_ply(mesh, path: Path) -> None:
+    """Binary little-endian PLY: float x y z, uchar red green blue, uint32 face indices."""
+    v = np.asarray(mesh.vertices, np.float32)
+    f = np.asarray(mesh.triangles, np.uint32)
+    has_c = mesh.has_vertex_colors() and len(v) > 0
+    vdt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if has_c else [])
+    vert = np.empty(len(v), vdt)
+    vert["x"], vert["y"], vert["z"] = v[:, 0], v[:, 1], v[:, 2]
+    if has_c:
+        c = np.clip(np.asarray(mesh.vertex_colors) * 255 + 0.5, 0, 255).astype(np.uint8)
+        vert["red"], vert["green"], vert["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    face = np.empty(len(f), [("n", "u1"), ("i", "<u4", (3,))])
+    face["n"] = 3
+    face["i"] = f
+    header = ["ply", "format binary_little_endian 1.0", "comment ecsv-recon fused mesh (world frame, metres)",
+              f"element vertex {len(v)}", "property float x", "property float y", "property float z"]
+    if has_c:
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    header += [f"element face {len(f)}", "property list uchar uint vertex_indices", "end_header"]
+    with open(path, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
 
 
 def _write_glb(mesh, path: Path) -> None:

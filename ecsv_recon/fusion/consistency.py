@@ -111,7 +111,7 @@ class ConsistencySummary:
     min_views: int
     rel_tol: float
     max_depth: float | None
-    kept_depth_percentiles: list[float]
+    kept_depth_percentiles: list[float | None]
     """2nd, 50th and 98th percentile of the kept depths (m)."""
 
     @property
@@ -210,7 +210,7 @@ def run_consistency(
     os.unlink(raw_path)
     progress.end()
     ks = np.concatenate(kept_sample) if kept_sample else np.zeros(0)
-    q = [float(x) for x in np.percentile(ks, [2, 50, 98])] if ks.size else [float("nan")] * 3
+    q = [float(x) for x in np.percentile(ks, [2, 50, 98])] if ks.size else [None, None, None]
     summary = ConsistencySummary(len(ids), total_valid, total_kept, total_pts, neighbours, min_views,
                                  rel_tol, max_depth, q)
     atomic_write_text(out / "summary.json", json.dumps(summary.to_dict(), indent=2))

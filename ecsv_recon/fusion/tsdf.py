@@ -148,12 +148,17 @@ class TSDFFusion:
         self.frames += 1
 
     def extract_mesh(self):
-        """Legacy ``open3d.geometry.TriangleMesh`` with vertex colours, small pieces removed."""
+        """Legacy ``open3d.geometry.TriangleMesh`` with vertex colours, small pieces removed
+        (empty when nothing was integrated)."""
+        if self.grid.hashmap().size() == 0:
+            return self._o3d.geometry.TriangleMesh()
         mesh = self.grid.extract_triangle_mesh(self.params.weight_threshold).to_legacy()
         return remove_small_components(mesh, self.params.min_component_share, self.params.min_component_triangles)
 
     def extract_points(self) -> np.ndarray:
         """``(M, 3)`` surface points of the grid (for diagnostics)."""
+        if self.grid.hashmap().size() == 0:
+            return np.zeros((0, 3), np.float32)
         return self.grid.extract_point_cloud(self.params.weight_threshold).point.positions.cpu().numpy()
 
 

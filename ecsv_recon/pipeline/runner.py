@@ -141,11 +141,14 @@ def run_pipeline(
     rerun = set(downstream(cfg, force)) if force else set()
     for s in rerun:
         run.invalidate(s)
+    if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint
+        for name in ("checkpoint.pt", "d0.npz"):
+            run.path("ttt", name).unlink(missing_ok=True)
 
     fns: dict[str, Callable[[], S.StageOutput]] = {
         "ingest": lambda: S.ingest(source, run, cfg.ingest, progress),
         "poses": lambda: S.estimate_poses_stage(run, cfg.poses, progress),
-        "flow": lambda: S.compute_flow(run, cfg, progress),
+        "flow": lambda: S.compute_flow(run, cfg, torch_device, progress),
         "depth": lambda: S.initial_depth(run, cfg.depth, torch_device, progress),
         "ttt": lambda: S.test_time_training(run, cfg, torch_device, progress),
         "consistency": lambda: S.consistency_stage(run, cfg, progress),

@@ -329,88 +329,94 @@ def _ttt_module():
     return ttt
 
 
-def compute_flow(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
-    """Optical flow (both directions, forward-backward masks) for every pair TTT uses, in
-    the TTT module's cache ``RUN/ttt/flow/`` (:class:`ecsv_recon.ttt.flow.FlowCache`)."""
+def _ttt_setup(run: RunDir, cfg: Config, device: str):
+    """(TTTConfig at the processing size on ``device``, input sequence, poses, T_wc for TTT)."""
     from ..config import make_ttt_config
-    from ..io.images import to_gray
-    from ..ttt.flow import FlowCache, make_pairs
+
+    _ttt_module()
+    seq = load_input(run)
+    tcfg = make_ttt_config(cfg.ttt)
+    tcfg = dataclasses.replace(tcfg, size=(seq.rig.width, seq.rig.height), device=device).validate()
+    poses = load_poses(run)
+    T = np.where(poses.use[:, None, None], poses.T_wc, np.nan)  # other segments: another frame
+    return tcfg, seq, poses, T
+
+
+def compute_flow(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
+    """Optical flow (both directions, forward-backward masks) of every pair TTT will use,
+    precomputed one pair at a time into the TTT module's cache ``RUN/flow/``
+    (:class:`ecsv_recon.ttt.flow.FlowCache`, same keys and source tag as
+    :func:`ecsv_recon.ttt.run_ttt`, which then reads it)."""
+    from ..io.images import to_rgb
+    from ..ttt.flow import FlowCache, make_pairs, resize_image
+    from ..ttt.trainer import valid_pose_mask
 
     progress = progress or NullProgress()
-    tcfg = make_ttt_config(cfg.ttt)
-    seq = load_input(run)
-    size = (seq.rig.width, seq.rig.height)
-    preset = getattr(tcfg, "flow_preset", "medium")
-    fb = float(getattr(tcfg, "fb_threshold", 1.0))
-    scheme = getattr(tcfg, "pairs", "consecutive")
-    poses = load_poses(run)
-    ids = [int(i) for i in np.flatnonzero(poses.use)]
-    pairs = [(ids[a], ids[b]) for a, b in make_pairs(len(ids), scheme)]
-    cache = FlowCache(run.path("ttt"), size, preset, fb, str(run.path("input").resolve()))
-    progress.start("flow", len(ids) + len(pairs))
+    tcfg, seq, _, T = _ttt_setup(run, cfg, device)
+    n = len(seq)
+    size = tuple(tcfg.size)
+    cache = FlowCache(run.root, size, tcfg.flow_preset, tcfg.fb_threshold, f"{seq.root}|{n}")
+    need_lr = "lr" in tcfg.losses or ("t" in tcfg.losses and tcfg.joint_mask)
+    pairs: list[tuple[int, int]] = []
+    if "t" in tcfg.losses:
+        ok = valid_pose_mask(T)
+        pairs = [(i, j) for i, j in make_pairs(n, tcfg.pairs) if ok[i] and ok[j]]
+
+    def img(i: int, side: str) -> np.ndarray:
+        f = seq.frame(i)
+        return to_rgb(resize_image(f.left if side == "l" else f.right, size))
+
+    progress.start("flow", (n if need_lr else 0) + len(pairs))
     files = []
-    for i in ids:
-        fr = seq.frame(i)
-        cache.get(cache.key_lr(i), to_gray(fr.left), to_gray(fr.right))
-        files.append(cache.root / f"{cache.key_lr(i)}.npz")
-        progress.advance(1)
+    if need_lr:
+        for i in range(n):
+            cache.get(cache.key_lr(i), img(i, "l"), img(i, "r"))
+            files.append(cache.root / f"{cache.key_lr(i)}.npz")
+            progress.advance(1)
     for i, j in pairs:
-        cache.get(cache.key_t(i, j), to_gray(seq.frame(i).left), to_gray(seq.frame(j).left))
+        cache.get(cache.key_t(i, j), img(i, "l"), img(j, "l"))
         files.append(cache.root / f"{cache.key_t(i, j)}.npz")
         progress.advance(1)
+    files.append(cache.root / "source.json")
     progress.end()
-    return StageOutput(files, {"pairs": len(pairs), "frames": len(ids), "cache": run.rel(cache.root)})
+    return StageOutput(files, {"pairs": len(pairs), "lr_pairs": n if need_lr else 0, "cache": run.rel(cache.root)})
 
 
 def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
-    """Fine-tune the stereo backbone on this sequence (:func:`ecsv_recon.ttt.run_ttt`) and
-    write the adapted depth ``RUN/depth/ttt/NNNNNN.npy`` (:func:`ecsv_recon.ttt.infer_depth`)."""
-    import inspect
+    """Fine-tune the stereo backbone on this sequence (:func:`ecsv_recon.ttt.run_ttt`, which
+    resumes from its last epoch checkpoint in ``RUN/ttt/``) and write the adapted depth
+    ``RUN/depth/ttt/NNNNNN.npy`` (:func:`ecsv_recon.ttt.infer_depth`) and the final weights
+    ``RUN/ttt/weights_final.pt``."""
+    import torch
 
-    from ..config import make_ttt_config
     from ..depth import load_backbone
+    from ..ttt import infer_depth, run_ttt
 
     progress = progress or NullProgress()
-    ttt = _ttt_module()
     if cfg.depth.backend == "sgbm":
         raise ConfigError("TTT needs a learned backbone (depth.backend=compact), not sgbm; or run with --no-ttt")
-    tcfg = make_ttt_config(cfg.ttt)
-    seq = load_input(run)
-    poses = load_poses(run)
+    tcfg, seq, poses, T = _ttt_setup(run, cfg, device)
     model = load_backbone(cfg.depth.backend, Path(cfg.depth.weights) if cfg.depth.weights else None, device)
-    T = poses.T_wc.copy()
-    kwargs = {}
-    params = inspect.signature(ttt.run_ttt).parameters
-    if "valid" in params:
-        kwargs["valid"] = poses.use
-    if "device" in params:
-        kwargs["device"] = device
-    result = ttt.run_ttt(seq, T, model, tcfg, run.path("ttt"), progress, **kwargs)
-    model = getattr(result, "model", model)
-    files: list[Path] = []
-    progress.start("ttt depth", len(seq))
-    infer = getattr(ttt, "infer_depth", None)
-    from ..depth import predict_disparity
-    from ..geometry import disparity_to_depth
-
-    for i in range(len(seq)):
-        fr = seq.frame(i)
-        if infer is not None:
-            d = np.asarray(infer(model, fr.left, fr.right, seq.rig), np.float32)
-        else:
-            d = disparity_to_depth(predict_disparity(model, fr.left, fr.right), seq.rig.focal, seq.rig.baseline)
-        d[~np.isfinite(d)] = 0
-        d[d < cfg.depth.min_depth] = 0
+    result = run_ttt(seq, T, model, tcfg, run.root, progress)
+    wpath = run.path("ttt", "weights_final.pt")
+    with atomic_path(wpath) as tmp:
+        torch.save(result.state_dict, tmp)
+    files: list[Path] = [wpath]
+    progress.start("depth (after TTT)", len(seq))
+    for i, (d, _disp) in enumerate(infer_depth(model, seq, tuple(tcfg.size), seq.rig, device, tcfg.min_disparity)):
+        d = np.where(np.isfinite(d) & (d >= cfg.depth.min_depth), d, 0).astype(np.float32)
         p = depth_path(run, "ttt", i)
-        _save_npy(p, d.astype(np.float32))
+        _save_npy(p, d)
         files.append(p)
         progress.advance(1)
     progress.end()
-    summary = {}
-    for k in ("epochs", "steps", "skipped_steps", "final_loss", "seconds"):
-        if hasattr(result, k):
-            v = getattr(result, k)
-            summary[k] = v if isinstance(v, (int, float, str)) else str(v)
+    last = result.epochs[-1] if result.epochs else {}
+    summary = {"epochs": len(result.epochs), "skipped_steps": int(result.skipped_steps),
+               "final_loss": float(last.get("loss", float("nan"))) if last else None,
+               "resumed_from": result.resumed_from, "temporal_pairs": len(result.temporal_pairs),
+               "seconds": {k: float(v) for k, v in result.timings.items()}, "notes": list(result.notes)}
+    if result.skipped_steps:
+        progress.warn(f"TTT skipped {result.skipped_steps} step(s) with a non-finite loss or gradient")
     return StageOutput(files, summary)
 
 
@@ -484,6 +490,9 @@ def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: 
             yield d, seq.frame(i).left, poses.T_wc[i]
 
     res = fuse_frames(frames(), seq.rig.K_left, params, len(ids), progress)
+    if len(res.mesh.triangles) == 0:
+        progress.warn("the fused mesh is empty: no depth survived the consistency check and depth range "
+                      f"({params.depth_min:g}-{params.depth_max:g} m)")
     files = []
     formats = [fmt.lower().lstrip(".") for fmt in cfg.export.mesh_formats]
     if "ply" not in formats:
