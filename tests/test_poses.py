@@ -329,3 +329,60 @@ def test_cli_black_frames_exit_2(street30, tmp_path, capsys):
         main(["poses", str(path), "-o", str(tmp_path / "run")])
     assert info.value.code == 2
     assert "posed no frame" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- colmap (slow)
+
+
+@pytest.mark.slow
+def test_colmap_rig_is_metric_and_mono_is_scale_free(street30, tmp_path):
+    """~1-2 min: COLMAP with the stereo rig recovers the metric GT; mono only up to scale."""
+    seq = open_sequence(street30)
+    gt = invert_pose(seq.gt_poses[0]) @ seq.gt_poses
+    rig = estimate_poses(seq, "colmap-rig", work_dir=tmp_path / "rig")
+    assert rig.n_valid == 30 and rig.states == ["OK"] * 30
+    np.testing.assert_allclose(rig.T_wc[0], np.eye(4), atol=1e-9)
+    assert rig.T_wc[-1, 2, 3] == pytest.approx(gt[-1, 2, 3], abs=0.2)  # camera-to-world, metric
+    R, t, _ = _umeyama(rig.T_wc[:, :3, 3], gt[:, :3, 3], scale=False)
+    ate = np.sqrt(np.mean(np.sum((rig.T_wc[:, :3, 3] @ R.T + t - gt[:, :3, 3]) ** 2, axis=1)))
+    assert ate < 0.05, ate
+    for key in ("export", "extract", "match", "map", "total", "cpu"):
+        assert rig.timings[key] >= 0
+
+    mono = estimate_poses(seq, "colmap")
+    assert mono.n_valid >= 28
+    assert any("scale-free" in n for n in mono.notes)
+    v = mono.valid
+    R, t, s = _umeyama(mono.T_wc[v, :3, 3], gt[v, :3, 3], scale=True)
+    ate = np.sqrt(np.mean(np.sum((s * mono.T_wc[v, :3, 3] @ R.T + t - gt[v, :3, 3]) ** 2, axis=1)))
+    assert ate < 0.10, ate
+
+
+@pytest.mark.slow
+def test_compare_poses_table(street30, tmp_path):
+    """~1-2 min: compare-poses writes one table with both backends evaluated against GT."""
+    from ecsv_recon.poses.compare import compare_poses
+
+    seq = open_sequence(street30)
+    rows = compare_poses(seq, tmp_path, ("orbslam3", "colmap-rig"))
+    data = json.loads((tmp_path / "compare_poses.json").read_text())
+    assert [r["backend"] for r in data["rows"]] == ["orbslam3", "colmap-rig"]
+    assert rows[0].speed_ratio == 1.0 and rows[1].speed_ratio > 1.0
+    for r in rows:
+        assert r.posed == 30 and r.ate_se3_m < 0.10 and abs(r.sim3_scale - 1) < 0.02
+    md = (tmp_path / "compare_poses.md").read_text()
+    assert "| orbslam3 |" in md and "| colmap-rig |" in md
+    assert (tmp_path / "poses" / "colmap-rig.kitti").is_file()
+
+
+@pytest.mark.slow
+def test_orbslam3_on_kitti_clip(kitti_clip):
+    """The issue's target on the shared KITTI 06 clip: all 51 frames, ATE (SE3) <= 0.10 m."""
+    seq = open_sequence(kitti_clip)
+    res = estimate_poses(seq)
+    from ecsv_recon.poses.compare import evaluate_result
+
+    ev = evaluate_result(res, seq)
+    assert res.n_valid == 51
+    assert ev["ate_se3_m"] <= 0.10
+    assert abs(ev["sim3_scale"] - 1) < 0.02

@@ -1,6 +1,6 @@
 """Child process that runs ORB-SLAM3 (pyorbslam3) in STEREO mode.
 
-Run as ``python -m ecsv_recon.poses._orbslam3_worker VOCAB SETTINGS``. ORB-SLAM3 may
+Run as ``python -m ecsv_recon.poses._orbslam3_worker VOCAB SETTINGS [TRAJ_TUM]``. ORB-SLAM3 may
 ``exit()`` the process on a missing settings key or crash on odd input, so it never runs
 inside the caller's process (see :mod:`ecsv_recon.poses.orbslam3`).
 
@@ -10,7 +10,9 @@ Protocol (binary, little-endian):
   and as many of the right one; a header with magic ``b"END0"`` ends the stream.
 - child -> parent on the original stdout: one JSON object per line: ``{"ready": ...}``
   after the vocabulary is loaded, one ``{"i", "state", "pose_valid", "T_cw", "T_wc",
-  "n_points", "track_s"}`` per frame, and ``{"done": ...}`` at the end. ORB-SLAM3's own
+  "n_points", "track_s"}`` per frame, and ``{"done": ..., "saved": ...}`` at the end, after
+  ORB-SLAM3's final trajectory (every tracked frame re-expressed through its reference
+  keyframe after the last local bundle adjustment) was written to ``TRAJ_TUM``. ORB-SLAM3's own
   console output goes to stderr (the C++ side writes to fd 1, which is redirected).
 """
 
@@ -37,6 +39,7 @@ def _read_exact(stream, n: int) -> bytes:
 
 def main(argv: list[str]) -> int:
     vocab, settings = argv[0], argv[1]
+    traj_out = argv[2] if len(argv) > 2 else ""
     # Keep a private handle on the real stdout for results; send everything the C++
     # library prints to stderr instead.
     res_fd = os.dup(1)
@@ -55,6 +58,7 @@ def main(argv: list[str]) -> int:
     send({"ready": True, "load_s": time.perf_counter() - t0})
     stdin = sys.stdin.buffer
     n = 0
+    any_ok = False  # SaveTrajectoryTUM dereferences the first keyframe: segfaults without one
     while True:
         magic, index, _, ts, h, w = HEADER.unpack(_read_exact(stdin, HEADER.size))
         if magic == b"END0":
@@ -68,6 +72,7 @@ def main(argv: list[str]) -> int:
         r = slam.track_stereo(left, right, ts)
         dt = time.perf_counter() - t1
         state = r.state.name
+        any_ok = any_ok or state == "OK"
         msg = {"i": index, "state": state, "pose_valid": bool(r.pose_valid),
                "n_points": int(r.num_tracked_points), "track_s": dt}
         if r.pose_valid:
@@ -77,7 +82,14 @@ def main(argv: list[str]) -> int:
         n += 1
     t2 = time.perf_counter()
     slam.shutdown()
-    send({"done": True, "frames": n, "shutdown_s": time.perf_counter() - t2})
+    saved = False
+    if traj_out and any_ok:
+        try:
+            slam.save_trajectory_tum(traj_out)
+            saved = True
+        except Exception:  # noqa: BLE001 - the per-frame poses already sent stay usable
+            saved = False
+    send({"done": True, "frames": n, "shutdown_s": time.perf_counter() - t2, "saved": saved})
     out.close()
     # Skip interpreter teardown: ORB-SLAM3's static destructors are not always clean.
     os._exit(0)

@@ -33,6 +33,13 @@ from ..sequence import StereoSequence
 from .result import PoseResult, rebase_segments, segments_from_runs
 
 
+def _cpu_seconds() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def _write_grey(path: Path, img: np.ndarray) -> None:
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
@@ -64,7 +71,7 @@ def run_colmap(
         seed: COLMAP's random seed (runs are repeatable for a given seed).
     Returns:
         :class:`PoseResult` with timings ``export``, ``extract``, ``match``, ``map`` and
-        ``total`` (seconds).
+        ``total`` (wall seconds), and ``cpu`` (CPU seconds of this process, all threads).
     """
     import pycolmap
 
@@ -80,6 +87,7 @@ def run_colmap(
     work = Path(work_dir)
     old_level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 1  # COLMAP's INFO lines would flood the terminal
+    cpu0 = _cpu_seconds()
     try:
         t0 = time.perf_counter()
         images = work / "images"
@@ -181,7 +189,8 @@ def run_colmap(
         notes.insert(0, "monocular COLMAP: scale-free (arbitrary units); evaluate with Sim3 alignment")
     if not valid.any():
         notes.append("COLMAP registered no frame: 0 frames posed")
-    timings = {"export": t1 - t0, "extract": t2 - t1, "match": t3 - t2, "map": t4 - t3, "total": t4 - t0}
+    timings = {"export": t1 - t0, "extract": t2 - t1, "match": t3 - t2, "map": t4 - t3, "total": t4 - t0,
+               "cpu": _cpu_seconds() - cpu0}
     return PoseResult(name, T_out, valid, states, segments, timings, notes)
 
 

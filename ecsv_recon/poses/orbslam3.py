@@ -99,6 +99,15 @@ def settings_yaml(rig: StereoRig, fps: float, n_features: int = 1200, th_depth: 
     return "\n".join(lines) + "\n"
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its finished children."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def _grey(img: np.ndarray) -> np.ndarray:
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
@@ -132,6 +141,7 @@ def run_orbslam3(
     th_depth: float = 40.0,
     timeout_s: float = 120.0,
     retries: int = 1,
+    refine: bool = True,
     python: str | None = None,
 ) -> PoseResult:
     """Track ``seq`` with ORB-SLAM3 STEREO.
@@ -143,12 +153,15 @@ def run_orbslam3(
         n_features: ORB features per image; th_depth: ORB-SLAM3's close/far threshold in
             baselines.
         timeout_s: abort if the child sends nothing for this long (seconds).
+        refine: replace the per-frame (tracking-time) poses by ORB-SLAM3's final
+            trajectory (poses through their reference keyframes after the last local
+            bundle adjustment) when the run stayed in one map.
         retries: reruns after a crash *during tracking* (ORB-SLAM3 is not deterministic
             and rarely aborts mid-run); a crash while starting is never retried.
         python: interpreter for the child (default: this one).
     Returns:
         :class:`PoseResult` with timings ``start`` (spawn + vocabulary load), ``track``,
-        ``shutdown`` and ``total``.
+        ``shutdown``, ``total`` (wall seconds) and ``cpu`` (CPU seconds of both processes).
     Raises:
         UserError: no frames / not enough frames tracked to say anything.
         OrbSlam3Crash (a RuntimeError): the ORB-SLAM3 process crashed (message has its log tail).
@@ -173,18 +186,20 @@ def run_orbslam3(
     settings = work_dir / "orbslam3_settings.yaml"
     settings.write_text(settings_yaml(seq.rig, fps, n_features, th_depth))
     log_path = work_dir / "orbslam3.log"
+    cpu0 = _cpu_seconds()
     try:
         crashes: list[str] = []
         for attempt in range(retries + 1):
             try:
                 res = _run(seq, vocab_path, settings, log_path, progress, timeout_s, python or sys.executable,
-                           t_start if attempt == 0 else time.perf_counter())
+                           t_start if attempt == 0 else time.perf_counter(), refine)
             except OrbSlam3Crash as exc:
                 if exc.phase != "tracking" or attempt == retries:
                     raise
                 crashes.append(str(exc).splitlines()[0])
                 progress.warn(f"ORB-SLAM3 crashed ({crashes[-1]}); retrying")
                 continue
+            res.timings["cpu"] = _cpu_seconds() - cpu0
             if crashes:
                 res.notes.append(f"ORB-SLAM3 crashed {len(crashes)} time(s) and was rerun "
                                  f"(timings are of the last run): {crashes[0]}")
@@ -195,13 +210,49 @@ def run_orbslam3(
             tmp.cleanup()
 
 
-def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_start) -> PoseResult:
+def _read_final_trajectory(path: Path, rel_times: np.ndarray) -> dict[int, np.ndarray] | None:
+    """Frame index -> ``T_wc`` from ORB-SLAM3's ``SaveTrajectoryTUM`` file.
+
+    Its timestamps carry 6 significant digits, so frames are matched to the nearest
+    relative timestamp; None if the file is missing or the match is ambiguous.
+    """
+    from scipy.spatial.transform import Rotation
+
+    if not path.is_file():
+        return None
+    try:
+        rows = np.loadtxt(path, ndmin=2)
+    except ValueError:
+        return None
+    if rows.size == 0 or rows.shape[1] != 8:
+        return None
+    spacing = float(np.min(np.diff(rel_times))) if len(rel_times) > 1 else 1.0
+    out: dict[int, np.ndarray] = {}
+    for r in rows:
+        t = r[0]
+        j = int(np.argmin(np.abs(rel_times - t)))
+        precision = 10.0 ** (np.floor(np.log10(max(abs(t), 1e-9))) - 5)  # 6 significant digits
+        if abs(rel_times[j] - t) > max(precision, 1e-6) or precision > 0.25 * spacing or j in out:
+            return None
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(r[4:8]).as_matrix()
+        T[:3, 3] = r[1:4]
+        out[j] = T
+    return out
+
+
+def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_start, refine=True) -> PoseResult:
     n = len(seq)
+    t0 = float(seq.timestamps[0])
+    final_path = log_path.parent / "orbslam3_final.tum"
+    if final_path.exists():
+        final_path.unlink()
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "2")
     log = open(log_path, "wb")
     proc = subprocess.Popen(
-        [python, "-m", "ecsv_recon.poses._orbslam3_worker", str(vocab_path), str(settings)],
+        [python, "-m", "ecsv_recon.poses._orbslam3_worker", str(vocab_path), str(settings),
+         str(final_path) if refine else ""],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env,
         cwd=str(Path(__file__).resolve().parents[2]),
     )
@@ -220,7 +271,7 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
                 fr = seq.frame(i)
                 left, right = _grey(fr.left), _grey(fr.right)
                 h, w = left.shape
-                proc.stdin.write(HEADER.pack(b"FRM1", i, 0, float(fr.timestamp), h, w))
+                proc.stdin.write(HEADER.pack(b"FRM1", i, 0, float(fr.timestamp) - t0, h, w))
                 proc.stdin.write(left.tobytes())
                 proc.stdin.write(right.tobytes())
             proc.stdin.write(HEADER.pack(b"END0", 0, 0, 0.0, 0, 0))
@@ -294,14 +345,20 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
     progress.end()
     t_tracked = time.perf_counter()
     phase[0] = "shutdown"
-    next_msg("shutting down")
+    shutdown_note = None
+    try:
+        done = next_msg("shutting down")
+    except OrbSlam3Crash as exc:  # every frame's pose has arrived: keep them
+        done = {}
+        shutdown_note = f"ORB-SLAM3 crashed after tracking ({str(exc).splitlines()[0]}): tracking-time poses"
     wt.join(timeout=5)
     try:
         proc.wait(timeout=30)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
-    log.close()
+    if not log.closed:
+        log.close()
     for exc in write_error:
         if not isinstance(exc, (BrokenPipeError, OSError)):
             raise exc
@@ -319,8 +376,19 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
             pending = False
             seen_ok = True
     segments = segments_from_runs(valid, breaks)
-    T_out = rebase_segments(T_wc, valid, segments)
     notes = ["metric scale from the stereo baseline; poses relative to the first tracked frame"]
+    if shutdown_note:
+        notes.append(shutdown_note)
+    elif refine and len(segments) == 1:
+        final = _read_final_trajectory(final_path, np.asarray(seq.timestamps, dtype=np.float64) - t0) \
+            if done.get("saved") else None
+        if final is not None and all(int(i) in final for i in np.nonzero(valid)[0]):
+            for i in np.nonzero(valid)[0]:
+                T_wc[i] = final[int(i)]
+            notes.append("poses from ORB-SLAM3's final trajectory (after its last local bundle adjustment)")
+        else:
+            notes.append("ORB-SLAM3's final trajectory was not usable: tracking-time poses")
+    T_out = rebase_segments(T_wc, valid, segments)
     if len(segments) > 1:
         notes.append(f"tracking was lost: {len(segments)} segments (maps) with unrelated frames; "
                      "each is relative to its own first frame")
