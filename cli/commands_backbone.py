@@ -44,13 +44,13 @@ class _LogProgress:
 @app.command("train-backbone")
 def train_backbone_cmd(
     out: Path = typer.Argument(..., help="Weights file to write (.pt); a .json record and a .pt.ckpt checkpoint go beside it."),
-    steps: int = typer.Option(2500, help="Optimiser steps (batches)."),
+    steps: int = typer.Option(1000, help="Optimiser steps (batches)."),
     seed: int = typer.Option(0, help="Seed for initialisation, synthetic data and sampling."),
     data: Optional[Path] = typer.Option(None, "--data", help="Cache folder for rendered training pairs (default: OUT's folder/backbone_data)."),
     batch: int = typer.Option(4, help="Pairs per step (random 256x96 crops)."),
-    pairs: int = typer.Option(320, help="Distinct synthetic training pairs (rendered progressively)."),
+    pairs: int = typer.Option(160, help="Distinct synthetic training pairs (rendered progressively)."),
     photo_weight: float = typer.Option(0.0, help="Weight of the self-supervised SSIM+L1 warping term (0 = off)."),
-    threads: int = typer.Option(2, help="torch CPU threads."),
+    threads: int = typer.Option(1, help="torch CPU threads (1 is fastest on a shared, oversubscribed machine)."),
 ) -> None:
     """Pretrain the compact stereo backbone on synthetic street/room pairs (reproduces the shipped weights).
 

@@ -40,22 +40,22 @@ from .synthdata import StereoSample, SynthStereoSource
 class TrainConfig:
     """Training hyper-parameters (all recorded in the output JSON)."""
 
-    steps: int = 2500
+    steps: int = 1000
     seed: int = 0
     batch: int = 4
     crop: tuple[int, int] = (256, 96)  # (W, H)
     lr: float = 1e-3
     lr_min: float = 2e-5
     warmup: int = 100
-    pairs: int = 320  # distinct training pairs (rendered progressively, one per step)
+    pairs: int = 160  # distinct training pairs (rendered progressively, one per step)
     initial_pairs: int = 48
-    val_pairs: int = 24
-    val_every: int = 250
+    val_pairs: int = 16
+    val_every: int = 100
     ckpt_every: int = 100
     coarse_weight: float = 0.5
     photo_weight: float = 0.0
     grey_prob: float = 0.5
-    num_threads: int | None = 2
+    num_threads: int | None = 1
     command: str = ""
     extra: dict = field(default_factory=dict)
 
