@@ -128,8 +128,12 @@ class FusionConfig:
     """Remove connected mesh pieces with fewer triangles than this share of the largest."""
     min_component_triangles: int = 50
     """Remove pieces with fewer triangles than this (whichever threshold is larger)."""
-    block_count: int = 1000
-    """Initial hash-map capacity in 16^3-voxel blocks (82 MB per 1000; grows as needed)."""
+    block_resolution: int = 8
+    """Voxels per block edge. Every voxel of a touched block is updated, so smaller blocks
+    waste less work near thin surfaces: 8 integrates about 2x faster than Open3D's usual 16
+    at the same accuracy; 4 is faster still but loses triangles at block borders."""
+    block_count: int = 4000
+    """Initial hash-map capacity in blocks (8^3 blocks: 10 kB each; grows as needed)."""
     device: str = "cpu"
     """cpu or cuda (the grid's Open3D device)."""
 

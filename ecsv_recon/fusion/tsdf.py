@@ -44,8 +44,9 @@ class FusionParams:
     weight_threshold: float = 0.5
     min_component_share: float = 0.002
     min_component_triangles: int = 50
-    block_count: int = 1000
+    block_count: int = 4000
     device: str = "cpu"
+    block_resolution: int = 8
 
     @property
     def truncation(self) -> float:
@@ -112,7 +113,7 @@ class TSDFFusion:
             (o3c.float32, o3c.float32, o3c.float32),
             ((1), (1), (3)),
             float(params.voxel_size),
-            16,
+            int(params.block_resolution),
             params.block_count,
             self.device,
         )

@@ -478,7 +478,8 @@ def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: 
     params = default_fusion_params(
         seq.rig.focal, seq.rig.baseline, p98, f.voxel_size, f.trunc_voxels, f.depth_min, f.depth_max,
         f.max_rel_error, weight_threshold=f.weight_threshold, min_component_share=f.min_component_share,
-        min_component_triangles=f.min_component_triangles, block_count=f.block_count, device=device or f.device,
+        min_component_triangles=f.min_component_triangles, block_count=f.block_count,
+        block_resolution=f.block_resolution, device=device or f.device,
     )
     ids = [int(i) for i in np.flatnonzero(poses.use)]
 
