@@ -1,0 +1,148 @@
+"""Fusion benchmark: integration throughput at 384x112 on the CPU, and mesh accuracy on a
+synthetic street with a GT mesh for GT poses vs ORB-SLAM3 poses (and GT vs SGBM depth).
+
+    .venv/bin/python benchmarks/bench_fusion.py [--frames 40] [--no-slam]
+
+Throughput: frames are held in memory and only ``TSDFFusion.integrate`` is timed (the
+pipeline adds PNG/npy reading). The baseline in the same process is Open3D's usual
+16^3-voxel blocks; ours uses 8^3 blocks (``fusion.block_resolution``). Timings on a
+shared machine are noisy: compare the ratio; "frames per CPU-second" (process time, all
+threads) does not depend on what else the machine runs.
+
+Accuracy: F-score at ``tau = 1`` and ``2`` voxels and Chamfer distance (metres), see
+:mod:`ecsv_recon.fusion.evaluate`. ORB-SLAM3 poses are expressed in the first camera's
+frame; the mesh is moved into the GT frame with the SE3 (Umeyama) alignment of the
+trajectory before scoring.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _throughput(frames, K, params, repeats: int = 2) -> tuple[float, float]:
+    """Best (wall-clock frames/s, frames per CPU-second of this process) over ``repeats``."""
+    from ecsv_recon.fusion.tsdf import TSDFFusion
+
+    best_wall = best_cpu = 0.0
+    for _ in range(repeats):
+        fusion = TSDFFusion(params)
+        fusion.integrate(*frames[0][:2], K, frames[0][2])  # warm-up (allocation, first blocks)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for d, c, T in frames[1:]:
+            fusion.integrate(d, c, K, T)
+        best_wall = max(best_wall, (len(frames) - 1) / (time.perf_counter() - t0))
+        best_cpu = max(best_cpu, (len(frames) - 1) / max(time.process_time() - c0, 1e-9))
+    return best_wall, best_cpu
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--width", type=int, default=384)
+    ap.add_argument("--height", type=int, default=112)
+    ap.add_argument("--no-slam", action="store_true", help="skip the ORB-SLAM3 comparison")
+    ap.add_argument("--keep", type=Path, default=None, help="render into this folder (reused if present)")
+    args = ap.parse_args()
+
+    import dataclasses
+
+    import open3d as o3d
+
+    from ecsv_recon.fusion.evaluate import observed_gt_points, score_mesh
+    from ecsv_recon.fusion.tsdf import default_fusion_params, fuse_frames
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    tmp = tempfile.TemporaryDirectory()
+    root = args.keep or Path(tmp.name) / "street"
+    if not (root / "rig.yaml").is_file():
+        t0 = time.perf_counter()
+        render_sequence(root, get_preset("street", frames=args.frames, width=args.width, height=args.height,
+                                         supersample=1), seed=3)
+        print(f"rendered {args.frames} frames {args.width}x{args.height} in {time.perf_counter() - t0:.1f} s")
+    seq = open_sequence(root)
+    K = seq.rig.K_left
+    n = len(seq)
+    frames = [(seq.gt_depth(i), seq.frame(i).left, seq.gt_poses[i]) for i in range(n)]
+    gt_mesh = o3d.io.read_triangle_mesh(str(root / "gt_mesh.ply"))
+
+    # ---- throughput
+    params = default_fusion_params(seq.rig.focal, seq.rig.baseline)
+    print(f"\nrig: f = {seq.rig.focal:.1f} px, B = {seq.rig.baseline:.2f} m -> default depth_max "
+          f"{params.depth_max:.1f} m, voxel {params.voxel_size:.3f} m, truncation {params.truncation:.3f} m")
+    base = _throughput(frames, K, dataclasses.replace(params, block_resolution=16, block_count=1000))
+    ours = _throughput(frames, K, params)
+    print(f"integration throughput at {args.width}x{args.height} (CPU, GT depth, {n - 1} frames timed; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores):")
+    print(f"  {'':26} {'wall frames/s':>14} {'frames/CPU-s':>13}")
+    print(f"  Open3D usual 16^3 blocks : {base[0]:14.1f} {base[1]:13.1f}")
+    print(f"  ours 8^3 blocks          : {ours[0]:14.1f} {ours[1]:13.1f}   ({ours[0] / base[0]:.2f}x the baseline "
+          "wall-clock; target >= 60 frames/s)")
+
+    # ---- accuracy
+    def score(mesh, voxel, align=np.eye(4)):
+        m = o3d.geometry.TriangleMesh(mesh)
+        m.transform(align)
+        pts = observed_gt_points((f[0] for f in frames), seq.gt_poses, K, params.depth_max, voxel)
+        return [score_mesh(m, gt_mesh, pts, k * voxel, n_samples=60_000) for k in (1, 2)]
+
+    rows = []
+    for voxel in (0.05, 0.1):
+        p = dataclasses.replace(params, voxel_size=voxel)
+        res = fuse_frames(iter(frames), K, p)
+        rows.append(("GT depth", "GT poses", voxel, score(res.mesh, voxel)))
+
+    from ecsv_recon.depth import build_backbone, predict_disparity
+    from ecsv_recon.fusion.consistency import check_frame
+    from ecsv_recon.geometry import disparity_to_depth
+
+    sgbm = build_backbone("sgbm", max_disparity=64)
+    sd = [disparity_to_depth(predict_disparity(sgbm, seq.frame(i).left, seq.frame(i).right), seq.rig.focal,
+                             seq.rig.baseline) for i in range(n)]
+    masked = []
+    for i in range(n):
+        nb = [(sd[j], seq.gt_poses[j]) for j in range(max(0, i - 2), min(n, i + 3)) if j != i]
+        m, _, _ = check_frame(sd[i], seq.gt_poses[i], nb, K, 0.03, 2, params.depth_max)
+        masked.append(np.where(m, sd[i], 0).astype(np.float32))
+    for voxel in (0.05, 0.1):
+        p = dataclasses.replace(params, voxel_size=voxel)
+        res = fuse_frames(((masked[i], frames[i][1], frames[i][2]) for i in range(n)), K, p)
+        rows.append(("SGBM+consistency", "GT poses", voxel, score(res.mesh, voxel)))
+
+    if not args.no_slam:
+        try:
+            from ecsv_recon.pipeline.report_builder import pose_alignment
+            from ecsv_recon.poses import estimate_poses
+
+            t0 = time.perf_counter()
+            pr = estimate_poses(seq, "orbslam3")
+            slam_s = time.perf_counter() - t0
+            use = np.asarray(pr.valid, bool)
+            rep, align = pose_alignment(pr.T_wc, use, seq.gt_poses, seq.timestamps)
+            print(f"\nORB-SLAM3: {use.sum()}/{n} frames posed in {slam_s:.1f} s, ATE RMSE "
+                  f"{rep.ape_trans_m.rmse:.3f} m")
+            for voxel in (0.05, 0.1):
+                p = dataclasses.replace(params, voxel_size=voxel)
+                res = fuse_frames(((frames[i][0], frames[i][1], pr.T_wc[i]) for i in range(n) if use[i]), K, p)
+                rows.append(("GT depth", "ORB-SLAM3", voxel, score(res.mesh, voxel, align)))
+        except Exception as exc:  # noqa: BLE001 - report and go on
+            print(f"\nORB-SLAM3 comparison skipped: {type(exc).__name__}: {exc}")
+
+    print("\nmesh accuracy vs the GT mesh (synthetic street, seed 3):")
+    print(f"  {'depth':<17} {'poses':<10} {'voxel':>6} {'P@1v':>6} {'R@1v':>6} {'F@1v':>6} "
+          f"{'P@2v':>6} {'R@2v':>6} {'F@2v':>6} {'Chamfer m':>10}")
+    for depth, poses, voxel, (s1, s2) in rows:
+        print(f"  {depth:<17} {poses:<10} {voxel:6.2f} {s1.precision:6.3f} {s1.recall:6.3f} {s1.fscore:6.3f} "
+              f"{s2.precision:6.3f} {s2.recall:6.3f} {s2.fscore:6.3f} {s2.chamfer:10.4f}")
+    tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
