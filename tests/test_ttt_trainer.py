@@ -125,3 +125,65 @@ def test_invalid_poses_excluded_and_config_checked(short_street, tmp_path):
         run_ttt(seq, None, StandIn(), cfg(losses=("t",)), tmp_path)
     r2 = run_ttt(seq, None, StandIn(), cfg(epochs=1, losses=("lr", "c"), pairs="hierarchical"), tmp_path / "x")
     assert r2.epochs[0]["t"] is None and r2.epochs[0]["lr"] is not None
+
+
+class Oracle(torch.nn.Module):
+    """Returns ``scale`` x the GT disparity of whichever frame it is shown (left view, or
+    the right view when given the flipped, swapped pair): TTT must pull ``scale`` to 1."""
+
+    def __init__(self, seq, scale: float) -> None:
+        super().__init__()
+        from ecsv_recon.ttt.trainer import _to_tensor, load_frames
+
+        self.scale = torch.nn.Parameter(torch.tensor(float(scale)))
+        lefts, rights = load_frames(seq, (seq.rig.width, seq.rig.height))
+        self.lefts = _to_tensor(lefts, "cpu")
+        self.rights_flipped = torch.flip(_to_tensor(rights, "cpu"), dims=[-1])
+        fB = seq.rig.focal * seq.rig.baseline
+        root = seq.root
+        dl = np.stack([seq.gt_depth(i) for i in range(len(seq))])
+        dr = np.stack([np.load(root / "depth_right" / f"{i:06d}.npy") for i in range(len(seq))])
+        to_disp = lambda d, f: torch.from_numpy(np.where(d > 0, f * seq.rig.baseline / np.maximum(d, 1e-6), 0.1).astype(np.float32))[:, None]
+        self.disp_l = to_disp(dl, seq.rig.focal)
+        self.disp_r_flipped = torch.flip(to_disp(dr, float(seq.rig.K_right[0, 0])), dims=[-1])
+        assert fB > 0
+
+    def forward(self, left, right):
+        out = []
+        for img in left:
+            k = int(torch.argmin(((self.lefts - img) ** 2).mean(dim=(1, 2, 3))))
+            if float(((self.lefts[k] - img) ** 2).mean()) < 1e-10:
+                out.append(self.disp_l[k])
+                continue
+            k = int(torch.argmin(((self.rights_flipped - img) ** 2).mean(dim=(1, 2, 3))))
+            assert float(((self.rights_flipped[k] - img) ** 2).mean()) < 1e-10
+            out.append(self.disp_r_flipped[k])
+        return self.scale * torch.stack(out)
+
+
+def _oracle_seq(short_street, n=6):
+    seq = open_sequence(short_street)
+    seq.source.left_paths, seq.source.right_paths = seq.source.left_paths[:n], seq.source.right_paths[:n]
+    seq.timestamps, seq.gt_poses, seq.gt_depth_paths = seq.timestamps[:n], seq.gt_poses[:n], seq.gt_depth_paths[:n]
+    return seq, (seq.rig.width, seq.rig.height)
+
+
+def test_ttt_losses_lowest_at_true_depth(short_street, tmp_path):
+    """Trainer wiring (flipped right view, Q_ij, masks): GT depth scores better than GT x 1.25."""
+    seq, size = _oracle_seq(short_street, 4)
+    cfg = TTTConfig(losses=("lr", "t"), epochs=1, size=size, lr=1e-12)
+    exact = run_ttt(seq, seq.gt_poses, Oracle(seq, 1.0), cfg, tmp_path / "a")
+    off = run_ttt(seq, seq.gt_poses, Oracle(seq, 1.25), cfg, tmp_path / "a")
+    # at 208x64 DIS flow is off by ~0.5 px (median) on these textures: that is the floor
+    assert exact.epochs[0]["lr"] < 2.0 and exact.epochs[0]["t"] < 2.0
+    assert off.epochs[0]["lr"] > 1.5 * exact.epochs[0]["lr"] and off.epochs[0]["t"] > 1.2 * exact.epochs[0]["t"]
+
+
+@pytest.mark.slow
+def test_ttt_recovers_true_depth_scale(short_street, tmp_path):
+    """With GT depth (x 1.25) as the 'network', L^LR and L^T pull the scale back towards 1."""
+    seq, size = _oracle_seq(short_street)
+    off = Oracle(seq, 1.25)
+    run_ttt(seq, seq.gt_poses, off, TTTConfig(losses=("lr", "t"), epochs=12, size=size, lr=1e-2, pairs_per_step=1), tmp_path)
+    # the DIS-flow loss is flat within ~0.95..1.0 at this size (GT flow: sharp minimum at 1)
+    assert abs(float(off.scale) - 1.0) < 0.06, float(off.scale)

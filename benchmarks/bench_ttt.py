@@ -1,0 +1,197 @@
+"""Benchmark of test-time training (issue 4 targets).
+
+Part 1, KITTI clip (``../shared/data/kitti_odom_06_f000-050``, 51 frames) at 384x112:
+TTT time for ``--epochs`` (target <= 10 min on 2 cores), photometric L1/L2 before and
+after (target after <= 0.8x before; the official PSMNet KITTI-2015 checkpoint gives 0.0463
+on this clip at 384x112), temporal inconsistency before/after. Poses: the clip's GT, or
+ORB-SLAM3 (``--poses orbslam3``) through ``ecsv_recon.poses.estimate_poses``.
+
+Part 2, synthetic street with exact GT: AbsRel and temporal inconsistency before/after,
+and the share of GT depth-edge pixels that survive, with and without L^C.
+
+Ratios are against the no-TTT baseline measured in the same process. Run::
+
+    nice -n 10 .venv/bin/python benchmarks/bench_ttt.py [--epochs 20] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+KITTI = REPO.parent / "shared" / "data" / "kitti_odom_06_f000-050"
+PSMNET_L1_384 = 0.0463
+
+
+def _model(args):
+    from ecsv_recon.depth import SHIPPED_COMPACT, build_backbone, load_backbone
+
+    if args.weights or SHIPPED_COMPACT.is_file():
+        return load_backbone("compact", args.weights, args.device), str(args.weights or SHIPPED_COMPACT)
+    print("WARNING: no trained compact weights found; using an UNTRAINED compact net", file=sys.stderr)
+    torch.manual_seed(0)
+    return build_backbone("compact").to(args.device).eval(), "untrained"
+
+
+def _series_metrics(seq, depths, size, T_wc, cache, gt=None):
+    from ecsv_recon.ttt.stage import evaluate_depth_series
+
+    return evaluate_depth_series(seq, depths, size, T_wc, cache, gt_depths=gt)
+
+
+def _after_depths(model, seq, cfg):
+    from ecsv_recon.ttt.trainer import infer_depth
+
+    return [d for d, _ in infer_depth(model, seq, cfg.size, device=cfg.device, min_disparity=cfg.min_disparity)]
+
+
+def kitti_part(args, work: Path) -> dict:
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.ttt.flow import FlowCache
+    from ecsv_recon.ttt.trainer import TTTConfig, run_ttt
+
+    seq = open_sequence(KITTI)
+    if args.frames:
+        seq.source.left_paths = seq.source.left_paths[: args.frames]
+        seq.source.right_paths = seq.source.right_paths[: args.frames]
+        seq.timestamps = seq.timestamps[: args.frames]
+        seq.gt_poses = seq.gt_poses[: args.frames]
+    T_wc, pose_src = seq.gt_poses, "gt"
+    if args.poses == "orbslam3":
+        from ecsv_recon.poses import estimate_poses
+
+        t0 = time.perf_counter()
+        pr = estimate_poses(seq, "orbslam3", work_dir=work / "orbslam3")
+        T_wc, pose_src = pr.T_wc, f"orbslam3 ({time.perf_counter() - t0:.0f} s)"
+    model, wname = _model(args)
+    cfg = TTTConfig(losses=tuple(args.losses.split(",")), epochs=args.epochs, size=(384, 112), device=args.device,
+                    seed=0)
+    t0 = time.perf_counter()
+    res = run_ttt(seq, T_wc, model, cfg, work / "kitti")
+    ttt_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    after = _after_depths(model, seq, cfg)
+    infer_s = time.perf_counter() - t0
+    cache = FlowCache(work / "kitti", cfg.size, cfg.flow_preset, cfg.fb_threshold, f"{seq.root}|{len(seq)}")
+    gt_T = seq.gt_poses  # temporal inconsistency always measured with GT poses
+    mb = _series_metrics(seq, list(res.d0), cfg.size, gt_T, cache)
+    ma = _series_metrics(seq, after, cfg.size, gt_T, cache)
+    out = {
+        "frames": len(seq), "epochs": args.epochs, "losses": args.losses, "weights": wname, "poses": pose_src,
+        "ttt_seconds": ttt_s, "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
+        "ttt_over_inference": ttt_s / infer_s, "skipped_steps": res.skipped_steps,
+        "loss_first_epoch": res.epochs[0]["loss"] if res.epochs else None,
+        "loss_last_epoch": res.epochs[-1]["loss"] if res.epochs else None,
+        "before": mb, "after": ma,
+        "photometric_l1_ratio": ma["photometric_l1"] / mb["photometric_l1"],
+        "temporal_ratio": ma["temporal_inconsistency"] / mb["temporal_inconsistency"],
+        "after_l1_vs_psmnet_0.0463": ma["photometric_l1"] / PSMNET_L1_384,
+        "before_l1_vs_psmnet_0.0463": mb["photometric_l1"] / PSMNET_L1_384,
+    }
+    return out
+
+
+def synth_part(args, work: Path) -> dict:
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.metrics.depth import edge_survival
+    from ecsv_recon.synth import get_preset, render_sequence
+    from ecsv_recon.ttt.flow import FlowCache
+    from ecsv_recon.ttt.trainer import TTTConfig, run_ttt
+
+    preset = get_preset("street", frames=args.synth_frames, width=384, height=112)
+    root = render_sequence(work / "synth_seq", preset, seed=5)
+    seq = open_sequence(root)
+    size = (384, 112)
+    gt = [seq.gt_depth(i) for i in range(len(seq))]
+    out: dict = {"frames": len(seq), "epochs": args.synth_epochs}
+    runs = {"lr,t,ms,c": ("lr", "t", "ms", "c"), "lr,t,ms (no L^C)": ("lr", "t", "ms"), "lr,t": ("lr", "t")}
+    base = None
+    for name, losses in runs.items():
+        model, wname = _model(args)
+        out["weights"] = wname
+        cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0)
+        t0 = time.perf_counter()
+        res = run_ttt(seq, seq.gt_poses, model, cfg, work / f"synth_{len(losses)}")
+        secs = time.perf_counter() - t0
+        after = _after_depths(model, seq, cfg)
+        cache = FlowCache(work / f"synth_{len(losses)}", size, cfg.flow_preset, cfg.fb_threshold, f"{seq.root}|{len(seq)}")
+        if base is None:
+            mb = _series_metrics(seq, list(res.d0), size, seq.gt_poses, cache, gt)
+            base = {"abs_rel": mb["gt_abs_rel"], "delta_exceed_1": mb["gt_delta_exceed_1"],
+                    "temporal_inconsistency": mb["temporal_inconsistency"],
+                    "edge_survival": float(np.nanmean([edge_survival(d, g) for d, g in zip(res.d0, gt)]))}
+            out["before"] = base
+        ma = _series_metrics(seq, after, size, seq.gt_poses, cache, gt)
+        out[name] = {
+            "abs_rel": ma["gt_abs_rel"], "delta_exceed_1": ma["gt_delta_exceed_1"],
+            "temporal_inconsistency": ma["temporal_inconsistency"],
+            "edge_survival": float(np.nanmean([edge_survival(d, g) for d, g in zip(after, gt)])),
+            "abs_rel_ratio": ma["gt_abs_rel"] / base["abs_rel"],
+            "temporal_ratio": ma["temporal_inconsistency"] / base["temporal_inconsistency"],
+            "seconds": secs, "skipped_steps": res.skipped_steps,
+            "edge_mask_share": {str(k): v for k, v in res.edge_share.items()},
+        }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--losses", default="lr,t,ms,c")
+    ap.add_argument("--frames", type=int, default=0, help="use only the first N KITTI frames (0 = all 51)")
+    ap.add_argument("--poses", choices=("gt", "orbslam3"), default="gt")
+    ap.add_argument("--synth-frames", type=int, default=20)
+    ap.add_argument("--synth-epochs", type=int, default=10)
+    ap.add_argument("--weights", type=Path, default=None)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--skip-kitti", action="store_true")
+    ap.add_argument("--skip-synth", action="store_true")
+    ap.add_argument("--work", type=Path, default=None, help="keep caches here (default: a temp folder)")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    tmp = tempfile.TemporaryDirectory() if args.work is None else None
+    work = Path(tmp.name) if tmp else args.work
+    report: dict = {"torch_threads": torch.get_num_threads()}
+    if not args.skip_kitti:
+        if not KITTI.is_dir():
+            print(f"KITTI clip not found at {KITTI}", file=sys.stderr)
+        else:
+            k = kitti_part(args, work)
+            report["kitti"] = k
+            print(f"KITTI {k['frames']} frames, {k['epochs']} epochs, losses {k['losses']}, weights {k['weights']}, poses {k['poses']}")
+            print(f"  TTT time {k['ttt_seconds']:.1f} s (target <= 600 s); {k['ttt_over_inference']:.1f}x one inference pass over the clip")
+            print(f"  photometric L1 before {k['before']['photometric_l1']:.4f}  after {k['after']['photometric_l1']:.4f}  "
+                  f"ratio {k['photometric_l1_ratio']:.3f} (target <= 0.8)")
+            print(f"  photometric L2 before {k['before']['photometric_l2']:.4f}  after {k['after']['photometric_l2']:.4f}")
+            print(f"  vs PSMNet KITTI-2015 (0.0463): before {k['before_l1_vs_psmnet_0.0463']:.3f}x  after {k['after_l1_vs_psmnet_0.0463']:.3f}x")
+            print(f"  temporal inconsistency before {k['before']['temporal_inconsistency']:.4f}  after "
+                  f"{k['after']['temporal_inconsistency']:.4f}  ratio {k['temporal_ratio']:.3f}")
+            print(f"  skipped steps {k['skipped_steps']}")
+    if not args.skip_synth:
+        s = synth_part(args, work)
+        report["synthetic"] = s
+        b = s["before"]
+        print(f"synthetic street {s['frames']} frames, {s['epochs']} epochs, weights {s['weights']}")
+        print(f"  {'run':20s} {'AbsRel':>8s} {'d>1.25':>8s} {'temporal':>9s} {'edges kept':>10s}")
+        print(f"  {'before (no TTT)':20s} {b['abs_rel']:8.4f} {b['delta_exceed_1']:8.4f} {b['temporal_inconsistency']:9.4f} {b['edge_survival']:10.3f}")
+        for name, r in s.items():
+            if isinstance(r, dict) and "abs_rel_ratio" in r:
+                print(f"  {name:20s} {r['abs_rel']:8.4f} {r['delta_exceed_1']:8.4f} {r['temporal_inconsistency']:9.4f} "
+                      f"{r['edge_survival']:10.3f}   AbsRel x{r['abs_rel_ratio']:.3f} temporal x{r['temporal_ratio']:.3f} ({r['seconds']:.0f} s)")
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2, default=float))
+    if tmp:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
