@@ -140,3 +140,44 @@ def test_cli_fuse_end_to_end_and_errors(tiny_seq, tmp_path, capsys):
         assert exc.value.code == 2
         err = capsys.readouterr().err
         assert needle in err and "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_kitti_clip_mesh_agrees_with_cloud_and_rerun_is_fast(kitti_clip, tmp_path):
+    """The shared KITTI clip with ORB-SLAM3 poses and SGBM depth (about 2 minutes here)."""
+    run = tmp_path / "kitti"
+    cfg = load_config("kitti", ["poses.backend=orbslam3", "ttt.enabled=false", "depth.backend=sgbm"])
+    s = run_pipeline(kitti_clip, run, cfg)
+    assert s.frames == 51 and s.frames_posed >= 45
+    fusion = json.loads((run / "fusion" / "summary.json").read_text())
+    agree = fusion["mesh_vs_cloud"]
+    assert agree["within_2_voxels"] > 0.9 and agree["median_m"] < fusion["params"]["voxel_size"]
+    assert s.mesh_triangles > 10_000
+    report = json.loads((run / "report.json").read_text())
+    assert report["poses"]["ape_translation_m"]["rmse"] < 1.0
+    t0 = time.perf_counter()
+    s2 = run_pipeline(kitti_clip, run, cfg)
+    assert time.perf_counter() - t0 < 5.0
+    assert all(v in ("cached", "disabled") for v in _status(s2).values())
+
+
+@pytest.mark.slow
+def test_ttt_stage_runs_resumes_and_reruns_when_forced(tiny_seq, tmp_path):
+    """Compact backbone (shipped weights) + one TTT epoch on the 4-frame scene."""
+    from ecsv_recon.depth import SHIPPED_COMPACT
+
+    if not SHIPPED_COMPACT.is_file():
+        pytest.skip("no shipped compact weights")
+    run = tmp_path / "ttt"
+    cfg = load_config(None, ["poses.backend=gt", "depth.backend=compact", "ttt.epochs=1", "export.depth_previews=2"])
+    s = run_pipeline(tiny_seq, run, cfg)
+    st = _status(s)
+    assert st["flow"] == st["ttt"] == "ran"
+    assert s.stage("ttt").summary["epochs"] == 1
+    assert (run / "depth" / "ttt" / "000003.npy").is_file()
+    assert json.loads((run / "stages" / "consistency.json").read_text())["summary"]["depth"] == "ttt"
+    assert "after TTT" in (run / "report.html").read_text()
+    st = _status(run_pipeline(tiny_seq, run, cfg))
+    assert all(v == "cached" for v in st.values())
+    st = _status(run_pipeline(tiny_seq, run, cfg, force=["ttt"]))
+    assert st["flow"] == st["depth"] == "cached" and st["ttt"] == st["fusion"] == "ran"
