@@ -144,6 +144,9 @@ class ExportConfig:
 
     mesh_formats: list[str] = field(default_factory=lambda: ["ply"])
     """Mesh files: any of ply, obj, glb."""
+    depth: bool = True
+    """Per-frame depth files of the final depth in ``export/depth/`` (EXR with the consistency
+    score as confidence, 16-bit mm PNG, PFM disparity, preview; named by source frame index)."""
     colmap: bool = True
     nerfstudio: bool = True
     report: bool = True

@@ -106,3 +106,16 @@ def test_report_is_self_contained(run):
         assert (out / name).is_file()
     metrics = json.loads((out / "report.json").read_text())
     assert 0 <= metrics["mesh"]["tau_2_voxel"]["fscore"] <= 1
+
+
+def test_depth_files_read_back(run):
+    from ecsv_recon.export.depth import read_depth_exr, read_depth_png
+
+    out, _ = run
+    d = np.load(out / "depth" / "initial" / "000002.npy")
+    exr = read_depth_exr(out / "export" / "depth" / "000002.exr")
+    assert np.allclose(exr["Z"], d, atol=1e-5)
+    assert "confidence" in exr and 0 <= exr["confidence"].min() <= exr["confidence"].max() <= 1
+    png = read_depth_png(out / "export" / "depth" / "000002.png")
+    ok = d < 65
+    assert np.allclose(png[ok], d[ok], atol=0.0011)

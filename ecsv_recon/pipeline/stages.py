@@ -538,10 +538,28 @@ def mesh_cloud_agreement(mesh, cloud_path: Path, voxel: float, max_points: int =
 # ----------------------------------------------------------------------------- export
 
 
+def _export_depth(run: RunDir, cfg: Config, seq: StereoSequence, poses: Poses) -> list[Path]:
+    """Final depth of every fused frame via :func:`ecsv_recon.export.depth.export_depth_frame`."""
+    from ..export.depth import export_depth_frame
+    from ..geometry import depth_to_disparity
+
+    kind = final_depth_kind(run, cfg.ttt.enabled)
+    src = ingest_info(run).indices
+    files: list[Path] = []
+    for i in np.flatnonzero(poses.use):
+        i = int(i)
+        d = np.load(depth_path(run, kind, i))
+        score = np.load(run.path("consistency", "scores", f"{i:06d}.npy"))
+        conf = np.nan_to_num(score, nan=0.0).astype(np.float32)
+        files += export_depth_frame(run.path("export", "depth"), src[i], d,
+                                    depth_to_disparity(d, seq.rig.focal, seq.rig.baseline), conf)
+    return files
+
+
 def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
     """Files for other tools and the report: ``RUN/export/poses_{tum,kitti}.txt``,
     ``RUN/export/colmap/`` (text model), ``RUN/transforms.json`` (nerfstudio),
-    ``RUN/export/depth/`` (when :mod:`ecsv_recon.export.depth` provides an exporter),
+    ``RUN/export/depth/`` (:func:`ecsv_recon.export.depth.export_depth_frame`),
     ``RUN/report.{html,md,json}``."""
     from ..export.colmap_text import write_colmap_text
     from ..export.nerfstudio import write_transforms_json
@@ -556,6 +574,8 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     files = write_pose_exports(run.path("export"), poses.T_wc, seq.timestamps, poses.valid)
     progress.advance(1)
     names = [f"{i:06d}.png" for i in range(n)]
+    if cfg.export.depth:
+        files += _export_depth(run, cfg, seq, poses)
     if cfg.export.colmap:
         pts, cols = read_cloud_ply(run.path("cloud.ply"))
         files += write_colmap_text(run.path("export", "colmap"), seq.rig.K_left, seq.rig.width, seq.rig.height,
