@@ -48,8 +48,8 @@ class IngestConfig:
 class PosesConfig:
     """Camera poses."""
 
-    backend: str = "gt"
-    """gt (from the sequence), orbslam3, or colmap-rig."""
+    backend: str = "orbslam3"
+    """orbslam3, colmap-rig, or gt (the sequence's ground truth)."""
     source_resolution: bool = True
     """Estimate poses on the source-resolution frames (True) or on the processing-size ones."""
     options: dict[str, Any] = field(default_factory=dict)
@@ -67,8 +67,9 @@ class FlowConfig:
 class DepthConfig:
     """Initial stereo depth."""
 
-    backend: str = "sgbm"
-    """sgbm (OpenCV semi-global matching) or a network name known to ecsv_recon.depth."""
+    backend: str = "compact"
+    """compact (the shipped net, needed for TTT), psmnet (bring weights) or sgbm (OpenCV
+    semi-global matching, no TTT)."""
     weights: str | None = None
     """Network weights file (None = the backbone's default)."""
     num_disparities: int = 64
