@@ -70,6 +70,7 @@ def depth(
     seed: int = typer.Option(0, help="Random seed (same seed, same result)."),
     edge_share: float = typer.Option(0.05, help="alpha: share of pixels per gradient scale taken as edges."),
     npy: bool = typer.Option(False, "--npy", help="Also write NNNNNN.npy (float32 metres)."),
+    threads: Optional[int] = typer.Option(None, help="torch CPU threads (1 is fastest on a busy machine)."),
 ) -> None:
     """Metric depth for every frame; by default with the paper's test-time training."""
     from ecsv_recon.depth import load_backbone
@@ -80,6 +81,12 @@ def depth(
     from ecsv_recon.ttt.stage import run_depth_stage
     from ecsv_recon.ttt.trainer import TTTConfig
 
+    if threads is not None:
+        import torch
+
+        if threads < 1:
+            raise UserError("--threads must be at least 1")
+        torch.set_num_threads(threads)
     sequence = open_sequence(seq)
     loss_set = tuple(x.strip() for x in losses.split(",") if x.strip())
     cfg = TTTConfig(losses=loss_set, epochs=epochs, lr=lr, lam=lam, size=parse_size(size), pairs=pairs,

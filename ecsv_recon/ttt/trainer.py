@@ -14,12 +14,13 @@ Convention
   horizontally flipped, swapped pair, ``d_r = flip(net(flip(R), flip(L)))``, converted with
   the right focal length: ``D_r = f_r * B / d_r``. Flipping turns the right view into a
   "left" view whose matches lie to its left, which is what the network was trained on.
+  By default it is a target without gradient (``right_view_grad=False``).
 - ``Q_ij = inv(T_wc[j]) @ T_wc[i]`` maps camera ``i`` into camera ``j``; a temporal pair is
   scored in both directions (``i -> j`` and ``j -> i``). Frames with a non-finite pose are
   left out of L^T (they still get L^LR, L^MS and L^C).
-- A step is a group of ``pairs_per_step`` temporal pairs (shuffled with the seed each
-  epoch) and the frames they touch: every frame's depth is computed once per step and
-  reused by all its pairs. Each frame's L^LR, L^MS and L^C are counted once per epoch, in
+- A step is a group of ``pairs_per_step`` neighbouring temporal pairs (group order shuffled
+  with the seed each epoch) and the frames they touch: every frame's depth is computed once
+  per step and reused by all its pairs. Each frame's L^LR, L^MS and L^C are counted once per epoch, in
   the first step that contains it. The step loss is
   ``w_lr * mean(L^LR) + w_t * mean(L^T) + w_ms * mean(L^MS) + w_c * mean(L^C)`` over the
   items of the step.
@@ -86,6 +87,9 @@ class TTTConfig:
     """L^C form: ``hinge`` (keep edges at least alpha) or ``squared`` (paper's literal formula)."""
     min_disparity: float = 0.05
     """Disparities are clamped to at least this (pixels) before ``D = f B / d``."""
+    right_view_grad: bool = False
+    """Backpropagate through the right-view depth too (the target of L^LR's disparity term).
+    Off by default: the right view is then a forward pass without gradient, ~40 % less work."""
 
     def validate(self) -> "TTTConfig":
         bad = [x for x in self.losses if x not in LOSS_NAMES]
@@ -192,24 +196,32 @@ def _atomic_torch_save(obj, path: Path) -> None:
 
 
 def _plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.random.Generator) -> list[tuple[list[int], list[tuple[int, int]], list[int]]]:
-    """Steps of one epoch: ``(frames, temporal pairs, frames scored for LR/MS/C)``."""
+    """Steps of one epoch: ``(frames, temporal pairs, frames scored for LR/MS/C)``.
+
+    The pairs (sorted by frame) are rotated by a random offset and cut into groups of
+    ``pairs_per_step`` neighbouring pairs, so a group of 4 consecutive pairs touches 5
+    frames (random groups would touch up to 8); the group order is shuffled.
+    """
     frame_losses = any(x in cfg.losses for x in ("lr", "ms", "c"))
     steps = []
     seen: set[int] = set()
     if "t" in cfg.losses and tpairs:
-        order = rng.permutation(len(tpairs))
-        for k in range(0, len(order), cfg.pairs_per_step):
-            group = [tpairs[o] for o in order[k : k + cfg.pairs_per_step]]
+        ordered = sorted(tpairs)
+        off = int(rng.integers(0, cfg.pairs_per_step)) if len(ordered) > cfg.pairs_per_step else 0
+        ordered = ordered[off:] + ordered[:off]
+        groups = [ordered[k : k + cfg.pairs_per_step] for k in range(0, len(ordered), cfg.pairs_per_step)]
+        for g in rng.permutation(len(groups)):
+            group = groups[g]
             frames = sorted({f for p in group for f in p})
             own = [f for f in frames if f not in seen] if frame_losses else []
             seen.update(frames)
             steps.append((frames, group, own))
     if frame_losses:
-        rest = [int(f) for f in rng.permutation(n) if f not in seen]
+        rest = sorted(int(f) for f in range(n) if f not in seen)
         per = cfg.pairs_per_step + 1
-        for k in range(0, len(rest), per):
-            fr = sorted(rest[k : k + per])
-            steps.append((fr, [], fr))
+        chunks = [rest[k : k + per] for k in range(0, len(rest), per)]
+        for c in rng.permutation(len(chunks)) if chunks else []:
+            steps.append((chunks[c], [], chunks[c]))
     return steps
 
 
@@ -364,7 +376,8 @@ def run_ttt(
             terms: dict[str, list[torch.Tensor]] = {k: [] for k in LOSS_NAMES}
             if need_right:
                 own_idx = [idx[f] for f in own]
-                disp_r = predict_right_disparity(model, imgs_l[own], imgs_r[own])
+                with torch.set_grad_enabled(cfg.right_view_grad):
+                    disp_r = predict_right_disparity(model, imgs_l[own], imgs_r[own])
                 depth_r = disparity_to_depth_t(disp_r, f_r, base, cfg.min_disparity)
                 fl = torch.stack([lr_t[f][0] for f in own])
                 ml = torch.stack([lr_t[f][1] for f in own])
