@@ -1,0 +1,232 @@
+"""Stereo backbones: interface, gradients, determinism, weights, quality on held-out synthetic
+pairs, SGBM, PSMNet weight handling, evaluation helpers and resumable training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ecsv_recon.depth import (
+    BACKBONES,
+    SHIPPED_COMPACT,
+    build_backbone,
+    image_to_tensor,
+    load_backbone,
+    predict_disparity,
+    right_view_disparity,
+    save_weights,
+)
+from ecsv_recon.depth.compact import CompactStereoNet, correlation_volume, warp_right_to_left
+from ecsv_recon.depth.evaluate import read_pfm
+from ecsv_recon.depth.synthdata import SynthStereoSource
+from ecsv_recon.depth.train import disparity_errors
+from ecsv_recon.errors import InputError, UserError
+
+# Measured with the shipped weights (docs/backbone.md): EPE on held-out synthetic val pairs
+# 1000 / 1001 is 3.26 / 2.57 px (hard pairs: GT up to 78 px), the constant-median predictor
+# 14.4 / 8.9 px (ratio 0.23 / 0.29). Thresholds keep margin.
+SHIPPED_EPE_MAX = 4.5
+SHIPPED_NAIVE_RATIO = 0.4
+
+
+@pytest.fixture(scope="module")
+def net() -> CompactStereoNet:
+    torch.manual_seed(0)
+    return CompactStereoNet()
+
+
+@pytest.fixture(scope="module")
+def val_pairs():
+    src = SynthStereoSource(seed=0, split="val")
+    return [src.render(i) for i in (1000, 1001)]
+
+
+def test_registry_names():
+    assert set(BACKBONES) == {"compact", "psmnet", "sgbm"}
+    assert BACKBONES["compact"].shipped_weights == SHIPPED_COMPACT
+
+
+@pytest.mark.parametrize("hw", [(37, 53), (112, 384), (64, 40)])
+def test_compact_any_size_positive(net, hw):
+    h, w = hw
+    g = torch.Generator().manual_seed(1)
+    left, right = torch.rand(2, 3, h, w, generator=g), torch.rand(2, 3, h, w, generator=g)
+    with torch.no_grad():
+        d = net(left, right)
+    assert d.shape == (2, 1, h, w)
+    assert torch.isfinite(d).all() and (d > 0).all()
+    assert net.max_disparity == 192.0
+
+
+def test_compact_rejects_bad_shapes(net):
+    with pytest.raises(ValueError):
+        net(torch.rand(1, 1, 32, 32), torch.rand(1, 1, 32, 32))
+    with pytest.raises(ValueError):
+        net(torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 40))
+
+
+def test_gradient_reaches_every_parameter(net):
+    left, right = torch.rand(1, 3, 48, 96), torch.rand(1, 3, 48, 96)
+    net.zero_grad()
+    net(left, right).mean().backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+    nonzero = sum(int(p.grad.abs().sum() > 0) for p in net.parameters())
+    assert nonzero == len(list(net.parameters()))
+
+
+def test_batch1_train_mode_deterministic_and_equal_to_eval(net):
+    left, right = torch.rand(1, 3, 56, 88), torch.rand(1, 3, 56, 88)
+    outs, grads = [], []
+    net.train()
+    for _ in range(2):
+        net.zero_grad()
+        d = net(left, right)
+        d.square().mean().backward()
+        outs.append(d.detach().clone())
+        grads.append(torch.cat([p.grad.flatten() for p in net.parameters()]).clone())
+    net.eval()
+    with torch.no_grad():
+        d_eval = net(left, right)
+    assert torch.equal(outs[0], outs[1])
+    assert torch.equal(grads[0], grads[1])
+    assert torch.allclose(outs[0], d_eval, atol=1e-6)
+    assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in net.modules())
+
+
+def test_correlation_peaks_at_true_shift():
+    g = torch.Generator().manual_seed(2)
+    fr = torch.randn(1, 8, 5, 40, generator=g)
+    shift = 3
+    fl = torch.zeros_like(fr)
+    fl[..., shift:] = fr[..., :-shift]  # left feature at x equals right feature at x - 3
+    c = correlation_volume(fl, fr, 8)
+    assert c.shape == (1, 8, 5, 40)
+    assert torch.allclose(c[0, shift, :, shift:], torch.ones(5, 40 - shift), atol=1e-5)
+    assert (c[0, :, :, 10:].argmax(0) == shift).all()
+    assert (c[0, 5, :, :5] == 0).all()
+
+
+def test_warp_with_constant_disparity_recovers_left():
+    g = torch.Generator().manual_seed(3)
+    right = torch.rand(1, 3, 6, 30, generator=g)
+    left = torch.zeros_like(right)
+    left[..., 4:] = right[..., :-4]
+    warped, inside = warp_right_to_left(right, torch.full((1, 1, 6, 30), 4.0))
+    assert torch.allclose(warped[..., 4:], left[..., 4:], atol=1e-6)
+    assert inside[..., :3].sum() == 0 and inside[..., 4:].min() == 1
+
+
+def test_save_and_load_roundtrip(tmp_path, net):
+    path = tmp_path / "w.pt"
+    save_weights(net, path, meta={"note": "test"}, half=False)
+    loaded = load_backbone("compact", weights=path)
+    left, right = torch.rand(1, 3, 40, 64), torch.rand(1, 3, 40, 64)
+    with torch.no_grad():
+        assert torch.allclose(loaded(left, right), net.eval()(left, right), atol=1e-5)
+    with pytest.raises(InputError):
+        load_backbone("psmnet", weights=path)  # arch recorded in the file is 'compact'
+
+
+def test_shipped_weights_load_and_are_small():
+    assert SHIPPED_COMPACT.is_file(), "ecsv_recon/data/backbone_compact.pt must ship"
+    assert SHIPPED_COMPACT.stat().st_size < 5_000_000
+    model = load_backbone("compact")
+    assert not model.training
+    assert SHIPPED_COMPACT.with_suffix(".json").is_file()
+
+
+def test_shipped_net_beats_naive_baseline_on_heldout_synthetic(val_pairs):
+    model = load_backbone("compact")
+    for s in val_pairs:
+        valid = s.disparity > 0
+        d = predict_disparity(model, s.left, s.right)
+        ours = disparity_errors(d, s.disparity, valid)["epe"]
+        naive = disparity_errors(np.full_like(d, np.median(s.disparity[valid])), s.disparity, valid)["epe"]
+        assert ours < SHIPPED_EPE_MAX, ours
+        assert ours < SHIPPED_NAIVE_RATIO * naive, (ours, naive)
+
+
+def test_predict_disparity_scales_with_width(val_pairs):
+    model = load_backbone("compact")
+    s = val_pairs[0]
+    full = predict_disparity(model, s.left, s.right)
+    half = predict_disparity(model, s.left, s.right, size=(192, 64))
+    assert full.shape == (128, 384) and half.shape == (64, 192) and half.dtype == np.float32
+    valid = s.disparity > 0
+    ratio = np.median(half[valid[::2, ::2]]) / np.median(full[valid])
+    assert 0.4 < ratio < 0.6
+
+
+def test_right_view_disparity_shape_and_grad(net):
+    left, right = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48, requires_grad=True)
+    d = right_view_disparity(net, left, right)
+    assert d.shape == (1, 1, 32, 48) and (d > 0).all()
+    d.mean().backward()
+    assert right.grad is not None
+
+
+def test_sgbm_interface_and_quality(val_pairs):
+    sgbm = load_backbone("sgbm")
+    assert sum(p.numel() for p in sgbm.parameters()) == 0
+    s = val_pairs[0]
+    left, right = image_to_tensor(s.left), image_to_tensor(s.right)
+    d = sgbm(left, right)
+    assert d.shape == (1, 1, 128, 384) and (d > 0).all() and not d.requires_grad
+    valid = s.disparity > 0
+    epe = disparity_errors(d[0, 0].numpy(), s.disparity, valid)["epe"]
+    naive = disparity_errors(np.full_like(s.disparity, np.median(s.disparity[valid])), s.disparity, valid)["epe"]
+    assert epe < 0.5 * naive
+    with pytest.raises(UserError):
+        load_backbone("sgbm", weights=SHIPPED_COMPACT)
+
+
+def test_psmnet_needs_weights(tmp_path):
+    with pytest.raises(UserError, match="weights"):
+        load_backbone("psmnet")
+    with pytest.raises(InputError):
+        load_backbone("psmnet", weights=tmp_path / "missing.tar")
+    bad = tmp_path / "bad.tar"
+    torch.save({"state_dict": {"module.nope": torch.zeros(1)}}, bad)
+    with pytest.raises(InputError, match="do not fit"):
+        load_backbone("psmnet", weights=bad)
+    with pytest.raises(UserError, match="unknown backbone"):
+        load_backbone("leastereo")
+
+
+def test_psmnet_loads_official_style_checkpoint(tmp_path):
+    ref = build_backbone("psmnet")
+    state = {f"module.{k}": v for k, v in ref.state_dict().items() if not k.endswith("num_batches_tracked")}
+    path = tmp_path / "pretrained_model_KITTI2015.tar"
+    torch.save({"epoch": 300, "state_dict": state}, path)
+    model = load_backbone("psmnet", weights=path)
+    assert abs(sum(p.numel() for p in model.parameters()) - 5.22e6) < 0.01e6
+    model.train()
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    assert bns and not any(m.training for m in bns)
+
+
+def test_read_pfm_roundtrip(tmp_path):
+    img = np.arange(12, dtype=np.float32).reshape(3, 4)
+    img[0, 0] = np.inf
+    path = tmp_path / "d.pfm"
+    with open(path, "wb") as fh:
+        fh.write(b"Pf\n4 3\n-1.0\n")
+        fh.write(np.flipud(img).astype("<f4").tobytes())
+    out = read_pfm(path)
+    assert out.shape == (3, 4) and np.isinf(out[0, 0])
+    assert np.array_equal(out[1:], img[1:])
+    with pytest.raises(InputError):
+        read_pfm(tmp_path / "none.pfm")
+
+
+def test_disparity_errors_known_values():
+    gt = np.array([[10.0, 10.0, 100.0, 50.0]], dtype=np.float32)
+    pred = np.array([[10.5, 14.0, 104.0, 0.0]], dtype=np.float32)
+    valid = np.array([[True, True, True, False]])
+    m = disparity_errors(pred, gt, valid)
+    assert m["epe"] == pytest.approx((0.5 + 4 + 4) / 3)
+    assert m["d1"] == pytest.approx(1 / 3)  # 4 px on 10 is bad; 4 px on 100 is < 5 %
+    assert m["bad1"] == pytest.approx(2 / 3)
