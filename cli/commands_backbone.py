@@ -85,7 +85,7 @@ def eval_backbone_cmd(
     if as_json:
         typer.echo(json.dumps(rows, indent=2))
         return
-    typer.echo(f"{'backbone':10s} {'dataset':28s} {'size':>9s} {'EPE px':>8s} {'D1 %':>7s} {'>1px %':>7s} {'time s':>7s}")
+    typer.echo(f"{'backbone':10s} {'dataset':36s} {'size':>9s} {'EPE px':>8s} {'D1 %':>7s} {'>1px %':>7s} {'time s':>7s}")
     for r in rows:
-        typer.echo(f"{r['backbone']:10s} {r['dataset']:28s} {r['size']:>9s} {r['epe']:8.3f} {100 * r['d1']:7.2f} "
+        typer.echo(f"{r['backbone']:10s} {r['dataset']:36s} {r['size']:>9s} {r['epe']:8.3f} {100 * r['d1']:7.2f} "
                    f"{100 * r['bad1']:7.2f} {r['seconds']:7.2f}")

@@ -230,3 +230,27 @@ def test_disparity_errors_known_values():
     assert m["epe"] == pytest.approx((0.5 + 4 + 4) / 3)
     assert m["d1"] == pytest.approx(1 / 3)  # 4 px on 10 is bad; 4 px on 100 is < 5 %
     assert m["bad1"] == pytest.approx(2 / 3)
+
+
+def test_cli_rejects_bad_train_arguments(tmp_path, capsys):
+    from ecsv_recon_cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["train-backbone", str(tmp_path / "w.pt"), "--steps", "0"])
+    assert exc.value.code == 2
+    assert "--steps" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_eval_backbone_json(capsys):
+    import json
+
+    from ecsv_recon.depth.evaluate import default_pairs_dir
+    from ecsv_recon_cli.main import main
+
+    if not default_pairs_dir().is_dir():
+        pytest.skip("GT pairs not present")
+    main(["eval-backbone", "--backbone", "sgbm", "--synthetic", "0", "--json"])
+    rows = json.loads(capsys.readouterr().out)
+    kitti = [r for r in rows if r["dataset"] == "kitti2015_000046/all" and r["size"] == "1242x375"][0]
+    assert kitti["epe"] < 1.5 and kitti["d1"] < 0.06  # measured 0.89 px, 3.1 %
