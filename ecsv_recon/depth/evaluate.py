@@ -128,6 +128,8 @@ def evaluate_backbones(names: list[str], pairs_dir: Path, weights: Path | None =
     from .synthdata import SynthStereoSource
 
     pairs = load_gt_pairs(pairs_dir)
+    src = SynthStereoSource(0, "val")
+    synth = [src.render(i) for i in range(SYNTH_EVAL_OFFSET, SYNTH_EVAL_OFFSET + max(synthetic, 0))]
     rows = []
     for name in names:
         model = load_backbone(name, weights if BACKBONES.get(name) and BACKBONES[name].learned else None, device)
@@ -140,11 +142,9 @@ def evaluate_backbones(names: list[str], pairs_dir: Path, weights: Path | None =
                     rows.append({"backbone": name, "dataset": f"{p['name']}/{mask}", "size": f"{w}x{h}",
                                  **r, "seconds": secs})
         if synthetic > 0:
-            src = SynthStereoSource(0, "val")
             tot = {"epe": 0.0, "d1": 0.0, "bad1": 0.0, "pixels": 0, "beyond_max": 0}
             secs = 0.0
-            for i in range(SYNTH_EVAL_OFFSET, SYNTH_EVAL_OFFSET + synthetic):
-                s = src[i]
+            for s in synth:
                 valid = s.disparity > 0
                 res, t = evaluate_pair(model, s.left, s.right, s.disparity, {"all": valid})
                 r = res["all"]
