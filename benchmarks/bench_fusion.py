@@ -103,18 +103,28 @@ def main() -> None:
     from ecsv_recon.fusion.consistency import check_frame
     from ecsv_recon.geometry import disparity_to_depth
 
-    sgbm = build_backbone("sgbm", max_disparity=64)
-    sd = [disparity_to_depth(predict_disparity(sgbm, seq.frame(i).left, seq.frame(i).right), seq.rig.focal,
-                             seq.rig.baseline) for i in range(n)]
-    masked = []
-    for i in range(n):
-        nb = [(sd[j], seq.gt_poses[j]) for j in range(max(0, i - 2), min(n, i + 3)) if j != i]
-        m, _, _ = check_frame(sd[i], seq.gt_poses[i], nb, K, 0.03, 2, params.depth_max)
-        masked.append(np.where(m, sd[i], 0).astype(np.float32))
-    for voxel in (0.05, 0.1):
-        p = dataclasses.replace(params, voxel_size=voxel)
-        res = fuse_frames(((masked[i], frames[i][1], frames[i][2]) for i in range(n)), K, p)
-        rows.append(("SGBM+consistency", "GT poses", voxel, score(res.mesh, voxel)))
+    def masked_fusion_rows(label: str, model) -> None:
+        sd = [disparity_to_depth(predict_disparity(model, seq.frame(i).left, seq.frame(i).right), seq.rig.focal,
+                                 seq.rig.baseline) for i in range(n)]
+        masked = []
+        kept = valid = 0
+        for i in range(n):
+            nb = [(sd[j], seq.gt_poses[j]) for j in range(max(0, i - 2), min(n, i + 3)) if j != i]
+            m, _, _ = check_frame(sd[i], seq.gt_poses[i], nb, K, 0.03, 2, params.depth_max)
+            kept += int(m.sum())
+            valid += int(((sd[i] > 0) & (sd[i] <= params.depth_max)).sum())
+            masked.append(np.where(m, sd[i], 0).astype(np.float32))
+        print(f"{label}: consistency keeps {kept / max(valid, 1) * 100:.1f} % of in-range pixels")
+        for voxel in (0.05, 0.1):
+            p = dataclasses.replace(params, voxel_size=voxel)
+            res = fuse_frames(((masked[i], frames[i][1], frames[i][2]) for i in range(n)), K, p)
+            rows.append((f"{label}+consistency", "GT poses", voxel, score(res.mesh, voxel)))
+
+    masked_fusion_rows("SGBM", build_backbone("sgbm", max_disparity=64))
+    from ecsv_recon.depth import SHIPPED_COMPACT, load_backbone
+
+    if SHIPPED_COMPACT.is_file():
+        masked_fusion_rows("compact", load_backbone("compact"))
 
     if not args.no_slam:
         try:
@@ -136,10 +146,10 @@ def main() -> None:
             print(f"\nORB-SLAM3 comparison skipped: {type(exc).__name__}: {exc}")
 
     print("\nmesh accuracy vs the GT mesh (synthetic street, seed 3):")
-    print(f"  {'depth':<17} {'poses':<10} {'voxel':>6} {'P@1v':>6} {'R@1v':>6} {'F@1v':>6} "
+    print(f"  {'depth':<21} {'poses':<10} {'voxel':>6} {'P@1v':>6} {'R@1v':>6} {'F@1v':>6} "
           f"{'P@2v':>6} {'R@2v':>6} {'F@2v':>6} {'Chamfer m':>10}")
     for depth, poses, voxel, (s1, s2) in rows:
-        print(f"  {depth:<17} {poses:<10} {voxel:6.2f} {s1.precision:6.3f} {s1.recall:6.3f} {s1.fscore:6.3f} "
+        print(f"  {depth:<21} {poses:<10} {voxel:6.2f} {s1.precision:6.3f} {s1.recall:6.3f} {s1.fscore:6.3f} "
               f"{s2.precision:6.3f} {s2.recall:6.3f} {s2.fscore:6.3f} {s2.chamfer:10.4f}")
     tmp.cleanup()
 
