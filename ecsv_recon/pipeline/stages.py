@@ -440,6 +440,11 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
     ids = [int(i) for i in np.flatnonzero(poses.use)]
     if not ids:
         raise InputError("no frame has a valid pose; nothing to fuse", run.path("poses"))
+    if len(ids) < 2:
+        progress.warn("only one posed frame: the multi-view consistency check cannot run, all its depth is kept")
+    elif len(ids) <= c.min_views:
+        progress.warn(f"only {len(ids)} posed frames: consistency asks {len(ids) - 1} neighbour(s) to agree "
+                      f"instead of consistency.min_views={c.min_views}")
     summary = run_consistency(
         ids, lambda i: np.load(depth_path(run, kind, i)), lambda i: seq.frame(i).left, poses.T_wc,
         seq.rig.K_left, run.path("consistency"), c.neighbours, c.min_views, c.rel_tol, max_depth,
