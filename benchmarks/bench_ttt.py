@@ -114,9 +114,12 @@ def synth_part(args, work: Path) -> dict:
     out: dict = {"frames": len(seq), "epochs": args.synth_epochs}
     runs = {"lr,t,ms,c": ("lr", "t", "ms", "c"), "lr,t,ms (no L^C)": ("lr", "t", "ms"), "lr,t": ("lr", "t")}
     base = None
+    import copy
+
+    model0, wname = _model(args)
+    out["weights"] = wname
     for name, losses in runs.items():
-        model, wname = _model(args)
-        out["weights"] = wname
+        model = copy.deepcopy(model0)
         cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0)
         t0 = time.perf_counter()
         res = run_ttt(seq, seq.gt_poses, model, cfg, work / f"synth_{len(losses)}")

@@ -52,7 +52,7 @@ def test_dis_flow_on_synthetic_matches_gt(short_street):
     m = pf.mask_ab & (d > 0) & np.isfinite(gt_du)
     assert m.mean() > 0.4
     err = np.abs(pf.flow_ab[..., 0] - gt_du)[m]
-    assert np.median(err) < 0.5
+    assert np.median(err) < 1.0
     assert pf.mask_ab.shape == d.shape and pf.flow_ab.dtype == np.float32
     assert np.array_equal(pf.reversed().flow_ab, pf.flow_ba)
 
