@@ -225,10 +225,7 @@ def apply_override(cfg: Config, item: str) -> Config:
         raise ConfigError(f"override '{item}' must look like section.key=value", "--set")
     key, raw = item.split("=", 1)
     key = key.strip()
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else None
-    except yaml.YAMLError:
-        value = raw
+    value = _parse_scalar(raw)
     parts = key.split(".")
     if len(parts) < 2:
         raise ConfigError(f"override key '{key}' must be section.key (e.g. fusion.voxel_size)", "--set")
@@ -236,6 +233,22 @@ def apply_override(cfg: Config, item: str) -> Config:
     for p in reversed(parts):
         nested = {p: nested}
     return merge(cfg, nested, source="--set")
+
+
+def _parse_scalar(raw: str) -> Any:
+    """``--set`` value: int, then float (``1e-4``, which YAML 1.1 reads as a string), then YAML."""
+    text = raw.strip()
+    if not text:
+        return None
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return raw
 
 
 def merge(cfg: Config, data: dict, source: str) -> Config:

@@ -76,3 +76,18 @@ def test_round_trip_through_yaml():
     cfg = load_config("handheld", ["fusion.voxel_size=0.02", "ttt.enabled=false"])
     back = from_dict(yaml.safe_load(dump_yaml(cfg)), "config.yaml")
     assert to_dict(back) == to_dict(cfg)
+
+
+def test_ttt_section_maps_onto_ttt_config():
+    from ecsv_recon.config import make_ttt_config
+    from ecsv_recon.ttt import TTTConfig
+
+    cfg = load_config("kitti", ["ttt.epochs=3", "ttt.losses=[lr, t]", "ttt.lr=1e-4", "ttt.pairs=hierarchical"])
+    t = make_ttt_config(cfg.ttt)
+    assert isinstance(t, TTTConfig)
+    assert (t.epochs, t.losses, t.lr, t.pairs) == (3, ("lr", "t"), 1e-4, "hierarchical")
+    assert t.w_ms == TTTConfig().w_ms  # untouched keys keep the TTT module's defaults
+    with pytest.raises(ConfigError, match="ttt.epoch"):
+        load_config(None, ["ttt.epoch=3"])
+    with pytest.raises(ConfigError, match="ttt.epochs.*integer"):
+        load_config(None, ["ttt.epochs=many"])
