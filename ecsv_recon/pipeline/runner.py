@@ -132,6 +132,10 @@ def run_pipeline(
         if s not in S.STAGES:
             raise ConfigError(f"unknown stage '{s}' (stages: {', '.join(S.STAGES)})", "--force")
     source = Path(source)
+    if not source.is_dir():  # before creating the run folder
+        from ..errors import InputError
+
+        raise InputError("sequence folder not found" if not source.exists() else "not a folder", source)
     run = RunDir(run_dir, str(source.resolve()))
     atomic_write_text(run.path("config.yaml"), dump_yaml(cfg))
     device = device or cfg.fusion.device
