@@ -101,17 +101,6 @@ def _write_seq(path: Path, rig, frames, n: int | None = None) -> Path:
     return write_generic_sequence(path, rig, frames, np.arange(len(frames)) / 10.0)
 
 
-def test_orbslam3_black_frames_pose_nothing(street30, tmp_path):
-    seq = open_sequence(street30)
-    black = np.zeros((seq.rig.height, seq.rig.width, 3), np.uint8)
-    res = estimate_poses(open_sequence(_write_seq(tmp_path / "black", seq.rig, [(black, black)] * 4)))
-    assert res.n_valid == 0
-    assert not res.valid.any() and np.isnan(res.T_wc).all()
-    assert res.segments == []
-    assert set(res.states) == {"NOT_INITIALIZED"}
-    assert any("0 frames posed" in n for n in res.notes)
-
-
 def test_single_frame_is_a_clear_error(street30, tmp_path):
     seq = open_sequence(street30)
     f = seq.frame(0)
@@ -328,7 +317,14 @@ def test_cli_black_frames_exit_2(street30, tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["poses", str(path), "-o", str(tmp_path / "run")])
     assert info.value.code == 2
-    assert "posed no frame" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "posed no frame of 3 (states: NOT_INITIALIZED x3)" in err and "500" in err
+    # the files still say what happened: 0 frames posed, no made-up trajectory
+    res = load_pose_result(tmp_path / "run", "orbslam3")
+    assert res.n_valid == 0 and not res.valid.any() and np.isnan(res.T_wc).all()
+    assert res.segments == [] and set(res.states) == {"NOT_INITIALIZED"}
+    assert any("0 frames posed" in n for n in res.notes)
+    assert (tmp_path / "run" / "poses" / "orbslam3.tum").read_text().count("\n") == 1  # header only
 
 
 # ----------------------------------------------------------------------------- colmap (slow)

@@ -1,6 +1,6 @@
 """Child process that runs ORB-SLAM3 (pyorbslam3) in STEREO mode.
 
-Run as ``python -m ecsv_recon.poses._orbslam3_worker VOCAB SETTINGS [TRAJ_TUM]``. ORB-SLAM3 may
+Run as ``python -m ecsv_recon.poses._orbslam3_worker VOCAB SETTINGS [TRAJ_TUM [MIN_FRAME_S]]``. ORB-SLAM3 may
 ``exit()`` the process on a missing settings key or crash on odd input, so it never runs
 inside the caller's process (see :mod:`ecsv_recon.poses.orbslam3`).
 
@@ -40,6 +40,7 @@ def _read_exact(stream, n: int) -> bytes:
 def main(argv: list[str]) -> int:
     vocab, settings = argv[0], argv[1]
     traj_out = argv[2] if len(argv) > 2 else ""
+    min_frame_s = float(argv[3]) if len(argv) > 3 else 0.0
     # Keep a private handle on the real stdout for results; send everything the C++
     # library prints to stderr instead.
     res_fd = os.dup(1)
@@ -71,6 +72,8 @@ def main(argv: list[str]) -> int:
         t1 = time.perf_counter()
         r = slam.track_stereo(left, right, ts)
         dt = time.perf_counter() - t1
+        if dt < min_frame_s:  # give ORB-SLAM3's mapping thread time, as a live camera would
+            time.sleep(min_frame_s - dt)
         state = r.state.name
         any_ok = any_ok or state == "OK"
         msg = {"i": index, "state": state, "pose_valid": bool(r.pose_valid),

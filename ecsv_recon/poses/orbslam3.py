@@ -142,6 +142,7 @@ def run_orbslam3(
     timeout_s: float = 120.0,
     retries: int = 1,
     refine: bool = True,
+    min_frame_s: float = 0.0,
     python: str | None = None,
 ) -> PoseResult:
     """Track ``seq`` with ORB-SLAM3 STEREO.
@@ -156,6 +157,8 @@ def run_orbslam3(
         refine: replace the per-frame (tracking-time) poses by ORB-SLAM3's final
             trajectory (poses through their reference keyframes after the last local
             bundle adjustment) when the run stayed in one map.
+        min_frame_s: pace the feed: each frame takes at least this long (seconds), which
+            leaves ORB-SLAM3's mapping thread time on a busy machine (0 = as fast as possible).
         retries: reruns after a crash *during tracking* (ORB-SLAM3 is not deterministic
             and rarely aborts mid-run); a crash while starting is never retried.
         python: interpreter for the child (default: this one).
@@ -192,7 +195,7 @@ def run_orbslam3(
         for attempt in range(retries + 1):
             try:
                 res = _run(seq, vocab_path, settings, log_path, progress, timeout_s, python or sys.executable,
-                           t_start if attempt == 0 else time.perf_counter(), refine)
+                           t_start if attempt == 0 else time.perf_counter(), refine, min_frame_s)
             except OrbSlam3Crash as exc:
                 if exc.phase != "tracking" or attempt == retries:
                     raise
@@ -241,7 +244,8 @@ def _read_final_trajectory(path: Path, rel_times: np.ndarray) -> dict[int, np.nd
     return out
 
 
-def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_start, refine=True) -> PoseResult:
+def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_start, refine=True,
+         min_frame_s=0.0) -> PoseResult:
     n = len(seq)
     t0 = float(seq.timestamps[0])
     final_path = log_path.parent / "orbslam3_final.tum"
@@ -252,7 +256,7 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
     log = open(log_path, "wb")
     proc = subprocess.Popen(
         [python, "-m", "ecsv_recon.poses._orbslam3_worker", str(vocab_path), str(settings),
-         str(final_path) if refine else ""],
+         str(final_path) if refine else "", repr(float(min_frame_s))],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env,
         cwd=str(Path(__file__).resolve().parents[2]),
     )
@@ -305,11 +309,11 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
         return OrbSlam3Crash(f"ORB-SLAM3 process {why}{sig}; last lines of its log {log_path}:\n"
                              f"{_log_tail(log_path)}", phase[0])
 
-    def next_msg(what: str) -> dict:
+    def next_msg(what: str, wait_s: float = timeout_s) -> dict:
         try:
-            raw = lines.get(timeout=timeout_s)
+            raw = lines.get(timeout=wait_s)
         except queue.Empty:
-            raise fail(f"sent nothing for {timeout_s:.0f} s while {what}") from None
+            raise fail(f"sent nothing for {wait_s:.0f} s while {what}") from None
         if raw is None:
             raise fail(f"ended while {what}")
         try:
@@ -318,7 +322,8 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
             raise fail(f"sent a malformed line while {what}") from None
 
     progress.start("orbslam3: loading vocabulary", None)
-    ready = next_msg("loading the vocabulary and settings")
+    # the official 139 MB ORBvoc.txt takes tens of seconds to parse
+    ready = next_msg("loading the vocabulary and settings", max(timeout_s, 600.0))
     progress.end()
     t_ready = time.perf_counter()
     phase[0] = "tracking"
