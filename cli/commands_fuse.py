@@ -115,7 +115,8 @@ def fuse(
             "fusion": lambda: f"{s.get('vertices')} vertices, {s.get('triangles')} triangles, "
                               f"voxel {s.get('params', {}).get('voxel_size', 0):.3f} m",
             "flow": lambda: f"{s.get('pairs')} pairs",
-            "ttt": lambda: ", ".join(f"{k}={v}" for k, v in s.items())[:60],
+            "ttt": lambda: f"{s.get('epochs')} epoch(s), final loss {s.get('final_loss') or float('nan'):.3g}, "
+                           f"{s.get('skipped_steps', 0)} step(s) skipped",
             "export": lambda: f"{len(s.get('files', []))} files",
         }[st.name]() if s else ""
         table.add_row(st.name, st.status, f"{st.seconds:.1f}" if st.status == "ran" else "-", note)
