@@ -51,8 +51,9 @@ def train_backbone_cmd(
     pairs: int = typer.Option(160, help="Distinct synthetic training pairs (rendered progressively)."),
     photo_weight: float = typer.Option(0.0, help="Weight of the self-supervised SSIM+L1 warping term (0 = off)."),
     threads: int = typer.Option(1, help="torch CPU threads (1 is fastest on a shared, oversubscribed machine)."),
+    backbone: str = typer.Option("compact", "--backbone", help="Learned backbone to train: compact or compact-sgbm."),
 ) -> None:
-    """Pretrain the compact stereo backbone on synthetic street/room pairs (reproduces the shipped weights).
+    """Pretrain the compact (or compact-sgbm) stereo backbone on synthetic street/room pairs (reproduces the shipped weights).
 
     Resumes from OUT.pt.ckpt when it exists for the same seed and steps.
     """
@@ -63,7 +64,7 @@ def train_backbone_cmd(
         raise UserError("--steps, --batch and --pairs must be at least 1")
     cmd = "ecsv-recon " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     cfg = TrainConfig(steps=steps, seed=seed, batch=batch, pairs=pairs, photo_weight=photo_weight,
-                      num_threads=threads, command=cmd)
+                      num_threads=threads, arch=backbone, command=cmd)
     rec = train_backbone(out, cfg, data, progress=_LogProgress())
     typer.echo(f"wrote {out} (best val EPE {rec['val_epe_px']:.3f} px at step {rec['best_step']})")
 

@@ -32,6 +32,7 @@ from ..errors import InputError, UserError
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 SHIPPED_COMPACT = DATA_DIR / "backbone_compact.pt"
+SHIPPED_COMPACT_SGBM = DATA_DIR / "backbone_compact_sgbm.pt"
 WEIGHTS_FORMAT = "ecsv-backbone-v1"
 
 
@@ -47,6 +48,8 @@ class BackboneSpec:
 
 BACKBONES: dict[str, BackboneSpec] = {
     "compact": BackboneSpec("compact", "2D-correlation net, ~0.4M params, CPU test-time training", True, SHIPPED_COMPACT),
+    "compact-sgbm": BackboneSpec("compact-sgbm", "SGBM + learned residual U-Net refinement, ~0.14M params", True,
+                                 SHIPPED_COMPACT_SGBM),
     "psmnet": BackboneSpec("psmnet", "PSMNet stacked hourglass, 5.2M params, bring weights (GPU)", True, None),
     "sgbm": BackboneSpec("sgbm", "OpenCV StereoSGBM, non-learned baseline", False, None),
 }
@@ -61,6 +64,10 @@ def build_backbone(name: str = "compact", **kwargs) -> torch.nn.Module:
         if isinstance(cfg, dict):
             cfg = CompactConfig(**cfg)
         return CompactStereoNet(cfg, **kwargs)
+    if name == "compact-sgbm":
+        from .refine import SGBMRefineNet
+
+        return SGBMRefineNet(kwargs.pop("config", None), **kwargs)
     if name == "psmnet":
         from .psmnet import PSMNet
 

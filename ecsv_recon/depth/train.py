@@ -56,6 +56,7 @@ class TrainConfig:
     photo_weight: float = 0.0
     grey_prob: float = 0.5
     num_threads: int | None = 1
+    arch: str = "compact"  # "compact" or "compact-sgbm" (SGBM + learned refinement)
     command: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -196,13 +197,22 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    model = CompactStereoNet()
+    if cfg.arch == "compact":
+        model = CompactStereoNet()
+    elif cfg.arch == "compact-sgbm":
+        from .refine import SGBMRefineNet
+
+        model = SGBMRefineNet()
+    else:
+        from ..errors import UserError
+
+        raise UserError(f"train-backbone trains 'compact' or 'compact-sgbm', not '{cfg.arch}'")
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng([cfg.seed, 12345])
     start, best, history = 0, float("inf"), []
     if ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ck["config"]["seed"] == cfg.seed and (ck["step"] < cfg.steps or ck["config"]["steps"] == cfg.steps):
+        if ck["config"].get("arch", "compact") == cfg.arch and ck["config"]["seed"] == cfg.seed and (ck["step"] < cfg.steps or ck["config"]["steps"] == cfg.steps):
             if ck["config"]["steps"] != cfg.steps:
                 progress.warn(f"{ckpt_path}: resuming a {ck['config']['steps']}-step run as a {cfg.steps}-step run "
                               "(the learning-rate schedule changes from here on)")
@@ -230,8 +240,12 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
         left, right, gt = (torch.from_numpy(np.stack(a)) for a in (ls, rs, ds))
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg)
-        pred, coarse = model.forward_with_coarse(left, right)
-        loss = supervised_loss(pred, gt, model.max_disparity) + cfg.coarse_weight * supervised_loss(coarse, gt, model.max_disparity)
+        if cfg.arch == "compact":
+            pred, coarse = model.forward_with_coarse(left, right)
+            loss = supervised_loss(pred, gt, model.max_disparity) + cfg.coarse_weight * supervised_loss(coarse, gt, model.max_disparity)
+        else:  # compact-sgbm: the SGBM initialisation has no parameters, only the final output is supervised
+            pred = model(left, right)
+            loss = supervised_loss(pred, gt, model.max_disparity)
         if cfg.photo_weight > 0:
             loss = loss + cfg.photo_weight * photometric_loss(left, right, pred)
         if not torch.isfinite(loss):
@@ -274,7 +288,7 @@ def _record(cfg: TrainConfig, step: int, best: float, history: list) -> dict:
     best_step = min(history, key=lambda h: h["val_epe"])["step"] if history else None
     return {
         "command": cfg.command,
-        "arch": "compact",
+        "arch": cfg.arch,
         "seed": cfg.seed,
         "steps": cfg.steps,
         "steps_done": step,
