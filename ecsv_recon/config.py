@@ -69,7 +69,7 @@ class DepthConfig:
 
     backend: str = "compact"
     """compact (the shipped net, needed for TTT), psmnet (bring weights) or sgbm (OpenCV
-    semi-global matching, no TTT)."""
+    semi-global matching, no TTT) or gt (the sequence's GT depth, for evaluation)."""
     weights: str | None = None
     """Network weights file (None = the backbone's default)."""
     num_disparities: int = 64
@@ -109,7 +109,7 @@ class FusionConfig:
     """TSDF fusion in an Open3D VoxelBlockGrid."""
 
     voxel_size: float | None = None
-    """Voxel edge in metres (None: depth_max / 256, at least 1 cm)."""
+    """Voxel edge in metres (None: max(1 cm, depth_max / 256, median depth / focal))."""
     trunc_voxels: float = 4.0
     """Truncation distance in voxels."""
     depth_min: float = 0.1

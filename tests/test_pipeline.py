@@ -181,3 +181,17 @@ def test_ttt_stage_runs_resumes_and_reruns_when_forced(tiny_seq, tmp_path):
     assert all(v == "cached" for v in st.values())
     st = _status(run_pipeline(tiny_seq, run, cfg, force=["ttt"]))
     assert st["flow"] == st["depth"] == "cached" and st["ttt"] == st["fusion"] == "ran"
+
+
+def test_pipeline_with_gt_depth_and_poses_is_accurate(tiny_seq, tmp_path):
+    """The whole path (ingest, consistency masks, fusion, report metrics) on exact input."""
+    cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "depth.backend=gt", "export.depth_previews=1",
+                             "export.colmap=false", "export.nerfstudio=false", "export.depth=false"])
+    run_pipeline(tiny_seq, tmp_path / "gt", cfg)
+    m = json.loads((tmp_path / "gt" / "report.json").read_text())
+    assert m["consistency"]["kept_share"] > 0.7  # the rest: seen by fewer than 2 of the 3 others
+    s1, s2 = m["mesh"]["tau_1_voxel"], m["mesh"]["tau_2_voxel"]
+    assert s1["precision"] >= 0.95 and s2["precision"] >= 0.99
+    # recall counts every GT pixel the cameras saw; the masks keep only multi-view-consistent ones
+    assert s2["recall"] >= 0.9 * m["consistency"]["kept_share"]
+    assert m["depth"]["initial"]["abs_rel"] < 1e-6

@@ -14,7 +14,9 @@ Default parameters from the rig (:func:`default_fusion_params`):
   matching) and 5 % this is ``0.2 f B``; KITTI at 384 px width: f = 221.5 px, B = 0.537 m
   gives 23.8 m. The value is capped by the 98th percentile of the observed depths (so a
   short-range scene does not allocate empty space).
-- ``voxel_size = max(0.01, depth_max / 256)`` (KITTI 384 px: 9.3 cm).
+- ``voxel_size = max(0.01, depth_max / 256, median_depth / f)``: at least one pixel's
+  footprint at the median consistent depth (finer voxels than pixels give a jagged
+  surface) (KITTI 384 px: 9 cm).
 - truncation ``= trunc_voxels * voxel_size`` (4 voxels by default).
 """
 
@@ -68,6 +70,7 @@ def default_fusion_params(
     depth_min: float = 0.1,
     depth_max: float | None = None,
     max_rel_error: float = 0.05,
+    median_depth: float | None = None,
     **kw,
 ) -> FusionParams:
     """Fill ``None`` parameters from the rig (``focal`` px, ``baseline`` m) and scene depth.
@@ -80,6 +83,8 @@ def default_fusion_params(
             depth_max = min(depth_max, float(depth_percentile_98))
     if voxel_size is None:
         voxel_size = max(0.01, depth_max / 256.0)
+        if median_depth is not None and np.isfinite(median_depth) and median_depth > 0:
+            voxel_size = max(voxel_size, float(median_depth) / focal)  # one pixel's footprint
     if voxel_size <= 0 or depth_max <= depth_min or trunc_voxels <= 0:
         raise ConfigError(
             f"fusion parameters out of range: voxel_size={voxel_size:g}, depth_min={depth_min:g}, "

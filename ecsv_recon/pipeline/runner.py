@@ -26,7 +26,7 @@ from .rundir import RunDir, hash_json, listing_digest
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config.
 STAGE_CODE_VERSION = {"ingest": 1, "poses": 1, "flow": 1, "depth": 1, "ttt": 1, "consistency": 1,
-                      "fusion": 1, "export": 1}
+                      "fusion": 2, "export": 1}
 
 
 @dataclass

@@ -282,13 +282,28 @@ def initial_depth(run: RunDir, cfg: DepthConfig, device: str = "cpu", progress: 
     (float32 z-depth in metres, ``f B / d`` at the processing size; 0 below ``min_depth``).
 
     ``sgbm`` uses :class:`ecsv_recon.depth.sgbm.SGBMStereo` with ``num_disparities`` and
-    ``block_size`` from the config; other names go to :func:`ecsv_recon.depth.load_backbone`.
+    ``block_size`` from the config; ``gt`` copies the sequence's ground-truth depth (for
+    evaluation on synthetic scenes); other names go to :func:`ecsv_recon.depth.load_backbone`.
     """
     from ..depth import build_backbone, load_backbone, predict_disparity
     from ..geometry import disparity_to_depth
 
     progress = progress or NullProgress()
     seq = load_input(run)
+    if cfg.backend == "gt":  # evaluation: the sequence's ground-truth depth (synthetic scenes)
+        if seq.gt_depth_paths is None:
+            raise InputError("depth.backend=gt but the sequence has no ground-truth depth", ingest_info(run).source)
+        files = []
+        progress.start("depth (gt)", len(seq))
+        for i in range(len(seq)):
+            d = seq.gt_depth(i)
+            d[~np.isfinite(d) | (d < cfg.min_depth)] = 0
+            p = depth_path(run, "initial", i)
+            _save_npy(p, d.astype(np.float32))
+            files.append(p)
+            progress.advance(1)
+        progress.end()
+        return StageOutput(files, {"backend": "gt", "frames": len(seq)})
     if cfg.backend == "sgbm":
         model = build_backbone("sgbm", max_disparity=cfg.num_disparities, block_size=cfg.block_size)
     else:
@@ -479,10 +494,10 @@ def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: 
     kind = final_depth_kind(run, cfg.ttt.enabled)
     f = cfg.fusion
     csum = json.loads(run.path("consistency", "summary.json").read_text())
-    p98 = csum.get("kept_depth_percentiles", [None] * 3)[2]
+    _, p50, p98 = csum.get("kept_depth_percentiles", [None] * 3)
     params = default_fusion_params(
         seq.rig.focal, seq.rig.baseline, p98, f.voxel_size, f.trunc_voxels, f.depth_min, f.depth_max,
-        f.max_rel_error, weight_threshold=f.weight_threshold, min_component_share=f.min_component_share,
+        f.max_rel_error, p50, weight_threshold=f.weight_threshold, min_component_share=f.min_component_share,
         min_component_triangles=f.min_component_triangles, block_count=f.block_count,
         block_resolution=f.block_resolution, device=device or f.device,
     )
