@@ -382,3 +382,15 @@ def test_orbslam3_on_kitti_clip(kitti_clip):
     assert res.n_valid == 51
     assert ev["ate_se3_m"] <= 0.10
     assert abs(ev["sim3_scale"] - 1) < 0.02
+
+
+def test_unreadable_frame_mid_sequence_names_the_file(street30, tmp_path):
+    """A frame that cannot be read while streaming stops the child and raises the reader's
+    InputError (naming the file), not a crash report."""
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(street30, bad)
+    (bad / "right" / "000005.png").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="000005.png"):
+        estimate_poses(open_sequence(bad))
