@@ -52,6 +52,15 @@ class RichProgress:
             self._task = None
 
 
+def _crash_as_user_error(exc: RuntimeError) -> None:
+    """Show an ORB-SLAM3 process crash (with its log tail) as a message, not a traceback."""
+    from ecsv_recon.errors import UserError
+    from ecsv_recon.poses.orbslam3 import OrbSlam3Crash
+
+    if isinstance(exc, OrbSlam3Crash):
+        raise UserError(str(exc)) from None
+
+
 @app.command()
 def poses(
     seq: Path = typer.Argument(..., help="Sequence folder."),
@@ -72,6 +81,9 @@ def poses(
     try:
         res = estimate_poses(sequence, backend, vocab=vocab, progress=progress,
                              work_dir=out / "work" / backend if keep_work else None)
+    except RuntimeError as exc:
+        _crash_as_user_error(exc)
+        raise
     finally:
         progress.close()
     paths = write_pose_result(res, out, sequence.timestamps)
@@ -110,6 +122,9 @@ def compare_poses_cmd(
     progress = RichProgress()
     try:
         rows = compare_poses(sequence, out, backends, vocab=vocab, progress=progress, keep_work=keep_work)
+    except RuntimeError as exc:
+        _crash_as_user_error(exc)
+        raise
     finally:
         progress.close()
     typer.echo(comparison_markdown(rows, sequence))

@@ -394,3 +394,17 @@ def test_unreadable_frame_mid_sequence_names_the_file(street30, tmp_path):
     (bad / "right" / "000005.png").write_bytes(b"garbage")
     with pytest.raises(InputError, match="000005.png"):
         estimate_poses(open_sequence(bad))
+
+
+def test_cli_shows_a_crash_as_a_message(monkeypatch, street30, tmp_path, capsys):
+    import ecsv_recon.poses.orbslam3 as orb
+    from ecsv_recon_cli.main import main
+
+    good = orb.settings_yaml
+    monkeypatch.setattr(orb, "settings_yaml", lambda *a, **k: "\n".join(
+        ln for ln in good(*a, **k).splitlines() if not ln.startswith("ThDepth")) + "\n")
+    with pytest.raises(SystemExit) as info:
+        main(["poses", str(street30), "-o", str(tmp_path / "run")])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "ORB-SLAM3 process ended while loading" in err and "--keep-work" in err

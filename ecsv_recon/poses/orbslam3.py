@@ -198,6 +198,9 @@ def run_orbslam3(
                            t_start if attempt == 0 else time.perf_counter(), refine, min_frame_s)
             except OrbSlam3Crash as exc:
                 if exc.phase != "tracking" or attempt == retries:
+                    if tmp is not None:  # the log goes with the temp dir: say how to keep it
+                        msg = str(exc).replace(f"its log {log_path}", "its log (pass work_dir / --keep-work to keep it)")
+                        raise OrbSlam3Crash(msg, exc.phase) from None
                     raise
                 crashes.append(str(exc).splitlines()[0])
                 progress.warn(f"ORB-SLAM3 crashed ({crashes[-1]}); retrying")
