@@ -50,6 +50,20 @@ def test_any_size_positive(net, hw):
     assert net.max_disparity == 192.0
 
 
+def test_local_offsets_bounded(net):
+    torch.manual_seed(4)
+    m = SGBMRefineNet()
+    with torch.no_grad():
+        m.head.bias.copy_(torch.tensor([9.0] + [0.0] * 8))  # all weight on the most negative offset
+        left, right = _shifted_pair(64, 128, 9)
+        d = m(left, right)
+        s = m.sgbm(left, right)
+    big = s >= 3.0
+    diff = (d - s)[big]
+    assert float(diff.min()) > -2.0 - 1e-3 and float(diff.max()) < 0.0  # within -K * step = -2 px
+    assert float(diff.mean()) < -1.9
+
+
 def test_untrained_equals_sgbm_and_recovers_shift(net):
     left, right = _shifted_pair(64, 128, 9)
     with torch.no_grad():
@@ -61,9 +75,10 @@ def test_untrained_equals_sgbm_and_recovers_shift(net):
     assert abs(float(core.median()) - 9.0) < 0.25
 
 
-def test_gradient_reaches_every_parameter_and_batch_independent():
+@pytest.mark.parametrize("offsets", [4, 0])
+def test_gradient_reaches_every_parameter_and_batch_independent(offsets):
     torch.manual_seed(1)
-    m = SGBMRefineNet()
+    m = SGBMRefineNet(RefineConfig(local_offsets=offsets))
     with torch.no_grad():  # leave the zero init so that every layer gets gradient
         m.head.weight.normal_(0, 0.01)
     left, right = _shifted_pair(48, 96, 5, seed=2)
@@ -83,16 +98,17 @@ def test_gradient_reaches_every_parameter_and_batch_independent():
     assert torch.allclose(both[:1], a, atol=1e-5)
 
 
-def test_weights_round_trip(tmp_path):
+@pytest.mark.parametrize("offsets", [4, 0])
+def test_weights_round_trip(tmp_path, offsets):
     torch.manual_seed(2)
-    m = SGBMRefineNet(RefineConfig(channels=(8, 8, 16, 16)))
+    m = SGBMRefineNet(RefineConfig(channels=(8, 8, 16, 16), local_offsets=offsets))
     with torch.no_grad():
         for p in m.parameters():
             p.normal_(0, 0.05)
     path = tmp_path / "w.pt"
     save_weights(m, path, meta={"x": 1}, half=False)
     back = load_backbone("compact-sgbm", weights=path)
-    assert back.config.channels == (8, 8, 16, 16)
+    assert back.config.channels == (8, 8, 16, 16) and back.config.local_offsets == offsets
     left, right = _shifted_pair(32, 64, 4)
     with torch.no_grad():
         assert torch.allclose(back(left, right), m(left, right), atol=1e-5)
