@@ -120,7 +120,8 @@ def synth_part(args, work: Path) -> dict:
     out["weights"] = wname
     for name, losses in runs.items():
         model = copy.deepcopy(model0)
-        cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0)
+        cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0,
+                        w_ms=args.edge_weight, w_c=args.edge_weight)
         t0 = time.perf_counter()
         res = run_ttt(seq, seq.gt_poses, model, cfg, work / f"synth_{len(losses)}")
         secs = time.perf_counter() - t0
@@ -154,6 +155,7 @@ def main() -> None:
     ap.add_argument("--synth-frames", type=int, default=20)
     ap.add_argument("--synth-epochs", type=int, default=10)
     ap.add_argument("--weights", type=Path, default=None)
+    ap.add_argument("--edge-weight", type=float, default=1.0, help="w_ms = w_c for the synthetic runs")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--skip-kitti", action="store_true")
     ap.add_argument("--skip-synth", action="store_true")
