@@ -9,45 +9,7 @@ from typing import Optional
 import typer
 
 from .main import app
-
-
-class _DepthProgress:
-    """Rich progress bars on stderr showing the running TTT loss."""
-
-    def __init__(self) -> None:
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self._console = Console(stderr=True)
-        self._bar = Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-            TextColumn("{task.fields[metrics]}"), console=self._console,
-        )
-        self._task = None
-        self._started = False
-
-    def start(self, stage: str, total: int | None = None) -> None:
-        if not self._started:
-            self._bar.start()
-            self._started = True
-        self._task = self._bar.add_task(stage, total=total, metrics="")
-
-    def advance(self, n: int = 1, **metrics: float) -> None:
-        if self._task is not None:
-            text = "  ".join(f"{k} {v:.4g}" for k, v in metrics.items())
-            self._bar.update(self._task, advance=n, metrics=text)
-
-    def end(self) -> None:
-        if self._task is not None:
-            self._bar.stop_task(self._task)
-
-    def warn(self, message: str) -> None:
-        self._console.print(f"[yellow]warning:[/] {message}")
-
-    def close(self) -> None:
-        if self._started:
-            self._bar.stop()
-            self._started = False
+from .progress import RichProgress
 
 
 @app.command()
@@ -99,12 +61,9 @@ def depth(
     elif sequence.gt_poses is not None:
         T_wc, pose_src = sequence.gt_poses, "gt"
     model = load_backbone(backbone, weights, device)
-    prog = _DepthProgress()
-    try:
+    with RichProgress() as prog:
         res = run_depth_stage(sequence, out, model, cfg, T_wc, ttt=not no_ttt, npy=npy, poses_source=pose_src,
                               backbone=backbone, weights=str(weights) if weights else None, progress=prog)
-    finally:
-        prog.close()
     typer.echo(f"wrote {res.frames} depth maps to {out / 'depth'} in {res.seconds:.1f} s")
     if res.ttt_result is not None:
         e = res.ttt_result.epochs

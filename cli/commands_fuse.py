@@ -8,54 +8,7 @@ from typing import List, Optional
 import typer
 
 from .main import app
-
-
-class RichProgress:
-    """The :class:`ecsv_recon.progress.Progress` protocol drawn with rich progress bars."""
-
-    def __init__(self, console) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.console = console
-        self.bars = Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(),
-                             TimeElapsedColumn(), TextColumn("{task.fields[info]}"), console=console,
-                             transient=False)
-        self.task = None
-        self.warnings: list[str] = []
-
-    def __enter__(self) -> "RichProgress":
-        self.bars.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.bars.stop()
-
-    def start(self, stage: str, total: int | None = None) -> None:
-        if self.task is not None:
-            self.end()
-        self.task = self.bars.add_task(stage, total=total if total else None, info="")
-        if total == 0:
-            self.bars.update(self.task, total=1, completed=1)
-
-    def advance(self, n: int = 1, **metrics: float) -> None:
-        if self.task is None:
-            return
-        info = "  ".join(f"{k}={v:.3g}" for k, v in metrics.items())
-        self.bars.update(self.task, advance=n, info=info)
-
-    def end(self) -> None:
-        if self.task is None:
-            return
-        t = self.bars.tasks[-1]
-        if t.total is None:
-            self.bars.update(self.task, total=max(t.completed, 1), completed=max(t.completed, 1))
-        else:
-            self.bars.update(self.task, completed=t.total)
-        self.task = None
-
-    def warn(self, message: str) -> None:
-        self.warnings.append(message)
-        self.console.print(f"[yellow]warning:[/] {message}")
+from .progress import RichProgress
 
 
 @app.command()

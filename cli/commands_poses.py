@@ -8,48 +8,7 @@ from typing import Optional
 import typer
 
 from .main import app
-
-
-class RichProgress:
-    """:class:`ecsv_recon.progress.Progress` drawn as rich progress bars on stderr."""
-
-    def __init__(self) -> None:
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self._console = Console(stderr=True)
-        self._bar = Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-            TextColumn("{task.fields[metrics]}"), console=self._console, transient=False,
-        )
-        self._task = None
-
-    def start(self, stage: str, total: int | None = None) -> None:
-        if self._task is None:
-            self._bar.start()
-        else:
-            self._bar.stop_task(self._task)
-        self._task = self._bar.add_task(stage, total=total, metrics="")
-
-    def advance(self, n: int = 1, **metrics: float) -> None:
-        if self._task is not None:
-            text = "  ".join(f"{k.replace('_', ' ')} {v:.1f}" for k, v in metrics.items())
-            self._bar.update(self._task, advance=n, metrics=text)
-
-    def end(self) -> None:
-        if self._task is not None:
-            task = self._bar.tasks[-1]
-            if task.total is None:
-                self._bar.update(self._task, total=task.completed or 1, completed=task.completed or 1)
-            self._bar.stop_task(self._task)
-
-    def warn(self, message: str) -> None:
-        self._console.print(f"[yellow]warning:[/] {message}")
-
-    def close(self) -> None:
-        if self._task is not None:
-            self._bar.stop()
-            self._task = None
+from .progress import RichProgress
 
 
 def _crash_as_user_error(exc: RuntimeError) -> None:
@@ -77,15 +36,13 @@ def poses(
     from ecsv_recon.poses import estimate_poses, write_pose_result
 
     sequence = open_sequence(seq, layout)
-    progress = RichProgress()
     try:
-        res = estimate_poses(sequence, backend, vocab=vocab, progress=progress,
-                             work_dir=out / "work" / backend if keep_work else None)
+        with RichProgress() as progress:
+            res = estimate_poses(sequence, backend, vocab=vocab, progress=progress,
+                                 work_dir=out / "work" / backend if keep_work else None)
     except RuntimeError as exc:
         _crash_as_user_error(exc)
         raise
-    finally:
-        progress.close()
     paths = write_pose_result(res, out, sequence.timestamps)
     if res.n_valid == 0:
         from collections import Counter
@@ -119,13 +76,11 @@ def compare_poses_cmd(
 
     sequence = open_sequence(seq, layout)
     backends = ("orbslam3", "colmap-rig") + (("colmap",) if mono else ())
-    progress = RichProgress()
     try:
-        rows = compare_poses(sequence, out, backends, vocab=vocab, progress=progress, keep_work=keep_work)
+        with RichProgress() as progress:
+            rows = compare_poses(sequence, out, backends, vocab=vocab, progress=progress, keep_work=keep_work)
     except RuntimeError as exc:
         _crash_as_user_error(exc)
         raise
-    finally:
-        progress.close()
     typer.echo(comparison_markdown(rows, sequence))
     typer.echo(f"wrote {out / 'compare_poses.md'} and {out / 'compare_poses.json'}")
