@@ -14,6 +14,10 @@ Registry :data:`BACKBONES`:
 - ``compact`` (default): :class:`~ecsv_recon.depth.compact.CompactStereoNet`, the project's
   net (~0.4M parameters), with weights shipped in ``ecsv_recon/data/backbone_compact.pt``
   (reproduced by ``ecsv-recon train-backbone``).
+- ``compact-sgbm``: :class:`~ecsv_recon.depth.refine.SGBMRefineNet`, OpenCV SGBM refined
+  by a small learned U-Net (differentiable w.r.t. its parameters); weights would ship in
+  ``ecsv_recon/data/backbone_compact_sgbm.pt`` but do not (trained on synthetic pairs it did
+  not beat SGBM on the real GT pairs, docs/backbone.md); bring ``weights=``.
 - ``psmnet``: :class:`~ecsv_recon.depth.psmnet.PSMNet` (stacked hourglass, 5.2M
   parameters, for GPUs); no weights ship, bring them with ``weights=`` (the official
   PSMNet checkpoints load as they are).
@@ -48,7 +52,7 @@ class BackboneSpec:
 
 BACKBONES: dict[str, BackboneSpec] = {
     "compact": BackboneSpec("compact", "2D-correlation net, ~0.4M params, CPU test-time training", True, SHIPPED_COMPACT),
-    "compact-sgbm": BackboneSpec("compact-sgbm", "SGBM + learned residual U-Net refinement, ~0.14M params", True,
+    "compact-sgbm": BackboneSpec("compact-sgbm", "SGBM + learned U-Net refinement, ~0.14M params (no weights ship)", True,
                                  SHIPPED_COMPACT_SGBM),
     "psmnet": BackboneSpec("psmnet", "PSMNet stacked hourglass, 5.2M params, bring weights (GPU)", True, None),
     "sgbm": BackboneSpec("sgbm", "OpenCV StereoSGBM, non-learned baseline", False, None),
@@ -107,7 +111,8 @@ def load_backbone(name: str = "compact", weights: Path | None = None, device: st
         )
     if not path.is_file():
         if weights is None:
-            raise UserError(f"shipped weights of '{name}' are missing; run `ecsv-recon train-backbone {path}`", path)
+            flag = "" if name == "compact" else f" --backbone {name}"
+            raise UserError(f"shipped weights of '{name}' are missing; run `ecsv-recon train-backbone {path}{flag}`", path)
         raise InputError("weights file not found", path)
     model = _load_weights_file(name, path)
     return model.to(dev).eval()
