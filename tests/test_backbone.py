@@ -43,7 +43,7 @@ def val_pairs():
 
 
 def test_registry_names():
-    assert set(BACKBONES) == {"compact", "psmnet", "sgbm"}
+    assert set(BACKBONES) == {"compact", "compact-sgbm", "psmnet", "sgbm"}
     assert BACKBONES["compact"].shipped_weights == SHIPPED_COMPACT
 
 
