@@ -19,7 +19,7 @@ from ..export.report import (
     write_report,
 )
 from .rundir import RunDir
-from .stages import STAGES, depth_path, final_depth_kind, ingest_info, load_input, load_mask, load_poses
+from .stages import STAGES, lost_ranges, depth_path, final_depth_kind, ingest_info, load_input, load_mask, load_poses
 
 
 def _fmt(x, digits: int = 4) -> str:
@@ -57,6 +57,11 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     depth_max = fsum["params"]["depth_max"]
     metrics: dict = {"consistency": csum, "fusion": fsum}
     notes = list(poses.notes)
+    lost = lost_ranges(poses.valid)
+    if lost:
+        spans = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in lost)
+        notes.append(f"tracking lost (no pose, not fused) for frames {spans}: {int((~poses.valid).sum())} of "
+                     f"{len(poses.valid)}")
     tables: dict[str, list[list[str]]] = {}
     figures: dict[str, bytes] = {}
 

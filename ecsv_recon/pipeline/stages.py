@@ -239,6 +239,10 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
         use[:a] = False
         use[b + 1:] = False
         notes.append(f"{len(result.segments)} tracked segments; fusing the largest (frames {a}-{b})")
+    motion = motion_warning(result.T_wc[use], seq.rig.baseline)
+    if motion:
+        notes.append(motion)
+        progress.warn(motion)
     T = np.where(valid[:, None, None], result.T_wc, np.nan)
     npz = run.path("poses", "poses.npz")
     with atomic_path(npz) as tmp:
@@ -248,13 +252,36 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
     atomic_write_text(meta, json.dumps({"backend": result.backend, "notes": notes,
                                         "segments": [list(s) for s in result.segments]}, indent=1))
     progress.end()
-    lost = _lost_ranges(valid)
+    lost = lost_ranges(valid)
     return StageOutput(files + [npz, meta], {"backend": result.backend, "frames": n, "posed": int(valid.sum()),
                                              "used": int(use.sum()), "segments": len(result.segments),
                                              "lost_ranges": lost, "notes": notes})
 
 
-def _lost_ranges(valid: np.ndarray) -> list[list[int]]:
+def motion_warning(T_wc: np.ndarray, baseline: float) -> str | None:
+    """A message when the posed frames ``(N, 4, 4)`` barely move or only rotate, else None.
+
+    Stereo still gives metric depth per frame, but temporal pairs then carry no parallax:
+    L^T cannot correct depth (a pure rotation maps pixels by a homography, whatever the
+    depth), and the multi-view consistency check only compares stereo depth with itself.
+    """
+    if len(T_wc) < 2:
+        return None
+    centres = T_wc[:, :3, 3]
+    travel = float(np.linalg.norm(centres - centres[0], axis=1).max())
+    cos = (np.einsum("nij,ij->n", T_wc[:, :3, :3], T_wc[0, :3, :3]) - 1.0) / 2.0
+    turn = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max())
+    if travel >= 0.5 * baseline:
+        return None
+    if turn < 2.0:
+        return (f"the camera hardly moves ({travel:.3f} m, {turn:.1f} deg over {len(T_wc)} frames): temporal "
+                "consistency has no parallax to work with; depth and mesh come from stereo alone")
+    return (f"the camera rotates in place ({turn:.0f} deg, {travel:.3f} m of travel): temporal pairs carry no "
+            "parallax, so L^T cannot correct depth; depth and mesh come from stereo alone")
+
+
+def lost_ranges(valid: np.ndarray) -> list[list[int]]:
+    """Inclusive ``[first, last]`` frame ranges where ``valid (N,)`` is False."""
     out, start = [], None
     for i, v in enumerate(list(valid) + [True]):
         if not v and start is None:

@@ -1,0 +1,63 @@
+"""Degenerate footage: tracking loss mid-clip, a static camera, pure rotation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ecsv_recon.config import load_config
+from ecsv_recon.geometry import make_pose
+from ecsv_recon.pipeline import RunDir, run_pipeline
+from ecsv_recon.pipeline.stages import load_poses, lost_ranges, motion_warning
+from ecsv_recon.synth import get_preset, render_sequence
+
+
+def _yaw(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def test_motion_warning_static_rotation_and_driving():
+    static = np.tile(np.eye(4), (10, 1, 1))
+    assert "hardly moves" in motion_warning(static, baseline=0.5)
+    rotating = np.stack([make_pose(_yaw(3.0 * i), [0.001 * i, 0, 0]) for i in range(10)])
+    assert "rotates in place (27 deg" in motion_warning(rotating, baseline=0.5)
+    driving = np.stack([make_pose(np.eye(3), [0, 0, 0.8 * i]) for i in range(10)])
+    assert motion_warning(driving, baseline=0.5) is None
+    assert motion_warning(static[:1], baseline=0.5) is None
+
+
+def test_lost_ranges():
+    valid = np.array([1, 0, 0, 1, 1, 0, 1, 0], bool)
+    assert lost_ranges(valid) == [[1, 2], [5, 5], [7, 7]]
+    assert lost_ranges(np.ones(4, bool)) == []
+
+
+def test_tracking_gap_is_flagged_segmented_and_reported(tmp_path):
+    """Black frames 10-13 in a 26-frame drive: ORB-SLAM3 loses track and starts a new map.
+
+    The lost frames get no pose (never filled in), only the largest tracked segment is
+    fused, and the report lists the lost range.
+    """
+    preset = get_preset("street", frames=26, width=416, height=128, supersample=1, blackout=(10, 13))
+    seq = render_sequence(tmp_path / "seq", preset, seed=4)
+    cfg = load_config(None, ["poses.backend=orbslam3", "ttt.enabled=false", "depth.backend=sgbm",
+                             "ingest.width=416", "ingest.height=128"])
+    summary = run_pipeline(seq, tmp_path / "run", cfg)
+    poses = load_poses(RunDir(tmp_path / "run"))
+    assert not poses.valid[10:14].any()
+    assert np.isnan(poses.T_wc[10:14]).all()
+    assert poses.valid[:10].sum() >= 8 and poses.valid[14:].sum() >= 9
+    assert len(poses.segments) >= 2
+    a, b = max(poses.segments, key=lambda s: poses.valid[s[0]:s[1] + 1].sum())
+    used = np.nonzero(poses.use)[0]
+    assert used.min() >= a and used.max() <= b  # only the largest segment is fused
+    assert used.max() < 10 or used.min() > 13  # never across the gap
+    states = json.loads((tmp_path / "run" / "poses" / "orbslam3.frames.json").read_text())
+    rows = states["frames"] if isinstance(states, dict) else states
+    assert all(not r["valid"] for r in rows[10:14])
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "tracking lost" in report and "10-1" in report
+    assert summary.mesh_vertices > 0
