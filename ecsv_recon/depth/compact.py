@@ -147,15 +147,7 @@ class CompactStereoNet(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """``(B,3,H,W)``, ``(B,3,H,W)`` in [0,1] -> ``(B,1,H,W)`` left disparity (pixels, > 0)."""
-        _check_pair(left, right)
-        h, w = left.shape[-2:]
-        m = self.PAD_MULTIPLE
-        ph, pw = (-h) % m, (-w) % m
-        if ph or pw:
-            left = F.pad(left, (0, pw, 0, ph), mode="replicate")
-            right = F.pad(right, (0, pw, 0, ph), mode="replicate")
-        disp, _ = self._forward_padded(left, right)
-        return disp[..., :h, :w]
+        return self.forward_with_coarse(left, right)[0]
 
     def forward_with_coarse(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Like :meth:`forward`, plus the soft-argmin disparity before refinement, upsampled to
