@@ -16,13 +16,16 @@ Convention
 Pairs: left-right ``(i_l, i_r)`` for every frame; temporal ``(i_l, j_l)`` from
 :func:`consecutive_pairs` (KITTI-like forward motion) or :func:`hierarchical_pairs`
 (CVDE's scheme for slow hand-held video). Both directions of every pair are computed.
-Results are cached per pair in ``<work_dir>/flow/<method>_<W>x<H>/`` as compressed npz.
+Results are cached per pair in ``<work_dir>/flow/<method>_<W>x<H>/`` as compressed npz;
+:meth:`FlowCache.load` reads one pair at a time, so TTT holds only the pairs of its
+current step in memory.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -168,23 +171,46 @@ class FlowCache:
     def key_t(i: int, j: int) -> str:
         return f"t_{i:06d}_{j:06d}"
 
-    def get(self, key: str, a: np.ndarray, b: np.ndarray) -> PairFlow:
-        """Cached flow for ``key`` or compute it from images ``a``, ``b`` and store it."""
-        path = self.root / f"{key}.npz"
-        if path.is_file():
-            try:
-                with np.load(path) as z:
-                    pf = PairFlow(z["flow_ab"], z["flow_ba"], z["mask_ab"].astype(bool), z["mask_ba"].astype(bool))
-                if pf.flow_ab.shape[:2] == a.shape[:2]:
-                    self.hits += 1
-                    return pf
-            except (OSError, KeyError, ValueError):
-                pass  # unreadable cache entry: recompute
+    def path(self, key: str) -> Path:
+        """The cache file of ``key``."""
+        return self.root / f"{key}.npz"
+
+    def has(self, key: str) -> bool:
+        """True when an entry for ``key`` exists (its content is checked by :meth:`load`)."""
+        return self.path(key).is_file()
+
+    def load(self, key: str, shape: tuple[int, int] | None = None) -> PairFlow | None:
+        """The cached flow of ``key``, or ``None`` when missing, unreadable or not ``(H, W) = shape``.
+
+        Reads one file; nothing is kept in memory by the cache.
+        """
+        path = self.path(key)
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path) as z:
+                pf = PairFlow(z["flow_ab"], z["flow_ba"], z["mask_ab"].astype(bool), z["mask_ba"].astype(bool))
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+            return None  # unreadable cache entry
+        if shape is not None and pf.flow_ab.shape[:2] != tuple(shape):
+            return None
+        return pf
+
+    def put(self, key: str, a: np.ndarray, b: np.ndarray) -> PairFlow:
+        """Compute the flow of images ``a``, ``b`` and store it under ``key`` (atomically)."""
         pf = PairFlow.compute(a, b, self.preset, self.fb_threshold)
-        with atomic_path(path) as tmp:
+        with atomic_path(self.path(key)) as tmp:
             np.savez_compressed(tmp, flow_ab=pf.flow_ab, flow_ba=pf.flow_ba, mask_ab=pf.mask_ab, mask_ba=pf.mask_ba)
         self.misses += 1
         return pf
+
+    def get(self, key: str, a: np.ndarray, b: np.ndarray) -> PairFlow:
+        """Cached flow for ``key`` or compute it from images ``a``, ``b`` and store it."""
+        pf = self.load(key, a.shape[:2])
+        if pf is not None:
+            self.hits += 1
+            return pf
+        return self.put(key, a, b)
 
 
 def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:

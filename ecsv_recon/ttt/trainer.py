@@ -1,10 +1,28 @@
 """Test-time training (TTT) of a stereo backbone on one sequence, and depth inference.
 
-Pipeline (:func:`run_ttt`): resize every stereo pair to the working size, compute DIS flow
-and consistency masks for the left-right pairs and the temporal pairs (cached in
-``work_dir/flow``), predict the initial depth ``D^0`` with the frozen starting weights
-(cached in ``work_dir/ttt/d0.npz``), fix the edge masks from ``D^0``, then optimise the
-enabled losses with Adam for ``epochs`` epochs, writing a checkpoint after every epoch.
+Pipeline (:func:`run_ttt`): compute DIS flow and consistency masks for the left-right pairs
+and the temporal pairs once into the disk cache ``work_dir/flow`` (one npz per pair; the
+pipeline's ``flow`` stage usually did this already), predict the initial depth ``D^0`` with
+the frozen starting weights a batch of 4 frames at a time into ``work_dir/ttt/d0.npy``
+(uncompressed ``(N, H, W)`` float32, key and shape in ``d0.json``), fix the sequence-wide
+edge thresholds from ``D^0`` in a streaming pass, then optimise the enabled losses with
+Adam for ``epochs`` epochs, writing a checkpoint after every epoch.
+
+Memory
+------
+Nothing per frame is held for the whole sequence: each step reads its frames (uint8, a
+small LRU of :class:`FrameReader`), the flow files of its pairs, the ``D^0`` maps of its
+frames (:class:`DepthStore`, a seek and a read) and computes their edge masks on the spot.
+Peak memory thus follows the step size (``pairs_per_step``) and the resolution, not ``N``.
+The edge thresholds are sequence-wide quantiles (``1 - edge_share`` of ``|g_h[D^0]|`` and
+``1 - edge_share / 2`` of the ratio gradients, with floors; see
+:func:`ecsv_recon.ttt.losses.edge_thresholds`). They come from a bounded, seeded sample
+(:func:`streaming_edge_thresholds`): per frame, scale and statistic all finite values when
+there are at most ``max(256, 500000 // N)`` of them, else that many drawn without
+replacement with ``numpy.random.default_rng([0, frame, h, stat])``. Short clips thus get
+the exact quantile; long ones a deterministic estimate from at most 500 000 values per
+scale (rank error ~3e-4 at the 95 % quantile). ``edge_share`` in the result is the exact
+selected share, accumulated in a second streaming pass.
 
 Convention
 ----------
@@ -33,7 +51,8 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Iterator
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -41,7 +60,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, InputError
-from ..io.atomic import atomic_path
+from ..io.atomic import atomic_path, atomic_write_text
 from ..io.images import to_rgb
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
@@ -121,7 +140,8 @@ class TTTResult:
     """What :func:`run_ttt` returns.
 
     ``epochs``: one dict per epoch (``epoch``, ``loss``, ``lr``/``t``/``ms``/``c`` means,
-    ``steps``, ``skipped``, ``seconds``). ``d0``: ``(N, H, W)`` float32 initial depth.
+    ``steps``, ``skipped``, ``seconds``). ``d0``: ``(N, H, W)`` float32 initial depth, a
+    read-only memory map of ``work_dir/ttt/d0.npy`` (pages load only as they are touched).
     ``state_dict``: the final weights (CPU tensors).
     """
 
@@ -173,14 +193,6 @@ def _check_poses(T_wc: np.ndarray, n: int) -> np.ndarray:
     return T_wc
 
 
-@torch.no_grad()
-def _predict_all(model, imgs_l: torch.Tensor, imgs_r: torch.Tensor, batch: int = 4) -> torch.Tensor:
-    out = []
-    for k in range(0, len(imgs_l), batch):
-        out.append(model(imgs_l[k : k + batch], imgs_r[k : k + batch]))
-    return torch.cat(out)
-
-
 def weights_fingerprint(model: torch.nn.Module) -> str:
     """Short hash of a model's weights (so caches of D^0 and checkpoints follow the start weights)."""
     h = hashlib.sha1()
@@ -225,6 +237,174 @@ def _plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.r
     return steps
 
 
+# ----------------------------------------------------------------------------- streaming storage
+class FrameReader:
+    """Working-size uint8 RGB frames ``(H, W, 3)`` read on demand from ``seq`` (resized to
+    ``size``), with a small LRU of the last ``capacity`` frames: memory O(capacity), not O(N).
+    ``seconds`` accumulates the reading time."""
+
+    def __init__(self, seq: StereoSequence, size: tuple[int, int], capacity: int = 12) -> None:
+        self.seq, self.size, self.capacity = seq, size, max(1, capacity)
+        self._lru: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.seconds = 0.0
+
+    def pair(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(left, right)`` of frame ``i``."""
+        if i in self._lru:
+            self._lru.move_to_end(i)
+            return self._lru[i]
+        t0 = time.perf_counter()
+        f = self.seq.frame(i)
+        p = (to_rgb(resize_image(f.left, self.size)), to_rgb(resize_image(f.right, self.size)))
+        self.seconds += time.perf_counter() - t0
+        self._lru[i] = p
+        while len(self._lru) > self.capacity:
+            self._lru.popitem(last=False)
+        return p
+
+    def tensors(self, frames: list[int], device) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, 3, H, W)`` float tensors in [0, 1] (left, right) of ``frames``."""
+        ps = [self.pair(i) for i in frames]
+        return _to_tensor(np.stack([p[0] for p in ps]), device), _to_tensor(np.stack([p[1] for p in ps]), device)
+
+
+class DepthStore:
+    """``(N, H, W)`` float32 maps in one uncompressed ``.npy`` file, written in order batch by
+    batch and read back frame by frame (a seek and a read, nothing mapped), so neither side
+    holds more than a batch. A side file ``<name>.json`` records the run key and the shape;
+    it is written after the array, so an interrupted write is never taken as complete."""
+
+    def __init__(self, path: Path, shape: tuple[int, int, int]) -> None:
+        self.path = Path(path)
+        self.meta_path = self.path.with_suffix(".json")
+        self.shape = tuple(int(x) for x in shape)
+        self._offset: int | None = None
+
+    def valid(self, key: str) -> bool:
+        """True when the stored maps belong to ``key`` and have this shape, complete."""
+        try:
+            meta = json.loads(self.meta_path.read_text())
+            if meta.get("key") != key or tuple(meta.get("shape", ())) != self.shape:
+                return False
+            off = self._header_offset()
+        except (OSError, ValueError, KeyError):
+            return False
+        n, h, w = self.shape
+        return self.path.stat().st_size == off + n * h * w * 4
+
+    def _header_offset(self) -> int:
+        if self._offset is None:
+            with open(self.path, "rb") as f:
+                version = np.lib.format.read_magic(f)
+                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, fortran, dtype = read_header(f)
+                if tuple(shape) != self.shape or fortran or dtype != np.dtype("<f4"):
+                    raise ValueError(f"{self.path}: unexpected array {shape} {dtype}")
+                self._offset = f.tell()
+        return self._offset
+
+    def write(self, key: str, batches: Iterator[np.ndarray]) -> None:
+        """Write the maps from ``batches`` (each ``(b, H, W)``, in frame order), then the key."""
+        n, h, w = self.shape
+        self.meta_path.unlink(missing_ok=True)
+        self._offset = None
+        written = 0
+        with atomic_path(self.path) as tmp:
+            with open(tmp, "wb") as f:
+                np.lib.format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False, "shape": (n, h, w)})
+                for b in batches:
+                    b = np.ascontiguousarray(b, dtype="<f4")
+                    if b.shape[1:] != (h, w):
+                        raise ValueError(f"depth batch of shape {b.shape}, expected (b, {h}, {w})")
+                    f.write(b.tobytes())
+                    written += len(b)
+            if written != n:
+                raise ValueError(f"{written} depth maps written, expected {n}")
+        atomic_write_text(self.meta_path, json.dumps({"key": key, "shape": list(self.shape)}))
+
+    def read(self, frames: list[int]) -> np.ndarray:
+        """``(len(frames), H, W)`` float32 maps of ``frames``."""
+        n, h, w = self.shape
+        off = self._header_offset()
+        out = np.empty((len(frames), h, w), np.float32)
+        with open(self.path, "rb") as f:
+            for k, i in enumerate(frames):
+                f.seek(off + int(i) * h * w * 4)
+                out[k] = np.frombuffer(f.read(h * w * 4), "<f4").reshape(h, w)
+        return out
+
+    def array(self) -> np.ndarray:
+        """All maps as a read-only memory map ``(N, H, W)`` (pages load as they are touched)."""
+        return np.load(self.path, mmap_mode="r")
+
+
+EDGE_SAMPLE_CAP = 500_000
+"""Most gradient values kept per scale and statistic for the sequence-wide edge quantiles."""
+EDGE_SAMPLE_MIN = 256
+"""Fewest values kept per frame (when ``EDGE_SAMPLE_CAP / N`` is smaller)."""
+
+
+def streaming_edge_thresholds(
+    read: Callable[[list[int]], np.ndarray], n: int, scales: tuple[int, ...], share: float, ms_floor: float, c_floor: float,
+    batch: int = 8,
+) -> L.EdgeThresholds:
+    """Sequence-wide edge thresholds (as :func:`ecsv_recon.ttt.losses.edge_thresholds`) in
+    one streaming pass over the ``n`` maps, ``read(frames) -> (b, H, W)``.
+
+    Per frame, scale and statistic (``|g_h|`` for L^MS; the x and y ratio gradients together
+    for L^C) the finite values are kept whole when there are at most
+    ``k = max(EDGE_SAMPLE_MIN, EDGE_SAMPLE_CAP // n)`` of them, else ``k`` of them drawn
+    without replacement with ``numpy.random.default_rng([0, frame, h, stat])``; the quantile
+    is taken over the pooled values (numpy's linear interpolation). Memory is bounded by
+    ``EDGE_SAMPLE_CAP`` values per scale and statistic, the result is deterministic, and for
+    short clips (``n * pixels <= EDGE_SAMPLE_CAP``) it is the exact quantile.
+    """
+    k = max(EDGE_SAMPLE_MIN, EDGE_SAMPLE_CAP // max(n, 1))
+    pools: dict[tuple[int, int], list[np.ndarray]] = {(h, s): [] for h in scales for s in (0, 1)}
+
+    def keep(x: np.ndarray, frame: int, h: int, stat: int) -> np.ndarray:
+        x = x[np.isfinite(x)]
+        if x.size > k:
+            x = x[np.random.default_rng([0, frame, h, stat]).choice(x.size, k, replace=False)]
+        return x.astype(np.float32)
+
+    with torch.no_grad():
+        for b0 in range(0, n, batch):
+            frames = list(range(b0, min(b0 + batch, n)))
+            d = torch.from_numpy(read(frames))[:, None]
+            for h in scales:
+                gx, gy = L.si_gradient(d, h)
+                mag = torch.sqrt(gx**2 + gy**2).numpy()
+                rx, ry = L.ratio_gradient(d, h)
+                rx, ry = rx.numpy(), ry.numpy()
+                for k_, f in enumerate(frames):
+                    pools[(h, 0)].append(keep(mag[k_].ravel(), f, h, 0))
+                    pools[(h, 1)].append(keep(np.concatenate([rx[k_].ravel(), ry[k_].ravel()]), f, h, 1))
+
+    def quantile(vals: list[np.ndarray], q: float) -> float:
+        x = np.concatenate(vals) if vals else np.empty(0, np.float32)
+        return float(np.quantile(x.astype(np.float64), q)) if x.size else float("inf")
+
+    ms = {h: max(ms_floor, quantile(pools[(h, 0)], 1.0 - share)) for h in scales}
+    c = {h: max(c_floor, quantile(pools[(h, 1)], 1.0 - share / 2)) for h in scales}
+    return L.EdgeThresholds(tuple(scales), ms, c)
+
+
+def streaming_edge_share(read: Callable[[list[int]], np.ndarray], n: int, thr: L.EdgeThresholds, batch: int = 8) -> dict[int, tuple[float, float]]:
+    """Share of the sequence's pixels selected per scale, ``(L^MS mask, L^C x-or-y mask)``,
+    accumulated over batches of maps ``read(frames) -> (b, H, W)``."""
+    sums = {h: [0.0, 0.0] for h in thr.scales}
+    count = {h: 0 for h in thr.scales}
+    for b0 in range(0, n, batch):
+        frames = list(range(b0, min(b0 + batch, n)))
+        em = L.edge_masks(torch.from_numpy(read(frames))[:, None], thr)
+        for h in thr.scales:
+            sums[h][0] += float(em.ms[h].sum())
+            sums[h][1] += float((em.cx[h] | em.cy[h]).sum())
+            count[h] += em.ms[h].numel()
+    return {h: (sums[h][0] / count[h], sums[h][1] / count[h]) if count[h] else (0.0, 0.0) for h in thr.scales}
+
+
 # ----------------------------------------------------------------------------- TTT
 def run_ttt(
     seq: StereoSequence,
@@ -267,18 +447,18 @@ def run_ttt(
     W, H = cfg.size
     rig = seq.rig.scaled(W, H)
 
-    # --- preprocessing: frames, flows, masks
-    t0 = time.perf_counter()
-    lefts, rights = load_frames(seq, cfg.size)
-    timings["read_frames_s"] = time.perf_counter() - t0
+    # --- preprocessing: flows and masks, computed once into the disk cache (nothing kept)
+    frames_io = FrameReader(seq, cfg.size, capacity=2 * (cfg.pairs_per_step + 1) + 2)
     t0 = time.perf_counter()
     cache = FlowCache(work_dir, cfg.size, cfg.flow_preset, cfg.fb_threshold, f"{seq.root}|{n}")
-    lr_flow: dict[int, PairFlow] = {}
-    if "lr" in cfg.losses or ("t" in cfg.losses and cfg.joint_mask):
+    need_lr = "lr" in cfg.losses or ("t" in cfg.losses and cfg.joint_mask)
+    if need_lr:
         for i in range(n):
-            lr_flow[i] = cache.get(cache.key_lr(i), lefts[i], rights[i])
+            if cache.has(cache.key_lr(i)):
+                cache.hits += 1
+            else:
+                cache.put(cache.key_lr(i), *frames_io.pair(i))
     tpairs: list[tuple[int, int]] = []
-    t_flow: dict[tuple[int, int], PairFlow] = {}
     if "t" in cfg.losses:
         ok = valid_pose_mask(T_wc)
         all_pairs = make_pairs(n, cfg.pairs)
@@ -286,52 +466,50 @@ def run_ttt(
         if len(tpairs) < len(all_pairs):
             notes.append(f"{len(all_pairs) - len(tpairs)} temporal pair(s) dropped: a frame has no pose")
         for i, j in tpairs:
-            t_flow[(i, j)] = cache.get(cache.key_t(i, j), lefts[i], lefts[j])
+            if cache.has(cache.key_t(i, j)):
+                cache.hits += 1
+            else:
+                cache.put(cache.key_t(i, j), frames_io.pair(i)[0], frames_io.pair(j)[0])
     timings["flow_s"] = time.perf_counter() - t0
     timings["flow_cache_hits"] = float(cache.hits)
 
-    imgs_l = _to_tensor(lefts, device)
-    imgs_r = _to_tensor(rights, device)
+    def load_flow(key: str, a: int, b: int, side: str) -> PairFlow:
+        """One cached pair (recomputed if its file turned out unreadable)."""
+        pf = cache.load(key, (H, W))
+        if pf is None:
+            img_b = frames_io.pair(b)[1] if side == "lr" else frames_io.pair(b)[0]
+            pf = cache.put(key, frames_io.pair(a)[0], img_b)
+        return pf
+
     f_l, f_r, base = float(rig.K_left[0, 0]), float(rig.K_right[0, 0]), rig.baseline
 
-    # --- D^0 (frozen) and edge masks
+    # --- D^0 (frozen, on disk, predicted a batch at a time) and the edge thresholds
     model.eval()
     run_key = f"{cfg.key()}|{weights_fingerprint(model)}|{seq.root}|{n}"
     ttt_dir = work_dir / "ttt"
-    d0_path = ttt_dir / "d0.npz"
+    d0_store = DepthStore(ttt_dir / "d0.npy", (n, H, W))
     t0 = time.perf_counter()
-    d0 = None
-    if d0_path.is_file():
-        try:
-            with np.load(d0_path) as z:
-                if str(z["key"]) == run_key and z["depth"].shape == (n, H, W):
-                    d0 = z["depth"]
-        except (OSError, KeyError, ValueError):
-            d0 = None
-    if d0 is None:
-        disp0 = _predict_all(model, imgs_l, imgs_r)
-        d0 = disparity_to_depth_t(disp0, f_l, base, cfg.min_disparity)[:, 0].cpu().numpy().astype(np.float32)
-        with atomic_path(d0_path) as tmp:
-            np.savez_compressed(tmp, depth=d0, key=np.array(run_key))
+    if not d0_store.valid(run_key):
+
+        def d0_batches(batch: int = 4) -> Iterator[np.ndarray]:
+            with torch.no_grad():
+                for b0 in range(0, n, batch):
+                    fr = list(range(b0, min(b0 + batch, n)))
+                    il, ir = frames_io.tensors(fr, device)
+                    disp0 = model(il, ir)
+                    yield disparity_to_depth_t(disp0, f_l, base, cfg.min_disparity)[:, 0].cpu().numpy().astype(np.float32)
+
+        d0_store.write(run_key, d0_batches())
     timings["d0_s"] = time.perf_counter() - t0
-    d0_t = torch.from_numpy(d0)[:, None].to(device)
-    thr = L.edge_thresholds(d0_t.cpu(), cfg.scales, cfg.edge_share, cfg.ms_alpha_floor, cfg.c_alpha_floor)
-    masks_all = L.edge_masks(d0_t, thr)
-    edge_share = masks_all.share()
+    t0 = time.perf_counter()
+    thr = streaming_edge_thresholds(d0_store.read, n, cfg.scales, cfg.edge_share, cfg.ms_alpha_floor, cfg.c_alpha_floor)
+    edge_share = streaming_edge_share(d0_store.read, n, thr)
+    timings["edges_s"] = time.perf_counter() - t0
 
-    def flow_t(pf_flow: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(pf_flow).to(device)
+    def q_tensor(i: int, j: int) -> torch.Tensor:
+        """``Q_ji = inv(T_wc[j]) @ T_wc[i]``: camera ``i`` -> camera ``j``."""
+        return torch.as_tensor(np.linalg.inv(T_wc[j]) @ T_wc[i], dtype=torch.float32, device=device)
 
-    lr_t = {i: (flow_t(pf.flow_ab), torch.from_numpy(pf.mask_ab).to(device)) for i, pf in lr_flow.items()}
-    tt: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
-    for (i, j), pf in t_flow.items():
-        m_ij, m_ji = pf.mask_ab, pf.mask_ba
-        if cfg.joint_mask:
-            m_ij = m_ij & lr_flow[i].mask_ab
-            m_ji = m_ji & lr_flow[j].mask_ab
-        Q_ji = np.linalg.inv(T_wc[j]) @ T_wc[i]  # camera i -> camera j
-        tt[(i, j)] = (flow_t(pf.flow_ab), torch.from_numpy(m_ij).to(device), torch.as_tensor(Q_ji, dtype=torch.float32, device=device))
-        tt[(j, i)] = (flow_t(pf.flow_ba), torch.from_numpy(m_ji).to(device), torch.as_tensor(np.linalg.inv(Q_ji), dtype=torch.float32, device=device))
     K_l = torch.as_tensor(rig.K_left, dtype=torch.float32, device=device)[None]
     K_r = torch.as_tensor(rig.K_right, dtype=torch.float32, device=device)[None]
     T_rl = torch.as_tensor(rig.T_rl, dtype=torch.float32, device=device)[None]
@@ -371,34 +549,49 @@ def run_ttt(
         for frames, group, own in plans[epoch]:
             idx = {f: k for k, f in enumerate(frames)}
             need_right = "lr" in cfg.losses and bool(own)
-            disp = model(imgs_l[frames], imgs_r[frames])
+            step_l, step_r = frames_io.tensors(frames, device)
+            lr_step: dict[int, PairFlow] = {}
+
+            def lr_of(f: int) -> PairFlow:
+                if f not in lr_step:
+                    lr_step[f] = load_flow(cache.key_lr(f), f, f, "lr")
+                return lr_step[f]
+
+            disp = model(step_l, step_r)
             depth = disparity_to_depth_t(disp, f_l, base, cfg.min_disparity)
             terms: dict[str, list[torch.Tensor]] = {k: [] for k in LOSS_NAMES}
             if need_right:
                 own_idx = [idx[f] for f in own]
                 with torch.set_grad_enabled(cfg.right_view_grad):
-                    disp_r = predict_right_disparity(model, imgs_l[own], imgs_r[own])
+                    disp_r = predict_right_disparity(model, step_l[own_idx], step_r[own_idx])
                 depth_r = disparity_to_depth_t(disp_r, f_r, base, cfg.min_disparity)
-                fl = torch.stack([lr_t[f][0] for f in own])
-                ml = torch.stack([lr_t[f][1] for f in own])
+                fl = torch.from_numpy(np.stack([lr_of(f).flow_ab for f in own])).to(device)
+                ml = torch.from_numpy(np.stack([lr_of(f).mask_ab for f in own])).to(device)
                 b = len(own)
                 pt = L.pair_loss(depth[own_idx], depth_r, fl, ml, K_l.expand(b, 3, 3), K_r.expand(b, 3, 3), T_rl.expand(b, 4, 4), cfg.lam)
                 terms["lr"].append(pt.loss)
             if group:
                 src, tgt, fls, mks, Qs = [], [], [], [], []
                 for i, j in group:
-                    for a, c in ((i, j), (j, i)):
-                        fl, mk, Q = tt[(a, c)]
-                        src.append(idx[a]); tgt.append(idx[c]); fls.append(fl); mks.append(mk); Qs.append(Q)
+                    pf = load_flow(cache.key_t(i, j), i, j, "t")
+                    m_ij, m_ji = pf.mask_ab, pf.mask_ba
+                    if cfg.joint_mask:
+                        m_ij = m_ij & lr_of(i).mask_ab
+                        m_ji = m_ji & lr_of(j).mask_ab
+                    for a_, c_, fl, mk in ((i, j, pf.flow_ab, m_ij), (j, i, pf.flow_ba, m_ji)):
+                        src.append(idx[a_]); tgt.append(idx[c_]); fls.append(fl); mks.append(mk); Qs.append(q_tensor(a_, c_))
                 b = len(src)
-                pt = L.pair_loss(depth[src], depth[tgt], torch.stack(fls), torch.stack(mks), K_l.expand(b, 3, 3), K_l.expand(b, 3, 3), torch.stack(Qs), cfg.lam)
+                pt = L.pair_loss(depth[src], depth[tgt], torch.from_numpy(np.stack(fls)).to(device),
+                                 torch.from_numpy(np.stack(mks)).to(device), K_l.expand(b, 3, 3), K_l.expand(b, 3, 3),
+                                 torch.stack(Qs), cfg.lam)
                 terms["t"].append(pt.loss)
             if own and ("ms" in cfg.losses or "c" in cfg.losses):
                 own_idx = [idx[f] for f in own]
-                em = masks_all.select(own)
+                d0_own = torch.from_numpy(d0_store.read(own))[:, None].to(device)
+                em = L.edge_masks(d0_own, thr)
                 d_own = depth[own_idx]
                 if "ms" in cfg.losses:
-                    terms["ms"].append(L.ms_gradient_loss(d_own, d0_t[own], em))
+                    terms["ms"].append(L.ms_gradient_loss(d_own, d0_own, em))
                 if "c" in cfg.losses:
                     terms["c"].append(L.contrastive_loss(d_own, em, thr, cfg.contrastive))
             weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c}
@@ -435,10 +628,11 @@ def run_ttt(
         )
     progress.end()
     timings["train_s"] = time.perf_counter() - t_train
+    timings["read_frames_s"] = frames_io.seconds
     if skipped_total:
         progress.warn(f"{skipped_total} TTT step(s) skipped: non-finite loss or gradient")
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    return TTTResult(history, skipped_total, timings, state, d0, tpairs, edge_share, resumed_from, notes)
+    return TTTResult(history, skipped_total, timings, state, d0_store.array(), tpairs, edge_share, resumed_from, notes)
 
 
 # ----------------------------------------------------------------------------- inference
