@@ -130,6 +130,11 @@ class SGBMRefineNet(nn.Module):
         warped, inside = warp_right_to_left(right, d0)
         err = (warped - left).abs().mean(1, keepdim=True) * inside
         x = torch.cat([left - 0.45, warped - 0.45, err, d0 / DISP_SCALE, valid * inside], 1)
+        res = self.head(self._unet(x))
+        return F.softplus(d0 + res, beta=4.0) + DISP_EPS
+
+    def _unet(self, x: torch.Tensor) -> torch.Tensor:
+        """Encoder-decoder features ``(B, C, H, W)`` of the stacked inputs ``x``."""
         e0 = self.enc0(x)
         e1 = self.enc1(e0)
         e2 = self.enc2(e1)
@@ -137,9 +142,7 @@ class SGBMRefineNet(nn.Module):
         up = lambda t, ref: F.interpolate(t, size=ref.shape[-2:], mode="bilinear", align_corners=False)  # noqa: E731
         y = self.dec2(torch.cat([up(e3, e2), e2], 1))
         y = self.dec1(torch.cat([up(y, e1), e1], 1))
-        y = self.dec0(torch.cat([up(y, e0), e0], 1))
-        res = self.head(y)
-        return F.softplus(d0 + res, beta=4.0) + DISP_EPS
+        return self.dec0(torch.cat([up(y, e0), e0], 1))
 
     def local_cost(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Matching cost at the offsets around ``d0``: ``(B, 2K+1, H, W)``, normalised by its
@@ -163,15 +166,7 @@ class SGBMRefineNet(nn.Module):
     def _refine_local(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         cost, inside = self.local_cost(left, right, d0)
         x = torch.cat([cost - 1.0, d0 / DISP_SCALE, valid * inside, inside], 1)
-        e0 = self.enc0(x)
-        e1 = self.enc1(e0)
-        e2 = self.enc2(e1)
-        e3 = self.enc3(e2)
-        up = lambda t, ref: F.interpolate(t, size=ref.shape[-2:], mode="bilinear", align_corners=False)  # noqa: E731
-        y = self.dec2(torch.cat([up(e3, e2), e2], 1))
-        y = self.dec1(torch.cat([up(y, e1), e1], 1))
-        y = self.dec0(torch.cat([up(y, e0), e0], 1))
-        logits = self.head(y) - self.cost_gain * cost
+        logits = self.head(self._unet(x)) - self.cost_gain * cost
         offset = (torch.softmax(logits, 1) * self._offsets).sum(1, keepdim=True)
         return F.softplus(d0 + offset, beta=4.0) + DISP_EPS
 
