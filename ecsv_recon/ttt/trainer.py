@@ -53,6 +53,7 @@ import json
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -405,6 +406,21 @@ def streaming_edge_share(read: Callable[[list[int]], np.ndarray], n: int, thr: L
     return {h: (sums[h][0] / count[h], sums[h][1] / count[h]) if count[h] else (0.0, 0.0) for h in thr.scales}
 
 
+@dataclass
+class _StepData:
+    """The inputs of one TTT step (tensors on the training device)."""
+
+    left: torch.Tensor  # (B, 3, H, W) frames of the step
+    right: torch.Tensor
+    lr_flow: torch.Tensor | None = None  # (b, H, W, 2) left->right flow of the own frames
+    lr_mask: torch.Tensor | None = None  # (b, H, W) bool
+    t_flow: torch.Tensor | None = None  # (2P, H, W, 2) temporal flows, i->j then j->i per pair
+    t_mask: torch.Tensor | None = None  # (2P, H, W) bool (joint with the LR masks if asked)
+    t_Q: torch.Tensor | None = None  # (2P, 4, 4) source camera -> target camera
+    d0: torch.Tensor | None = None  # (b, 1, H, W) D^0 of the own frames
+    edges: L.EdgeMasks | None = None
+
+
 # ----------------------------------------------------------------------------- TTT
 def run_ttt(
     seq: StereoSequence,
@@ -514,6 +530,41 @@ def run_ttt(
     K_r = torch.as_tensor(rig.K_right, dtype=torch.float32, device=device)[None]
     T_rl = torch.as_tensor(rig.T_rl, dtype=torch.float32, device=device)[None]
 
+    frame_losses = "ms" in cfg.losses or "c" in cfg.losses
+
+    def load_step(frames: list[int], group: list[tuple[int, int]], own: list[int]) -> _StepData:
+        """Everything one step reads: its frames, flows and masks, D^0 and edge masks."""
+        left, right = frames_io.tensors(frames, device)
+        lr_pf: dict[int, PairFlow] = {}
+
+        def lr_of(f: int) -> PairFlow:
+            if f not in lr_pf:
+                lr_pf[f] = load_flow(cache.key_lr(f), f, f, "lr")
+            return lr_pf[f]
+
+        data = _StepData(left, right)
+        if "lr" in cfg.losses and own:
+            data.lr_flow = torch.from_numpy(np.stack([lr_of(f).flow_ab for f in own])).to(device)
+            data.lr_mask = torch.from_numpy(np.stack([lr_of(f).mask_ab for f in own])).to(device)
+        if group:
+            fls, mks, Qs = [], [], []
+            for i, j in group:
+                pf = load_flow(cache.key_t(i, j), i, j, "t")
+                m_ij, m_ji = pf.mask_ab, pf.mask_ba
+                if cfg.joint_mask:
+                    m_ij = m_ij & lr_of(i).mask_ab
+                    m_ji = m_ji & lr_of(j).mask_ab
+                fls += [pf.flow_ab, pf.flow_ba]
+                mks += [m_ij, m_ji]
+                Qs += [q_tensor(i, j), q_tensor(j, i)]
+            data.t_flow = torch.from_numpy(np.stack(fls)).to(device)
+            data.t_mask = torch.from_numpy(np.stack(mks)).to(device)
+            data.t_Q = torch.stack(Qs)
+        if own and frame_losses:
+            data.d0 = torch.from_numpy(d0_store.read(own))[:, None].to(device)
+            data.edges = L.edge_masks(data.d0, thr)
+        return data
+
     # --- optimiser, resume
     optim = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt_path = ttt_dir / "checkpoint.pt"
@@ -540,92 +591,84 @@ def run_ttt(
     progress.start("ttt", total=total)
     t_train = time.perf_counter()
     params = [p for p in model.parameters() if p.requires_grad]
-    for epoch in range(start_epoch, cfg.epochs):
-        torch.manual_seed(cfg.seed * 1000 + epoch)
-        te = time.perf_counter()
-        sums = {k: 0.0 for k in ("loss", *LOSS_NAMES)}
-        counts = {k: 0 for k in sums}
-        skipped = 0
-        for frames, group, own in plans[epoch]:
-            idx = {f: k for k, f in enumerate(frames)}
-            need_right = "lr" in cfg.losses and bool(own)
-            step_l, step_r = frames_io.tensors(frames, device)
-            lr_step: dict[int, PairFlow] = {}
-
-            def lr_of(f: int) -> PairFlow:
-                if f not in lr_step:
-                    lr_step[f] = load_flow(cache.key_lr(f), f, f, "lr")
-                return lr_step[f]
-
-            disp = model(step_l, step_r)
-            depth = disparity_to_depth_t(disp, f_l, base, cfg.min_disparity)
-            terms: dict[str, list[torch.Tensor]] = {k: [] for k in LOSS_NAMES}
-            if need_right:
-                own_idx = [idx[f] for f in own]
-                with torch.set_grad_enabled(cfg.right_view_grad):
-                    disp_r = predict_right_disparity(model, step_l[own_idx], step_r[own_idx])
-                depth_r = disparity_to_depth_t(disp_r, f_r, base, cfg.min_disparity)
-                fl = torch.from_numpy(np.stack([lr_of(f).flow_ab for f in own])).to(device)
-                ml = torch.from_numpy(np.stack([lr_of(f).mask_ab for f in own])).to(device)
-                b = len(own)
-                pt = L.pair_loss(depth[own_idx], depth_r, fl, ml, K_l.expand(b, 3, 3), K_r.expand(b, 3, 3), T_rl.expand(b, 4, 4), cfg.lam)
-                terms["lr"].append(pt.loss)
-            if group:
-                src, tgt, fls, mks, Qs = [], [], [], [], []
-                for i, j in group:
-                    pf = load_flow(cache.key_t(i, j), i, j, "t")
-                    m_ij, m_ji = pf.mask_ab, pf.mask_ba
-                    if cfg.joint_mask:
-                        m_ij = m_ij & lr_of(i).mask_ab
-                        m_ji = m_ji & lr_of(j).mask_ab
-                    for a_, c_, fl, mk in ((i, j, pf.flow_ab, m_ij), (j, i, pf.flow_ba, m_ji)):
-                        src.append(idx[a_]); tgt.append(idx[c_]); fls.append(fl); mks.append(mk); Qs.append(q_tensor(a_, c_))
-                b = len(src)
-                pt = L.pair_loss(depth[src], depth[tgt], torch.from_numpy(np.stack(fls)).to(device),
-                                 torch.from_numpy(np.stack(mks)).to(device), K_l.expand(b, 3, 3), K_l.expand(b, 3, 3),
-                                 torch.stack(Qs), cfg.lam)
-                terms["t"].append(pt.loss)
-            if own and ("ms" in cfg.losses or "c" in cfg.losses):
-                own_idx = [idx[f] for f in own]
-                d0_own = torch.from_numpy(d0_store.read(own))[:, None].to(device)
-                em = L.edge_masks(d0_own, thr)
-                d_own = depth[own_idx]
-                if "ms" in cfg.losses:
-                    terms["ms"].append(L.ms_gradient_loss(d_own, d0_own, em))
-                if "c" in cfg.losses:
-                    terms["c"].append(L.contrastive_loss(d_own, em, thr, cfg.contrastive))
-            weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c}
-            loss = depth.new_zeros(())
-            parts = {}
-            for k, v in terms.items():
-                if v:
-                    m = torch.cat(v).mean()
-                    parts[k] = m
-                    loss = loss + weights[k] * m
-            optim.zero_grad(set_to_none=True)
-            ok = bool(torch.isfinite(loss)) and loss.requires_grad
-            if ok:
-                loss.backward()
-                ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
-            if ok:
-                optim.step()
-                sums["loss"] += float(loss.detach()); counts["loss"] += 1
-                for k, v in parts.items():
-                    sums[k] += float(v.detach()); counts[k] += 1
-            else:
+    # the next step's data is read in one background thread while this step computes
+    prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ttt-prefetch")
+    try:
+        for epoch in range(start_epoch, cfg.epochs):
+            torch.manual_seed(cfg.seed * 1000 + epoch)
+            te = time.perf_counter()
+            sums = {k: 0.0 for k in ("loss", *LOSS_NAMES)}
+            counts = {k: 0 for k in sums}
+            skipped = 0
+            plan = plans[epoch]
+            nxt = prefetch.submit(load_step, *plan[0]) if plan else None
+            for k_step, (frames, group, own) in enumerate(plan):
+                data = nxt.result()
+                nxt = prefetch.submit(load_step, *plan[k_step + 1]) if k_step + 1 < len(plan) else None
+                idx = {f: k for k, f in enumerate(frames)}
+                need_right = "lr" in cfg.losses and bool(own)
+                step_l, step_r = data.left, data.right
+                disp = model(step_l, step_r)
+                depth = disparity_to_depth_t(disp, f_l, base, cfg.min_disparity)
+                terms: dict[str, list[torch.Tensor]] = {k: [] for k in LOSS_NAMES}
+                if need_right:
+                    own_idx = [idx[f] for f in own]
+                    with torch.set_grad_enabled(cfg.right_view_grad):
+                        disp_r = predict_right_disparity(model, step_l[own_idx], step_r[own_idx])
+                    depth_r = disparity_to_depth_t(disp_r, f_r, base, cfg.min_disparity)
+                    fl, ml = data.lr_flow, data.lr_mask
+                    b = len(own)
+                    pt = L.pair_loss(depth[own_idx], depth_r, fl, ml, K_l.expand(b, 3, 3), K_r.expand(b, 3, 3), T_rl.expand(b, 4, 4), cfg.lam)
+                    terms["lr"].append(pt.loss)
+                if group:
+                    src = [idx[a_] for i, j in group for a_ in (i, j)]
+                    tgt = [idx[c_] for i, j in group for c_ in (j, i)]
+                    b = len(src)
+                    pt = L.pair_loss(depth[src], depth[tgt], data.t_flow, data.t_mask, K_l.expand(b, 3, 3),
+                                     K_l.expand(b, 3, 3), data.t_Q, cfg.lam)
+                    terms["t"].append(pt.loss)
+                if own and ("ms" in cfg.losses or "c" in cfg.losses):
+                    own_idx = [idx[f] for f in own]
+                    d0_own, em = data.d0, data.edges
+                    d_own = depth[own_idx]
+                    if "ms" in cfg.losses:
+                        terms["ms"].append(L.ms_gradient_loss(d_own, d0_own, em))
+                    if "c" in cfg.losses:
+                        terms["c"].append(L.contrastive_loss(d_own, em, thr, cfg.contrastive))
+                weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c}
+                loss = depth.new_zeros(())
+                parts = {}
+                for k, v in terms.items():
+                    if v:
+                        m = torch.cat(v).mean()
+                        parts[k] = m
+                        loss = loss + weights[k] * m
                 optim.zero_grad(set_to_none=True)
-                skipped += 1
-            progress.advance(1, epoch=epoch + 1, loss=float(loss.detach()) if ok else float("nan"))
-        rec = {"epoch": epoch + 1, "steps": len(plans[epoch]), "skipped": skipped, "seconds": time.perf_counter() - te}
-        for k in sums:
-            rec[k] = sums[k] / counts[k] if counts[k] else None
-        history.append(rec)
-        skipped_total += skipped
-        _atomic_torch_save(
-            {"key": ckpt_key, "epoch": epoch, "model": model.state_dict(), "optim": optim.state_dict(),
-             "history": history, "skipped": skipped_total},
-            ckpt_path,
-        )
+                ok = bool(torch.isfinite(loss)) and loss.requires_grad
+                if ok:
+                    loss.backward()
+                    ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+                if ok:
+                    optim.step()
+                    sums["loss"] += float(loss.detach()); counts["loss"] += 1
+                    for k, v in parts.items():
+                        sums[k] += float(v.detach()); counts[k] += 1
+                else:
+                    optim.zero_grad(set_to_none=True)
+                    skipped += 1
+                progress.advance(1, epoch=epoch + 1, loss=float(loss.detach()) if ok else float("nan"))
+            rec = {"epoch": epoch + 1, "steps": len(plans[epoch]), "skipped": skipped, "seconds": time.perf_counter() - te}
+            for k in sums:
+                rec[k] = sums[k] / counts[k] if counts[k] else None
+            history.append(rec)
+            skipped_total += skipped
+            _atomic_torch_save(
+                {"key": ckpt_key, "epoch": epoch, "model": model.state_dict(), "optim": optim.state_dict(),
+                 "history": history, "skipped": skipped_total},
+                ckpt_path,
+            )
+    finally:
+        prefetch.shutdown(wait=True, cancel_futures=True)
     progress.end()
     timings["train_s"] = time.perf_counter() - t_train
     timings["read_frames_s"] = frames_io.seconds
