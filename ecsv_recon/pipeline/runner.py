@@ -146,7 +146,7 @@ def run_pipeline(
     for s in rerun:
         run.invalidate(s)
     if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint
-        for name in ("checkpoint.pt", "d0.npz"):
+        for name in ("checkpoint.pt", "d0.npy", "d0.json"):
             run.path("ttt", name).unlink(missing_ok=True)
 
     fns: dict[str, Callable[[], S.StageOutput]] = {
