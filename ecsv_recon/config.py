@@ -149,6 +149,8 @@ class ExportConfig:
     """Per-frame depth files of the final depth in ``export/depth/`` (EXR with the consistency
     score as confidence, 16-bit mm PNG, PFM disparity, preview; named by source frame index)."""
     colmap: bool = True
+    colmap_max_points: int = 500_000
+    """At most this many consistent-cloud points go into ``points3D.txt`` (uniform sample)."""
     nerfstudio: bool = True
     report: bool = True
     depth_previews: int = 4

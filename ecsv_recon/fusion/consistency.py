@@ -245,11 +245,19 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, colours: np.ndarray | 
         raw.unlink(missing_ok=True)
 
 
-def read_cloud_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a PLY written by this module: ``(M, 3)`` float32 points, ``(M, 3)`` uint8 colours."""
-    data = Path(path).read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    rec = np.frombuffer(data[end:], CLOUD_DTYPE)
+def read_cloud_ply(path: str | Path, max_points: int | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Read a PLY written by this module: ``(M, 3)`` float32 points, ``(M, 3)`` uint8 colours.
+
+    ``max_points``: return at most this many points, drawn uniformly with ``seed``; the file
+    is memory-mapped, so only the drawn records are read (memory does not grow with the cloud).
+    """
+    path = Path(path)
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    end = head.index(b"end_header\n") + len(b"end_header\n")
+    rec = np.memmap(path, CLOUD_DTYPE, mode="r", offset=end)
+    if max_points is not None and len(rec) > max_points:
+        rec = rec[np.sort(np.random.default_rng(seed).choice(len(rec), max_points, replace=False))]
     pts = np.stack([rec["x"], rec["y"], rec["z"]], 1)
     col = np.stack([rec["red"], rec["green"], rec["blue"]], 1)
     return pts, col

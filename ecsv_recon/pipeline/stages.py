@@ -571,11 +571,9 @@ def mesh_cloud_agreement(mesh, cloud_path: Path, voxel: float, max_points: int =
     from ..fusion.consistency import read_cloud_ply
 
     v = np.asarray(mesh.vertices)
-    pts, _ = read_cloud_ply(cloud_path)
+    pts, _ = read_cloud_ply(cloud_path, max_points=max_points)
     if len(v) == 0 or len(pts) == 0:
         return {"vertices": int(len(v)), "cloud_points": int(len(pts))}
-    if len(pts) > max_points:
-        pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
     d, _ = cKDTree(pts).query(v, k=1, workers=1)
     return {"median_m": float(np.median(d)), "p90_m": float(np.percentile(d, 90)),
             "within_1_voxel": float(np.mean(d <= voxel)), "within_2_voxels": float(np.mean(d <= 2 * voxel)),
@@ -624,7 +622,7 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     if cfg.export.depth:
         files += _export_depth(run, cfg, seq, poses)
     if cfg.export.colmap:
-        pts, cols = read_cloud_ply(run.path("cloud.ply"))
+        pts, cols = read_cloud_ply(run.path("cloud.ply"), max_points=cfg.export.colmap_max_points)
         files += write_colmap_text(run.path("export", "colmap"), seq.rig.K_left, seq.rig.width, seq.rig.height,
                                    poses.T_wc, names, poses.use, pts, cols)
     progress.advance(1)
