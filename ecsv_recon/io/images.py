@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, OutputError
 from .atomic import atomic_path
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
@@ -65,5 +65,5 @@ def write_image(path: str | Path, img: np.ndarray) -> None:
     with atomic_path(path) as tmp:
         ok, buf = cv2.imencode(path.suffix, out)
         if not ok:
-            raise InputError("could not encode image", path)
+            raise OutputError("could not encode the image in this format", path)
         buf.tofile(tmp)
