@@ -32,9 +32,12 @@ def poses(
     keep_work: bool = typer.Option(False, help="Keep the backend's scratch files in RUN/work/<backend>."),
 ) -> None:
     """Estimate left-camera poses (T_wc) of every frame; write TUM, KITTI, frames and timing files."""
+    from ecsv_recon.errors import ConfigError
     from ecsv_recon.io.readers import open_sequence
-    from ecsv_recon.poses import estimate_poses, write_pose_result
+    from ecsv_recon.poses import BACKENDS, estimate_poses, write_pose_result
 
+    if backend not in BACKENDS:  # before any progress bar is drawn
+        raise ConfigError(f"unknown pose backend '{backend}' (choose from {', '.join(BACKENDS)})", "--backend")
     sequence = open_sequence(seq, layout)
     try:
         with RichProgress() as progress:
