@@ -157,6 +157,17 @@ def _read_depth_file(path: Path) -> np.ndarray:
     raise InputError("unknown depth file type", path)
 
 
+def _read_frame_folder(folder: Path, n: int, suffixes: tuple[str, ...], what: str) -> list[np.ndarray | None]:
+    """Per-frame maps ``NNNNNN<suffix>`` of ``folder`` for frames ``0..n-1`` (None where absent)."""
+    if not folder.is_dir():
+        raise InputError(f"{what} folder not found", folder)
+    out = []
+    for i in range(n):
+        p = _find_frame_file(folder, i, suffixes)
+        out.append(_read_depth_file(p) if p else None)
+    return out
+
+
 def _find_frame_file(folder: Path, i: int, exts: tuple[str, ...]) -> Path | None:
     for e in exts:
         p = folder / f"{i:06d}{e}"
@@ -270,24 +281,12 @@ def evaluate_depth_run(
         before = [np.load(run_dir / "depth_before" / f"{i:06d}.npy") for i in range(n)]
     gt_depths = None
     if gt is not None:
-        gdir = Path(gt)
-        if not gdir.is_dir():
-            raise InputError("GT depth folder not found", gdir)
-        gt_depths = []
-        for i in range(n):
-            p = _find_frame_file(gdir, i, (".npy", ".exr", ".png"))
-            gt_depths.append(_read_depth_file(p) if p else None)
+        gt_depths = _read_frame_folder(Path(gt), n, (".npy", ".exr", ".png"), "GT depth")
     elif seq.gt_depth_paths is not None:
         gt_depths = [seq.gt_depth(i) for i in range(n)]
     gt_disp = None
     if gt_disparity is not None:
-        gdir = Path(gt_disparity)
-        if not gdir.is_dir():
-            raise InputError("GT disparity folder not found", gdir)
-        gt_disp = []
-        for i in range(n):
-            p = _find_frame_file(gdir, i, (".pfm", ".npy"))
-            gt_disp.append(_read_depth_file(p) if p else None)
+        gt_disp = _read_frame_folder(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity")
     cache = FlowCache(run_dir, size, cfg.get("flow_preset", "medium"), cfg.get("fb_threshold", 1.0), f"{seq.root}|{n}")
     lefts, rights = load_frames(seq, size)
     res: dict = {"run": str(run_dir), "frames": n, "size": list(size), "ttt": bool(meta.get("ttt")), "poses": meta.get("poses")}
