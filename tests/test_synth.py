@@ -9,15 +9,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from ecsv_recon.fusion.evaluate import distance_to_mesh
 from ecsv_recon.geometry import backproject, project, transform_points
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.synth import PRESETS, get_preset, render_sequence
-
-
-def _distance_to_mesh(mesh_path, points):
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(mesh_path))))
-    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
 
 
 @pytest.mark.parametrize("which", ["left", "right"])
@@ -32,7 +27,7 @@ def test_backprojected_gt_depth_lands_on_gt_mesh(tiny_seq, which):
         valid = depth > 0
         assert valid.mean() > 0.5
         pts = transform_points(T_wc, backproject(depth, K)[valid])
-        assert np.max(_distance_to_mesh(tiny_seq / "gt_mesh.ply", pts)) < 1e-4
+        assert np.max(distance_to_mesh(o3d.io.read_triangle_mesh(str(tiny_seq / "gt_mesh.ply")), pts)) < 1e-4
 
 
 def test_left_right_gt_depths_agree_through_the_rig(tiny_seq):

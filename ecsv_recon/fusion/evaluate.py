@@ -33,7 +33,8 @@ class MeshScores:
         return asdict(self)
 
 
-def _distance_to_mesh(mesh, points: np.ndarray) -> np.ndarray:
+def distance_to_mesh(mesh, points: np.ndarray) -> np.ndarray:
+    """Unsigned distance (m) of ``(M, 3)`` points to a legacy Open3D triangle mesh, ``(M,)``."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
@@ -91,8 +92,8 @@ def score_mesh(mesh, gt_mesh, gt_points: np.ndarray, tau: float, n_samples: int 
     if len(mesh.triangles) == 0:
         return MeshScores(tau, 0.0, 0.0, 0.0, float("inf"), float("inf"), float("inf"))
     rec_pts = sample_mesh(mesh, n_samples, seed)
-    d_acc = _distance_to_mesh(gt_mesh, rec_pts)
-    d_comp = _distance_to_mesh(mesh, gt_points) if len(gt_points) else np.array([np.inf])
+    d_acc = distance_to_mesh(gt_mesh, rec_pts)
+    d_comp = distance_to_mesh(mesh, gt_points) if len(gt_points) else np.array([np.inf])
     p = float(np.mean(d_acc <= tau))
     r = float(np.mean(d_comp <= tau))
     f = 2 * p * r / (p + r) if p + r > 0 else 0.0
