@@ -6,7 +6,7 @@ after (target after <= 0.8x before; the official PSMNet KITTI-2015 checkpoint gi
 on this clip at 384x112), temporal inconsistency before/after. Poses: the clip's GT, or
 ORB-SLAM3 (``--poses orbslam3``) through ``ecsv_recon.poses.estimate_poses``.
 
-Part 2, synthetic street with exact GT: AbsRel and temporal inconsistency before/after,
+Part 2, synthetic street with exact GT (rendered at 768x224, processed at 384x112): AbsRel and temporal inconsistency before/after,
 and the share of GT depth-edge pixels that survive, with and without L^C.
 
 Ratios are against the no-TTT baseline measured in the same process. Run::
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -55,7 +56,7 @@ def _after_depths(model, seq, cfg):
 
 def kitti_part(args, work: Path) -> dict:
     from ecsv_recon.io.readers import open_sequence
-    from ecsv_recon.ttt.flow import FlowCache
+    from ecsv_recon.ttt.flow import sequence_flow_cache
     from ecsv_recon.ttt.trainer import TTTConfig, run_ttt
 
     seq = open_sequence(KITTI)
@@ -73,20 +74,21 @@ def kitti_part(args, work: Path) -> dict:
         T_wc, pose_src = pr.T_wc, f"orbslam3 ({time.perf_counter() - t0:.0f} s)"
     model, wname = _model(args)
     cfg = TTTConfig(losses=tuple(args.losses.split(",")), epochs=args.epochs, size=(384, 112), device=args.device,
-                    seed=0)
-    t0 = time.perf_counter()
+                    seed=0, flow_scale=args.flow_scale, lr=args.lr)
+    t0, c0 = time.perf_counter(), time.process_time()
     res = run_ttt(seq, T_wc, model, cfg, work / "kitti")
-    ttt_s = time.perf_counter() - t0
+    ttt_s, ttt_cpu = time.perf_counter() - t0, time.process_time() - c0
     t0 = time.perf_counter()
     after = _after_depths(model, seq, cfg)
     infer_s = time.perf_counter() - t0
-    cache = FlowCache(work / "kitti", cfg.size, cfg.flow_preset, cfg.fb_threshold, f"{seq.root}|{len(seq)}")
+    cache = sequence_flow_cache(work / "kitti", seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale)
     gt_T = seq.gt_poses  # temporal inconsistency always measured with GT poses
     mb = _series_metrics(seq, list(res.d0), cfg.size, gt_T, cache)
     ma = _series_metrics(seq, after, cfg.size, gt_T, cache)
     out = {
         "frames": len(seq), "epochs": args.epochs, "losses": args.losses, "weights": wname, "poses": pose_src,
-        "ttt_seconds": ttt_s, "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
+        "ttt_seconds": ttt_s, "ttt_cpu_seconds": ttt_cpu, "flow_scale": args.flow_scale, "lr": args.lr,
+        "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
         "ttt_over_inference": ttt_s / infer_s, "skipped_steps": res.skipped_steps,
         "loss_first_epoch": res.epochs[0]["loss"] if res.epochs else None,
         "loss_last_epoch": res.epochs[-1]["loss"] if res.epochs else None,
@@ -103,10 +105,11 @@ def synth_part(args, work: Path) -> dict:
     from ecsv_recon.io.readers import open_sequence
     from ecsv_recon.metrics.depth import edge_survival
     from ecsv_recon.synth import get_preset, render_sequence
-    from ecsv_recon.ttt.flow import FlowCache
+    from ecsv_recon.ttt.flow import sequence_flow_cache
     from ecsv_recon.ttt.trainer import TTTConfig, run_ttt
 
-    preset = get_preset("street", frames=args.synth_frames, width=384, height=112)
+    # rendered at twice the working size, as a camera delivers more pixels than TTT uses
+    preset = get_preset("street", frames=args.synth_frames, width=768, height=224)
     root = render_sequence(work / "synth_seq", preset, seed=5)
     seq = open_sequence(root)
     size = (384, 112)
@@ -121,12 +124,13 @@ def synth_part(args, work: Path) -> dict:
     for name, losses in runs.items():
         model = copy.deepcopy(model0)
         cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0,
-                        w_ms=args.edge_weight, w_c=args.edge_weight)
+                        w_ms=args.edge_weight, w_c=args.edge_weight, flow_scale=args.flow_scale, lr=args.lr)
         t0 = time.perf_counter()
         res = run_ttt(seq, seq.gt_poses, model, cfg, work / f"synth_{len(losses)}")
         secs = time.perf_counter() - t0
         after = _after_depths(model, seq, cfg)
-        cache = FlowCache(work / f"synth_{len(losses)}", size, cfg.flow_preset, cfg.fb_threshold, f"{seq.root}|{len(seq)}")
+        cache = sequence_flow_cache(work / f"synth_{len(losses)}", seq, size, cfg.flow_preset, cfg.fb_threshold,
+                                    cfg.flow_scale)
         if base is None:
             mb = _series_metrics(seq, list(res.d0), size, seq.gt_poses, cache, gt)
             base = {"abs_rel": mb["gt_abs_rel"], "delta_exceed_1": mb["gt_delta_exceed_1"],
@@ -147,6 +151,8 @@ def synth_part(args, work: Path) -> dict:
 
 
 def main() -> None:
+    from ecsv_recon.ttt.trainer import TTTConfig
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--losses", default="lr,t,ms,c")
@@ -157,6 +163,8 @@ def main() -> None:
     ap.add_argument("--weights", type=Path, default=None)
     ap.add_argument("--edge-weight", type=float, default=1.0, help="w_ms = w_c for the synthetic runs")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--flow-scale", type=float, default=TTTConfig.flow_scale, help="flow at this x the working size")
+    ap.add_argument("--lr", type=float, default=TTTConfig.lr, help="Adam learning rate")
     ap.add_argument("--skip-kitti", action="store_true")
     ap.add_argument("--skip-synth", action="store_true")
     ap.add_argument("--work", type=Path, default=None, help="keep caches here (default: a temp folder)")
@@ -174,7 +182,8 @@ def main() -> None:
             k = kitti_part(args, work)
             report["kitti"] = k
             print(f"KITTI {k['frames']} frames, {k['epochs']} epochs, losses {k['losses']}, weights {k['weights']}, poses {k['poses']}")
-            print(f"  TTT time {k['ttt_seconds']:.1f} s (target <= 600 s); {k['ttt_over_inference']:.1f}x one inference pass over the clip")
+            print(f"  TTT time {k['ttt_seconds']:.1f} s wall, {k['ttt_cpu_seconds']:.1f} s CPU (target <= 600 s); "
+                  f"{k['ttt_over_inference']:.1f}x one inference pass over the clip; load average {os.getloadavg()[0]:.1f}")
             print(f"  photometric L1 before {k['before']['photometric_l1']:.4f}  after {k['after']['photometric_l1']:.4f}  "
                   f"ratio {k['photometric_l1_ratio']:.3f} (target <= 0.8)")
             print(f"  photometric L2 before {k['before']['photometric_l2']:.4f}  after {k['after']['photometric_l2']:.4f}")

@@ -7,7 +7,8 @@ import pytest
 
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.ttt.flow import (
-    FlowCache, PairFlow, consecutive_pairs, fb_consistency, hierarchical_pairs, make_pairs, parse_size,
+    FlowCache, PairFlow, consecutive_pairs, dis_flow_at, fb_consistency, flow_size, hierarchical_pairs, make_pairs,
+    parse_size, precompute_flows,
 )
 from ecsv_recon.errors import ConfigError
 
@@ -66,7 +67,45 @@ def test_cache_reuses_and_keys(tmp_path, tiny_seq):
     c2 = FlowCache(tmp_path, (160, 120), "medium", 1.0, "seqA")
     p2 = c2.get(c2.key_t(0, 1), a, b)
     assert c2.hits == 1 and np.array_equal(p1.flow_ab, p2.flow_ab) and np.array_equal(p1.mask_ba, p2.mask_ba)
-    assert "dis-medium-fb1_160x120" in str(c.root)
+    assert "dis-medium-fb1-x2_160x120" in str(c.root)
     c3 = FlowCache(tmp_path, (160, 120), "medium", 1.0, "seqB")  # another sequence: cache dropped
     assert not any(c3.root.glob("*.npz"))
     assert not list(c3.root.glob(".*tmp*"))
+
+
+def test_flow_at_higher_resolution_is_in_working_pixels_and_more_accurate(tmp_path):
+    """Flow computed at 2x the working size and averaged down: vectors in working-size
+    pixels, and closer to the GT left-right displacement than flow at the working size."""
+    from ecsv_recon.synth import get_preset, render_sequence
+    from ecsv_recon.ttt.flow import resize_image
+
+    assert flow_size((1241, 376), (384, 112), 2.0) == (768, 224)
+    assert flow_size((500, 150), (384, 112), 2.0) == (500, 150)  # capped at the input
+    assert flow_size((300, 100), (384, 112), 2.0) == (384, 112)  # never below the working size
+    seq = open_sequence(render_sequence(tmp_path / "s", get_preset("street", frames=2, width=512, height=160), seed=4))
+    size = (256, 80)
+    rig = seq.rig.scaled(*size)
+    f = seq.frame(1)
+    gt_d = resize_image(seq.gt_depth(1), size)  # area average of depth: close enough away from edges
+    gt_du = np.where(gt_d > 0, -rig.focal * rig.baseline / np.maximum(gt_d, 1e-6), np.nan)
+    errs = {}
+    for scale in (1.0, 2.0):
+        pf = PairFlow.compute(f.left, f.right, size=size, scale=scale)
+        assert pf.flow_ab.shape == (80, 256, 2)
+        m = pf.mask_ab & np.isfinite(gt_du)
+        errs[scale] = float(np.median(np.abs(pf.flow_ab[..., 0] - gt_du)[m]))
+    assert errs[2.0] < 0.7 * errs[1.0], errs
+    # a pure 4-pixel shift at 512 wide is a 2-pixel shift at 256 wide
+    img = f.left[:, :-4]
+    fl = dis_flow_at(img[:, 4:], img[:, :-4], (254, 80), 2.0)
+    assert np.median(fl[10:-10, 20:-20, 0]) == pytest.approx(2.0, abs=0.05)
+
+
+def test_precompute_flows_fills_and_reuses(tmp_path, tiny_seq):
+    seq = open_sequence(tiny_seq)
+    c = FlowCache(tmp_path, (80, 60), "medium", 1.0, "s")
+    seen = []
+    precompute_flows(c, lambda i: (seq.frame(i).left, seq.frame(i).right), len(seq), True, [(0, 1), (1, 2)], seen.append)
+    assert c.misses == 6 and [p.name for p in seen][-2:] == ["t_000000_000001.npz", "t_000001_000002.npz"]
+    precompute_flows(c, lambda i: (seq.frame(i).left, seq.frame(i).right), len(seq), True, [(0, 1)])
+    assert c.misses == 6 and c.hits == 5 and c.load("lr_000002").flow_ab.shape == (60, 80, 2)

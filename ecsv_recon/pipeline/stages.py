@@ -188,6 +188,18 @@ class Poses:
     notes: list[str]
 
 
+
+def source_sequence(run: RunDir) -> StereoSequence:
+    """The ingested frames at the source resolution (the source sequence, same frame
+    selection); the ingested sequence itself when ingest did not resize or the source is
+    no longer there."""
+    info = ingest_info(run)
+    if tuple(info.size) == tuple(info.source_size) or not Path(info.source).exists():
+        return load_input(run)
+    from ..io.readers import open_sequence
+
+    return subset_sequence(open_sequence(info.source, info.layout), info.indices)
+
 def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | None = None) -> StageOutput:
     """Poses from the sequence's ground truth (``gt``) or a pose backend of
     :mod:`ecsv_recon.poses` (``orbslam3``, ``colmap-rig``), written to ``RUN/poses/``:
@@ -214,12 +226,7 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
         except ImportError:
             raise ConfigError(f"pose backend '{cfg.backend}' is not available in this build "
                               "(ecsv_recon.poses.estimate_poses missing); use --poses gt") from None
-        if cfg.source_resolution and tuple(info.size) != tuple(info.source_size):
-            from ..io.readers import open_sequence
-
-            pseq = subset_sequence(open_sequence(info.source, info.layout), info.indices)
-        else:
-            pseq = seq
+        pseq = source_sequence(run) if cfg.source_resolution else seq
         kwargs = dict(cfg.options)
         try:
             import inspect
@@ -389,36 +396,27 @@ def compute_flow(run: RunDir, cfg: Config, device: str = "cpu", progress: Progre
     precomputed one pair at a time into the TTT module's cache ``RUN/flow/``
     (:class:`ecsv_recon.ttt.flow.FlowCache`, same keys and source tag as
     :func:`ecsv_recon.ttt.run_ttt`, which then reads it)."""
-    from ..io.images import to_rgb
-    from ..ttt.flow import FlowCache, make_pairs, resize_image
-    from ..ttt.trainer import valid_pose_mask
+    from ..ttt.flow import make_pairs, precompute_flows, sequence_flow_cache
+    from ..ttt.trainer import FrameReader, valid_pose_mask
 
     progress = progress or NullProgress()
     tcfg, seq, _, T = _ttt_setup(run, cfg, device)
     n = len(seq)
-    size = tuple(tcfg.size)
-    cache = FlowCache(run.root, size, tcfg.flow_preset, tcfg.fb_threshold, f"{seq.root}|{n}")
+    cache = sequence_flow_cache(run.root, seq, tuple(tcfg.size), tcfg.flow_preset, tcfg.fb_threshold, tcfg.flow_scale)
     need_lr = "lr" in tcfg.losses or ("t" in tcfg.losses and tcfg.joint_mask)
     pairs: list[tuple[int, int]] = []
     if "t" in tcfg.losses:
         ok = valid_pose_mask(T)
         pairs = [(i, j) for i, j in make_pairs(n, tcfg.pairs) if ok[i] and ok[j]]
-
-    def img(i: int, side: str) -> np.ndarray:
-        f = seq.frame(i)
-        return to_rgb(resize_image(f.left if side == "l" else f.right, size))
-
+    src = source_sequence(run) if tcfg.flow_scale > 1 else seq
     progress.start("flow", (n if need_lr else 0) + len(pairs))
-    files = []
-    if need_lr:
-        for i in range(n):
-            cache.get(cache.key_lr(i), img(i, "l"), img(i, "r"))
-            files.append(cache.root / f"{cache.key_lr(i)}.npz")
-            progress.advance(1)
-    for i, j in pairs:
-        cache.get(cache.key_t(i, j), img(i, "l"), img(j, "l"))
-        files.append(cache.root / f"{cache.key_t(i, j)}.npz")
+    files: list[Path] = []
+
+    def done(path: Path) -> None:
+        files.append(path)
         progress.advance(1)
+
+    precompute_flows(cache, FrameReader(src, None, capacity=4).pair, n, need_lr, pairs, done)
     files.append(cache.root / "source.json")
     progress.end()
     return StageOutput(files, {"pairs": len(pairs), "lr_pairs": n if need_lr else 0, "cache": run.rel(cache.root)})
@@ -439,7 +437,8 @@ def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: 
         raise ConfigError("TTT needs a learned backbone (depth.backend=compact), not sgbm; or run with --no-ttt")
     tcfg, seq, poses, T = _ttt_setup(run, cfg, device)
     model = load_backbone(cfg.depth.backend, Path(cfg.depth.weights) if cfg.depth.weights else None, device)
-    result = run_ttt(seq, T, model, tcfg, run.root, progress)
+    flow_seq = source_sequence(run) if tcfg.flow_scale > 1 else None
+    result = run_ttt(seq, T, model, tcfg, run.root, progress, flow_seq=flow_seq)
     wpath = run.path("ttt", "weights_final.pt")
     with atomic_path(wpath) as tmp:
         torch.save(result.state_dict, tmp)

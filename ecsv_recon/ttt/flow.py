@@ -11,7 +11,10 @@ Convention
   ``|F_ab(x) + F_ba(x + F_ab(x))|`` is below ``fb_threshold`` (1 px). This is the set the
   losses average over (the paper's text says "marked 1 if the error *exceeds* 1 px"; the
   losses must run over the consistent pixels, see ``docs/depth_ttt.md``).
-- Flow is computed on grey images at the working resolution (default 384x112).
+- Flow is computed on grey images at ``flow_scale`` times the working resolution (capped
+  at the input's own size), then area-averaged down to the working resolution and its
+  vectors scaled by the size ratio. DIS at 2x the working size halves its error (synthetic
+  street, median 0.22 -> 0.08 px at 384x112) for ~20 ms per flow.
 
 Pairs: left-right ``(i_l, i_r)`` for every frame; temporal ``(i_l, j_l)`` from
 :func:`consecutive_pairs` (KITTI-like forward motion) or :func:`hierarchical_pairs`
@@ -28,6 +31,7 @@ import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -92,6 +96,29 @@ def dis_flow(a: np.ndarray, b: np.ndarray, preset: str = "medium") -> np.ndarray
     return flow.astype(np.float32)
 
 
+def flow_size(source: tuple[int, int], size: tuple[int, int], scale: float) -> tuple[int, int]:
+    """``(W, H)`` at which flow is computed: ``scale`` x the working ``size``, at most the
+    ``source`` size, at least the working size."""
+    return tuple(max(s, min(src, int(round(scale * s)))) for src, s in zip(source, size))  # type: ignore[return-value]
+
+
+def dis_flow_at(a: np.ndarray, b: np.ndarray, size: tuple[int, int], scale: float = 2.0, preset: str = "medium") -> np.ndarray:
+    """DIS flow from ``a`` to ``b`` (any size, the same for both) at the working ``size = (W, H)``.
+
+    The flow is computed at :func:`flow_size` and area-averaged down; displacements are
+    scaled by the size ratio per axis. Returns ``(H, W, 2)`` float32 working-size pixels.
+    """
+    w, h = size
+    fw, fh = flow_size((a.shape[1], a.shape[0]), size, scale)
+    flow = dis_flow(resize_image(a, (fw, fh)), resize_image(b, (fw, fh)), preset)
+    if (fw, fh) == (w, h):
+        return flow
+    flow = cv2.resize(flow, (w, h), interpolation=cv2.INTER_AREA)
+    flow[..., 0] *= w / fw
+    flow[..., 1] *= h / fh
+    return flow
+
+
 def fb_consistency(flow_ab: np.ndarray, flow_ba: np.ndarray, threshold: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Forward-backward check of ``flow_ab`` against ``flow_ba``.
 
@@ -120,10 +147,13 @@ class PairFlow:
     mask_ba: np.ndarray  # (H, W) bool
 
     @staticmethod
-    def compute(a: np.ndarray, b: np.ndarray, preset: str = "medium", fb_threshold: float = 1.0) -> "PairFlow":
-        """Flow both ways and the forward-backward masks."""
-        fab = dis_flow(a, b, preset)
-        fba = dis_flow(b, a, preset)
+    def compute(a: np.ndarray, b: np.ndarray, preset: str = "medium", fb_threshold: float = 1.0,
+                size: tuple[int, int] | None = None, scale: float = 1.0) -> "PairFlow":
+        """Flow both ways at the working ``size`` (default: the images' own) and the
+        forward-backward masks (threshold in working-size pixels); see :func:`dis_flow_at`."""
+        size = size or (a.shape[1], a.shape[0])
+        fab = dis_flow_at(a, b, size, scale, preset)
+        fba = dis_flow_at(b, a, size, scale, preset)
         mab, _ = fb_consistency(fab, fba, fb_threshold)
         mba, _ = fb_consistency(fba, fab, fb_threshold)
         return PairFlow(fab, fba, mab, mba)
@@ -136,19 +166,28 @@ class PairFlow:
 class FlowCache:
     """Per-pair flow cache in ``root``: ``lr_IIIIII.npz`` and ``t_IIIIII_JJJJJJ.npz``.
 
-    The folder name carries the method and resolution (``dis-medium-fb1_384x112``); a
+    Flows are at the working ``size``, computed at ``flow_scale`` x that size (see
+    :func:`dis_flow_at`) from the images given to :meth:`put` / :meth:`get` (pass the
+    input frames, not frames already shrunk to the working size, to gain from it).
+    The folder name carries the method and resolution (``dis-medium-fb1-x2_384x112``); a
     ``source.json`` records which sequence the flows belong to, and a cache written for
     another source is ignored (recomputed).
     """
 
-    def __init__(self, work_dir: str | Path, size: tuple[int, int], preset: str, fb_threshold: float, source: str) -> None:
+    def __init__(self, work_dir: str | Path, size: tuple[int, int], preset: str, fb_threshold: float, source: str,
+                 flow_scale: float = 2.0) -> None:
+        if not 1.0 <= flow_scale <= 8.0:
+            raise ConfigError(f"flow_scale must be in [1, 8], not {flow_scale}")
         w, h = size
-        self.root = Path(work_dir) / "flow" / f"dis-{preset}-fb{fb_threshold:g}_{w}x{h}"
+        self.size = (w, h)
+        self.root = Path(work_dir) / "flow" / f"dis-{preset}-fb{fb_threshold:g}-x{flow_scale:g}_{w}x{h}"
         self.preset = preset
         self.fb_threshold = fb_threshold
+        self.flow_scale = flow_scale
         self.hits = 0
         self.misses = 0
-        meta = {"source": source, "size": [w, h], "preset": preset, "fb_threshold": fb_threshold}
+        meta = {"source": source, "size": [w, h], "preset": preset, "fb_threshold": fb_threshold,
+                "flow_scale": flow_scale}
         meta_path = self.root / "source.json"
         self._valid = False
         if meta_path.is_file():
@@ -197,8 +236,9 @@ class FlowCache:
         return pf
 
     def put(self, key: str, a: np.ndarray, b: np.ndarray) -> PairFlow:
-        """Compute the flow of images ``a``, ``b`` and store it under ``key`` (atomically)."""
-        pf = PairFlow.compute(a, b, self.preset, self.fb_threshold)
+        """Compute the flow of images ``a``, ``b`` (any size, the same for both) at the
+        working size and store it under ``key`` (atomically)."""
+        pf = PairFlow.compute(a, b, self.preset, self.fb_threshold, self.size, self.flow_scale)
         with atomic_path(self.path(key)) as tmp:
             np.savez_compressed(tmp, flow_ab=pf.flow_ab, flow_ba=pf.flow_ba, mask_ab=pf.mask_ab, mask_ba=pf.mask_ba)
         self.misses += 1
@@ -206,11 +246,41 @@ class FlowCache:
 
     def get(self, key: str, a: np.ndarray, b: np.ndarray) -> PairFlow:
         """Cached flow for ``key`` or compute it from images ``a``, ``b`` and store it."""
-        pf = self.load(key, a.shape[:2])
+        pf = self.load(key, self.size[::-1])
         if pf is not None:
             self.hits += 1
             return pf
         return self.put(key, a, b)
+
+
+def sequence_flow_cache(work_dir: str | Path, seq, size: tuple[int, int], preset: str = "medium",
+                        fb_threshold: float = 1.0, flow_scale: float = 2.0) -> FlowCache:
+    """The :class:`FlowCache` of ``seq`` (a :class:`~ecsv_recon.sequence.StereoSequence`) in
+    ``work_dir``; its source tag is the sequence root and length."""
+    return FlowCache(work_dir, size, preset, fb_threshold, f"{seq.root}|{len(seq)}", flow_scale)
+
+
+def precompute_flows(cache: FlowCache, read_pair: Callable[[int], tuple[np.ndarray, np.ndarray]], n: int,
+                     lr: bool, pairs: list[tuple[int, int]], on_entry: Callable[[Path], None] | None = None) -> None:
+    """Fill ``cache`` with the left-right flow of frames ``0..n-1`` (when ``lr``) and the
+    temporal (left-left) flow of every pair in ``pairs``; entries already there are kept.
+
+    Args:
+        read_pair: ``read_pair(i) -> (left, right)`` uint8 images of frame ``i``, best at
+            the input resolution so that :attr:`FlowCache.flow_scale` can use it.
+        on_entry: called with each entry's file once it is present (progress, file lists).
+    """
+    jobs = [(cache.key_lr(i), i, None) for i in range(n)] if lr else []
+    jobs += [(cache.key_t(i, j), i, j) for i, j in pairs]
+    for key, i, j in jobs:
+        if cache.has(key):
+            cache.hits += 1
+        elif j is None:
+            cache.put(key, *read_pair(i))
+        else:
+            cache.put(key, read_pair(i)[0], read_pair(j)[0])
+        if on_entry:
+            on_entry(cache.path(key))
 
 
 def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -36,7 +36,7 @@ from ..metrics.depth import depth_errors, disparity_errors, photometric_error, s
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from ..sequence import StereoSequence
-from .flow import FlowCache
+from .flow import FlowCache, sequence_flow_cache
 from .trainer import TTTConfig, TTTResult, infer_depth, load_frames, run_ttt
 
 META = "depth_meta.json"
@@ -98,13 +98,14 @@ def run_depth_stage(
         for i, d in enumerate(result.d0):
             write_npy(run_dir / "depth_before" / f"{i:06d}.npy", d)
     lefts, rights = load_frames(seq, config.size)
-    cache = FlowCache(run_dir, config.size, config.flow_preset, config.fb_threshold, f"{seq.root}|{len(seq)}")
+    cache = sequence_flow_cache(run_dir, seq, config.size, config.flow_preset, config.fb_threshold, config.flow_scale)
     progress.start("export", total=len(seq))
     depths = []
     out = run_dir / "depth"
     pr = None
     for i, (depth, disp) in enumerate(infer_depth(model, seq, config.size, device=config.device, min_disparity=config.min_disparity)):
-        pf = cache.get(cache.key_lr(i), lefts[i], rights[i])
+        frame = seq.frame(i)
+        pf = cache.get(cache.key_lr(i), frame.left, frame.right)
         conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, rig)
         if pr is None:
             pr = inverse_depth_range([depth])
@@ -215,7 +216,7 @@ def evaluate_depth_series(
     if T_wc is not None:
         masks = {}
         for i in range(1, len(depths)):
-            pf = cache.get(cache.key_t(i - 1, i), lefts[i - 1], lefts[i])
+            pf = cache.get(cache.key_t(i - 1, i), seq.frame(i - 1).left, seq.frame(i).left)
             masks[i - 1] = pf.mask_ab
         out["temporal_inconsistency"] = sequence_temporal_inconsistency(depths, T_wc, rig.K_left, masks)
     if gt_depths is not None and any(g is not None for g in gt_depths):
@@ -287,7 +288,8 @@ def evaluate_depth_run(
     gt_disp = None
     if gt_disparity is not None:
         gt_disp = _read_frame_folder(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity")
-    cache = FlowCache(run_dir, size, cfg.get("flow_preset", "medium"), cfg.get("fb_threshold", 1.0), f"{seq.root}|{n}")
+    cache = sequence_flow_cache(run_dir, seq, size, cfg.get("flow_preset", "medium"), cfg.get("fb_threshold", 1.0),
+                                cfg.get("flow_scale", 1.0))
     lefts, rights = load_frames(seq, size)
     res: dict = {"run": str(run_dir), "frames": n, "size": list(size), "ttt": bool(meta.get("ttt")), "poses": meta.get("poses")}
     kw = dict(gt_depths=gt_depths, gt_disp=gt_disp, lefts=lefts, rights=rights, max_depth=max_depth)

@@ -67,7 +67,7 @@ from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from ..sequence import StereoSequence
 from . import losses as L
-from .flow import FlowCache, PairFlow, make_pairs, resize_image
+from .flow import PairFlow, make_pairs, precompute_flows, resize_image, sequence_flow_cache
 
 LOSS_NAMES = ("lr", "t", "ms", "c")
 
@@ -96,6 +96,9 @@ class TTTConfig:
     device: str = "cpu"
     flow_preset: str = "medium"
     fb_threshold: float = 1.0
+    flow_scale: float = 2.0
+    """Optical flow is computed at this many times the working size (at most the input's
+    size) and averaged down: finer matches than flow at the working size."""
     joint_mask: bool = True
     """L^T pixels must also be consistent in the left-right flow (the paper's joint mask M)."""
     scales: tuple[int, ...] = L.DEFAULT_SCALES
@@ -241,10 +244,10 @@ def _plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.r
 # ----------------------------------------------------------------------------- streaming storage
 class FrameReader:
     """Working-size uint8 RGB frames ``(H, W, 3)`` read on demand from ``seq`` (resized to
-    ``size``), with a small LRU of the last ``capacity`` frames: memory O(capacity), not O(N).
+    ``size``; ``None`` keeps the input size), with a small LRU of the last ``capacity`` frames: memory O(capacity), not O(N).
     ``seconds`` accumulates the reading time."""
 
-    def __init__(self, seq: StereoSequence, size: tuple[int, int], capacity: int = 12) -> None:
+    def __init__(self, seq: StereoSequence, size: tuple[int, int] | None, capacity: int = 12) -> None:
         self.seq, self.size, self.capacity = seq, size, max(1, capacity)
         self._lru: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.seconds = 0.0
@@ -256,7 +259,10 @@ class FrameReader:
             return self._lru[i]
         t0 = time.perf_counter()
         f = self.seq.frame(i)
-        p = (to_rgb(resize_image(f.left, self.size)), to_rgb(resize_image(f.right, self.size)))
+        if self.size is None:
+            p = (to_rgb(f.left), to_rgb(f.right))
+        else:
+            p = (to_rgb(resize_image(f.left, self.size)), to_rgb(resize_image(f.right, self.size)))
         self.seconds += time.perf_counter() - t0
         self._lru[i] = p
         while len(self._lru) > self.capacity:
@@ -429,6 +435,7 @@ def run_ttt(
     config: TTTConfig,
     work_dir: str | Path,
     progress: Progress | None = None,
+    flow_seq: StereoSequence | None = None,
 ) -> TTTResult:
     """Fine-tune ``model`` in place on ``seq`` with the losses of ``config``.
 
@@ -440,6 +447,8 @@ def run_ttt(
         config: :class:`TTTConfig`.
         work_dir: run folder; ``flow/`` and ``ttt/`` (D^0, checkpoints) go below it.
         progress: receives ``start("ttt", total_steps)`` and ``advance(loss=...)``.
+        flow_seq: the same frames at a higher resolution (e.g. the source of a resized
+            sequence), used for the optical flow (:attr:`TTTConfig.flow_scale`); default ``seq``.
 
     Returns:
         :class:`TTTResult`. An existing checkpoint for the same settings and sequence is
@@ -465,15 +474,12 @@ def run_ttt(
 
     # --- preprocessing: flows and masks, computed once into the disk cache (nothing kept)
     frames_io = FrameReader(seq, cfg.size, capacity=2 * (cfg.pairs_per_step + 1) + 2)
+    flow_frames = FrameReader(flow_seq if flow_seq is not None else seq, None, capacity=4)
+    if len(flow_frames.seq) != n:
+        raise ValueError(f"flow_seq has {len(flow_frames.seq)} frames, the sequence {n}")
     t0 = time.perf_counter()
-    cache = FlowCache(work_dir, cfg.size, cfg.flow_preset, cfg.fb_threshold, f"{seq.root}|{n}")
+    cache = sequence_flow_cache(work_dir, seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale)
     need_lr = "lr" in cfg.losses or ("t" in cfg.losses and cfg.joint_mask)
-    if need_lr:
-        for i in range(n):
-            if cache.has(cache.key_lr(i)):
-                cache.hits += 1
-            else:
-                cache.put(cache.key_lr(i), *frames_io.pair(i))
     tpairs: list[tuple[int, int]] = []
     if "t" in cfg.losses:
         ok = valid_pose_mask(T_wc)
@@ -481,11 +487,7 @@ def run_ttt(
         tpairs = [(i, j) for i, j in all_pairs if ok[i] and ok[j]]
         if len(tpairs) < len(all_pairs):
             notes.append(f"{len(all_pairs) - len(tpairs)} temporal pair(s) dropped: a frame has no pose")
-        for i, j in tpairs:
-            if cache.has(cache.key_t(i, j)):
-                cache.hits += 1
-            else:
-                cache.put(cache.key_t(i, j), frames_io.pair(i)[0], frames_io.pair(j)[0])
+    precompute_flows(cache, flow_frames.pair, n, need_lr, tpairs)
     timings["flow_s"] = time.perf_counter() - t0
     timings["flow_cache_hits"] = float(cache.hits)
 
@@ -493,8 +495,8 @@ def run_ttt(
         """One cached pair (recomputed if its file turned out unreadable)."""
         pf = cache.load(key, (H, W))
         if pf is None:
-            img_b = frames_io.pair(b)[1] if side == "lr" else frames_io.pair(b)[0]
-            pf = cache.put(key, frames_io.pair(a)[0], img_b)
+            img_b = flow_frames.pair(b)[1] if side == "lr" else flow_frames.pair(b)[0]
+            pf = cache.put(key, flow_frames.pair(a)[0], img_b)
         return pf
 
     f_l, f_r, base = float(rig.K_left[0, 0]), float(rig.K_right[0, 0]), rig.baseline
