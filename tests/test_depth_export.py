@@ -83,3 +83,23 @@ def test_frame_export_all_files_and_video(tmp_path):
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     cap.release()
     assert ok and frame.shape[1] == 40 and n == 5
+
+
+def test_streaming_preview_video_is_atomic(tmp_path):
+    from ecsv_recon.export.depth import PreviewVideoWriter
+
+    d = _depth()
+    img = np.full((12, 20), 128, np.uint8)
+    with PreviewVideoWriter(tmp_path / "v.mp4", ["a"], (0.1, 1.0), fps=5) as video:
+        for _ in range(3):
+            video.write([d], img)
+    cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+    n, w = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+    cap.release()
+    assert n == 3 and w == 40
+    with pytest.raises(RuntimeError), PreviewVideoWriter(tmp_path / "crash.mp4", None, (0.1, 1.0)) as video:
+        video.write([d])
+        raise RuntimeError("crash mid-way")
+    with pytest.raises(ValueError, match="no frames"), PreviewVideoWriter(tmp_path / "empty.mp4", None, (0.1, 1.0)):
+        pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.mp4"]  # no partial or empty file, no temp left

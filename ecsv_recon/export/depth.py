@@ -170,6 +170,61 @@ def inverse_depth_range(depths: list[np.ndarray]) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+class PreviewVideoWriter:
+    """Side-by-side preview video (mp4, ``mp4v``) written one frame at a time, e.g. input |
+    before TTT | after TTT; memory does not grow with the clip. Use as a context manager;
+    the file appears (atomically) when the block ends without an error.
+
+    Args:
+        labels: text drawn on each depth panel.
+        depth_range: the inverse-depth colour range (:func:`inverse_depth_range`).
+    """
+
+    def __init__(self, path: str | Path, labels: list[str] | None, depth_range: tuple[float, float],
+                 fps: float = 10.0) -> None:
+        self.path, self.labels, self.range, self.fps = Path(path), labels, depth_range, fps
+        self._ctx = None
+        self._vw = None
+        self._size: tuple[int, int] | None = None
+
+    def __enter__(self) -> "PreviewVideoWriter":
+        self._ctx = atomic_path(self.path)
+        self._tmp = self._ctx.__enter__()
+        return self
+
+    def write(self, depths: list[np.ndarray], image: np.ndarray | None = None) -> None:
+        """One video frame: the (optional) input ``image`` (uint8 grey/RGB) and the ``(H, W)``
+        depth maps of this frame, left to right."""
+        h, w = depths[0].shape
+        tiles = []
+        if image is not None:
+            im = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+            tiles.append(cv2.resize(im, (w, h)))
+        for k, d in enumerate(depths):
+            t = colorize_depth(d, *self.range)
+            if self.labels:
+                cv2.putText(t, self.labels[k], (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(t)
+        frame = np.ascontiguousarray(np.concatenate(tiles, axis=1))
+        if self._vw is None:
+            self._size = (frame.shape[1], frame.shape[0])
+            self._vw = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, self._size)
+            if not self._vw.isOpened():
+                raise OutputError("OpenCV cannot write mp4 video here", self.path)
+        elif (frame.shape[1], frame.shape[0]) != self._size:
+            raise ValueError(f"preview frame of size {frame.shape[1]}x{frame.shape[0]}, the video is {self._size}")
+        self._vw.write(frame)
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if self._vw is not None:
+            self._vw.release()
+        elif exc_type is None:  # nothing written: no file, and say so
+            err = ValueError("no frames for the preview video")
+            self._ctx.__exit__(ValueError, err, None)
+            raise err
+        return bool(self._ctx.__exit__(exc_type, exc, tb))
+
+
 def write_preview_video(
     path: str | Path,
     series: list[list[np.ndarray]],
@@ -177,7 +232,7 @@ def write_preview_video(
     fps: float = 10.0,
     images: list[np.ndarray] | None = None,
 ) -> None:
-    """Side-by-side video (mp4, ``mp4v``) of depth series, e.g. ``[before, after]``.
+    """Side-by-side video (mp4, ``mp4v``) of depth series held in memory, e.g. ``[before, after]``.
 
     Args:
         series: each a list of ``(H, W)`` depth maps (same length and size).
@@ -186,29 +241,9 @@ def write_preview_video(
     """
     if not series or not series[0]:
         raise ValueError("no frames for the preview video")
-    lo, hi = inverse_depth_range([d for s in series for d in s])
-    h, w = series[0][0].shape
-    panels = len(series) + (1 if images is not None else 0)
-    size = (w * panels, h)
-    with atomic_path(path) as tmp:
-        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
-        if not vw.isOpened():
-            raise OutputError("OpenCV cannot write mp4 video here", path)
-        try:
-            for k in range(len(series[0])):
-                tiles = []
-                if images is not None:
-                    im = images[k]
-                    im = cv2.cvtColor(im, cv2.COLOR_GRAY2BGR) if im.ndim == 2 else cv2.cvtColor(im, cv2.COLOR_RGB2BGR)
-                    tiles.append(cv2.resize(im, (w, h)))
-                for s_i, s in enumerate(series):
-                    t = colorize_depth(s[k], lo, hi)
-                    if labels:
-                        cv2.putText(t, labels[s_i], (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
-                    tiles.append(t)
-                vw.write(np.ascontiguousarray(np.concatenate(tiles, axis=1)))
-        finally:
-            vw.release()
+    with PreviewVideoWriter(path, labels, inverse_depth_range([d for s in series for d in s]), fps) as video:
+        for k in range(len(series[0])):
+            video.write([s[k] for s in series], images[k] if images is not None else None)
 
 
 def export_depth_frame(

@@ -18,6 +18,7 @@ flow-displaced pixel in the right view (the spatial term of L^LR).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -28,7 +29,9 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..export.depth import export_depth_frame, inverse_depth_range, read_depth_exr, read_depth_png, read_pfm, write_npy, write_preview_video
+from ..export.depth import (
+    PreviewVideoWriter, export_depth_frame, inverse_depth_range, read_depth_exr, read_depth_png, read_pfm, write_npy,
+)
 from ..geometry import backproject, project, transform_points
 from ..io.atomic import atomic_path, atomic_write_text
 from ..io.readers import open_sequence
@@ -36,7 +39,7 @@ from ..metrics.depth import depth_errors, disparity_errors, photometric_error, s
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from ..sequence import StereoSequence
-from .flow import FlowCache, sequence_flow_cache
+from .flow import FlowCache, resize_image, sequence_flow_cache
 from .trainer import TTTConfig, TTTResult, infer_depth, load_frames, run_ttt
 
 META = "depth_meta.json"
@@ -97,25 +100,24 @@ def run_depth_stage(
             torch.save(result.state_dict, tmp)
         for i, d in enumerate(result.d0):
             write_npy(run_dir / "depth_before" / f"{i:06d}.npy", d)
-    lefts, rights = load_frames(seq, config.size)
     cache = sequence_flow_cache(run_dir, seq, config.size, config.flow_preset, config.fb_threshold, config.flow_scale)
     progress.start("export", total=len(seq))
-    depths = []
     out = run_dir / "depth"
-    pr = None
-    for i, (depth, disp) in enumerate(infer_depth(model, seq, config.size, device=config.device, min_disparity=config.min_disparity)):
-        frame = seq.frame(i)
-        pf = cache.get(cache.key_lr(i), frame.left, frame.right)
-        conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, rig)
-        if pr is None:
-            pr = inverse_depth_range([depth])
-        export_depth_frame(out, i, depth, disparity=disp, confidence=conf, npy=npy, preview_range=pr)
-        depths.append(depth)
-        progress.advance(1)
-    progress.end()
-    series = [list(result.d0), depths] if result is not None else [depths]
     labels = ["before TTT", "after TTT"] if result is not None else ["backbone"]
-    write_preview_video(out / "preview.mp4", series, labels, fps=10.0, images=list(lefts))
+    video = None
+    with contextlib.ExitStack() as stack:
+        for i, (depth, disp) in enumerate(infer_depth(model, seq, config.size, device=config.device,
+                                                      min_disparity=config.min_disparity)):
+            frame = seq.frame(i)
+            pf = cache.get(cache.key_lr(i), frame.left, frame.right)
+            conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, rig)
+            if video is None:  # colours fixed by the first frame, for previews and video alike
+                pr = inverse_depth_range([depth])
+                video = stack.enter_context(PreviewVideoWriter(out / "preview.mp4", labels, pr, fps=10.0))
+            export_depth_frame(out, i, depth, disparity=disp, confidence=conf, npy=npy, preview_range=pr)
+            video.write([result.d0[i], depth] if result is not None else [depth], resize_image(frame.left, config.size))
+            progress.advance(1)
+    progress.end()
     if T_wc is not None:
         from ..io.posefiles import format_kitti_poses
 
