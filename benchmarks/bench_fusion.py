@@ -1,7 +1,16 @@
 """Fusion benchmark: integration throughput at 384x112 on the CPU, and mesh accuracy on a
 synthetic street with a GT mesh for GT poses vs ORB-SLAM3 poses (and GT vs SGBM depth).
 
-    .venv/bin/python benchmarks/bench_fusion.py [--frames 40] [--no-slam]
+    .venv/bin/python benchmarks/bench_fusion.py [--frames 40] [--no-slam] [--slam-runs 3]
+        [--slam-width 1248 --slam-height 384] [--keep DIR]
+
+As in the pipeline (``poses.source_resolution``), ORB-SLAM3 runs on the camera's native
+frames and depth is fused at the working size: the street is rendered twice with the same
+seed, at ``--slam-width x --slam-height`` (default 1248x384, about KITTI's 1241x376 and
+field of view) for SLAM and at ``--width x --height`` (384x112) with the native rig
+``StereoRig.scaled`` to that size for depth, fusion and scoring (the same scene, poses and
+GT mesh). ORB-SLAM3 is also run on the 384x112 frames for comparison (``--slam-width 0``
+runs it only there).
 
 Throughput: frames are held in memory and only ``TSDFFusion.integrate`` is timed (the
 pipeline adds PNG/npy reading). The baseline in the same process is Open3D's usual
@@ -12,7 +21,11 @@ threads) does not depend on what else the machine runs.
 Accuracy: F-score at ``tau = 1`` and ``2`` voxels and Chamfer distance (metres), see
 :mod:`ecsv_recon.fusion.evaluate`. ORB-SLAM3 poses are expressed in the first camera's
 frame; the mesh is moved into the GT frame with the SE3 (Umeyama) alignment of the
-trajectory before scoring.
+trajectory before scoring. That alignment uses the camera orientations too
+(:func:`ecsv_recon.fusion.evaluate.pose_alignment_se3`, arm = the median GT depth): the
+centres alone leave the roll about the nearly straight drive free (it tilted the meshes by
+up to 1 deg for native-resolution SLAM and 7-14 deg for 384x112 SLAM). The rows marked
+"centres" score the same meshes with the positions-only (ATE) alignment, as before.
 """
 
 from __future__ import annotations
@@ -48,6 +61,9 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=384)
     ap.add_argument("--height", type=int, default=112)
     ap.add_argument("--no-slam", action="store_true", help="skip the ORB-SLAM3 comparison")
+    ap.add_argument("--slam-width", type=int, default=1248, help="native size ORB-SLAM3 sees (0: working size only)")
+    ap.add_argument("--slam-height", type=int, default=384)
+    ap.add_argument("--slam-runs", type=int, default=1, help="ORB-SLAM3 runs per size (it is not deterministic)")
     ap.add_argument("--keep", type=Path, default=None, help="render into this folder (reused if present)")
     args = ap.parse_args()
 
@@ -55,18 +71,27 @@ def main() -> None:
 
     import open3d as o3d
 
-    from ecsv_recon.fusion.evaluate import observed_gt_points, score_mesh
+    from ecsv_recon.fusion.evaluate import observed_gt_points, pose_alignment_se3, score_mesh
     from ecsv_recon.fusion.tsdf import default_fusion_params, fuse_frames
     from ecsv_recon.io.readers import open_sequence
-    from ecsv_recon.synth import get_preset, render_sequence
+    from ecsv_recon.synth import get_preset, preset_rig, render_sequence
 
     tmp = tempfile.TemporaryDirectory()
-    root = args.keep or Path(tmp.name) / "street"
-    if not (root / "rig.yaml").is_file():
+    base_dir = args.keep or Path(tmp.name)
+    native = (args.slam_width, args.slam_height) if args.slam_width > 0 else (args.width, args.height)
+    root = base_dir / f"street_{args.width}x{args.height}_from_{native[0]}x{native[1]}"
+    native_root = base_dir / f"street_{native[0]}x{native[1]}"
+
+    def render(out: Path, size: tuple[int, int], rig=None) -> None:
+        if (out / "rig.yaml").is_file():
+            return
         t0 = time.perf_counter()
-        render_sequence(root, get_preset("street", frames=args.frames, width=args.width, height=args.height,
-                                         supersample=1), seed=3)
-        print(f"rendered {args.frames} frames {args.width}x{args.height} in {time.perf_counter() - t0:.1f} s")
+        render_sequence(out, get_preset("street", frames=args.frames, width=size[0], height=size[1],
+                                        supersample=1), seed=3, rig=rig)
+        print(f"rendered {args.frames} frames {size[0]}x{size[1]} in {time.perf_counter() - t0:.1f} s")
+
+    native_rig = preset_rig(get_preset("street", width=native[0], height=native[1]))
+    render(root, (args.width, args.height), native_rig.scaled(args.width, args.height))
     seq = open_sequence(root)
     K = seq.rig.K_left
     n = len(seq)
@@ -87,10 +112,14 @@ def main() -> None:
           "wall-clock; target >= 60 frames/s)")
 
     # ---- accuracy
+    gt_points: dict[float, np.ndarray] = {}
+
     def score(mesh, voxel, align=np.eye(4)):
         m = o3d.geometry.TriangleMesh(mesh)
         m.transform(align)
-        pts = observed_gt_points((f[0] for f in frames), seq.gt_poses, K, params.depth_max, voxel)
+        if voxel not in gt_points:
+            gt_points[voxel] = observed_gt_points((f[0] for f in frames), seq.gt_poses, K, params.depth_max, voxel)
+        pts = gt_points[voxel]
         return [score_mesh(m, gt_mesh, pts, k * voxel, n_samples=60_000) for k in (1, 2)]
 
     rows = []
@@ -127,29 +156,50 @@ def main() -> None:
         masked_fusion_rows("compact", load_backbone("compact"))
 
     if not args.no_slam:
-        try:
-            from ecsv_recon.pipeline.report_builder import pose_alignment
-            from ecsv_recon.poses import estimate_poses
+        from ecsv_recon.pipeline.report_builder import pose_alignment
+        from ecsv_recon.poses import estimate_poses
 
-            t0 = time.perf_counter()
-            pr = estimate_poses(seq, "orbslam3")
-            slam_s = time.perf_counter() - t0
-            use = np.asarray(pr.valid, bool)
-            rep, align = pose_alignment(pr.T_wc, use, seq.gt_poses, seq.timestamps)
-            print(f"\nORB-SLAM3: {use.sum()}/{n} frames posed in {slam_s:.1f} s, ATE RMSE "
-                  f"{rep.ape_trans_m.rmse:.3f} m")
-            for voxel in (0.05, 0.1):
-                p = dataclasses.replace(params, voxel_size=voxel)
-                res = fuse_frames(((frames[i][0], frames[i][1], pr.T_wc[i]) for i in range(n) if use[i]), K, p)
-                rows.append(("GT depth", "ORB-SLAM3", voxel, score(res.mesh, voxel, align)))
-        except Exception as exc:  # noqa: BLE001 - report and go on
-            print(f"\nORB-SLAM3 comparison skipped: {type(exc).__name__}: {exc}")
+        depths_in_range = np.concatenate([f[0][(f[0] > 0) & (f[0] <= params.depth_max)] for f in frames])
+        arm = float(np.median(depths_in_range))
+        slam_inputs = [(f"{args.width}x{args.height}", seq)]
+        if native != (args.width, args.height):
+            render(native_root, native)
+            nseq = open_sequence(native_root)
+            if not np.allclose(nseq.gt_poses, seq.gt_poses):
+                raise RuntimeError("native and working renders disagree on the camera path")
+            slam_inputs.insert(0, (f"{native[0]}x{native[1]}", nseq))
+        print(f"\nORB-SLAM3 (mesh alignment from the trajectory's centres and orientations, arm {arm:.1f} m):")
+        for size_label, sseq in slam_inputs:
+            for run in range(args.slam_runs):
+                try:
+                    t0 = time.perf_counter()
+                    pr = estimate_poses(sseq, "orbslam3")
+                except Exception as exc:  # noqa: BLE001 - report and go on
+                    print(f"  {size_label}: ORB-SLAM3 failed: {type(exc).__name__}: {exc}")
+                    continue
+                slam_s = time.perf_counter() - t0
+                use = np.asarray(pr.valid, bool)
+                rep, align_c = pose_alignment(pr.T_wc, use, seq.gt_poses, seq.timestamps)
+                align = pose_alignment_se3(pr.T_wc, seq.gt_poses, arm, use)
+                rot = [np.degrees(np.arccos(np.clip((np.trace((align[:3, :3] @ pr.T_wc[i, :3, :3]).T
+                                                              @ seq.gt_poses[i, :3, :3]) - 1) / 2, -1, 1)))
+                       for i in np.flatnonzero(use)]
+                print(f"  SLAM at {size_label} run {run + 1}: {use.sum()}/{n} frames posed in {slam_s:.1f} s, "
+                      f"ATE RMSE {rep.ape_trans_m.rmse:.3f} m (centres-only Umeyama; its rotation error "
+                      f"{rep.ape_rot_deg.rmse:.2f} deg), rotation error after the pose alignment "
+                      f"{float(np.sqrt(np.mean(np.square(rot)))):.2f} deg")
+                for voxel in (0.05, 0.1):
+                    p = dataclasses.replace(params, voxel_size=voxel)
+                    res = fuse_frames(((frames[i][0], frames[i][1], pr.T_wc[i]) for i in range(n) if use[i]), K, p)
+                    label = f"SLAM {size_label}"
+                    rows.append(("GT depth", label, voxel, score(res.mesh, voxel, align)))
+                    rows.append(("GT depth", label + " centres", voxel, score(res.mesh, voxel, align_c)))
 
     print("\nmesh accuracy vs the GT mesh (synthetic street, seed 3):")
-    print(f"  {'depth':<21} {'poses':<10} {'voxel':>6} {'P@1v':>6} {'R@1v':>6} {'F@1v':>6} "
+    print(f"  {'depth':<21} {'poses':<22} {'voxel':>6} {'P@1v':>6} {'R@1v':>6} {'F@1v':>6} "
           f"{'P@2v':>6} {'R@2v':>6} {'F@2v':>6} {'Chamfer m':>10}")
     for depth, poses, voxel, (s1, s2) in rows:
-        print(f"  {depth:<21} {poses:<10} {voxel:6.2f} {s1.precision:6.3f} {s1.recall:6.3f} {s1.fscore:6.3f} "
+        print(f"  {depth:<21} {poses:<22} {voxel:6.2f} {s1.precision:6.3f} {s1.recall:6.3f} {s1.fscore:6.3f} "
               f"{s2.precision:6.3f} {s2.recall:6.3f} {s2.fscore:6.3f} {s2.chamfer:10.4f}")
     tmp.cleanup()
 

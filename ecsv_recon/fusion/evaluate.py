@@ -8,6 +8,14 @@
   never-seen faces, such as the backs of buildings, as misses.)
 - F-score at threshold ``tau``: ``2 P R / (P + R)`` with ``P`` / ``R`` the shares within
   ``tau``; Chamfer: mean of the two mean distances (metres).
+
+A mesh fused with estimated poses lives in the estimate's frame (ORB-SLAM3: the first
+camera's). :func:`pose_alignment_se3` gives the rigid transform into the GT frame from
+the trajectories alone (never from the meshes, which would hide pose errors). It fits
+the camera centres *and* orientations: the centres alone (Umeyama on positions, as for
+the ATE) leave the roll about a straight drive's axis almost free, and on the synthetic
+street that alone tilted meshes by 0.2-1 deg (native-resolution ORB-SLAM3, whose own
+rotation error is 0.1-0.4 deg) and by 7-14 deg (ORB-SLAM3 at 384x112).
 """
 
 from __future__ import annotations
@@ -31,6 +39,64 @@ class MeshScores:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def umeyama_se3(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Rigid ``(4, 4)`` transform ``S`` minimising ``sum w |dst - S src|^2`` over ``(M, 3)``
+    point pairs (Umeyama / Kabsch, no scale; reflections excluded).
+
+    Raises ValueError when fewer than 3 pairs are given or they are all on one line.
+    """
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
+        raise ValueError(f"point sets must both be (M, 3), got {src.shape} and {dst.shape}")
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, np.float64)
+    if len(src) < 3 or w.sum() <= 0:
+        raise ValueError("a rigid alignment needs at least 3 point pairs with positive weight")
+    w = w / w.sum()
+    ms, md = w @ src, w @ dst
+    H = ((dst - md) * w[:, None]).T @ (src - ms)
+    U, sv, Vt = np.linalg.svd(H)
+    if sv[1] <= 1e-12 * max(sv[0], 1e-300):
+        raise ValueError("the points are (nearly) collinear: the rotation about their line is undetermined")
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    S = np.eye(4)
+    S[:3, :3] = U @ D @ Vt
+    S[:3, 3] = md - S[:3, :3] @ ms
+    return S
+
+
+def pose_alignment_se3(T_est: np.ndarray, T_gt: np.ndarray, arm: float, valid: np.ndarray | None = None) -> np.ndarray:
+    """Rigid ``(4, 4)`` transform taking estimated camera poses onto GT ones (est frame -> GT frame).
+
+    Least squares over, per pose, the camera centre and three points ``arm`` metres along
+    the camera's x, y and z axes, i.e. over the camera frames themselves. With ``arm = 0``
+    this is the positions-only Umeyama fit of the ATE; with ``arm`` about the scene's
+    median depth an orientation error weighs as much as the surface displacement it
+    causes there.
+
+    Args:
+        T_est, T_gt: ``(N, 4, 4)`` camera-to-world poses (``T_wc``), row i the same frame.
+        arm: metres (>= 0).
+        valid: ``(N,)`` bool, poses to use (default: those finite in both).
+    """
+    T_est = np.asarray(T_est, np.float64)
+    T_gt = np.asarray(T_gt, np.float64)
+    if T_est.shape != T_gt.shape or T_est.shape[1:] != (4, 4):
+        raise ValueError(f"pose arrays must both be (N, 4, 4), got {T_est.shape} and {T_gt.shape}")
+    if not arm >= 0:
+        raise ValueError(f"arm must be >= 0 m, got {arm}")
+    ok = np.all(np.isfinite(T_est.reshape(len(T_est), -1)), 1) & np.all(np.isfinite(T_gt.reshape(len(T_gt), -1)), 1)
+    if valid is not None:
+        ok &= np.asarray(valid, bool)
+    a, b = T_est[ok], T_gt[ok]
+
+    def frame_points(T: np.ndarray) -> np.ndarray:
+        c = T[:, :3, 3]
+        return np.concatenate([c] + ([c + arm * T[:, :3, k] for k in range(3)] if arm > 0 else []))
+
+    return umeyama_se3(frame_points(a), frame_points(b))
 
 
 def distance_to_mesh(mesh, points: np.ndarray) -> np.ndarray:
