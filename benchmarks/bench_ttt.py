@@ -24,6 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -113,7 +114,7 @@ def synth_part(args, work: Path) -> dict:
     root = render_sequence(work / "synth_seq", preset, seed=5)
     seq = open_sequence(root)
     size = (384, 112)
-    gt = [seq.gt_depth(i) for i in range(len(seq))]
+    gt = [cv2.resize(seq.gt_depth(i), size, interpolation=cv2.INTER_NEAREST) for i in range(len(seq))]
     out: dict = {"frames": len(seq), "epochs": args.synth_epochs}
     runs = {"lr,t,ms,c": ("lr", "t", "ms", "c"), "lr,t,ms (no L^C)": ("lr", "t", "ms"), "lr,t": ("lr", "t")}
     base = None
