@@ -57,7 +57,7 @@ def _after_depths(model, seq, cfg):
 
 def kitti_part(args, work: Path) -> dict:
     from ecsv_recon.io.readers import open_sequence
-    from ecsv_recon.ttt.flow import sequence_flow_cache
+    from ecsv_recon.ttt.trainer import ttt_flow_cache
     from ecsv_recon.ttt.trainer import TTTConfig, run_ttt
 
     seq = open_sequence(KITTI)
@@ -75,20 +75,21 @@ def kitti_part(args, work: Path) -> dict:
         T_wc, pose_src = pr.T_wc, f"orbslam3 ({time.perf_counter() - t0:.0f} s)"
     model, wname = _model(args)
     cfg = TTTConfig(losses=tuple(args.losses.split(",")), epochs=args.epochs, size=(384, 112), device=args.device,
-                    seed=0, flow_scale=args.flow_scale, lr=args.lr)
+                    seed=0, flow_scale=args.flow_scale, lr=args.lr,
+                    stereo_tol=args.stereo_tol)
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_ttt(seq, T_wc, model, cfg, work / "kitti")
     ttt_s, ttt_cpu = time.perf_counter() - t0, time.process_time() - c0
     t0 = time.perf_counter()
     after = _after_depths(model, seq, cfg)
     infer_s = time.perf_counter() - t0
-    cache = sequence_flow_cache(work / "kitti", seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale)
+    cache = ttt_flow_cache(work / "kitti", seq, cfg)
     gt_T = seq.gt_poses  # temporal inconsistency always measured with GT poses
     mb = _series_metrics(seq, list(res.d0), cfg.size, gt_T, cache)
     ma = _series_metrics(seq, after, cfg.size, gt_T, cache)
     out = {
         "frames": len(seq), "epochs": args.epochs, "losses": args.losses, "weights": wname, "poses": pose_src,
-        "ttt_seconds": ttt_s, "ttt_cpu_seconds": ttt_cpu, "flow_scale": args.flow_scale, "lr": args.lr,
+        "ttt_seconds": ttt_s, "ttt_cpu_seconds": ttt_cpu, "flow_scale": args.flow_scale, "lr": args.lr, "stereo_tol": args.stereo_tol,
         "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
         "ttt_over_inference": ttt_s / infer_s, "skipped_steps": res.skipped_steps,
         "loss_first_epoch": res.epochs[0]["loss"] if res.epochs else None,
@@ -106,7 +107,7 @@ def synth_part(args, work: Path) -> dict:
     from ecsv_recon.io.readers import open_sequence
     from ecsv_recon.metrics.depth import edge_survival
     from ecsv_recon.synth import get_preset, render_sequence
-    from ecsv_recon.ttt.flow import sequence_flow_cache
+    from ecsv_recon.ttt.trainer import ttt_flow_cache
     from ecsv_recon.ttt.trainer import TTTConfig, run_ttt
 
     # rendered at twice the working size, as a camera delivers more pixels than TTT uses
@@ -125,13 +126,13 @@ def synth_part(args, work: Path) -> dict:
     for name, losses in runs.items():
         model = copy.deepcopy(model0)
         cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0,
-                        w_ms=args.edge_weight, w_c=args.edge_weight, flow_scale=args.flow_scale, lr=args.lr)
+                        w_ms=args.edge_weight, w_c=args.edge_weight, flow_scale=args.flow_scale, lr=args.lr,
+                    stereo_tol=args.stereo_tol)
         t0 = time.perf_counter()
         res = run_ttt(seq, seq.gt_poses, model, cfg, work / f"synth_{len(losses)}")
         secs = time.perf_counter() - t0
         after = _after_depths(model, seq, cfg)
-        cache = sequence_flow_cache(work / f"synth_{len(losses)}", seq, size, cfg.flow_preset, cfg.fb_threshold,
-                                    cfg.flow_scale)
+        cache = ttt_flow_cache(work / f"synth_{len(losses)}", seq, cfg)
         if base is None:
             mb = _series_metrics(seq, list(res.d0), size, seq.gt_poses, cache, gt)
             base = {"abs_rel": mb["gt_abs_rel"], "delta_exceed_1": mb["gt_delta_exceed_1"],
@@ -165,6 +166,7 @@ def main() -> None:
     ap.add_argument("--edge-weight", type=float, default=1.0, help="w_ms = w_c for the synthetic runs")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--flow-scale", type=float, default=TTTConfig.flow_scale, help="flow at this x the working size")
+    ap.add_argument("--stereo-tol", type=float, default=TTTConfig.stereo_tol, help="SGBM cross-check of the LR flow (0 = off)")
     ap.add_argument("--lr", type=float, default=TTTConfig.lr, help="Adam learning rate")
     ap.add_argument("--skip-kitti", action="store_true")
     ap.add_argument("--skip-synth", action="store_true")

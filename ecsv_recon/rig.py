@@ -41,6 +41,14 @@ class StereoRig:
     rectified: bool = True
 
     @property
+    def row_aligned(self) -> bool:
+        """True when matches lie on the same image row: ``rectified``, no rotation between
+        the views and the right camera shifted along x only."""
+        R, t = self.T_rl[:3, :3], self.T_rl[:3, 3]
+        tol = 1e-6 * max(1.0, abs(float(t[0])))
+        return bool(self.rectified and np.abs(R - np.eye(3)).max() <= 1e-6 and abs(t[1]) <= tol and abs(t[2]) <= tol)
+
+    @property
     def baseline(self) -> float:
         """Distance between the optical centres in metres."""
         return float(np.linalg.norm(self.T_rl[:3, 3]))

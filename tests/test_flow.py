@@ -109,3 +109,30 @@ def test_precompute_flows_fills_and_reuses(tmp_path, tiny_seq):
     assert c.misses == 6 and [p.name for p in seen][-2:] == ["t_000000_000001.npz", "t_000001_000002.npz"]
     precompute_flows(c, lambda i: (seq.frame(i).left, seq.frame(i).right), len(seq), True, [(0, 1)])
     assert c.misses == 6 and c.hits == 5 and c.load("lr_000002").flow_ab.shape == (60, 80, 2)
+
+
+def test_stereo_cross_check_rejects_wrong_left_right_flow(tmp_path):
+    """On a row-aligned synthetic pair, the SGBM cross-check keeps most pixels and removes
+    the large flow errors that pass the forward-backward check; a rotated rig skips it."""
+    from ecsv_recon.synth import get_preset, render_sequence
+    from ecsv_recon.ttt.flow import resize_image, sequence_flow_cache, stereo_agreement
+
+    seq = open_sequence(render_sequence(tmp_path / "s", get_preset("street", frames=3, width=512, height=160), seed=2))
+    size = (256, 80)
+    rig = seq.rig.scaled(*size)
+    f = seq.frame(2)
+    pf = PairFlow.compute(f.left, f.right, size=size, scale=2.0)
+    ok_lr, ok_rl = stereo_agreement(f.left, f.right, pf.flow_ab, pf.flow_ba, size)
+    gt_d = resize_image(seq.gt_depth(2), size)
+    err = np.abs(pf.flow_ab[..., 0] + rig.focal * rig.baseline / np.maximum(gt_d, 1e-6))
+    fb, both = pf.mask_ab & (gt_d > 0), pf.mask_ab & ok_lr & (gt_d > 0)
+    assert both.sum() > 0.85 * fb.sum()
+    assert (err[both] > 2).mean() < 0.65 * (err[fb] > 2).mean()  # 0.024 vs 0.044 at seed 2
+    assert ok_rl.shape == (80, 256) and ok_rl.mean() > 0.7
+    assert sequence_flow_cache(tmp_path, seq, size).stereo_tol == 1.0
+    import dataclasses
+
+    from ecsv_recon.geometry import make_pose
+
+    seq.rig = dataclasses.replace(seq.rig, T_rl=make_pose(np.diag([1.0, -1.0, -1.0]) @ np.diag([1.0, -1.0, -1.0]), [-0.3, 0.01, 0]))
+    assert not seq.rig.row_aligned and sequence_flow_cache(tmp_path, seq, size).stereo_tol == 0.0

@@ -54,13 +54,20 @@ class SGBMStereo(nn.Module):
         out = [self.disparity_numpy(_to_grey_u8(l), _to_grey_u8(r)) for l, r in zip(left, right)]
         return torch.from_numpy(np.stack(out)[:, None]).to(device=left.device, dtype=left.dtype)
 
-    def disparity_numpy(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """Grey uint8 ``(H, W)`` pair -> ``(H, W)`` float32 filled left disparity (pixels)."""
+    def raw_disparity_numpy(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Grey uint8 ``(H, W)`` pair -> ``(H, W)`` float32 left disparity (pixels), NaN where
+        SGBM finds no match (its uniqueness and left-right checks fail)."""
         pad = self.num_disparities
         lp = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
         rp = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
         raw = self._matcher.compute(lp, rp)[:, pad:].astype(np.float32) / 16.0
-        return np.maximum(fill_invalid(raw, raw > 0), DISP_EPS).astype(np.float32)
+        return np.where(raw > 0, raw, np.nan).astype(np.float32)
+
+    def disparity_numpy(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Grey uint8 ``(H, W)`` pair -> ``(H, W)`` float32 filled left disparity (pixels)."""
+        raw = self.raw_disparity_numpy(left, right)
+        valid = np.isfinite(raw)
+        return np.maximum(fill_invalid(np.where(valid, raw, 0), valid), DISP_EPS).astype(np.float32)
 
 
 def fill_invalid(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:

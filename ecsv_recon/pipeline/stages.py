@@ -396,13 +396,13 @@ def compute_flow(run: RunDir, cfg: Config, device: str = "cpu", progress: Progre
     precomputed one pair at a time into the TTT module's cache ``RUN/flow/``
     (:class:`ecsv_recon.ttt.flow.FlowCache`, same keys and source tag as
     :func:`ecsv_recon.ttt.run_ttt`, which then reads it)."""
-    from ..ttt.flow import make_pairs, precompute_flows, sequence_flow_cache
-    from ..ttt.trainer import FrameReader, valid_pose_mask
+    from ..ttt.flow import make_pairs, precompute_flows
+    from ..ttt.trainer import FrameReader, ttt_flow_cache, valid_pose_mask
 
     progress = progress or NullProgress()
     tcfg, seq, _, T = _ttt_setup(run, cfg, device)
     n = len(seq)
-    cache = sequence_flow_cache(run.root, seq, tuple(tcfg.size), tcfg.flow_preset, tcfg.fb_threshold, tcfg.flow_scale)
+    cache = ttt_flow_cache(run.root, seq, tcfg)
     need_lr = "lr" in tcfg.losses or ("t" in tcfg.losses and tcfg.joint_mask)
     pairs: list[tuple[int, int]] = []
     if "t" in tcfg.losses:

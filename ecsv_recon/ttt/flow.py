@@ -137,6 +137,51 @@ def fb_consistency(flow_ab: np.ndarray, flow_ba: np.ndarray, threshold: float = 
     return (err < threshold) & inside, err
 
 
+def _area_down(a: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Area-average ``(H, W)`` float32 ``a`` with NaN holes to ``size``; a low-resolution pixel
+    is valid only when all high-resolution pixels under it are."""
+    valid = np.isfinite(a).astype(np.float32)
+    if (a.shape[1], a.shape[0]) == tuple(size):
+        return np.nan_to_num(a), valid > 0.5
+    s = cv2.resize(np.nan_to_num(a) * valid, size, interpolation=cv2.INTER_AREA)
+    v = cv2.resize(valid, size, interpolation=cv2.INTER_AREA)
+    return s / np.maximum(v, 1e-6), v > 0.999
+
+
+def stereo_agreement(left: np.ndarray, right: np.ndarray, flow_lr: np.ndarray, flow_rl: np.ndarray,
+                     size: tuple[int, int], scale: float = 2.0, tol: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-check of a row-aligned pair's left-right flows against an independent matcher.
+
+    A pixel passes when its flow is horizontal within ``tol`` working-size pixels and, where
+    OpenCV SGBM (semi-global matching on the same images at :func:`flow_size`, its own
+    uniqueness and left-right checks on) finds a match, the two disparities agree within
+    ``tol``. DIS, being coarse-to-fine, underestimates large disparities of near, thin
+    structures, and a consistent wrong match passes the forward-backward check; SGBM
+    searches the whole disparity range and catches those.
+
+    Args:
+        left, right: the pair (any size, the same for both; uint8 grey or RGB).
+        flow_lr, flow_rl: ``(H, W, 2)`` working-size flows left->right and right->left.
+    Returns:
+        ``(ok_lr, ok_rl)`` ``(H, W)`` bool at the working ``size``.
+    """
+    from ..depth.sgbm import SGBMStereo
+
+    fw, fh = flow_size((left.shape[1], left.shape[0]), size, scale)
+    gl, gr = to_gray(resize_image(left, (fw, fh))), to_gray(resize_image(right, (fw, fh)))
+    sgbm = SGBMStereo(max_disparity=max(16, fw // 4), block_size=5)
+    d_left = sgbm.raw_disparity_numpy(gl, gr)
+    d_right = sgbm.raw_disparity_numpy(np.ascontiguousarray(gr[:, ::-1]), np.ascontiguousarray(gl[:, ::-1]))[:, ::-1]
+    sx = size[0] / fw
+    out = []
+    for flow, disp, sign in ((flow_lr, d_left, -1.0), (flow_rl, d_right, 1.0)):
+        d, has = _area_down(np.ascontiguousarray(disp), size)
+        horizontal = np.abs(flow[..., 1]) <= tol
+        agree = np.abs(flow[..., 0] - sign * d * sx) <= tol
+        out.append(horizontal & (agree | ~has))
+    return out[0], out[1]
+
+
 @dataclass
 class PairFlow:
     """Flow between images ``a`` and ``b`` in both directions with their valid masks."""
@@ -148,14 +193,20 @@ class PairFlow:
 
     @staticmethod
     def compute(a: np.ndarray, b: np.ndarray, preset: str = "medium", fb_threshold: float = 1.0,
-                size: tuple[int, int] | None = None, scale: float = 1.0) -> "PairFlow":
+                size: tuple[int, int] | None = None, scale: float = 1.0, stereo_tol: float = 0.0) -> "PairFlow":
         """Flow both ways at the working ``size`` (default: the images' own) and the
-        forward-backward masks (threshold in working-size pixels); see :func:`dis_flow_at`."""
+        forward-backward masks (threshold in working-size pixels); see :func:`dis_flow_at`.
+        ``stereo_tol > 0``: ``a``, ``b`` are a row-aligned left/right pair and the masks also
+        need :func:`stereo_agreement` within that many pixels."""
         size = size or (a.shape[1], a.shape[0])
         fab = dis_flow_at(a, b, size, scale, preset)
         fba = dis_flow_at(b, a, size, scale, preset)
         mab, _ = fb_consistency(fab, fba, fb_threshold)
         mba, _ = fb_consistency(fba, fab, fb_threshold)
+        if stereo_tol > 0:
+            ok_ab, ok_ba = stereo_agreement(a, b, fab, fba, size, scale, stereo_tol)
+            mab &= ok_ab
+            mba &= ok_ba
         return PairFlow(fab, fba, mab, mba)
 
     def reversed(self) -> "PairFlow":
@@ -169,25 +220,29 @@ class FlowCache:
     Flows are at the working ``size``, computed at ``flow_scale`` x that size (see
     :func:`dis_flow_at`) from the images given to :meth:`put` / :meth:`get` (pass the
     input frames, not frames already shrunk to the working size, to gain from it).
+    ``stereo_tol > 0`` (row-aligned rigs): the left-right entries' masks also need
+    :func:`stereo_agreement`.
     The folder name carries the method and resolution (``dis-medium-fb1-x2_384x112``); a
     ``source.json`` records which sequence the flows belong to, and a cache written for
     another source is ignored (recomputed).
     """
 
     def __init__(self, work_dir: str | Path, size: tuple[int, int], preset: str, fb_threshold: float, source: str,
-                 flow_scale: float = 2.0) -> None:
+                 flow_scale: float = 2.0, stereo_tol: float = 0.0) -> None:
         if not 1.0 <= flow_scale <= 8.0:
             raise ConfigError(f"flow_scale must be in [1, 8], not {flow_scale}")
         w, h = size
         self.size = (w, h)
-        self.root = Path(work_dir) / "flow" / f"dis-{preset}-fb{fb_threshold:g}-x{flow_scale:g}_{w}x{h}"
+        tag = f"-st{stereo_tol:g}" if stereo_tol > 0 else ""
+        self.root = Path(work_dir) / "flow" / f"dis-{preset}-fb{fb_threshold:g}-x{flow_scale:g}{tag}_{w}x{h}"
+        self.stereo_tol = stereo_tol
         self.preset = preset
         self.fb_threshold = fb_threshold
         self.flow_scale = flow_scale
         self.hits = 0
         self.misses = 0
         meta = {"source": source, "size": [w, h], "preset": preset, "fb_threshold": fb_threshold,
-                "flow_scale": flow_scale}
+                "flow_scale": flow_scale, "stereo_tol": stereo_tol}
         meta_path = self.root / "source.json"
         self._valid = False
         if meta_path.is_file():
@@ -238,7 +293,8 @@ class FlowCache:
     def put(self, key: str, a: np.ndarray, b: np.ndarray) -> PairFlow:
         """Compute the flow of images ``a``, ``b`` (any size, the same for both) at the
         working size and store it under ``key`` (atomically)."""
-        pf = PairFlow.compute(a, b, self.preset, self.fb_threshold, self.size, self.flow_scale)
+        stereo_tol = self.stereo_tol if key.startswith("lr_") else 0.0
+        pf = PairFlow.compute(a, b, self.preset, self.fb_threshold, self.size, self.flow_scale, stereo_tol)
         with atomic_path(self.path(key)) as tmp:
             np.savez_compressed(tmp, flow_ab=pf.flow_ab, flow_ba=pf.flow_ba, mask_ab=pf.mask_ab, mask_ba=pf.mask_ba)
         self.misses += 1
@@ -254,10 +310,12 @@ class FlowCache:
 
 
 def sequence_flow_cache(work_dir: str | Path, seq, size: tuple[int, int], preset: str = "medium",
-                        fb_threshold: float = 1.0, flow_scale: float = 2.0) -> FlowCache:
+                        fb_threshold: float = 1.0, flow_scale: float = 2.0, stereo_tol: float = 1.0) -> FlowCache:
     """The :class:`FlowCache` of ``seq`` (a :class:`~ecsv_recon.sequence.StereoSequence`) in
-    ``work_dir``; its source tag is the sequence root and length."""
-    return FlowCache(work_dir, size, preset, fb_threshold, f"{seq.root}|{len(seq)}", flow_scale)
+    ``work_dir``; its source tag is the sequence root and length. The stereo cross-check
+    (``stereo_tol``) applies only when the rig is row-aligned."""
+    tol = stereo_tol if seq.rig.row_aligned else 0.0
+    return FlowCache(work_dir, size, preset, fb_threshold, f"{seq.root}|{len(seq)}", flow_scale, tol)
 
 
 def precompute_flows(cache: FlowCache, read_pair: Callable[[int], tuple[np.ndarray, np.ndarray]], n: int,

@@ -40,7 +40,7 @@ from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from ..sequence import StereoSequence
 from .flow import FlowCache, resize_image, sequence_flow_cache
-from .trainer import TTTConfig, TTTResult, infer_depth, load_frames, run_ttt
+from .trainer import TTTConfig, TTTResult, infer_depth, load_frames, run_ttt, ttt_flow_cache
 
 META = "depth_meta.json"
 
@@ -100,7 +100,7 @@ def run_depth_stage(
             torch.save(result.state_dict, tmp)
         for i, d in enumerate(result.d0):
             write_npy(run_dir / "depth_before" / f"{i:06d}.npy", d)
-    cache = sequence_flow_cache(run_dir, seq, config.size, config.flow_preset, config.fb_threshold, config.flow_scale)
+    cache = ttt_flow_cache(run_dir, seq, config)
     progress.start("export", total=len(seq))
     out = run_dir / "depth"
     labels = ["before TTT", "after TTT"] if result is not None else ["backbone"]
@@ -291,7 +291,7 @@ def evaluate_depth_run(
     if gt_disparity is not None:
         gt_disp = _read_frame_folder(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity")
     cache = sequence_flow_cache(run_dir, seq, size, cfg.get("flow_preset", "medium"), cfg.get("fb_threshold", 1.0),
-                                cfg.get("flow_scale", 1.0))
+                                cfg.get("flow_scale", 1.0), cfg.get("stereo_tol", 0.0))
     lefts, rights = load_frames(seq, size)
     res: dict = {"run": str(run_dir), "frames": n, "size": list(size), "ttt": bool(meta.get("ttt")), "poses": meta.get("poses")}
     kw = dict(gt_depths=gt_depths, gt_disp=gt_disp, lefts=lefts, rights=rights, max_depth=max_depth)

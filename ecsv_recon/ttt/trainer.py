@@ -67,7 +67,7 @@ from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from ..sequence import StereoSequence
 from . import losses as L
-from .flow import PairFlow, make_pairs, precompute_flows, resize_image, sequence_flow_cache
+from .flow import FlowCache, PairFlow, make_pairs, precompute_flows, resize_image, sequence_flow_cache
 
 LOSS_NAMES = ("lr", "t", "ms", "c")
 
@@ -99,6 +99,9 @@ class TTTConfig:
     flow_scale: float = 2.0
     """Optical flow is computed at this many times the working size (at most the input's
     size) and averaged down: finer matches than flow at the working size."""
+    stereo_tol: float = 1.0
+    """Row-aligned rigs: left-right flow pixels must also agree with SGBM within this many
+    pixels (:func:`ecsv_recon.ttt.flow.stereo_agreement`); 0 turns the cross-check off."""
     joint_mask: bool = True
     """L^T pixels must also be consistent in the left-right flow (the paper's joint mask M)."""
     scales: tuple[int, ...] = L.DEFAULT_SCALES
@@ -161,6 +164,11 @@ class TTTResult:
 
 
 # ----------------------------------------------------------------------------- helpers
+def ttt_flow_cache(work_dir: str | Path, seq: StereoSequence, cfg: "TTTConfig") -> FlowCache:
+    """The flow cache that :func:`run_ttt` with ``cfg`` uses in ``work_dir``."""
+    return sequence_flow_cache(work_dir, seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale, cfg.stereo_tol)
+
+
 def load_frames(seq: StereoSequence, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """All frames resized to ``size`` as uint8 RGB ``(N, H, W, 3)`` (left, right)."""
     lefts, rights = [], []
@@ -478,7 +486,7 @@ def run_ttt(
     if len(flow_frames.seq) != n:
         raise ValueError(f"flow_seq has {len(flow_frames.seq)} frames, the sequence {n}")
     t0 = time.perf_counter()
-    cache = sequence_flow_cache(work_dir, seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale)
+    cache = ttt_flow_cache(work_dir, seq, cfg)
     need_lr = "lr" in cfg.losses or ("t" in cfg.losses and cfg.joint_mask)
     tpairs: list[tuple[int, int]] = []
     if "t" in cfg.losses:
