@@ -79,3 +79,39 @@ def test_pose_alignment_rejects_bad_input():
         pose_alignment_se3(gt, gt, -1.0)
     with pytest.raises(ValueError, match="must both be"):
         pose_alignment_se3(gt[:4], gt, 1.0)
+
+
+@pytest.mark.slow
+def test_native_resolution_slam_meets_the_fscore_target(tmp_path):
+    """Issue 5's target on a synthetic street: ORB-SLAM3 on 832x256 frames (as the pipeline
+    runs it on the source frames), GT depth fused at 384x112 with the scaled rig: F-score at
+    2 voxels >= 0.9 against the GT mesh after the pose alignment. ~60 s."""
+    import dataclasses
+
+    import open3d as o3d
+
+    from ecsv_recon.fusion.evaluate import observed_gt_points, score_mesh
+    from ecsv_recon.fusion.tsdf import default_fusion_params, fuse_frames
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.poses import estimate_poses
+    from ecsv_recon.synth import get_preset, preset_rig, render_sequence
+
+    native = get_preset("street", frames=30, width=832, height=256, supersample=1)
+    work = dataclasses.replace(native, width=384, height=112)
+    nseq = open_sequence(render_sequence(tmp_path / "native", native, seed=3))
+    wseq = open_sequence(render_sequence(tmp_path / "work", work, seed=3, rig=preset_rig(native).scaled(384, 112)))
+    np.testing.assert_allclose(nseq.gt_poses, wseq.gt_poses)
+    res = estimate_poses(nseq, "orbslam3")
+    assert res.valid.all()
+    K = wseq.rig.K_left
+    params = default_fusion_params(wseq.rig.focal, wseq.rig.baseline, voxel_size=0.1)
+    depths = [wseq.gt_depth(i) for i in range(len(wseq))]
+    arm = float(np.median(np.concatenate([d[(d > 0) & (d <= params.depth_max)] for d in depths])))
+    S = pose_alignment_se3(res.T_wc, wseq.gt_poses, arm)
+    assert np.linalg.norm((S @ res.T_wc)[:, :3, 3] - wseq.gt_poses[:, :3, 3], axis=1).max() < 0.1
+    mesh = fuse_frames(((d, None, T) for d, T in zip(depths, res.T_wc)), K, params).mesh
+    mesh.transform(S)
+    gt_mesh = o3d.io.read_triangle_mesh(str(wseq.root / "gt_mesh.ply"))
+    pts = observed_gt_points(depths, wseq.gt_poses, K, params.depth_max, params.voxel_size)
+    s2 = score_mesh(mesh, gt_mesh, pts, 2 * params.voxel_size, n_samples=30_000)
+    assert s2.fscore >= 0.9, s2
