@@ -187,3 +187,27 @@ def test_ttt_recovers_true_depth_scale(short_street, tmp_path):
     run_ttt(seq, seq.gt_poses, off, TTTConfig(losses=("lr", "t"), epochs=12, size=size, lr=1e-2, pairs_per_step=1), tmp_path)
     # the DIS-flow loss is flat within ~0.95..1.0 at this size (GT flow: sharp minimum at 1)
     assert abs(float(off.scale) - 1.0) < 0.06, float(off.scale)
+
+
+def test_rigid_flow_agreement_keeps_true_motion_and_drops_movers(short_street):
+    """The exact rigid flow of GT depth and GT poses passes; a patch moving on its own
+    (flow off by 6 px) and a gross under-estimate of a large motion fail."""
+    from ecsv_recon.ttt.losses import pixel_grid, reproject
+    from ecsv_recon.ttt.trainer import rigid_flow_agreement
+
+    seq = open_sequence(short_street)
+    d = torch.from_numpy(seq.gt_depth(2))[None, None].float()
+    K = torch.from_numpy(seq.rig.K_left).float()[None]
+    Q = torch.from_numpy(np.linalg.inv(seq.gt_poses[3]) @ seq.gt_poses[2]).float()[None]
+    p, _ = reproject(d, K, K, Q)
+    flow = p - pixel_grid(*d.shape[2:])[None]
+    ok = rigid_flow_agreement(d, flow, K, Q, 0.3)
+    assert ok[0][d[0, 0] > 0].float().mean() > 0.99
+    moved = flow.clone()
+    moved[:, 10:30, 40:80, 0] += 6.0
+    ok2 = rigid_flow_agreement(d, moved, K, Q, 0.3)[0]
+    small = torch.linalg.norm(flow[0, 10:30, 40:80], dim=-1) < 10
+    assert not ok2[10:30, 40:80][small].any()
+    half = rigid_flow_agreement(d, flow * 0.5, K, Q, 0.3)[0]
+    big = torch.linalg.norm(flow[0], dim=-1) > 8
+    assert not half[big].any()

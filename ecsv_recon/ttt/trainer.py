@@ -102,6 +102,10 @@ class TTTConfig:
     stereo_tol: float = 1.0
     """Row-aligned rigs: left-right flow pixels must also agree with SGBM within this many
     pixels (:func:`ecsv_recon.ttt.flow.stereo_agreement`); 0 turns the cross-check off."""
+    rigid_tol: float = 0.3
+    """L^T pixels must also have a flow within ``max(2 px, rigid_tol * |rigid flow|)`` of the
+    flow that D^0 and the poses predict (:func:`rigid_flow_agreement`): drops moving objects
+    and gross flow failures (large motion of near objects); 0 turns the check off."""
     joint_mask: bool = True
     """L^T pixels must also be consistent in the left-right flow (the paper's joint mask M)."""
     scales: tuple[int, ...] = L.DEFAULT_SCALES
@@ -125,6 +129,8 @@ class TTTConfig:
             raise ConfigError(f"epochs must be >= 0, not {self.epochs}")
         if self.lr <= 0 or not np.isfinite(self.lr):
             raise ConfigError(f"learning rate must be positive, not {self.lr}")
+        if self.rigid_tol < 0 or self.stereo_tol < 0:
+            raise ConfigError("rigid_tol and stereo_tol must be >= 0 (0 = check off)")
         if self.pairs_per_step < 1:
             raise ConfigError("pairs_per_step must be >= 1")
         if not 0 < self.edge_share < 0.5:
@@ -164,6 +170,28 @@ class TTTResult:
 
 
 # ----------------------------------------------------------------------------- helpers
+def rigid_flow_agreement(d0: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, Q: torch.Tensor, rel_tol: float,
+                         floor_px: float = 2.0) -> torch.Tensor:
+    """Where an observed temporal flow agrees with the rigid flow of the initial depth.
+
+    Args:
+        d0: ``(B, 1, H, W)`` source depth D^0 (metres); ``flow``: ``(B, H, W, 2)`` observed
+            flow source -> target (pixels); ``K``: ``(1, 3, 3)`` intrinsics (both views);
+            ``Q``: ``(B, 4, 4)`` target-from-source transforms.
+    Returns:
+        ``(B, H, W)`` bool: in front of the target camera and
+        ``|flow - rigid| <= max(floor_px, rel_tol * |rigid|)``, ``rigid`` the displacement
+        that D^0 and ``Q`` give.
+    """
+    b, _, h, w = d0.shape
+    Kb = K.expand(b, 3, 3)
+    p, z = L.reproject(d0, Kb, Kb, Q)
+    rigid = p - L.pixel_grid(h, w, d0.device, d0.dtype)[None]
+    err = torch.linalg.norm(flow - rigid, dim=-1)
+    tol = torch.clamp(rel_tol * torch.linalg.norm(rigid, dim=-1), min=floor_px)
+    return (z > 0) & (err <= tol) & (d0[:, 0] > 0)
+
+
 def ttt_flow_cache(work_dir: str | Path, seq: StereoSequence, cfg: "TTTConfig") -> FlowCache:
     """The flow cache that :func:`run_ttt` with ``cfg`` uses in ``work_dir``."""
     return sequence_flow_cache(work_dir, seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale, cfg.stereo_tol)
@@ -570,6 +598,9 @@ def run_ttt(
             data.t_flow = torch.from_numpy(np.stack(fls)).to(device)
             data.t_mask = torch.from_numpy(np.stack(mks)).to(device)
             data.t_Q = torch.stack(Qs)
+            if cfg.rigid_tol > 0:
+                d0_src = torch.from_numpy(d0_store.read([a for i, j in group for a in (i, j)]))[:, None].to(device)
+                data.t_mask &= rigid_flow_agreement(d0_src, data.t_flow, K_l, data.t_Q, cfg.rigid_tol)
         if own and frame_losses:
             data.d0 = torch.from_numpy(d0_store.read(own))[:, None].to(device)
             data.edges = L.edge_masks(data.d0, thr)
