@@ -2,7 +2,8 @@
 synthetic street with a GT mesh for GT poses vs ORB-SLAM3 poses (and GT vs SGBM depth).
 
     .venv/bin/python benchmarks/bench_fusion.py [--frames 40] [--no-slam] [--slam-runs 3]
-        [--slam-width 1248 --slam-height 384] [--keep DIR]
+        [--slam-width 1248 --slam-height 384] [--keep DIR] [--icp-rpe]
+    .venv/bin/python benchmarks/bench_fusion.py --icp-kitti ../shared/data/kitti_odom_06_f000-050
 
 As in the pipeline (``poses.source_resolution``), ORB-SLAM3 runs on the camera's native
 frames and depth is fused at the working size: the street is rendered twice with the same
@@ -26,6 +27,11 @@ trajectory before scoring. That alignment uses the camera orientations too
 centres alone leave the roll about the nearly straight drive free (it tilted the meshes by
 up to 1 deg for native-resolution SLAM and 7-14 deg for 384x112 SLAM). The rows marked
 "centres" score the same meshes with the positions-only (ATE) alignment, as before.
+
+``--icp-rpe`` / ``--icp-kitti``: is a depth-based pose refinement worth it? The 1-frame
+relative pose error of ORB-SLAM3 against that of point-to-plane ICP between consecutive
+depth maps started from ORB-SLAM3's motion (GT and SGBM depth on the street; SGBM depth
+on a real clip with GT poses).
 """
 
 from __future__ import annotations
@@ -55,6 +61,79 @@ def _throughput(frames, K, params, repeats: int = 2) -> tuple[float, float]:
     return best_wall, best_cpu
 
 
+def _icp_rpe(depths, K, T_slam, T_gt, depth_max: float) -> dict[str, tuple[float, float]]:
+    """1-frame relative pose error (RMSE cm, mean deg) of ORB-SLAM3's consecutive motions and
+    of point-to-plane ICP between consecutive depth maps started from them (Open3D tensor
+    ICP: 5 cm voxel downsampling, normals within 0.3 m, 0.3 m correspondences, Tukey kernel
+    0.1 m, 30 iterations): is a depth-based pose refinement worth it?"""
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    from ecsv_recon.geometry import backproject
+
+    reg = o3d.t.pipelines.registration
+
+    def cloud(d):
+        ok = np.isfinite(d) & (d > 0.5) & (d < depth_max)
+        pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(backproject(np.where(ok, d, 0), K)[ok].astype(np.float32)))
+        pc = pc.voxel_down_sample(0.05)
+        pc.estimate_normals(max_nn=20, radius=0.3)
+        return pc
+
+    def err(A, B):
+        E = np.linalg.inv(A) @ B
+        return np.linalg.norm(E[:3, 3]), np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()))
+
+    clouds = [cloud(d) for d in depths]
+    est = reg.TransformationEstimationPointToPlane(
+        reg.robust_kernel.RobustKernel(reg.robust_kernel.RobustKernelMethod.TukeyLoss, 0.1))
+    e_slam, e_icp = [], []
+    for i in range(len(depths) - 1):
+        g = np.linalg.inv(T_gt[i]) @ T_gt[i + 1]
+        s = np.linalg.inv(T_slam[i]) @ T_slam[i + 1]
+        r = reg.icp(clouds[i + 1], clouds[i], 0.3, o3d.core.Tensor(s), est, reg.ICPConvergenceCriteria(1e-6, 1e-6, 30))
+        e_slam.append(err(g, s))
+        e_icp.append(err(g, r.transformation.numpy()))
+    out = {}
+    for name, e in (("ORB-SLAM3", np.array(e_slam)), ("ICP", np.array(e_icp))):
+        out[name] = (100 * float(np.sqrt(np.mean(e[:, 0] ** 2))), float(e[:, 1].mean()))
+    return out
+
+
+def _icp_real(path: Path, width: int, height: int) -> None:
+    """ORB-SLAM3 on the clip's native frames, SGBM depth at ``width x height``; ATE and the
+    1-frame RPE of ORB-SLAM3 vs depth ICP (see :func:`_icp_rpe`)."""
+    import cv2
+
+    from ecsv_recon.depth import build_backbone, predict_disparity
+    from ecsv_recon.fusion.tsdf import default_fusion_params
+    from ecsv_recon.geometry import disparity_to_depth
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.pipeline.report_builder import pose_alignment
+    from ecsv_recon.poses import estimate_poses
+
+    seq = open_sequence(path)
+    rig = seq.rig.scaled(width, height)
+    pr = estimate_poses(seq, "orbslam3")
+    rep, _ = pose_alignment(pr.T_wc, pr.valid, seq.gt_poses, seq.timestamps)
+    print(f"{path.name}: ORB-SLAM3 on {seq.rig.width}x{seq.rig.height}: {int(pr.valid.sum())}/{len(seq)} posed, "
+          f"ATE RMSE {rep.ape_trans_m.rmse:.3f} m")
+    if not pr.valid.all():
+        print("  not every frame posed: no ICP comparison")
+        return
+    model = build_backbone("sgbm", max_disparity=64)
+
+    def small(img):
+        return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+
+    depths = [disparity_to_depth(predict_disparity(model, small(f.left), small(f.right)), rig.focal, rig.baseline)
+              for f in (seq.frame(i) for i in range(len(seq)))]
+    depth_max = default_fusion_params(rig.focal, rig.baseline).depth_max
+    rpe = _icp_rpe(depths, rig.K_left, pr.T_wc, seq.gt_poses, depth_max)
+    print(f"  1-frame RPE with SGBM depth at {width}x{height}: " + ", ".join(
+        f"{k} {v[0]:.2f} cm / {v[1]:.3f} deg" for k, v in rpe.items()))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=40)
@@ -64,8 +143,15 @@ def main() -> None:
     ap.add_argument("--slam-width", type=int, default=1248, help="native size ORB-SLAM3 sees (0: working size only)")
     ap.add_argument("--slam-height", type=int, default=384)
     ap.add_argument("--slam-runs", type=int, default=1, help="ORB-SLAM3 runs per size (it is not deterministic)")
+    ap.add_argument("--icp-rpe", action="store_true",
+                    help="also compare ORB-SLAM3's frame-to-frame motions with depth ICP (GT and SGBM depth)")
     ap.add_argument("--keep", type=Path, default=None, help="render into this folder (reused if present)")
+    ap.add_argument("--icp-kitti", type=Path, default=None,
+                    help="only the ICP check on a real clip with GT poses (SGBM depth at --width x --height), then exit")
     args = ap.parse_args()
+    if args.icp_kitti is not None:
+        _icp_real(args.icp_kitti, args.width, args.height)
+        return
 
     import dataclasses
 
@@ -132,6 +218,8 @@ def main() -> None:
     from ecsv_recon.fusion.consistency import check_frame
     from ecsv_recon.geometry import disparity_to_depth
 
+    sgbm_depth: list[np.ndarray] = []
+
     def masked_fusion_rows(label: str, model) -> None:
         sd = [disparity_to_depth(predict_disparity(model, seq.frame(i).left, seq.frame(i).right), seq.rig.focal,
                                  seq.rig.baseline) for i in range(n)]
@@ -143,6 +231,8 @@ def main() -> None:
             kept += int(m.sum())
             valid += int(((sd[i] > 0) & (sd[i] <= params.depth_max)).sum())
             masked.append(np.where(m, sd[i], 0).astype(np.float32))
+        if label == "SGBM":
+            sgbm_depth[:] = sd
         print(f"{label}: consistency keeps {kept / max(valid, 1) * 100:.1f} % of in-range pixels")
         for voxel in (0.05, 0.1):
             p = dataclasses.replace(params, voxel_size=voxel)
@@ -188,6 +278,11 @@ def main() -> None:
                       f"ATE RMSE {rep.ape_trans_m.rmse:.3f} m (centres-only Umeyama; its rotation error "
                       f"{rep.ape_rot_deg.rmse:.2f} deg), rotation error after the pose alignment "
                       f"{float(np.sqrt(np.mean(np.square(rot)))):.2f} deg")
+                if args.icp_rpe and run == 0 and size_label == slam_inputs[0][0] and use.all():
+                    for dname, ds in (("GT", [f[0] for f in frames]), ("SGBM", sgbm_depth)):
+                        rpe = _icp_rpe(ds, K, pr.T_wc, seq.gt_poses, params.depth_max)
+                        print(f"    1-frame RPE with {dname} depth: " + ", ".join(
+                            f"{k} {v[0]:.2f} cm / {v[1]:.3f} deg" for k, v in rpe.items()))
                 for voxel in (0.05, 0.1):
                     p = dataclasses.replace(params, voxel_size=voxel)
                     res = fuse_frames(((frames[i][0], frames[i][1], pr.T_wc[i]) for i in range(n) if use[i]), K, p)
