@@ -24,7 +24,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -106,6 +105,7 @@ def kitti_part(args, work: Path) -> dict:
 
 def synth_part(args, work: Path) -> dict:
     from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.geometry import resize_nearest
     from ecsv_recon.metrics.depth import edge_survival
     from ecsv_recon.synth import get_preset, render_sequence
     from ecsv_recon.ttt.trainer import ttt_flow_cache
@@ -116,7 +116,7 @@ def synth_part(args, work: Path) -> dict:
     root = render_sequence(work / "synth_seq", preset, seed=5)
     seq = open_sequence(root)
     size = (384, 112)
-    gt = [cv2.resize(seq.gt_depth(i), size, interpolation=cv2.INTER_NEAREST) for i in range(len(seq))]
+    gt = [resize_nearest(seq.gt_depth(i), size) for i in range(len(seq))]
     out: dict = {"frames": len(seq), "epochs": args.synth_epochs}
     runs = {"lr,t,ms,c": ("lr", "t", "ms", "c"), "lr,t,ms (no L^C)": ("lr", "t", "ms"), "lr,t": ("lr", "t")}
     base = None

@@ -137,3 +137,19 @@ def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float) -> 
     ok = np.isfinite(disparity) & (disparity > 0)
     out[ok] = focal * baseline / disparity[ok]
     return out
+
+
+def resize_nearest(values: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Per-pixel values (depth, disparity, masks) resampled to ``size = (W, H)`` by taking,
+    for each target pixel, the source pixel nearest its centre.
+
+    Pixel centres follow the module convention: target pixel ``u`` sits at source
+    coordinate ``(u + 0.5) * W_src / W - 0.5``. (OpenCV's ``INTER_NEAREST`` floors
+    ``u * W_src / W`` instead, up to a pixel off for large factors, which shifts depth edges.)
+    Values are copied, never mixed, so depth steps stay steps.
+    """
+    h_src, w_src = values.shape[:2]
+    w, h = size
+    xs = np.clip(np.round((np.arange(w) + 0.5) * w_src / w - 0.5).astype(int), 0, w_src - 1)
+    ys = np.clip(np.round((np.arange(h) + 0.5) * h_src / h - 0.5).astype(int), 0, h_src - 1)
+    return values[np.ix_(ys, xs)]

@@ -90,3 +90,14 @@ def test_rig_validation(kwargs, message):
     args = dict(fx=500.0, fy=500.0, cx=100.0, cy=80.0, baseline=0.3, width=200, height=160) | kwargs
     with pytest.raises(InputError, match=message):
         StereoRig.rectified_pair(**args).validate("calib.txt")
+
+
+def test_resize_nearest_samples_at_pixel_centres():
+    from ecsv_recon.geometry import resize_nearest
+
+    src = np.arange(12 * 9, dtype=np.float32).reshape(9, 12)
+    out = resize_nearest(src, (4, 3))  # factor 3: target centre u=0 -> source 1.0
+    np.testing.assert_array_equal(out, src[np.ix_([1, 4, 7], [1, 4, 7, 10])])
+    np.testing.assert_array_equal(resize_nearest(src, (12, 9)), src)
+    up = resize_nearest(src[:2, :2], (4, 4))  # factor 0.5: each source pixel covers 2x2
+    np.testing.assert_array_equal(up, np.kron(src[:2, :2], np.ones((2, 2), np.float32)))

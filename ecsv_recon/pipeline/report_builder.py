@@ -66,11 +66,10 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     figures: dict[str, bytes] = {}
 
     # poses
-    align = np.eye(4)
     gt = seq.gt_poses
     if gt is not None and poses.backend != "gt" and poses.use.sum() >= 2:
         try:
-            rep, align = pose_alignment(poses.T_wc, poses.use, gt, seq.timestamps)
+            rep, _ = pose_alignment(poses.T_wc, poses.use, gt, seq.timestamps)
             metrics["poses"] = rep.to_dict()
             tables["Poses vs ground truth (SE3-aligned)"] = [
                 ["metric", "value"], ["ATE RMSE (m)", _fmt(rep.ape_trans_m.rmse)],
@@ -128,11 +127,16 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     mesh = o3d.io.read_triangle_mesh(str(run.path("mesh.ply")))
     figures["mesh_thumbnail"] = _img_png(render_mesh_thumbnail(mesh))
     if info.gt_mesh and Path(info.gt_mesh).is_file() and seq.gt_depth_paths is not None and gt is not None:
-        from ..fusion.evaluate import observed_gt_points, score_mesh
+        from ..fusion.evaluate import observed_gt_points, pose_alignment_se3, score_mesh
 
         gt_mesh = o3d.io.read_triangle_mesh(info.gt_mesh)
         m_al = o3d.geometry.TriangleMesh(mesh)
-        m_al.transform(align)
+        if poses.backend != "gt":
+            # positions alone barely fix the roll about a straight drive: align camera frames,
+            # with arms of the median GT depth (see fusion.evaluate.pose_alignment_se3)
+            d_in = np.concatenate([d[(d > 0) & (d <= depth_max)] for d in (seq.gt_depth(i) for i in ids)])
+            arm = float(np.median(d_in)) if d_in.size else 0.0
+            m_al.transform(pose_alignment_se3(poses.T_wc, gt, arm, poses.use))
         gt_pts = observed_gt_points((seq.gt_depth(i) for i in ids), gt[ids], seq.rig.K_left, depth_max, voxel)
         rows = [["threshold", "precision", "recall", "F-score", "Chamfer (m)"]]
         metrics["mesh"] = {}

@@ -19,6 +19,7 @@ import numpy as np
 
 from ..config import Config, DepthConfig, IngestConfig, PosesConfig
 from ..errors import ConfigError, InputError
+from ..geometry import resize_nearest
 from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
 from ..sequence import StereoSequence
@@ -114,7 +115,7 @@ class IngestInfo:
 def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progress | None = None) -> StageOutput:
     """Read the source sequence, select frames, resize to the processing size and write
     ``RUN/input/`` (left/right PNGs, rig.yaml scaled with :meth:`StereoRig.scaled`,
-    times.txt, GT poses and depth if the source has them; GT depth resized nearest)."""
+    times.txt, GT poses and depth if the source has them; GT depth resampled nearest to the pixel centres)."""
     import cv2
 
     from ..io.generic import write_generic_sequence
@@ -130,11 +131,10 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     rig = seq.rig.scaled(w, h) if (w, h) != (sw, sh) else seq.rig
     out = run.path("input")
 
-    def resize(img: np.ndarray, nearest: bool = False) -> np.ndarray:
+    def resize(img: np.ndarray) -> np.ndarray:
         if img.shape[1] == w and img.shape[0] == h:
             return img
-        interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if w < img.shape[1] else cv2.INTER_LINEAR)
-        return cv2.resize(img, (w, h), interpolation=interp)
+        return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if w < img.shape[1] else cv2.INTER_LINEAR)
 
     progress.start("ingest", len(idx))
 
@@ -146,7 +146,7 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
 
     depths = None
     if seq.gt_depth_paths is not None:
-        depths = (resize(seq.gt_depth(i), nearest=True) for i in idx)
+        depths = (resize_nearest(seq.gt_depth(i), (w, h)) for i in idx)
     poses = None if seq.gt_poses is None else seq.gt_poses[idx]
     write_generic_sequence(out, rig, frames(), np.asarray(seq.timestamps)[idx], poses, depths)
     progress.end()

@@ -24,7 +24,6 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -32,7 +31,7 @@ from ..errors import InputError
 from ..export.depth import (
     PreviewVideoWriter, export_depth_frame, inverse_depth_range, read_depth_exr, read_depth_png, read_pfm, write_npy,
 )
-from ..geometry import backproject, project, transform_points
+from ..geometry import backproject, project, resize_nearest, transform_points
 from ..io.atomic import atomic_path, atomic_write_text
 from ..io.readers import open_sequence
 from ..metrics.depth import depth_errors, disparity_errors, photometric_error, sequence_temporal_inconsistency
@@ -179,12 +178,6 @@ def _find_frame_file(folder: Path, i: int, exts: tuple[str, ...]) -> Path | None
     return None
 
 
-def _resize_nearest(a: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    if a.shape[1] == size[0] and a.shape[0] == size[1]:
-        return a
-    return cv2.resize(a, size, interpolation=cv2.INTER_NEAREST)
-
-
 def evaluate_depth_series(
     seq: StereoSequence,
     depths: list[np.ndarray],
@@ -223,7 +216,7 @@ def evaluate_depth_series(
         out["temporal_inconsistency"] = sequence_temporal_inconsistency(depths, T_wc, rig.K_left, masks)
     if gt_depths is not None and any(g is not None for g in gt_depths):
         preds = np.concatenate([d.ravel() for d, g in zip(depths, gt_depths) if g is not None])
-        gts = np.concatenate([_resize_nearest(g, size).ravel() for g in gt_depths if g is not None])
+        gts = np.concatenate([resize_nearest(g, size).ravel() for g in gt_depths if g is not None])
         out.update({f"gt_{k}": v for k, v in depth_errors(preds, gts, max_depth=max_depth).as_dict().items()})
     if gt_disp is not None and any(g is not None for g in gt_disp):
         preds, gts = [], []
@@ -231,7 +224,7 @@ def evaluate_depth_series(
             if g is None:
                 continue
             scale = W / g.shape[1]
-            gts.append(_resize_nearest(g.astype(np.float32), size).ravel() * scale)
+            gts.append(resize_nearest(g.astype(np.float32), size).ravel() * scale)
             ok = d > 0
             disp = np.zeros_like(d)
             disp[ok] = rig.focal * rig.baseline / d[ok]
