@@ -119,6 +119,8 @@ def synth_part(args, work: Path) -> dict:
     gt = [resize_nearest(seq.gt_depth(i), size) for i in range(len(seq))]
     out: dict = {"frames": len(seq), "epochs": args.synth_epochs}
     runs = {"lr,t,ms,c": ("lr", "t", "ms", "c"), "lr,t,ms (no L^C)": ("lr", "t", "ms"), "lr,t": ("lr", "t")}
+    if args.synth_full_only:
+        runs = {"lr,t,ms,c": runs["lr,t,ms,c"]}
     base = None
     import copy
 
@@ -163,6 +165,7 @@ def main() -> None:
     ap.add_argument("--poses", choices=("gt", "orbslam3"), default="gt")
     ap.add_argument("--synth-frames", type=int, default=20)
     ap.add_argument("--synth-epochs", type=int, default=10)
+    ap.add_argument("--synth-full-only", action="store_true", help="synthetic: only the run with all four losses")
     ap.add_argument("--weights", type=Path, default=None)
     ap.add_argument("--edge-weight", type=float, default=1.0, help="w_ms = w_c for the synthetic runs")
     ap.add_argument("--device", default="cpu")

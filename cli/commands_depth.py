@@ -20,7 +20,7 @@ def depth(
     losses: str = typer.Option("lr,t,ms,c", help="TTT losses, comma separated: lr (left-right), t (temporal), "
                                "ms (multi-scale gradient), c (contrastive edge)."),
     epochs: int = typer.Option(20, help="TTT epochs."),
-    lr: float = typer.Option(4e-5, "--lr", help="Adam learning rate."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: TTTConfig.lr, see docs/depth_ttt.md)."),
     lam: float = typer.Option(0.1, "--lambda", help="Weight of the disparity term in L^LR and L^T."),
     poses: str = typer.Option("gt", help="Poses for L^T: 'gt' (the sequence's ground truth) or a TUM/KITTI/EuRoC "
                               "file, e.g. RUN/poses/orbslam3.kitti."),
@@ -51,8 +51,8 @@ def depth(
         torch.set_num_threads(threads)
     sequence = open_sequence(seq)
     loss_set = tuple(x.strip() for x in losses.split(",") if x.strip())
-    cfg = TTTConfig(losses=loss_set, epochs=epochs, lr=lr, lam=lam, size=parse_size(size), pairs=pairs,
-                    seed=seed, device=device, edge_share=edge_share).validate()
+    cfg = TTTConfig(losses=loss_set, epochs=epochs, lam=lam, size=parse_size(size), pairs=pairs,
+                    seed=seed, device=device, edge_share=edge_share, **({"lr": lr} if lr is not None else {})).validate()
     if backbone == "sgbm" and not no_ttt:
         raise UserError("the sgbm backbone has no weights to train; add --no-ttt")
     T_wc, pose_src = None, ""

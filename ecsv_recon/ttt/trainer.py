@@ -85,8 +85,10 @@ class TTTConfig:
     lam: float = 0.1
     """lambda: weight of the disparity term inside L^LR and L^T."""
     epochs: int = 20
-    lr: float = 4e-5
-    """Adam learning rate."""
+    lr: float = 6.4e-4
+    """Adam learning rate. The paper's 4e-5 is per pair; a step here averages
+    ``pairs_per_step`` (4) pairs, i.e. 4x fewer Adam steps, and the compact net adapts
+    slowly: on synthetic GT, 6.4e-4 lowered AbsRel most of 4e-5, 1.6e-4, 6.4e-4, 1.28e-3."""
     size: tuple[int, int] = (384, 112)
     """Working resolution ``(W, H)``."""
     pairs: str = "consecutive"
