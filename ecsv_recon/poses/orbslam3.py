@@ -126,8 +126,7 @@ def _check_rig(seq: StereoSequence) -> None:
     rig = seq.rig
     if not rig.rectified:
         raise InputError("orbslam3 needs a rectified rig (the readers rectify EuRoC-style input)", seq.root)
-    t = rig.T_rl[:3, 3]
-    if np.abs(rig.T_rl[:3, :3] - np.eye(3)).max() > 1e-6 or abs(t[1]) > 1e-6 * max(1, abs(t[0])) or abs(t[2]) > 1e-6 * max(1, abs(t[0])):
+    if not rig.row_aligned:
         raise InputError("orbslam3 expects a rectified rig whose right camera is a pure x shift", seq.root)
 
 
