@@ -13,8 +13,8 @@ Convention
   losses must run over the consistent pixels, see ``docs/depth_ttt.md``).
 - Flow is computed on grey images at ``flow_scale`` times the working resolution (capped
   at the input's own size), then area-averaged down to the working resolution and its
-  vectors scaled by the size ratio. DIS at 2x the working size halves its error (synthetic
-  street, median 0.22 -> 0.08 px at 384x112) for ~20 ms per flow.
+  vectors scaled by the size ratio. DIS at 2x the working size cuts its error about 3x
+  (synthetic street, median 0.22 -> 0.08 px at 384x112) for ~20 ms per flow.
 
 Pairs: left-right ``(i_l, i_r)`` for every frame; temporal ``(i_l, j_l)`` from
 :func:`consecutive_pairs` (KITTI-like forward motion) or :func:`hierarchical_pairs`
@@ -222,7 +222,7 @@ class FlowCache:
     input frames, not frames already shrunk to the working size, to gain from it).
     ``stereo_tol > 0`` (row-aligned rigs): the left-right entries' masks also need
     :func:`stereo_agreement`.
-    The folder name carries the method and resolution (``dis-medium-fb1-x2_384x112``); a
+    The folder name carries the method and resolution (``dis-medium-fb1-x2-st1_384x112``); a
     ``source.json`` records which sequence the flows belong to, and a cache written for
     another source is ignored (recomputed).
     """
