@@ -188,7 +188,6 @@ class Poses:
     notes: list[str]
 
 
-
 def source_sequence(run: RunDir) -> StereoSequence:
     """The ingested frames at the source resolution (the source sequence, same frame
     selection); the ingested sequence itself when ingest did not resize or the source is
@@ -199,6 +198,7 @@ def source_sequence(run: RunDir) -> StereoSequence:
     from ..io.readers import open_sequence
 
     return subset_sequence(open_sequence(info.source, info.layout), info.indices)
+
 
 def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | None = None) -> StageOutput:
     """Poses from the sequence's ground truth (``gt``) or a pose backend of
