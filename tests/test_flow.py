@@ -111,24 +111,32 @@ def test_precompute_flows_fills_and_reuses(tmp_path, tiny_seq):
     assert c.misses == 6 and c.hits == 5 and c.load("lr_000002").flow_ab.shape == (60, 80, 2)
 
 
-def test_stereo_cross_check_rejects_wrong_left_right_flow(tmp_path):
-    """On a row-aligned synthetic pair, the SGBM cross-check keeps most pixels and removes
-    the large flow errors that pass the forward-backward check; a rotated rig skips it."""
+def test_stereo_check_rejects_and_completes_left_right_flow(tmp_path):
+    """On a row-aligned synthetic pair, checking DIS against SGBM keeps most pixels and
+    removes the large flow errors that pass the forward-backward check; taking SGBM's
+    matches where it has one covers more pixels with fewer errors. A rotated rig skips it."""
     from ecsv_recon.synth import get_preset, render_sequence
-    from ecsv_recon.ttt.flow import resize_image, sequence_flow_cache, stereo_agreement
+    from ecsv_recon.ttt.flow import resize_image, sequence_flow_cache, stereo_flow
 
     seq = open_sequence(render_sequence(tmp_path / "s", get_preset("street", frames=3, width=512, height=160), seed=2))
     size = (256, 80)
     rig = seq.rig.scaled(*size)
     f = seq.frame(2)
     pf = PairFlow.compute(f.left, f.right, size=size, scale=2.0)
-    ok_lr, ok_rl = stereo_agreement(f.left, f.right, pf.flow_ab, pf.flow_ba, size)
+    checked = stereo_flow(f.left, f.right, pf, size, use_sgbm_matches=False)
+    fused = stereo_flow(f.left, f.right, pf, size)
     gt_d = resize_image(seq.gt_depth(2), size)
-    err = np.abs(pf.flow_ab[..., 0] + rig.focal * rig.baseline / np.maximum(gt_d, 1e-6))
-    fb, both = pf.mask_ab & (gt_d > 0), pf.mask_ab & ok_lr & (gt_d > 0)
+    gt_u = -rig.focal * rig.baseline / np.maximum(gt_d, 1e-6)
+    fb = pf.mask_ab & (gt_d > 0)
+    err = np.abs(pf.flow_ab[..., 0] - gt_u)
+    both = checked.mask_ab & (gt_d > 0)
     assert both.sum() > 0.85 * fb.sum()
     assert (err[both] > 2).mean() < 0.65 * (err[fb] > 2).mean()  # 0.024 vs 0.044 at seed 2
-    assert ok_rl.shape == (80, 256) and ok_rl.mean() > 0.7
+    np.testing.assert_array_equal(checked.flow_ab, pf.flow_ab)
+    m = fused.mask_ab & (gt_d > 0)
+    err_fused = np.abs(fused.flow_ab[..., 0] - gt_u)
+    assert m.sum() > fb.sum() and (err_fused[m] > 2).mean() < (err[fb] > 2).mean()
+    assert np.all(fused.flow_ab[..., 0][fused.mask_ab] <= 0) and fused.mask_ba.mean() > 0.7
     assert sequence_flow_cache(tmp_path, seq, size).stereo_tol == 1.0
     import dataclasses
 

@@ -148,22 +148,26 @@ def _area_down(a: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.nda
     return s / np.maximum(v, 1e-6), v > 0.999
 
 
-def stereo_agreement(left: np.ndarray, right: np.ndarray, flow_lr: np.ndarray, flow_rl: np.ndarray,
-                     size: tuple[int, int], scale: float = 2.0, tol: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Cross-check of a row-aligned pair's left-right flows against an independent matcher.
+def stereo_flow(left: np.ndarray, right: np.ndarray, pf: "PairFlow", size: tuple[int, int], scale: float = 2.0,
+                tol: float = 1.0, use_sgbm_matches: bool = True) -> "PairFlow":
+    """Left-right flow of a row-aligned pair, checked (and completed) with a stereo matcher.
 
-    A pixel passes when its flow is horizontal within ``tol`` working-size pixels and, where
-    OpenCV SGBM (semi-global matching on the same images at :func:`flow_size`, its own
-    uniqueness and left-right checks on) finds a match, the two disparities agree within
-    ``tol``. DIS, being coarse-to-fine, underestimates large disparities of near, thin
-    structures, and a consistent wrong match passes the forward-backward check; SGBM
-    searches the whole disparity range and catches those.
+    OpenCV SGBM (semi-global matching at :func:`flow_size`, its uniqueness and left-right
+    checks on; right view by the flip trick) searches the whole disparity range, where
+    DIS, coarse-to-fine, underestimates the large disparities of near, thin structures (a
+    wrong match that is wrong the same way both ways passes the forward-backward check).
+
+    - ``use_sgbm_matches``: where SGBM finds a match the flow is ``(-d, 0)`` (left->right;
+      ``(+d, 0)`` right->left) and valid; elsewhere the DIS flow of ``pf``, valid where its
+      forward-backward check passes and it is horizontal within ``tol``.
+    - otherwise: the DIS flow, valid where it passes its forward-backward check, is
+      horizontal within ``tol`` and, where SGBM finds a match, agrees with it within ``tol``.
 
     Args:
         left, right: the pair (any size, the same for both; uint8 grey or RGB).
-        flow_lr, flow_rl: ``(H, W, 2)`` working-size flows left->right and right->left.
+        pf: the DIS flows and masks of the pair at the working ``size``.
     Returns:
-        ``(ok_lr, ok_rl)`` ``(H, W)`` bool at the working ``size``.
+        A new :class:`PairFlow` (working-size pixels).
     """
     from ..depth.sgbm import SGBMStereo
 
@@ -174,12 +178,17 @@ def stereo_agreement(left: np.ndarray, right: np.ndarray, flow_lr: np.ndarray, f
     d_right = sgbm.raw_disparity_numpy(np.ascontiguousarray(gr[:, ::-1]), np.ascontiguousarray(gl[:, ::-1]))[:, ::-1]
     sx = size[0] / fw
     out = []
-    for flow, disp, sign in ((flow_lr, d_left, -1.0), (flow_rl, d_right, 1.0)):
+    for flow, mask, disp, sign in ((pf.flow_ab, pf.mask_ab, d_left, -1.0), (pf.flow_ba, pf.mask_ba, d_right, 1.0)):
         d, has = _area_down(np.ascontiguousarray(disp), size)
-        horizontal = np.abs(flow[..., 1]) <= tol
-        agree = np.abs(flow[..., 0] - sign * d * sx) <= tol
-        out.append(horizontal & (agree | ~has))
-    return out[0], out[1]
+        u_sgbm = sign * d * sx
+        ok = mask & (np.abs(flow[..., 1]) <= tol)
+        if use_sgbm_matches:
+            f = flow.copy()
+            f[has] = np.stack([u_sgbm[has], np.zeros_like(u_sgbm[has])], axis=-1)
+            out.append((f, ok | has))
+        else:
+            out.append((flow, ok & ((np.abs(flow[..., 0] - u_sgbm) <= tol) | ~has)))
+    return PairFlow(out[0][0], out[1][0], out[0][1], out[1][1])
 
 
 @dataclass
@@ -193,21 +202,21 @@ class PairFlow:
 
     @staticmethod
     def compute(a: np.ndarray, b: np.ndarray, preset: str = "medium", fb_threshold: float = 1.0,
-                size: tuple[int, int] | None = None, scale: float = 1.0, stereo_tol: float = 0.0) -> "PairFlow":
+                size: tuple[int, int] | None = None, scale: float = 1.0, stereo_tol: float = 0.0,
+                use_sgbm_matches: bool = True) -> "PairFlow":
         """Flow both ways at the working ``size`` (default: the images' own) and the
         forward-backward masks (threshold in working-size pixels); see :func:`dis_flow_at`.
-        ``stereo_tol > 0``: ``a``, ``b`` are a row-aligned left/right pair and the masks also
-        need :func:`stereo_agreement` within that many pixels."""
+        ``stereo_tol > 0``: ``a``, ``b`` are a row-aligned left/right pair, checked and
+        completed by :func:`stereo_flow`."""
         size = size or (a.shape[1], a.shape[0])
         fab = dis_flow_at(a, b, size, scale, preset)
         fba = dis_flow_at(b, a, size, scale, preset)
         mab, _ = fb_consistency(fab, fba, fb_threshold)
         mba, _ = fb_consistency(fba, fab, fb_threshold)
+        pf = PairFlow(fab, fba, mab, mba)
         if stereo_tol > 0:
-            ok_ab, ok_ba = stereo_agreement(a, b, fab, fba, size, scale, stereo_tol)
-            mab &= ok_ab
-            mba &= ok_ba
-        return PairFlow(fab, fba, mab, mba)
+            pf = stereo_flow(a, b, pf, size, scale, stereo_tol, use_sgbm_matches)
+        return pf
 
     def reversed(self) -> "PairFlow":
         """The same flows seen from ``b``."""
@@ -220,29 +229,30 @@ class FlowCache:
     Flows are at the working ``size``, computed at ``flow_scale`` x that size (see
     :func:`dis_flow_at`) from the images given to :meth:`put` / :meth:`get` (pass the
     input frames, not frames already shrunk to the working size, to gain from it).
-    ``stereo_tol > 0`` (row-aligned rigs): the left-right entries' masks also need
-    :func:`stereo_agreement`.
+    ``stereo_tol > 0`` (row-aligned rigs): the left-right entries go through
+    :func:`stereo_flow` (``sgbm_matches``: SGBM's matches replace DIS where SGBM has one).
     The folder name carries the method and resolution (``dis-medium-fb1-x2-st1_384x112``); a
     ``source.json`` records which sequence the flows belong to, and a cache written for
     another source is ignored (recomputed).
     """
 
     def __init__(self, work_dir: str | Path, size: tuple[int, int], preset: str, fb_threshold: float, source: str,
-                 flow_scale: float = 2.0, stereo_tol: float = 0.0) -> None:
+                 flow_scale: float = 2.0, stereo_tol: float = 0.0, sgbm_matches: bool = True) -> None:
         if not 1.0 <= flow_scale <= 8.0:
             raise ConfigError(f"flow_scale must be in [1, 8], not {flow_scale}")
         w, h = size
         self.size = (w, h)
-        tag = f"-st{stereo_tol:g}" if stereo_tol > 0 else ""
+        tag = f"-st{stereo_tol:g}{'s' if sgbm_matches else ''}" if stereo_tol > 0 else ""
         self.root = Path(work_dir) / "flow" / f"dis-{preset}-fb{fb_threshold:g}-x{flow_scale:g}{tag}_{w}x{h}"
         self.stereo_tol = stereo_tol
+        self.sgbm_matches = sgbm_matches
         self.preset = preset
         self.fb_threshold = fb_threshold
         self.flow_scale = flow_scale
         self.hits = 0
         self.misses = 0
         meta = {"source": source, "size": [w, h], "preset": preset, "fb_threshold": fb_threshold,
-                "flow_scale": flow_scale, "stereo_tol": stereo_tol}
+                "flow_scale": flow_scale, "stereo_tol": stereo_tol, "sgbm_matches": sgbm_matches}
         meta_path = self.root / "source.json"
         self._valid = False
         if meta_path.is_file():
@@ -294,7 +304,8 @@ class FlowCache:
         """Compute the flow of images ``a``, ``b`` (any size, the same for both) at the
         working size and store it under ``key`` (atomically)."""
         stereo_tol = self.stereo_tol if key.startswith("lr_") else 0.0
-        pf = PairFlow.compute(a, b, self.preset, self.fb_threshold, self.size, self.flow_scale, stereo_tol)
+        pf = PairFlow.compute(a, b, self.preset, self.fb_threshold, self.size, self.flow_scale, stereo_tol,
+                              self.sgbm_matches)
         with atomic_path(self.path(key)) as tmp:
             np.savez_compressed(tmp, flow_ab=pf.flow_ab, flow_ba=pf.flow_ba, mask_ab=pf.mask_ab, mask_ba=pf.mask_ba)
         self.misses += 1
@@ -310,12 +321,13 @@ class FlowCache:
 
 
 def sequence_flow_cache(work_dir: str | Path, seq, size: tuple[int, int], preset: str = "medium",
-                        fb_threshold: float = 1.0, flow_scale: float = 2.0, stereo_tol: float = 1.0) -> FlowCache:
+                        fb_threshold: float = 1.0, flow_scale: float = 2.0, stereo_tol: float = 1.0,
+                        sgbm_matches: bool = True) -> FlowCache:
     """The :class:`FlowCache` of ``seq`` (a :class:`~ecsv_recon.sequence.StereoSequence`) in
     ``work_dir``; its source tag is the sequence root and length. The stereo cross-check
     (``stereo_tol``) applies only when the rig is row-aligned."""
     tol = stereo_tol if seq.rig.row_aligned else 0.0
-    return FlowCache(work_dir, size, preset, fb_threshold, f"{seq.root}|{len(seq)}", flow_scale, tol)
+    return FlowCache(work_dir, size, preset, fb_threshold, f"{seq.root}|{len(seq)}", flow_scale, tol, sgbm_matches)
 
 
 def precompute_flows(cache: FlowCache, read_pair: Callable[[int], tuple[np.ndarray, np.ndarray]], n: int,

@@ -102,8 +102,11 @@ class TTTConfig:
     """Optical flow is computed at this many times the working size (at most the input's
     size) and averaged down: finer matches than flow at the working size."""
     stereo_tol: float = 1.0
-    """Row-aligned rigs: left-right flow pixels must also agree with SGBM within this many
-    pixels (:func:`ecsv_recon.ttt.flow.stereo_agreement`); 0 turns the cross-check off."""
+    """Row-aligned rigs: the left-right flow is checked with SGBM (tolerance in pixels,
+    :func:`ecsv_recon.ttt.flow.stereo_flow`); 0 turns the stereo check off."""
+    lr_sgbm: bool = True
+    """With the stereo check: SGBM's matches replace the DIS left-right flow where SGBM has
+    one (else DIS is only checked against them)."""
     rigid_tol: float = 0.3
     """L^T pixels must also have a flow within ``max(2 px, rigid_tol * |rigid flow|)`` of the
     flow that D^0 and the poses predict (:func:`rigid_flow_agreement`): drops moving objects
@@ -196,7 +199,8 @@ def rigid_flow_agreement(d0: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, 
 
 def ttt_flow_cache(work_dir: str | Path, seq: StereoSequence, cfg: "TTTConfig") -> FlowCache:
     """The flow cache that :func:`run_ttt` with ``cfg`` uses in ``work_dir``."""
-    return sequence_flow_cache(work_dir, seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale, cfg.stereo_tol)
+    return sequence_flow_cache(work_dir, seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale, cfg.stereo_tol,
+                               cfg.lr_sgbm)
 
 
 def load_frames(seq: StereoSequence, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
