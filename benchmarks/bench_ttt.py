@@ -76,7 +76,8 @@ def kitti_part(args, work: Path) -> dict:
     cfg = TTTConfig(losses=tuple(args.losses.split(",")), epochs=args.epochs, size=(384, 112), device=args.device,
                     seed=0, flow_scale=args.flow_scale, lr=args.lr,
                     stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol,
-                    lr_sgbm=not args.no_lr_sgbm, right_view_grad=args.right_view_grad)
+                    lr_sgbm=not args.no_lr_sgbm, right_view_grad=args.right_view_grad,
+                    pairs_per_step=args.pairs_per_step)
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_ttt(seq, T_wc, model, cfg, work / "kitti")
     ttt_s, ttt_cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -91,7 +92,7 @@ def kitti_part(args, work: Path) -> dict:
         "frames": len(seq), "epochs": args.epochs, "losses": args.losses, "weights": wname, "poses": pose_src,
         "ttt_seconds": ttt_s, "ttt_cpu_seconds": ttt_cpu, "flow_scale": args.flow_scale, "lr": args.lr, "stereo_tol": args.stereo_tol,
         "rigid_tol": args.rigid_tol, "lr_sgbm": not args.no_lr_sgbm,
-        "right_view_grad": args.right_view_grad,
+        "right_view_grad": args.right_view_grad, "pairs_per_step": args.pairs_per_step,
         "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
         "ttt_over_inference": ttt_s / infer_s, "skipped_steps": res.skipped_steps,
         "loss_first_epoch": res.epochs[0]["loss"] if res.epochs else None,
@@ -133,7 +134,8 @@ def synth_part(args, work: Path) -> dict:
         cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0,
                         w_ms=args.edge_weight, w_c=args.edge_weight, flow_scale=args.flow_scale, lr=args.lr,
                     stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol,
-                    lr_sgbm=not args.no_lr_sgbm, right_view_grad=args.right_view_grad)
+                    lr_sgbm=not args.no_lr_sgbm, right_view_grad=args.right_view_grad,
+                    pairs_per_step=args.pairs_per_step)
         t0 = time.perf_counter()
         res = run_ttt(seq, seq.gt_poses, model, cfg, work / f"synth_{len(losses)}")
         secs = time.perf_counter() - t0
@@ -175,6 +177,7 @@ def main() -> None:
     ap.add_argument("--flow-scale", type=float, default=TTTConfig.flow_scale, help="flow at this x the working size")
     ap.add_argument("--stereo-tol", type=float, default=TTTConfig.stereo_tol, help="SGBM cross-check of the LR flow (0 = off)")
     ap.add_argument("--rigid-tol", type=float, default=TTTConfig.rigid_tol, help="L^T rigid-flow check (0 = off)")
+    ap.add_argument("--pairs-per-step", type=int, default=TTTConfig.pairs_per_step, help="temporal pairs per Adam step")
     ap.add_argument("--right-view-grad", action="store_true", help="backpropagate through the right-view depth too")
     ap.add_argument("--no-lr-sgbm", action="store_true", help="DIS left-right flow only checked against SGBM")
     ap.add_argument("--lr", type=float, default=TTTConfig.lr, help="Adam learning rate")
