@@ -211,7 +211,8 @@ def evaluate_depth_series(
     if T_wc is not None:
         masks = {}
         for i in range(1, len(depths)):
-            pf = cache.get(cache.key_t(i - 1, i), seq.frame(i - 1).left, seq.frame(i).left)
+            key = cache.key_t(i - 1, i)
+            pf = cache.load(key, (H, W)) or cache.put(key, seq.frame(i - 1).left, seq.frame(i).left)
             masks[i - 1] = pf.mask_ab
         out["temporal_inconsistency"] = sequence_temporal_inconsistency(depths, T_wc, rig.K_left, masks)
     if gt_depths is not None and any(g is not None for g in gt_depths):
