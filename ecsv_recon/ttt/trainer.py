@@ -86,14 +86,16 @@ class TTTConfig:
     """lambda: weight of the disparity term inside L^LR and L^T."""
     epochs: int = 20
     lr: float = 6.4e-4
-    """Adam learning rate. The paper's 4e-5 is per pair; a step here averages
-    ``pairs_per_step`` (4) pairs, i.e. 4x fewer Adam steps, and the compact net adapts
-    slowly: on synthetic GT, 6.4e-4 lowered AbsRel most of 4e-5, 1.6e-4, 6.4e-4, 1.28e-3."""
+    """Adam learning rate. The paper's 4e-5 moves our compact net little; on synthetic GT
+    (with 4 pairs per step) 6.4e-4 lowered AbsRel most of 4e-5, 1.6e-4, 6.4e-4, 1.28e-3."""
     size: tuple[int, int] = (384, 112)
     """Working resolution ``(W, H)``."""
     pairs: str = "consecutive"
     """Temporal pair scheme: ``consecutive`` or ``hierarchical``."""
-    pairs_per_step: int = 4
+    pairs_per_step: int = 2
+    """Temporal pairs averaged per Adam step (the paper steps once per pair; 2 pairs cost
+    3 network passes, not 4). 2 instead of 4 doubles the steps: synthetic AbsRel 0.91x ->
+    0.83x, KITTI photometric 0.84x -> 0.82x, for 1.7x the time."""
     seed: int = 0
     device: str = "cpu"
     flow_preset: str = "medium"
