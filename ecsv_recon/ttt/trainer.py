@@ -589,6 +589,9 @@ def run_ttt(
             return lr_pf[f]
 
         data = _StepData(left, right)
+        need_d0 = (bool(group) and cfg.rigid_tol > 0) or (bool(own) and frame_losses)
+        d0_step = torch.from_numpy(d0_store.read(frames))[:, None].to(device) if need_d0 else None
+        at = {f: k for k, f in enumerate(frames)}
         if "lr" in cfg.losses and own:
             data.lr_flow = torch.from_numpy(np.stack([lr_of(f).flow_ab for f in own])).to(device)
             data.lr_mask = torch.from_numpy(np.stack([lr_of(f).mask_ab for f in own])).to(device)
@@ -607,10 +610,10 @@ def run_ttt(
             data.t_mask = torch.from_numpy(np.stack(mks)).to(device)
             data.t_Q = torch.stack(Qs)
             if cfg.rigid_tol > 0:
-                d0_src = torch.from_numpy(d0_store.read([a for i, j in group for a in (i, j)]))[:, None].to(device)
+                d0_src = d0_step[[at[a] for i, j in group for a in (i, j)]]
                 data.t_mask &= rigid_flow_agreement(d0_src, data.t_flow, K_l, data.t_Q, cfg.rigid_tol)
         if own and frame_losses:
-            data.d0 = torch.from_numpy(d0_store.read(own))[:, None].to(device)
+            data.d0 = d0_step[[at[f] for f in own]]
             data.edges = L.edge_masks(data.d0, thr)
         return data
 
@@ -676,7 +679,7 @@ def run_ttt(
                     pt = L.pair_loss(depth[src], depth[tgt], data.t_flow, data.t_mask, K_l.expand(b, 3, 3),
                                      K_l.expand(b, 3, 3), data.t_Q, cfg.lam)
                     terms["t"].append(pt.loss)
-                if own and ("ms" in cfg.losses or "c" in cfg.losses):
+                if own and frame_losses:
                     own_idx = [idx[f] for f in own]
                     d0_own, em = data.d0, data.edges
                     d_own = depth[own_idx]
