@@ -41,8 +41,8 @@ class MeshScores:
         return asdict(self)
 
 
-def umeyama_se3(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Rigid ``(4, 4)`` transform ``S`` minimising ``sum w |dst - S src|^2`` over ``(M, 3)``
+def umeyama_se3(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rigid ``(4, 4)`` transform ``S`` minimising ``sum |dst - S src|^2`` over ``(M, 3)``
     point pairs (Umeyama / Kabsch, no scale; reflections excluded).
 
     Raises ValueError when fewer than 3 pairs are given or they are all on one line.
@@ -51,12 +51,10 @@ def umeyama_se3(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = N
     dst = np.asarray(dst, np.float64)
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
         raise ValueError(f"point sets must both be (M, 3), got {src.shape} and {dst.shape}")
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, np.float64)
-    if len(src) < 3 or w.sum() <= 0:
-        raise ValueError("a rigid alignment needs at least 3 point pairs with positive weight")
-    w = w / w.sum()
-    ms, md = w @ src, w @ dst
-    H = ((dst - md) * w[:, None]).T @ (src - ms)
+    if len(src) < 3:
+        raise ValueError("a rigid alignment needs at least 3 point pairs")
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    H = (dst - md).T @ (src - ms)
     U, sv, Vt = np.linalg.svd(H)
     if sv[1] <= 1e-12 * max(sv[0], 1e-300):
         raise ValueError("the points are (nearly) collinear: the rotation about their line is undetermined")
