@@ -106,6 +106,19 @@ def kitti_part(args, work: Path) -> dict:
     return out
 
 
+DEPTH_BANDS = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 80.0))
+
+
+def _abs_rel_by_depth(depths, gts) -> dict[str, float]:
+    """AbsRel per GT depth band (metres) over all frames."""
+    d, g = np.stack([np.asarray(x) for x in depths]), np.stack(gts)
+    out = {}
+    for lo, hi in DEPTH_BANDS:
+        m = (g >= lo) & (g < hi) & (g > 0) & (d > 0)
+        out[f"{lo:g}-{hi:g} m"] = float((np.abs(d[m] - g[m]) / g[m]).mean()) if m.any() else float("nan")
+    return out
+
+
 def synth_part(args, work: Path) -> dict:
     from ecsv_recon.io.readers import open_sequence
     from ecsv_recon.geometry import resize_nearest
@@ -145,13 +158,15 @@ def synth_part(args, work: Path) -> dict:
             mb = _series_metrics(seq, list(res.d0), size, seq.gt_poses, cache, gt)
             base = {"abs_rel": mb["gt_abs_rel"], "delta_exceed_1": mb["gt_delta_exceed_1"],
                     "temporal_inconsistency": mb["temporal_inconsistency"],
-                    "edge_survival": float(np.nanmean([edge_survival(d, g) for d, g in zip(res.d0, gt)]))}
+                    "edge_survival": float(np.nanmean([edge_survival(d, g) for d, g in zip(res.d0, gt)])),
+                    "abs_rel_by_depth": _abs_rel_by_depth(res.d0, gt)}
             out["before"] = base
         ma = _series_metrics(seq, after, size, seq.gt_poses, cache, gt)
         out[name] = {
             "abs_rel": ma["gt_abs_rel"], "delta_exceed_1": ma["gt_delta_exceed_1"],
             "temporal_inconsistency": ma["temporal_inconsistency"],
             "edge_survival": float(np.nanmean([edge_survival(d, g) for d, g in zip(after, gt)])),
+            "abs_rel_by_depth": _abs_rel_by_depth(after, gt),
             "abs_rel_ratio": ma["gt_abs_rel"] / base["abs_rel"],
             "temporal_ratio": ma["temporal_inconsistency"] / base["temporal_inconsistency"],
             "seconds": secs, "skipped_steps": res.skipped_steps,
@@ -218,6 +233,12 @@ def main() -> None:
             if isinstance(r, dict) and "abs_rel_ratio" in r:
                 print(f"  {name:20s} {r['abs_rel']:8.4f} {r['delta_exceed_1']:8.4f} {r['temporal_inconsistency']:9.4f} "
                       f"{r['edge_survival']:10.3f}   AbsRel x{r['abs_rel_ratio']:.3f} temporal x{r['temporal_ratio']:.3f} ({r['seconds']:.0f} s)")
+        print("  AbsRel by GT depth: " + "  ".join(f"{band} {v:.3f}" for band, v in b["abs_rel_by_depth"].items())
+              + " (before)")
+        for name, r in s.items():
+            if isinstance(r, dict) and "abs_rel_by_depth" in r and "abs_rel_ratio" in r:
+                print(f"  {'':20s}" + "  ".join(f"{band} {v:.3f}" for band, v in r["abs_rel_by_depth"].items())
+                      + f" ({name})")
     if args.json:
         args.json.write_text(json.dumps(report, indent=2, default=float))
     if tmp:
