@@ -8,7 +8,7 @@ import pytest
 from ecsv_recon.geometry import make_pose
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.metrics.depth import (
-    depth_errors, disparity_errors, edge_survival, photometric_error, sequence_temporal_inconsistency,
+    DepthErrorSums, depth_errors, disparity_errors, edge_survival, photometric_error, sequence_temporal_inconsistency,
     temporal_inconsistency, warp_right_to_left,
 )
 from ecsv_recon.rig import StereoRig
@@ -27,6 +27,22 @@ def test_depth_errors_hand():
     e2 = depth_errors(np.array([[1.0, 0.0]]), np.array([[1.0, 2.0]]))
     assert e2.coverage == 0.5 and e2.abs_rel == 0.0
     assert depth_errors(pred, gt, max_depth=3.0).n == 2
+
+
+def test_depth_error_sums_equal_one_call_on_all_frames():
+    rng = np.random.default_rng(0)
+    gts = [rng.uniform(1, 50, (6, 8)) for _ in range(3)]
+    preds = [g * rng.uniform(0.7, 1.4, g.shape) for g in gts]
+    gts[1][:, :4] = 0  # a frame with half its GT missing
+    preds[2][0] = np.nan
+    sums = DepthErrorSums(max_depth=40.0)
+    for p, g in zip(preds, gts):
+        sums.add(p, g)
+    whole = depth_errors(np.concatenate(preds), np.concatenate(gts), max_depth=40.0)
+    got = sums.result()
+    for k, v in whole.as_dict().items():
+        assert getattr(got, k) == pytest.approx(v, rel=1e-12), k
+    assert DepthErrorSums().result().n == 0
 
 
 def test_disparity_errors_hand():

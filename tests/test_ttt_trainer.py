@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from ecsv_recon.io.readers import open_sequence
+from ecsv_recon.errors import ConfigError
 from ecsv_recon.ttt import TTTConfig, infer_depth, run_ttt
+from ecsv_recon.ttt.trainer import step_lr
 
 
 class StandIn(torch.nn.Module):
@@ -81,14 +83,19 @@ class InterruptAt:
         pass
 
 
-def test_resume_equals_uninterrupted(short_street, tmp_path):
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_resume_equals_uninterrupted(short_street, tmp_path, schedule):
     seq = open_sequence(short_street)
-    full = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3), tmp_path / "full")
+    full = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3, lr_schedule=schedule), tmp_path / "full")
     with pytest.raises(KeyboardInterrupt):
-        run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3), tmp_path / "part", progress=InterruptAt(3))
+        run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3, lr_schedule=schedule), tmp_path / "part",
+                progress=InterruptAt(3))
     ck = torch.load(tmp_path / "part" / "ttt" / "checkpoint.pt", weights_only=False)
     assert ck["epoch"] == 1  # 0-based: epochs 1 and 2 are done
-    resumed = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3), tmp_path / "part")
+    resumed = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3, lr_schedule=schedule), tmp_path / "part")
+    # the rate of the last step before the interruption is the schedule's at that step
+    done, total = sum(e["steps"] for e in ck["history"]), sum(e["steps"] for e in full.epochs)
+    assert ck["optim"]["param_groups"][0]["lr"] == pytest.approx(step_lr(cfg(lr_schedule=schedule), done - 1, total))
     assert resumed.resumed_from == 2 and len(resumed.epochs) == 3
     assert resumed.epochs[-1]["loss"] == pytest.approx(full.epochs[-1]["loss"], rel=1e-5)
     for k in full.state_dict:
@@ -96,6 +103,17 @@ def test_resume_equals_uninterrupted(short_street, tmp_path):
     # other settings do not resume from this checkpoint
     other = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=3, lam=0.2), tmp_path / "part")
     assert other.resumed_from is None
+
+
+def test_step_lr_schedules():
+    const, cos = cfg(lr=1e-3), cfg(lr=1e-3, lr_schedule="cosine")
+    assert [step_lr(const, s, 10) for s in (0, 5, 9)] == [1e-3] * 3
+    assert step_lr(cos, 0, 10) == pytest.approx(1e-3)
+    assert step_lr(cos, 5, 10) == pytest.approx(0.5e-3)
+    assert 0 < step_lr(cos, 9, 10) < 0.03e-3
+    assert all(step_lr(cos, s, 10) > step_lr(cos, s + 1, 10) for s in range(9))
+    with pytest.raises(ConfigError):
+        cfg(lr_schedule="step").validate()
 
 
 def test_nan_steps_are_skipped_and_never_written(short_street, tmp_path):
@@ -133,10 +151,12 @@ class Oracle(torch.nn.Module):
 
     def __init__(self, seq, scale: float) -> None:
         super().__init__()
-        from ecsv_recon.ttt.trainer import _to_tensor, load_frames
+        from ecsv_recon.ttt.trainer import FrameReader, _to_tensor
 
         self.scale = torch.nn.Parameter(torch.tensor(float(scale)))
-        lefts, rights = load_frames(seq, (seq.rig.width, seq.rig.height))
+        frames = FrameReader(seq, None)
+        lefts = np.stack([frames.pair(i)[0] for i in range(len(seq))])
+        rights = np.stack([frames.pair(i)[1] for i in range(len(seq))])
         self.lefts = _to_tensor(lefts, "cpu")
         self.rights_flipped = torch.flip(_to_tensor(rights, "cpu"), dims=[-1])
         fB = seq.rig.focal * seq.rig.baseline

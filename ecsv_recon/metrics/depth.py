@@ -19,6 +19,7 @@ Convention
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -110,35 +111,59 @@ class DepthErrors:
         return asdict(self)
 
 
+class DepthErrorSums:
+    """:func:`depth_errors` over many frames, one frame at a time: the sums behind each
+    metric are accumulated, so the result equals one call on all pixels at once while only
+    one frame is held."""
+
+    def __init__(self, max_depth: float | None = None, min_depth: float = 1e-3) -> None:
+        self.max_depth, self.min_depth = max_depth, min_depth
+        self.n = self.n_gt = 0
+        self.abs_rel = self.sq_rel = self.sq = self.sq_log = 0.0
+        self.within = [0, 0, 0]
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        """Score ``pred`` against ``gt`` (same shape, metres)."""
+        if pred.shape != gt.shape:
+            raise ValueError(f"prediction {pred.shape} and GT {gt.shape} differ in shape")
+        g_ok = _valid_depth(gt) & (gt > self.min_depth)
+        if self.max_depth is not None:
+            g_ok &= gt <= self.max_depth
+        ok = g_ok & _valid_depth(pred)
+        self.n_gt += int(g_ok.sum())
+        self.n += int(ok.sum())
+        p, g = pred[ok].astype(np.float64), gt[ok].astype(np.float64)
+        ratio = np.maximum(p / g, g / p)
+        self.within = [w + int((ratio < 1.25**k).sum()) for w, k in zip(self.within, (1, 2, 3))]
+        self.abs_rel += float((np.abs(p - g) / g).sum())
+        self.sq_rel += float(((p - g) ** 2 / g).sum())
+        self.sq += float(((p - g) ** 2).sum())
+        self.sq_log += float(((np.log(p) - np.log(g)) ** 2).sum())
+
+    def result(self) -> DepthErrors:
+        n = self.n
+        if n == 0:
+            nan = float("nan")
+            return DepthErrors(nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, 0.0, 0)
+        acc = [w / n for w in self.within]
+        return DepthErrors(
+            abs_rel=self.abs_rel / n, sq_rel=self.sq_rel / n, rmse=float(np.sqrt(self.sq / n)),
+            rmse_log=float(np.sqrt(self.sq_log / n)),
+            delta_acc_1=acc[0], delta_acc_2=acc[1], delta_acc_3=acc[2],
+            delta_exceed_1=1 - acc[0], delta_exceed_2=1 - acc[1], delta_exceed_3=1 - acc[2],
+            coverage=n / max(self.n_gt, 1), n=n,
+        )
+
+
 def depth_errors(pred: np.ndarray, gt: np.ndarray, max_depth: float | None = None, min_depth: float = 1e-3) -> DepthErrors:
     """AbsRel, SqRel, RMSE, RMSE(log) and delta at ``1.25^k`` in both conventions.
 
     ``coverage``: share of GT-valid pixels where ``pred`` is valid too (the others are not
     scored).
     """
-    if pred.shape != gt.shape:
-        raise ValueError(f"prediction {pred.shape} and GT {gt.shape} differ in shape")
-    g_ok = _valid_depth(gt) & (gt > min_depth)
-    if max_depth is not None:
-        g_ok &= gt <= max_depth
-    ok = g_ok & _valid_depth(pred)
-    n = int(ok.sum())
-    if n == 0:
-        nan = float("nan")
-        return DepthErrors(nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, 0.0, 0)
-    p, g = pred[ok].astype(np.float64), gt[ok].astype(np.float64)
-    ratio = np.maximum(p / g, g / p)
-    acc = [float((ratio < 1.25**k).mean()) for k in (1, 2, 3)]
-    return DepthErrors(
-        abs_rel=float((np.abs(p - g) / g).mean()),
-        sq_rel=float(((p - g) ** 2 / g).mean()),
-        rmse=float(np.sqrt(((p - g) ** 2).mean())),
-        rmse_log=float(np.sqrt(((np.log(p) - np.log(g)) ** 2).mean())),
-        delta_acc_1=acc[0], delta_acc_2=acc[1], delta_acc_3=acc[2],
-        delta_exceed_1=1 - acc[0], delta_exceed_2=1 - acc[1], delta_exceed_3=1 - acc[2],
-        coverage=n / max(int(g_ok.sum()), 1),
-        n=n,
-    )
+    sums = DepthErrorSums(max_depth, min_depth)
+    sums.add(pred, gt)
+    return sums.result()
 
 
 @dataclass(frozen=True)
@@ -193,21 +218,23 @@ def temporal_inconsistency(
 
 
 def sequence_temporal_inconsistency(
-    depths: list[np.ndarray],
+    depths: Sequence[np.ndarray],
     T_wc: np.ndarray,
     K: np.ndarray,
-    masks: dict[int, np.ndarray] | None = None,
+    masks: Mapping[int, np.ndarray] | Callable[[int], np.ndarray | None] | None = None,
 ) -> float:
     """Pixel-weighted mean of :func:`temporal_inconsistency` over consecutive pairs ``(i-1, i)``.
 
-    ``masks[i-1]``: optional ``(H, W)`` bool mask of frame ``i-1`` for its pair with ``i``.
-    Pairs with a non-finite pose are skipped.
+    ``depths``: any indexable sequence of ``(H, W)`` maps (read once or twice each, in order).
+    ``masks``: optional ``(H, W)`` bool mask of frame ``i-1`` for its pair with ``i``, as
+    ``masks[i-1]`` or ``masks(i-1)``. Pairs with a non-finite pose are skipped.
     """
+    mask_of = masks if callable(masks) else (lambda k: None if masks is None else masks.get(k))
     total, count = 0.0, 0
     for i in range(1, len(depths)):
         if not (np.all(np.isfinite(T_wc[i - 1])) and np.all(np.isfinite(T_wc[i]))):
             continue
-        m, n = temporal_inconsistency(depths[i - 1], depths[i], T_wc[i - 1], T_wc[i], K, None if masks is None else masks.get(i - 1))
+        m, n = temporal_inconsistency(depths[i - 1], depths[i], T_wc[i - 1], T_wc[i], K, mask_of(i - 1))
         if n:
             total += m * n
             count += n

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -34,12 +35,12 @@ from ..export.depth import (
 from ..geometry import backproject, project, resize_nearest, transform_points
 from ..io.atomic import atomic_path, atomic_write_text
 from ..io.readers import open_sequence
-from ..metrics.depth import depth_errors, disparity_errors, photometric_error, sequence_temporal_inconsistency
+from ..metrics.depth import DepthErrorSums, disparity_errors, photometric_error, sequence_temporal_inconsistency
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from ..sequence import StereoSequence
 from .flow import FlowCache, resize_image, sequence_flow_cache
-from .trainer import TTTConfig, TTTResult, infer_depth, load_frames, run_ttt, ttt_flow_cache
+from .trainer import FrameReader, TTTConfig, TTTResult, infer_depth, run_ttt, ttt_flow_cache
 
 META = "depth_meta.json"
 
@@ -159,15 +160,31 @@ def _read_depth_file(path: Path) -> np.ndarray:
     raise InputError("unknown depth file type", path)
 
 
-def _read_frame_folder(folder: Path, n: int, suffixes: tuple[str, ...], what: str) -> list[np.ndarray | None]:
-    """Per-frame maps ``NNNNNN<suffix>`` of ``folder`` for frames ``0..n-1`` (None where absent)."""
+class _LazyMaps(Sequence):
+    """Per-frame maps read on access (``read(i) -> (H, W)`` or None): a whole run's depth
+    is never held at once."""
+
+    def __init__(self, n: int, read: Callable[[int], np.ndarray | None]) -> None:
+        self.n, self.read = n, read
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return self.read(i)
+
+
+def _frame_maps(folder: Path, n: int, suffixes: tuple[str, ...], what: str, required: bool = False) -> _LazyMaps:
+    """Per-frame maps ``NNNNNN<suffix>`` of ``folder`` for frames ``0..n-1``, read on access
+    (None where absent; with ``required`` a missing frame is an error, found up front)."""
     if not folder.is_dir():
         raise InputError(f"{what} folder not found", folder)
-    out = []
-    for i in range(n):
-        p = _find_frame_file(folder, i, suffixes)
-        out.append(_read_depth_file(p) if p else None)
-    return out
+    paths = [_find_frame_file(folder, i, suffixes) for i in range(n)]
+    if required and None in paths:
+        raise InputError(f"{what} of frame {paths.index(None)} missing", folder)
+    return _LazyMaps(n, lambda i: _read_depth_file(paths[i]) if paths[i] else None)
 
 
 def _find_frame_file(folder: Path, i: int, exts: tuple[str, ...]) -> Path | None:
@@ -180,58 +197,64 @@ def _find_frame_file(folder: Path, i: int, exts: tuple[str, ...]) -> Path | None
 
 def evaluate_depth_series(
     seq: StereoSequence,
-    depths: list[np.ndarray],
+    depths: Sequence[np.ndarray],
     size: tuple[int, int],
     T_wc: np.ndarray | None,
     cache: FlowCache,
-    gt_depths: list[np.ndarray | None] | None = None,
-    gt_disp: list[np.ndarray | None] | None = None,
-    lefts: np.ndarray | None = None,
-    rights: np.ndarray | None = None,
+    gt_depths: Sequence[np.ndarray | None] | None = None,
+    gt_disp: Sequence[np.ndarray | None] | None = None,
     max_depth: float | None = None,
 ) -> dict:
-    """All metrics of one depth series at working resolution ``size``.
+    """All metrics of one depth series at working resolution ``size``, one frame at a time.
 
+    Args:
+        depths: ``(H, W)`` metres per frame (any indexable sequence, e.g. maps read lazily).
+        gt_depths / gt_disp: per frame GT depth (metres) / left disparity (pixels of its own
+            resolution), any resolution, None where a frame has none.
     Returns a dict with ``photometric_l1``, ``photometric_l2``, ``temporal_inconsistency``
     (if poses), the GT depth errors (if GT, pixel-weighted over frames) and ``epe``/``d1``.
     """
     W, H = size
     rig = seq.rig.scaled(W, H)
-    if lefts is None or rights is None:
-        lefts, rights = load_frames(seq, size)
-    out: dict = {}
-    l1 = l2 = cov = 0.0
-    for i, d in enumerate(depths):
-        pe = photometric_error(lefts[i], rights[i], d, rig)
-        l1 += pe.l1 * pe.coverage
-        l2 += pe.l2 * pe.coverage
-        cov += pe.coverage
-    out["photometric_l1"] = l1 / cov if cov else float("nan")
-    out["photometric_l2"] = l2 / cov if cov else float("nan")
-    if T_wc is not None:
-        masks = {}
-        for i in range(1, len(depths)):
-            key = cache.key_t(i - 1, i)
-            pf = cache.load(key, (H, W)) or cache.put(key, seq.frame(i - 1).left, seq.frame(i).left)
-            masks[i - 1] = pf.mask_ab
-        out["temporal_inconsistency"] = sequence_temporal_inconsistency(depths, T_wc, rig.K_left, masks)
-    if gt_depths is not None and any(g is not None for g in gt_depths):
-        preds = np.concatenate([d.ravel() for d, g in zip(depths, gt_depths) if g is not None])
-        gts = np.concatenate([resize_nearest(g, size).ravel() for g in gt_depths if g is not None])
-        out.update({f"gt_{k}": v for k, v in depth_errors(preds, gts, max_depth=max_depth).as_dict().items()})
-    if gt_disp is not None and any(g is not None for g in gt_disp):
-        preds, gts = [], []
-        for d, g in zip(depths, gt_disp):
-            if g is None:
-                continue
-            scale = W / g.shape[1]
-            gts.append(resize_nearest(g.astype(np.float32), size).ravel() * scale)
+    frames = FrameReader(seq, size, capacity=2)
+    depth_sums = DepthErrorSums(max_depth) if gt_depths is not None else None
+    l1 = l2 = cov = epe = d1 = 0.0
+    n_disp = 0
+    seen_gt = seen_disp = False
+    for i in range(len(depths)):
+        d = depths[i]
+        pe = photometric_error(*frames.pair(i), d, rig)
+        if pe.coverage:
+            l1 += pe.l1 * pe.coverage
+            l2 += pe.l2 * pe.coverage
+            cov += pe.coverage
+        g = gt_depths[i] if gt_depths is not None else None
+        if g is not None:
+            seen_gt = True
+            depth_sums.add(d, resize_nearest(g, size))
+        g = gt_disp[i] if gt_disp is not None else None
+        if g is not None:
+            seen_disp = True
+            gt_d = resize_nearest(g.astype(np.float32), size) * (W / g.shape[1])
             ok = d > 0
             disp = np.zeros_like(d)
             disp[ok] = rig.focal * rig.baseline / d[ok]
-            preds.append(disp.ravel())
-        e = disparity_errors(np.concatenate(preds), np.concatenate(gts))
-        out.update(epe=e.epe, d1=e.d1)
+            e = disparity_errors(disp, gt_d)
+            if e.n:
+                epe, d1, n_disp = epe + e.epe * e.n, d1 + e.d1 * e.n, n_disp + e.n
+    out: dict = {"photometric_l1": l1 / cov if cov else float("nan"), "photometric_l2": l2 / cov if cov else float("nan")}
+    if T_wc is not None:
+
+        def mask_of(k: int) -> np.ndarray:
+            key = cache.key_t(k, k + 1)
+            pf = cache.load(key, (H, W)) or cache.put(key, seq.frame(k).left, seq.frame(k + 1).left)
+            return pf.mask_ab
+
+        out["temporal_inconsistency"] = sequence_temporal_inconsistency(depths, T_wc, rig.K_left, mask_of)
+    if seen_gt:
+        out.update({f"gt_{k}": v for k, v in depth_sums.result().as_dict().items()})
+    if seen_disp:
+        out.update(epe=epe / n_disp if n_disp else float("nan"), d1=d1 / n_disp if n_disp else float("nan"))
     return out
 
 
@@ -267,28 +290,22 @@ def evaluate_depth_run(
         T_wc = _read_poses_with_nan(pose_file, n)
     elif seq.gt_poses is not None:
         T_wc = seq.gt_poses
-    after = []
-    for i in range(n):
-        p = _find_frame_file(run_dir / "depth", i, (".exr", ".npy", ".png"))
-        if p is None:
-            raise InputError(f"depth of frame {i} missing", run_dir / "depth")
-        after.append(_read_depth_file(p))
+    after = _frame_maps(run_dir / "depth", n, (".exr", ".npy", ".png"), "depth", required=True)
     before = None
     if meta.get("ttt"):
-        before = [np.load(run_dir / "depth_before" / f"{i:06d}.npy") for i in range(n)]
+        before = _frame_maps(run_dir / "depth_before", n, (".npy",), "depth before TTT", required=True)
     gt_depths = None
     if gt is not None:
-        gt_depths = _read_frame_folder(Path(gt), n, (".npy", ".exr", ".png"), "GT depth")
+        gt_depths = _frame_maps(Path(gt), n, (".npy", ".exr", ".png"), "GT depth")
     elif seq.gt_depth_paths is not None:
-        gt_depths = [seq.gt_depth(i) for i in range(n)]
+        gt_depths = _LazyMaps(n, seq.gt_depth)
     gt_disp = None
     if gt_disparity is not None:
-        gt_disp = _read_frame_folder(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity")
+        gt_disp = _frame_maps(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity")
     cache = sequence_flow_cache(run_dir, seq, size, cfg.get("flow_preset", "medium"), cfg.get("fb_threshold", 1.0),
-                                cfg.get("flow_scale", 1.0), cfg.get("stereo_tol", 0.0))
-    lefts, rights = load_frames(seq, size)
+                                cfg.get("flow_scale", 1.0), cfg.get("stereo_tol", 0.0), cfg.get("lr_sgbm", True))
     res: dict = {"run": str(run_dir), "frames": n, "size": list(size), "ttt": bool(meta.get("ttt")), "poses": meta.get("poses")}
-    kw = dict(gt_depths=gt_depths, gt_disp=gt_disp, lefts=lefts, rights=rights, max_depth=max_depth)
+    kw = dict(gt_depths=gt_depths, gt_disp=gt_disp, max_depth=max_depth)
     if before is not None:
         res["before"] = evaluate_depth_series(seq, before, size, T_wc, cache, **kw)
     res["after"] = evaluate_depth_series(seq, after, size, T_wc, cache, **kw)

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -88,6 +89,9 @@ class TTTConfig:
     lr: float = 6.4e-4
     """Adam learning rate. The paper's 4e-5 moves our compact net little; on synthetic GT
     (with 4 pairs per step) 6.4e-4 lowered AbsRel most of 4e-5, 1.6e-4, 6.4e-4, 1.28e-3."""
+    lr_schedule: str = "constant"
+    """``constant`` (the paper) or ``cosine``: the rate falls from ``lr`` to 0 over all steps
+    of all epochs, ``lr * (1 + cos(pi * s / S)) / 2`` at step ``s`` of ``S``."""
     size: tuple[int, int] = (384, 112)
     """Working resolution ``(W, H)``."""
     pairs: str = "consecutive"
@@ -144,6 +148,8 @@ class TTTConfig:
             raise ConfigError(f"edge_share must be in (0, 0.5), not {self.edge_share}")
         if self.contrastive not in ("hinge", "squared"):
             raise ConfigError(f"contrastive must be 'hinge' or 'squared', not {self.contrastive!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ConfigError(f"lr_schedule must be 'constant' or 'cosine', not {self.lr_schedule!r}")
         if self.pairs not in ("consecutive", "hierarchical"):
             raise ConfigError(f"pairs must be 'consecutive' or 'hierarchical', not {self.pairs!r}")
         return self
@@ -205,16 +211,6 @@ def ttt_flow_cache(work_dir: str | Path, seq: StereoSequence, cfg: "TTTConfig") 
                                cfg.lr_sgbm)
 
 
-def load_frames(seq: StereoSequence, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """All frames resized to ``size`` as uint8 RGB ``(N, H, W, 3)`` (left, right)."""
-    lefts, rights = [], []
-    for i in range(len(seq)):
-        f = seq.frame(i)
-        lefts.append(to_rgb(resize_image(f.left, size)))
-        rights.append(to_rgb(resize_image(f.right, size)))
-    return np.stack(lefts), np.stack(rights)
-
-
 def _to_tensor(imgs: np.ndarray, device) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(imgs.transpose(0, 3, 1, 2))).to(device).float() / 255.0
 
@@ -253,6 +249,14 @@ def weights_fingerprint(model: torch.nn.Module) -> str:
 def _atomic_torch_save(obj, path: Path) -> None:
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
+
+
+def step_lr(cfg: TTTConfig, step: int, total_steps: int) -> float:
+    """Learning rate of optimiser step ``step`` (0-based) of ``total_steps`` (a pure function
+    of the step, so a resumed run continues the same schedule)."""
+    if cfg.lr_schedule == "cosine" and total_steps > 0:
+        return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * step / total_steps))
+    return cfg.lr
 
 
 def _plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.random.Generator) -> list[tuple[list[int], list[tuple[int, int]], list[int]]]:
@@ -640,6 +644,8 @@ def run_ttt(
     rng_plan = [np.random.default_rng([cfg.seed, e]) for e in range(cfg.epochs)]
     plans = [_plan_epoch(n, tpairs, cfg, r) for r in rng_plan]
     total = sum(len(p) for p in plans[start_epoch:])
+    all_steps = sum(len(p) for p in plans)
+    global_step = sum(len(p) for p in plans[:start_epoch])
     progress.start("ttt", total=total)
     t_train = time.perf_counter()
     params = [p for p in model.parameters() if p.requires_grad]
@@ -701,6 +707,8 @@ def run_ttt(
                     loss.backward()
                     ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
                 if ok:
+                    for group_ in optim.param_groups:
+                        group_["lr"] = step_lr(cfg, global_step, all_steps)
                     optim.step()
                     sums["loss"] += float(loss.detach()); counts["loss"] += 1
                     for k, v in parts.items():
@@ -708,6 +716,7 @@ def run_ttt(
                 else:
                     optim.zero_grad(set_to_none=True)
                     skipped += 1
+                global_step += 1
                 progress.advance(1, epoch=epoch + 1, loss=float(loss.detach()) if ok else float("nan"))
             rec = {"epoch": epoch + 1, "steps": len(plans[epoch]), "skipped": skipped, "seconds": time.perf_counter() - te}
             for k in sums:
