@@ -40,7 +40,7 @@ from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from ..sequence import StereoSequence
 from .flow import FlowCache, resize_image, sequence_flow_cache
-from .trainer import FrameReader, TTTConfig, TTTResult, infer_depth, run_ttt, ttt_flow_cache
+from .trainer import FrameReader, TTTConfig, TTTResult, predict_depth, run_ttt, ttt_flow_cache
 
 META = "depth_meta.json"
 
@@ -106,9 +106,9 @@ def run_depth_stage(
     labels = ["before TTT", "after TTT"] if result is not None else ["backbone"]
     video = None
     with contextlib.ExitStack() as stack:
-        for i, (depth, disp) in enumerate(infer_depth(model, seq, config.size, device=config.device,
-                                                      min_disparity=config.min_disparity)):
+        for i in range(len(seq)):
             frame = seq.frame(i)
+            depth, disp = predict_depth(model, frame.left, frame.right, rig, config.device, config.min_disparity)
             pf = cache.get(cache.key_lr(i), frame.left, frame.right)
             conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, rig)
             if video is None:  # colours fixed by the first frame, for previews and video alike

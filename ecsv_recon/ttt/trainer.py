@@ -741,6 +741,28 @@ def run_ttt(
 
 # ----------------------------------------------------------------------------- inference
 @torch.no_grad()
+def predict_depth(model: torch.nn.Module, left: np.ndarray, right: np.ndarray, rig: StereoRig, device: str = "cpu",
+                  min_disparity: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Metric depth of one stereo pair.
+
+    Args:
+        left, right: uint8 images (grey or RGB) of any size; they are resized to the
+            size of ``rig``. ``rig``: the rig at the working resolution.
+
+    Returns:
+        ``(depth, disparity)``, each ``(H, W)`` float32 at the working resolution:
+        ``depth = f * B / d`` in metres, ``d`` the left disparity in pixels of the resized image.
+    """
+    model.eval()
+    size = (rig.width, rig.height)
+    dev = torch.device(device)
+    l = _to_tensor(to_rgb(resize_image(left, size))[None], dev)
+    r = _to_tensor(to_rgb(resize_image(right, size))[None], dev)
+    d = model(l, r)
+    depth = disparity_to_depth_t(d, rig.focal, rig.baseline, min_disparity)
+    return depth[0, 0].cpu().numpy().astype(np.float32), d[0, 0].cpu().numpy().astype(np.float32)
+
+
 def infer_depth(
     model: torch.nn.Module,
     seq: StereoSequence,
@@ -749,23 +771,16 @@ def infer_depth(
     device: str = "cpu",
     min_disparity: float = 0.05,
 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Metric depth of every frame at the working resolution.
+    """Metric depth of every frame at the working resolution (:func:`predict_depth`).
 
     Args:
         model: a backbone; ``seq``: the sequence; ``size``: ``(W, H)``.
         rig: the rig at full resolution (default ``seq.rig``); it is scaled to ``size``.
 
     Yields:
-        ``(depth, disparity)`` per frame, each ``(H, W)`` float32: ``depth = f_s * B / d``
-        in metres, ``d`` the left disparity in pixels of the resized image.
+        ``(depth, disparity)`` per frame, each ``(H, W)`` float32.
     """
-    model.eval()
     rig = (rig or seq.rig).scaled(*size)
-    dev = torch.device(device)
     for i in range(len(seq)):
         f = seq.frame(i)
-        l = _to_tensor(to_rgb(resize_image(f.left, size))[None], dev)
-        r = _to_tensor(to_rgb(resize_image(f.right, size))[None], dev)
-        d = model(l, r)
-        depth = disparity_to_depth_t(d, rig.focal, rig.baseline, min_disparity)
-        yield depth[0, 0].cpu().numpy().astype(np.float32), d[0, 0].cpu().numpy().astype(np.float32)
+        yield predict_depth(model, f.left, f.right, rig, device, min_disparity)
