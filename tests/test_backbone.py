@@ -17,7 +17,7 @@ from ecsv_recon.depth import (
     right_view_disparity,
     save_weights,
 )
-from ecsv_recon.depth.compact import CompactConfig, CompactStereoNet, correlation_volume, warp_right_to_left
+from ecsv_recon.depth.compact import CompactStereoNet, correlation_volume, warp_right_to_left
 from ecsv_recon.depth.evaluate import read_pfm
 from ecsv_recon.depth.synthdata import SynthStereoSource
 from ecsv_recon.depth.train import disparity_errors
@@ -117,35 +117,6 @@ def test_warp_with_constant_disparity_recovers_left():
     warped, inside = warp_right_to_left(right, torch.full((1, 1, 6, 30), 4.0))
     assert torch.allclose(warped[..., 4:], left[..., 4:], atol=1e-6)
     assert inside[..., :3].sum() == 0 and inside[..., 4:].min() == 1
-
-
-@pytest.mark.parametrize("neighbour, dy, dx", [(4, 0, 0), (5, 0, 1), (1, -1, 0)])
-def test_convex_upsampling_layout(neighbour, dy, dx):
-    """With all weight on one of the 3x3 coarse neighbours, convex upsampling is that
-    neighbour's disparity (x4, edge-replicated) repeated over the 4x4 block of each coarse pixel."""
-    net = CompactStereoNet(CompactConfig(upsample="convex"))
-    head = net.up_mask[-1]
-    with torch.no_grad():
-        head.weight.zero_()
-        head.bias.zero_()
-        head.bias[neighbour * 16 : (neighbour + 1) * 16] = 400.0
-    coarse = torch.arange(12.0).view(1, 1, 3, 4)
-    up = net._upsample(coarse, torch.zeros(1, net.config.agg_channels, 3, 4))
-    ys = (torch.arange(3) + dy).clamp(0, 2)
-    xs = (torch.arange(4) + dx).clamp(0, 3)
-    want = (4 * coarse[0, 0][ys][:, xs]).repeat_interleave(4, 0).repeat_interleave(4, 1)
-    assert up.shape == (1, 1, 12, 16)
-    assert torch.allclose(up[0, 0], want)
-
-
-def test_weights_without_upsample_key_load_as_bilinear(tmp_path):
-    old = CompactStereoNet(CompactConfig(upsample="bilinear"))
-    path = tmp_path / "old.pt"
-    save_weights(old, path, half=False)
-    ck = torch.load(path, weights_only=False)
-    del ck["config"]["upsample"]  # as written before the option existed
-    torch.save(ck, path)
-    assert load_backbone("compact", weights=path).config.upsample == "bilinear"
 
 
 def test_save_and_load_roundtrip(tmp_path, net):

@@ -66,7 +66,7 @@ def build_backbone(name: str = "compact", **kwargs) -> torch.nn.Module:
 
         cfg = kwargs.pop("config", None)
         if isinstance(cfg, dict):
-            cfg = CompactConfig(**{"upsample": "bilinear", **cfg})  # files older than the option are bilinear
+            cfg = CompactConfig(**cfg)
         return CompactStereoNet(cfg, **kwargs)
     if name == "compact-sgbm":
         from .refine import SGBMRefineNet

@@ -34,12 +34,6 @@ class CompactConfig:
     agg_channels: int = 64
     agg_low_channels: int = 96
     refine_channels: int = 16
-    upsample: str = "convex"
-    """1/4 -> full resolution of the soft-argmin disparity: ``bilinear`` (weights files
-    written before this option, which lack the key, load as ``bilinear``), or ``convex``
-    (RAFT's learned upsampling: each full-resolution pixel is a softmax-weighted convex
-    combination of the 3x3 coarse disparities around its coarse pixel, the weights predicted
-    from the aggregated features), which keeps depth edges sharp."""
 
 
 def _conv(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1, act: bool = True) -> nn.Module:
@@ -140,10 +134,6 @@ class CompactStereoNet(nn.Module):
         self.agg_up = _conv(al, a)
         self.agg_out = nn.Sequential(_conv(a, a), _conv(a, nd, act=False))
         self.cost_gain = nn.Parameter(torch.tensor(10.0))
-        if cfg.upsample not in ("bilinear", "convex"):
-            raise ValueError(f"upsample must be 'bilinear' or 'convex', not {cfg.upsample!r}")
-        if cfg.upsample == "convex":
-            self.up_mask = nn.Sequential(_conv(a, 32), nn.Conv2d(32, 9 * 16, 1))
         self.refine = nn.Sequential(
             _conv(3 + 1 + 1, r),
             _conv(r, r, dilation=1),
@@ -172,9 +162,9 @@ class CompactStereoNet(nn.Module):
         disp, up = self._forward_padded(left, right)
         return disp[..., :h, :w], up[..., :h, :w]
 
-    def _coarse(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def coarse_disparity(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """Soft-argmin disparity at 1/4 resolution in quarter-resolution pixels ``(B,1,H/4,W/4)``
-        and the aggregated features ``(B, A, H/4, W/4)`` (inputs must be multiples of 8)."""
+        (inputs must already be multiples of 8)."""
         x = left - 0.45
         y = right - 0.45
         f = self.features(torch.cat([x, y], 0))
@@ -186,21 +176,11 @@ class CompactStereoNet(nn.Module):
         a = a0 + self.agg_up(a1)
         logits = self.agg_out(a) + self.cost_gain * cost
         prob = torch.softmax(logits, 1)
-        return (prob * self._candidates).sum(1, keepdim=True), a
-
-    def _upsample(self, coarse: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
-        """``(B, 1, h, w)`` quarter-resolution disparity -> ``(B, 1, 4h, 4w)`` full-resolution pixels."""
-        b, _, h, w = coarse.shape
-        if self.config.upsample == "bilinear":
-            return 4.0 * F.interpolate(coarse, size=(4 * h, 4 * w), mode="bilinear", align_corners=False)
-        weights = torch.softmax(0.25 * self.up_mask(feats).view(b, 9, 4, 4, h, w), dim=1)
-        nbr = F.unfold(F.pad(4.0 * coarse, (1, 1, 1, 1), mode="replicate"), 3).view(b, 9, 1, 1, h, w)
-        up = (weights * nbr).sum(1)  # (b, 4, 4, h, w): sub-pixel row, column of each coarse pixel
-        return up.permute(0, 3, 1, 4, 2).reshape(b, 1, 4 * h, 4 * w)
+        return (prob * self._candidates).sum(1, keepdim=True)
 
     def _forward_padded(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        coarse, feats = self._coarse(left, right)
-        up = self._upsample(coarse, feats)
+        coarse = self.coarse_disparity(left, right)
+        up = 4.0 * F.interpolate(coarse, size=left.shape[-2:], mode="bilinear", align_corners=False)
         warped, _ = warp_right_to_left(right, up)
         err = (warped - left).abs().mean(1, keepdim=True)
         res = self.refine(torch.cat([left - 0.45, up / self.max_disparity * 4.0, err], 1))
