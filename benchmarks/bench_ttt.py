@@ -74,7 +74,8 @@ def kitti_part(args, work: Path) -> dict:
         T_wc, pose_src = pr.T_wc, f"orbslam3 ({time.perf_counter() - t0:.0f} s)"
     model, wname = _model(args)
     cfg = TTTConfig(losses=tuple(args.losses.split(",")), epochs=args.epochs, size=(384, 112), device=args.device,
-                    seed=0, flow_scale=args.flow_scale, lr=args.lr, lr_schedule=args.lr_schedule,
+                    seed=args.seed, flow_scale=args.flow_scale, lr=args.lr, lr_schedule=args.lr_schedule,
+                    frame_losses_every_step=args.frame_losses_every_step,
                     stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol,
                     lr_sgbm=not args.no_lr_sgbm, right_view_grad=args.right_view_grad,
                     pairs_per_step=args.pairs_per_step)
@@ -89,9 +90,9 @@ def kitti_part(args, work: Path) -> dict:
     mb = _series_metrics(seq, list(res.d0), cfg.size, gt_T, cache)
     ma = _series_metrics(seq, after, cfg.size, gt_T, cache)
     out = {
-        "frames": len(seq), "epochs": args.epochs, "losses": args.losses, "weights": wname, "poses": pose_src,
+        "frames": len(seq), "epochs": args.epochs, "seed": args.seed, "losses": args.losses, "weights": wname, "poses": pose_src,
         "ttt_seconds": ttt_s, "ttt_cpu_seconds": ttt_cpu, "flow_scale": args.flow_scale, "lr": args.lr,
-        "lr_schedule": args.lr_schedule, "stereo_tol": args.stereo_tol,
+        "lr_schedule": args.lr_schedule, "frame_losses_every_step": args.frame_losses_every_step, "stereo_tol": args.stereo_tol,
         "rigid_tol": args.rigid_tol, "lr_sgbm": not args.no_lr_sgbm,
         "right_view_grad": args.right_view_grad, "pairs_per_step": args.pairs_per_step,
         "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
@@ -147,7 +148,7 @@ def synth_part(args, work: Path) -> dict:
         model = copy.deepcopy(model0)
         cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0,
                         w_ms=args.edge_weight, w_c=args.edge_weight, flow_scale=args.flow_scale, lr=args.lr,
-                        lr_schedule=args.lr_schedule,
+                        lr_schedule=args.lr_schedule, frame_losses_every_step=args.frame_losses_every_step,
                     stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol,
                     lr_sgbm=not args.no_lr_sgbm, right_view_grad=args.right_view_grad,
                     pairs_per_step=args.pairs_per_step)
@@ -199,6 +200,8 @@ def main() -> None:
     ap.add_argument("--no-lr-sgbm", action="store_true", help="DIS left-right flow only checked against SGBM")
     ap.add_argument("--lr", type=float, default=TTTConfig.lr, help="Adam learning rate")
     ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default=TTTConfig.lr_schedule)
+    ap.add_argument("--frame-losses-every-step", action="store_true", help="L^LR/L^MS/L^C on every frame of every step")
+    ap.add_argument("--seed", type=int, default=0, help="TTT seed of the KITTI run (pair order)")
     ap.add_argument("--skip-kitti", action="store_true")
     ap.add_argument("--skip-synth", action="store_true")
     ap.add_argument("--work", type=Path, default=None, help="keep caches here (default: a temp folder)")

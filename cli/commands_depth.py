@@ -21,6 +21,8 @@ def depth(
                                "ms (multi-scale gradient), c (contrastive edge)."),
     epochs: int = typer.Option(20, help="TTT epochs."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: TTTConfig.lr, see docs/depth_ttt.md)."),
+    pairs_per_step: Optional[int] = typer.Option(None, "--pairs-per-step", help="Temporal pairs per Adam step (default: "
+                                                 "TTTConfig's 2; 1 fits better and takes about 1.3x as long)."),
     lam: float = typer.Option(0.1, "--lambda", help="Weight of the disparity term in L^LR and L^T."),
     poses: str = typer.Option("gt", help="Poses for L^T: 'gt' (the sequence's ground truth) or a TUM/KITTI/EuRoC "
                               "file, e.g. RUN/poses/orbslam3.kitti."),
@@ -52,7 +54,8 @@ def depth(
     sequence = open_sequence(seq)
     loss_set = tuple(x.strip() for x in losses.split(",") if x.strip())
     cfg = TTTConfig(losses=loss_set, epochs=epochs, lam=lam, size=parse_size(size), pairs=pairs,
-                    seed=seed, device=device, edge_share=edge_share, **({"lr": lr} if lr is not None else {})).validate()
+                    seed=seed, device=device, edge_share=edge_share, **({"lr": lr} if lr is not None else {}),
+                    **({"pairs_per_step": pairs_per_step} if pairs_per_step is not None else {})).validate()
     if backbone == "sgbm" and not no_ttt:
         raise UserError("the sgbm backbone has no weights to train; add --no-ttt")
     T_wc, pose_src = None, ""

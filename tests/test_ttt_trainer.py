@@ -206,7 +206,7 @@ def test_ttt_recovers_true_depth_scale(short_street, tmp_path):
     off = Oracle(seq, 1.25)
     run_ttt(seq, seq.gt_poses, off, TTTConfig(losses=("lr", "t"), epochs=12, size=size, lr=1e-2, pairs_per_step=1), tmp_path)
     # the DIS-flow loss is flat within ~0.95..1.0 at this size (GT flow: sharp minimum at 1)
-    assert abs(float(off.scale) - 1.0) < 0.06, float(off.scale)
+    assert abs(float(off.scale.detach()) - 1.0) < 0.06, float(off.scale.detach())
 
 
 def test_rigid_flow_agreement_keeps_true_motion_and_drops_movers(short_street):
@@ -231,3 +231,21 @@ def test_rigid_flow_agreement_keeps_true_motion_and_drops_movers(short_street):
     half = rigid_flow_agreement(d, flow * 0.5, K, Q, 0.3)[0]
     big = torch.linalg.norm(flow[0], dim=-1) > 8
     assert not half[big].any()
+
+
+@pytest.mark.parametrize("every", [True, False])
+@pytest.mark.parametrize("per_step", [1, 2, 4])
+def test_epoch_plan_covers_every_pair_and_frame(every, per_step):
+    from ecsv_recon.ttt.trainer import _plan_epoch
+
+    n, pairs = 11, [(i - 1, i) for i in range(1, 11)]
+    config = TTTConfig(pairs_per_step=per_step, frame_losses_every_step=every)
+    plan = _plan_epoch(n, pairs, config, np.random.default_rng(0))
+    assert sorted(p for _, group, _ in plan for p in group) == pairs  # each pair once per epoch
+    assert all(len(group) <= per_step and set(own) <= set(frames) for frames, group, own in plan)
+    scored = [f for _, _, own in plan for f in own]
+    assert set(scored) == set(range(n))
+    if every:  # every frame of every step is scored
+        assert all(own == frames for frames, _, own in plan)
+    else:  # each frame once per epoch
+        assert sorted(scored) == list(range(n))

@@ -38,8 +38,10 @@ Convention
   left out of L^T (they still get L^LR, L^MS and L^C).
 - A step is a group of ``pairs_per_step`` neighbouring temporal pairs (group order shuffled
   with the seed each epoch) and the frames they touch: every frame's depth is computed once
-  per step and reused by all its pairs. Each frame's L^LR, L^MS and L^C are counted once per epoch, in
-  the first step that contains it. The step loss is
+  per step and reused by all its pairs. Each frame of a step gets its L^LR, L^MS and L^C
+  (``frame_losses_every_step``, default; with 1 pair per step that is the paper's sum over
+  the left-right and temporal pairs, a step per temporal pair), or each frame only once per
+  epoch, in the first step that contains it. The step loss is
   ``w_lr * mean(L^LR) + w_t * mean(L^T) + w_ms * mean(L^MS) + w_c * mean(L^C)`` over the
   items of the step.
 - The model runs in ``eval()`` mode during TTT (no batch statistics, no dropout); the
@@ -86,9 +88,9 @@ class TTTConfig:
     lam: float = 0.1
     """lambda: weight of the disparity term inside L^LR and L^T."""
     epochs: int = 20
-    lr: float = 6.4e-4
-    """Adam learning rate. The paper's 4e-5 moves our compact net little; on synthetic GT
-    (with 4 pairs per step) 6.4e-4 lowered AbsRel most of 4e-5, 1.6e-4, 6.4e-4, 1.28e-3."""
+    lr: float = 1.28e-3
+    """Adam learning rate. The paper's 4e-5 moves our compact net little; see
+    ``docs/depth_ttt.md`` for the sweep (4e-5 .. 2.56e-3) on KITTI and synthetic GT."""
     lr_schedule: str = "constant"
     """``constant`` (the paper) or ``cosine``: the rate falls from ``lr`` to 0 over all steps
     of all epochs, ``lr * (1 + cos(pi * s / S)) / 2`` at step ``s`` of ``S``."""
@@ -97,9 +99,9 @@ class TTTConfig:
     pairs: str = "consecutive"
     """Temporal pair scheme: ``consecutive`` or ``hierarchical``."""
     pairs_per_step: int = 2
-    """Temporal pairs averaged per Adam step (the paper steps once per pair; 2 pairs cost
-    3 network passes, not 4). 2 instead of 4 doubles the steps: synthetic AbsRel 0.91x ->
-    0.83x, KITTI photometric 0.84x -> 0.82x, for 1.7x the time."""
+    """Temporal pairs averaged per Adam step (the paper steps once per pair; 2 neighbouring
+    pairs cost 3 network passes, not 4). 1 pair per step fits better (synthetic AbsRel
+    0.81x -> 0.78x) but took 650-690 s on the KITTI clip, over the 10-minute budget."""
     seed: int = 0
     device: str = "cpu"
     flow_preset: str = "medium"
@@ -128,6 +130,10 @@ class TTTConfig:
     """L^C form: ``hinge`` (keep edges at least alpha) or ``squared`` (paper's literal formula)."""
     min_disparity: float = 0.05
     """Disparities are clamped to at least this (pixels) before ``D = f B / d``."""
+    frame_losses_every_step: bool = True
+    """Score L^LR, L^MS and L^C on every frame of every step (a frame in two steps counts
+    twice per epoch), else once per epoch, in the first step that holds the frame. Costs a
+    right-view pass per frame and step."""
     right_view_grad: bool = False
     """Backpropagate through the right-view depth too (the target of L^LR's disparity term).
     Off by default: the right view is then a forward pass without gradient, ~40 % less work."""
@@ -212,7 +218,19 @@ def ttt_flow_cache(work_dir: str | Path, seq: StereoSequence, cfg: "TTTConfig") 
 
 
 def _to_tensor(imgs: np.ndarray, device) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(imgs.transpose(0, 3, 1, 2))).to(device).float() / 255.0
+    """``(B, H, W, 3)`` uint8 -> ``(B, 3, H, W)`` float in [0, 1], stored channels-last (the
+    layout of the images, no copy for the transpose; see :func:`channels_last_weights`)."""
+    return torch.from_numpy(np.ascontiguousarray(imgs)).permute(0, 3, 1, 2).to(device).float() / 255.0
+
+
+def channels_last_weights(model: torch.nn.Module) -> torch.nn.Module:
+    """Store ``model``'s 4-D (2D-convolution) weights channels-last, in place: with
+    channels-last inputs the CPU convolutions (oneDNN) run ~20 % faster; the function and
+    its parameters' values are unchanged (``benchmarks/bench_backbone.py`` measures it)."""
+    for p in model.parameters():
+        if p.dim() == 4:
+            p.data = p.data.contiguous(memory_format=torch.channels_last)
+    return model
 
 
 def disparity_to_depth_t(disp: torch.Tensor, focal: float, baseline: float, min_disp: float) -> torch.Tensor:
@@ -277,7 +295,7 @@ def _plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.r
         for g in rng.permutation(len(groups)):
             group = groups[g]
             frames = sorted({f for p in group for f in p})
-            own = [f for f in frames if f not in seen] if frame_losses else []
+            own = ([f for f in frames if cfg.frame_losses_every_step or f not in seen]) if frame_losses else []
             seen.update(frames)
             steps.append((frames, group, own))
     if frame_losses:
@@ -551,6 +569,7 @@ def run_ttt(
 
     # --- D^0 (frozen, on disk, predicted a batch at a time) and the edge thresholds
     model.eval()
+    channels_last_weights(model)
     run_key = f"{cfg.key()}|{weights_fingerprint(model)}|{seq.root}|{n}"
     ttt_dir = work_dir / "ttt"
     d0_store = DepthStore(ttt_dir / "d0.npy", (n, H, W))
