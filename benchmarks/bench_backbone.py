@@ -1,6 +1,5 @@
 """Backbone speed: compact net forward+backward+Adam step (what one TTT step costs) and
-forward only, against OpenCV SGBM forward, at 384x112 and 640x192, batch 1, same process;
-and the TTT step (batch 3) with channels-last weights and inputs against the default layout.
+forward only, against OpenCV SGBM forward, at 384x112 and 640x192, batch 1, same process.
 
     .venv/bin/python benchmarks/bench_backbone.py [--threads 1] [--repeats 5]
 
@@ -19,7 +18,6 @@ import torch
 
 from ecsv_recon.depth import build_backbone, load_backbone
 from ecsv_recon.depth import SHIPPED_COMPACT
-from ecsv_recon.ttt.trainer import channels_last_weights
 
 
 def _time(fn, repeats: int) -> tuple[float, float]:
@@ -64,27 +62,6 @@ def main() -> None:
                 ("compact fwd+bwd+Adam step", _time(step, args.repeats))]
         for name, (wall, cpu) in rows:
             print(f"{w}x{h:<4d} {name:28s} {1e3 * wall:9.1f} {1e3 * cpu:9.1f} {wall / base[0]:12.2f}")
-    print("TTT step layout (384x112, batch 3 as in a 2-pair step): CPU time channels-last / contiguous")
-    g = torch.Generator().manual_seed(0)
-    left, right = torch.rand(3, 3, 112, 384, generator=g), torch.rand(3, 3, 112, 384, generator=g)
-    times = {}
-    for layout in ("contiguous", "channels-last"):
-        model = load_backbone("compact") if SHIPPED_COMPACT.is_file() else build_backbone("compact")
-        if layout == "channels-last":
-            channels_last_weights(model)
-            l, r = (x.contiguous(memory_format=torch.channels_last) for x in (left, right))
-        else:
-            l, r = left, right
-        adam = torch.optim.Adam(model.parameters(), lr=4e-5)
-
-        def ttt_step(model=model, adam=adam, l=l, r=r):
-            adam.zero_grad(set_to_none=True)
-            model(l, r).mean().backward()
-            adam.step()
-
-        times[layout] = _time(ttt_step, args.repeats)
-        print(f"  {layout:14s} {1e3 * times[layout][0]:9.1f} ms wall {1e3 * times[layout][1]:9.1f} ms CPU")
-    print(f"  ratio (CPU) {times['channels-last'][1] / times['contiguous'][1]:.2f}")
 
 
 if __name__ == "__main__":

@@ -86,8 +86,10 @@ def _check(stage: str, sequence: Path, reference: Path, tmp_path: Path) -> None:
     depths, verts = _final_outputs(tmp_path / "run")
     ref_depths, ref_verts = _final_outputs(reference)
     assert len(depths) == len(ref_depths)
+    # the killed run used 1 torch thread, the reference the default: TTT amplifies the
+    # different rounding to ~3e-5 relative; a resume that lost or repeated work differs by %
     for d, r in zip(depths, ref_depths):
-        np.testing.assert_allclose(d, r, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(d, r, rtol=1e-4, atol=1e-6)
     assert verts.shape == ref_verts.shape
     # Open3D's voxel hash map gives no fixed vertex order: match each vertex to its nearest
     dist, _ = cKDTree(ref_verts).query(verts)

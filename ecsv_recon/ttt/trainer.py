@@ -218,19 +218,7 @@ def ttt_flow_cache(work_dir: str | Path, seq: StereoSequence, cfg: "TTTConfig") 
 
 
 def _to_tensor(imgs: np.ndarray, device) -> torch.Tensor:
-    """``(B, H, W, 3)`` uint8 -> ``(B, 3, H, W)`` float in [0, 1], stored channels-last (the
-    layout of the images, no copy for the transpose; see :func:`channels_last_weights`)."""
-    return torch.from_numpy(np.ascontiguousarray(imgs)).permute(0, 3, 1, 2).to(device).float() / 255.0
-
-
-def channels_last_weights(model: torch.nn.Module) -> torch.nn.Module:
-    """Store ``model``'s 4-D (2D-convolution) weights channels-last, in place: with
-    channels-last inputs the CPU convolutions (oneDNN) run ~20 % faster; the function and
-    its parameters' values are unchanged (``benchmarks/bench_backbone.py`` measures it)."""
-    for p in model.parameters():
-        if p.dim() == 4:
-            p.data = p.data.contiguous(memory_format=torch.channels_last)
-    return model
+    return torch.from_numpy(np.ascontiguousarray(imgs.transpose(0, 3, 1, 2))).to(device).float() / 255.0
 
 
 def disparity_to_depth_t(disp: torch.Tensor, focal: float, baseline: float, min_disp: float) -> torch.Tensor:
@@ -295,7 +283,7 @@ def _plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.r
         for g in rng.permutation(len(groups)):
             group = groups[g]
             frames = sorted({f for p in group for f in p})
-            own = ([f for f in frames if cfg.frame_losses_every_step or f not in seen]) if frame_losses else []
+            own = [f for f in frames if cfg.frame_losses_every_step or f not in seen] if frame_losses else []
             seen.update(frames)
             steps.append((frames, group, own))
     if frame_losses:
@@ -569,7 +557,6 @@ def run_ttt(
 
     # --- D^0 (frozen, on disk, predicted a batch at a time) and the edge thresholds
     model.eval()
-    channels_last_weights(model)
     run_key = f"{cfg.key()}|{weights_fingerprint(model)}|{seq.root}|{n}"
     ttt_dir = work_dir / "ttt"
     d0_store = DepthStore(ttt_dir / "d0.npy", (n, H, W))
