@@ -100,8 +100,9 @@ class TTTConfig:
     """Temporal pair scheme: ``consecutive`` or ``hierarchical``."""
     pairs_per_step: int = 2
     """Temporal pairs averaged per Adam step (the paper steps once per pair; 2 neighbouring
-    pairs cost 3 network passes, not 4). 1 pair per step fits better (synthetic AbsRel
-    0.81x -> 0.78x) but took 650-690 s on the KITTI clip, over the 10-minute budget."""
+    pairs cost 3 network passes, not 4). 1 pair per step fitted better in one measurement
+    (synthetic AbsRel 0.81x -> 0.78x, KITTI photometric 0.80x -> 0.79x) but took 650-690 s
+    on the KITTI clip, over the 10-minute budget."""
     seed: int = 0
     device: str = "cpu"
     flow_preset: str = "medium"
