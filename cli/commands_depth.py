@@ -53,9 +53,9 @@ def depth(
         torch.set_num_threads(threads)
     sequence = open_sequence(seq)
     loss_set = tuple(x.strip() for x in losses.split(",") if x.strip())
+    defaults_unless_given = {k: v for k, v in (("lr", lr), ("pairs_per_step", pairs_per_step)) if v is not None}
     cfg = TTTConfig(losses=loss_set, epochs=epochs, lam=lam, size=parse_size(size), pairs=pairs,
-                    seed=seed, device=device, edge_share=edge_share, **({"lr": lr} if lr is not None else {}),
-                    **({"pairs_per_step": pairs_per_step} if pairs_per_step is not None else {})).validate()
+                    seed=seed, device=device, edge_share=edge_share, **defaults_unless_given).validate()
     if backbone == "sgbm" and not no_ttt:
         raise UserError("the sgbm backbone has no weights to train; add --no-ttt")
     T_wc, pose_src = None, ""

@@ -130,14 +130,25 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
         from ..fusion.evaluate import observed_gt_points, pose_alignment_se3, score_mesh
 
         gt_mesh = o3d.io.read_triangle_mesh(info.gt_mesh)
+        aligned = poses.backend != "gt"
+        in_range: list[np.ndarray] = []
+
+        def gt_depths():
+            """Each GT depth map, read once; keeps the in-range values for the alignment arm."""
+            for i in ids:
+                d = seq.gt_depth(i)
+                if aligned:
+                    in_range.append(d[(d > 0) & (d <= depth_max)])
+                yield d
+
+        gt_pts = observed_gt_points(gt_depths(), gt[ids], seq.rig.K_left, depth_max, voxel)
         m_al = o3d.geometry.TriangleMesh(mesh)
-        if poses.backend != "gt":
+        if aligned:
             # positions alone barely fix the roll about a straight drive: align camera frames,
             # with arms of the median GT depth (see fusion.evaluate.pose_alignment_se3)
-            d_in = np.concatenate([d[(d > 0) & (d <= depth_max)] for d in (seq.gt_depth(i) for i in ids)])
+            d_in = np.concatenate(in_range)
             arm = float(np.median(d_in)) if d_in.size else 0.0
             m_al.transform(pose_alignment_se3(poses.T_wc, gt, arm, poses.use))
-        gt_pts = observed_gt_points((seq.gt_depth(i) for i in ids), gt[ids], seq.rig.K_left, depth_max, voxel)
         rows = [["threshold", "precision", "recall", "F-score", "Chamfer (m)"]]
         metrics["mesh"] = {}
         for mult in (1, 2):

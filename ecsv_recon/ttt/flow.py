@@ -184,7 +184,8 @@ def stereo_flow(left: np.ndarray, right: np.ndarray, pf: "PairFlow", size: tuple
         ok = mask & (np.abs(flow[..., 1]) <= tol)
         if use_sgbm_matches:
             f = flow.copy()
-            f[has] = np.stack([u_sgbm[has], np.zeros_like(u_sgbm[has])], axis=-1)
+            f[has] = 0.0
+            f[has, 0] = u_sgbm[has]
             out.append((f, ok | has))
         else:
             out.append((flow, ok & ((np.abs(flow[..., 0] - u_sgbm) <= tol) | ~has)))

@@ -32,7 +32,7 @@ from ..errors import InputError
 from ..export.depth import (
     PreviewVideoWriter, export_depth_frame, inverse_depth_range, read_depth_exr, read_depth_png, read_pfm, write_npy,
 )
-from ..geometry import backproject, project, resize_nearest, transform_points
+from ..geometry import backproject, depth_to_disparity, project, resize_nearest, transform_points
 from ..io.atomic import atomic_path, atomic_write_text
 from ..io.readers import open_sequence
 from ..metrics.depth import DepthErrorSums, disparity_errors, photometric_error, sequence_temporal_inconsistency
@@ -236,10 +236,7 @@ def evaluate_depth_series(
         if g is not None:
             seen_disp = True
             gt_d = resize_nearest(g.astype(np.float32), size) * (W / g.shape[1])
-            ok = d > 0
-            disp = np.zeros_like(d)
-            disp[ok] = rig.focal * rig.baseline / d[ok]
-            e = disparity_errors(disp, gt_d)
+            e = disparity_errors(depth_to_disparity(d, rig.focal, rig.baseline), gt_d)
             if e.n:
                 epe, d1, n_disp = epe + e.epe * e.n, d1 + e.d1 * e.n, n_disp + e.n
     out: dict = {"photometric_l1": l1 / cov if cov else float("nan"), "photometric_l2": l2 / cov if cov else float("nan")}
