@@ -54,10 +54,20 @@ def _after_depths(model, seq, cfg):
     return [d for d, _ in infer_depth(model, seq, cfg.size, device=cfg.device, min_disparity=cfg.min_disparity)]
 
 
+def _ttt_config(args, **run):
+    """The TTT settings of the command line (384x112), plus those of one run (``run``)."""
+    from ecsv_recon.ttt.trainer import TTTConfig
+
+    return TTTConfig(size=(384, 112), device=args.device, flow_scale=args.flow_scale, lr=args.lr,
+                     lr_schedule=args.lr_schedule, frame_losses_every_step=args.frame_losses_every_step,
+                     stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol, lr_sgbm=not args.no_lr_sgbm,
+                     right_view_grad=args.right_view_grad, pairs_per_step=args.pairs_per_step, **run)
+
+
 def kitti_part(args, work: Path) -> dict:
     from ecsv_recon.io.readers import open_sequence
     from ecsv_recon.ttt.trainer import ttt_flow_cache
-    from ecsv_recon.ttt.trainer import TTTConfig, run_ttt
+    from ecsv_recon.ttt.trainer import run_ttt
 
     seq = open_sequence(KITTI)
     if args.frames:
@@ -73,12 +83,7 @@ def kitti_part(args, work: Path) -> dict:
         pr = estimate_poses(seq, "orbslam3", work_dir=work / "orbslam3")
         T_wc, pose_src = pr.T_wc, f"orbslam3 ({time.perf_counter() - t0:.0f} s)"
     model, wname = _model(args)
-    cfg = TTTConfig(losses=tuple(args.losses.split(",")), epochs=args.epochs, size=(384, 112), device=args.device,
-                    seed=args.seed, flow_scale=args.flow_scale, lr=args.lr, lr_schedule=args.lr_schedule,
-                    frame_losses_every_step=args.frame_losses_every_step,
-                    stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol,
-                    lr_sgbm=not args.no_lr_sgbm, right_view_grad=args.right_view_grad,
-                    pairs_per_step=args.pairs_per_step)
+    cfg = _ttt_config(args, losses=tuple(args.losses.split(",")), epochs=args.epochs, seed=args.seed)
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_ttt(seq, T_wc, model, cfg, work / "kitti")
     ttt_s, ttt_cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -127,7 +132,7 @@ def synth_part(args, work: Path) -> dict:
     from ecsv_recon.metrics.depth import edge_survival
     from ecsv_recon.synth import get_preset, render_sequence
     from ecsv_recon.ttt.trainer import ttt_flow_cache
-    from ecsv_recon.ttt.trainer import TTTConfig, run_ttt
+    from ecsv_recon.ttt.trainer import run_ttt
 
     # rendered at twice the working size, as a camera delivers more pixels than TTT uses
     preset = get_preset("street", frames=args.synth_frames, width=768, height=224)
@@ -146,12 +151,8 @@ def synth_part(args, work: Path) -> dict:
     out["weights"] = wname
     for name, losses in runs.items():
         model = copy.deepcopy(model0)
-        cfg = TTTConfig(losses=losses, epochs=args.synth_epochs, size=size, device=args.device, seed=0,
-                        w_ms=args.edge_weight, w_c=args.edge_weight, flow_scale=args.flow_scale, lr=args.lr,
-                        lr_schedule=args.lr_schedule, frame_losses_every_step=args.frame_losses_every_step,
-                    stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol,
-                    lr_sgbm=not args.no_lr_sgbm, right_view_grad=args.right_view_grad,
-                    pairs_per_step=args.pairs_per_step)
+        cfg = _ttt_config(args, losses=losses, epochs=args.synth_epochs, seed=0, w_ms=args.edge_weight,
+                          w_c=args.edge_weight)
         t0 = time.perf_counter()
         res = run_ttt(seq, seq.gt_poses, model, cfg, work / f"synth_{len(losses)}")
         secs = time.perf_counter() - t0
@@ -200,7 +201,9 @@ def main() -> None:
     ap.add_argument("--no-lr-sgbm", action="store_true", help="DIS left-right flow only checked against SGBM")
     ap.add_argument("--lr", type=float, default=TTTConfig.lr, help="Adam learning rate")
     ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default=TTTConfig.lr_schedule)
-    ap.add_argument("--frame-losses-every-step", action="store_true", help="L^LR/L^MS/L^C on every frame of every step")
+    ap.add_argument("--frame-losses-every-step", action=argparse.BooleanOptionalAction,
+                    default=TTTConfig.frame_losses_every_step,
+                    help="L^LR/L^MS/L^C on every frame of every step (--no-...: once per frame and epoch)")
     ap.add_argument("--seed", type=int, default=0, help="TTT seed of the KITTI run (pair order)")
     ap.add_argument("--skip-kitti", action="store_true")
     ap.add_argument("--skip-synth", action="store_true")
