@@ -22,7 +22,7 @@ def depth(
     epochs: int = typer.Option(20, help="TTT epochs."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: TTTConfig.lr, see docs/depth_ttt.md)."),
     pairs_per_step: Optional[int] = typer.Option(None, "--pairs-per-step", help="Temporal pairs per Adam step (default: "
-                                                 "TTTConfig's 2; 1 fits better and takes about 1.3x as long)."),
+                                                 "TTTConfig's 1, the paper's; 2 takes ~0.8x the time and fits less well)."),
     lam: float = typer.Option(0.1, "--lambda", help="Weight of the disparity term in L^LR and L^T."),
     poses: str = typer.Option("gt", help="Poses for L^T: 'gt' (the sequence's ground truth) or a TUM/KITTI/EuRoC "
                               "file, e.g. RUN/poses/orbslam3.kitti."),

@@ -164,3 +164,42 @@ def test_edge_losses_zero_at_d0_and_grow_when_blurred():
     # hand check: h=1 scale-invariant gradient across the step is (20-10)/(20+10)
     gx, _ = L.si_gradient(d0, 1)
     assert float(gx[0, 0, 0, 23]) == pytest.approx(1 / 3, abs=1e-5)
+
+
+def _dense_ms_loss(d, d0, masks):
+    """L^MS over the whole maps (the formula as written), the reference for the gathered one."""
+    total = d.new_zeros(d.shape[0])
+    for h, m in masks.ms.items():
+        gx, gy = L.si_gradient(d, h)
+        g0x, g0y = L.si_gradient(d0, h)
+        total = total + (torch.sqrt((gx - g0x) ** 2 + (gy - g0y) ** 2 + 1e-12) * m).sum((1, 2, 3)) / d[0, 0].numel()
+    return total
+
+
+def _dense_contrastive_loss(d, masks, thr, mode):
+    total = d.new_zeros(d.shape[0])
+    for h in thr.scales:
+        rx, ry = L.ratio_gradient(d, h)
+        ex, ey = thr.c[h] - rx, thr.c[h] - ry
+        if mode == "hinge":
+            ex, ey = ex.clamp(min=0), ey.clamp(min=0)
+        total = total + ((ex**2) * masks.cx[h] + (ey**2) * masks.cy[h]).sum((1, 2, 3)) / d[0, 0].numel()
+    return total
+
+
+@pytest.mark.parametrize("mode", ["hinge", "squared"])
+def test_edge_losses_on_edge_pixels_equal_the_dense_formula(mode):
+    g = torch.Generator().manual_seed(0)
+    d0 = 5.0 + 30.0 * torch.rand(3, 1, 40, 56, generator=g)
+    d0[..., 20:, :] *= 3.0  # strong edges as well as noise
+    d = (d0 * (1.0 + 0.2 * torch.randn(d0.shape, generator=g))).clamp(min=0.5).requires_grad_()
+    thr = L.edge_thresholds(d0, scales=(1, 2, 6), share=0.1)
+    masks = L.edge_masks(d0, thr)
+    for fast, dense in ((lambda x: L.ms_gradient_loss(x, d0, masks), lambda x: _dense_ms_loss(x, d0, masks)),
+                        (lambda x: L.contrastive_loss(x, masks, thr, mode), lambda x: _dense_contrastive_loss(x, masks, thr, mode))):
+        a, b = fast(d), dense(d)
+        assert a.shape == (3,) and float(a.detach().min()) > 0
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-9)
+        ga, = torch.autograd.grad(a.sum(), d)
+        gb, = torch.autograd.grad(b.sum(), d)
+        assert torch.allclose(ga, gb, rtol=1e-4, atol=1e-9)

@@ -63,6 +63,17 @@ def test_ttt_runs_deterministic_and_lowers_loss(short_street, tmp_path):
     assert np.allclose(depth, rig.focal * rig.baseline / disp, rtol=1e-5)
 
 
+def test_right_view_with_or_without_gradient_gives_the_same_loss(short_street, tmp_path):
+    """The right-view target runs on the worker thread without gradient (default) or inline
+    with it: the same values, so the first step's loss is identical."""
+    seq = open_sequence(short_street)
+    one_step = dict(epochs=1, pairs_per_step=11)  # 11 pairs of 12 frames: a single step
+    side = run_ttt(seq, seq.gt_poses, StandIn(), cfg(**one_step), tmp_path / "side")
+    inline = run_ttt(seq, seq.gt_poses, StandIn(), cfg(right_view_grad=True, **one_step), tmp_path / "inline")
+    assert side.epochs[0]["steps"] == 1
+    assert side.epochs[0]["lr"] == inline.epochs[0]["lr"] and side.epochs[0]["loss"] == inline.epochs[0]["loss"]
+
+
 class InterruptAt:
     """A progress sink that raises KeyboardInterrupt at the first step of ``epoch``."""
 

@@ -25,7 +25,7 @@ from . import stages as S
 from .rundir import RunDir, hash_json, listing_digest
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config.
-STAGE_CODE_VERSION = {"ingest": 2, "poses": 2, "flow": 2, "depth": 1, "ttt": 3, "consistency": 1,
+STAGE_CODE_VERSION = {"ingest": 2, "poses": 2, "flow": 2, "depth": 1, "ttt": 4, "consistency": 1,
                       "fusion": 2, "export": 2}
 
 

@@ -280,6 +280,22 @@ def edge_masks(d0: torch.Tensor, thr: EdgeThresholds) -> EdgeMasks:
     return EdgeMasks(ms, cx, cy)
 
 
+def _masked_neighbours(d: torch.Tensor, m: torch.Tensor, h: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The pixels of ``d`` ``(B, 1, H, W)`` where ``m`` ``(B, 1, H-h, W-h)`` is set, with their
+    neighbours ``h`` to the right and ``h`` below: ``(batch index, centre, right, below)``, each
+    ``(n,)``. Gathering only the edge pixels (a few percent) keeps the forward and backward
+    pass of the edge losses small."""
+    _, _, H, W = d.shape
+    b, _, y, x = m.nonzero(as_tuple=True)
+    centre = (b * H + y) * W + x
+    flat = d.reshape(-1)
+    return b, flat[centre], flat[centre + h], flat[centre + h * W]
+
+
+def _per_sample_sum(values: torch.Tensor, batch: torch.Tensor, b: int) -> torch.Tensor:
+    return values.new_zeros(b).index_add(0, batch, values)
+
+
 def ms_gradient_loss(d: torch.Tensor, d0: torch.Tensor, masks: EdgeMasks) -> torch.Tensor:
     """L^MS (paper Eq. msgl): ``sum_h sum_{masked} ||g_h[D^0] - g_h[D]||_2``, divided by ``H*W``.
 
@@ -290,13 +306,18 @@ def ms_gradient_loss(d: torch.Tensor, d0: torch.Tensor, masks: EdgeMasks) -> tor
         the resolution; it is a constant factor.
     """
     b, _, H, W = d.shape
+    eps = 1e-6  # as in si_gradient
     total = d.new_zeros(b)
     for h, m in masks.ms.items():
-        gx, gy = si_gradient(d, h)
+        bi, c, rx, dy = _masked_neighbours(d, m, h)
         with torch.no_grad():
-            g0x, g0y = si_gradient(d0, h)
+            _, c0, rx0, dy0 = _masked_neighbours(d0, m, h)
+            g0x = (rx0 - c0) / (rx0.abs() + c0.abs() + eps)
+            g0y = (dy0 - c0) / (dy0.abs() + c0.abs() + eps)
+        gx = (rx - c) / (rx.abs() + c.abs() + eps)
+        gy = (dy - c) / (dy.abs() + c.abs() + eps)
         diff = torch.sqrt((gx - g0x) ** 2 + (gy - g0y) ** 2 + 1e-12)
-        total = total + (diff * m).sum(dim=(1, 2, 3)) / (H * W)
+        total = total + _per_sample_sum(diff, bi, b) / (H * W)
     return total
 
 
@@ -306,7 +327,8 @@ def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, thr: EdgeThresholds, mod
     ``mode="squared"``: the paper's literal ``(alpha_h - g^r_h[D])^2``, which also pulls
     edges *stronger* than ``alpha_h`` down to it. ``mode="hinge"`` (default):
     ``max(0, alpha_h - g^r_h[D])^2``, the paper's stated intent ("we only need to ensure
-    that an edge remains present"). Mean over the ``H*W`` pixels, summed over scales.
+    that an edge remains present"). Mean over the ``H*W`` pixels, summed over scales;
+    the ratio gradient as :func:`ratio_gradient` (depth clamped to ``>= 1e-3`` m).
 
     Returns ``(B,)``.
     """
@@ -315,12 +337,13 @@ def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, thr: EdgeThresholds, mod
     b, _, H, W = d.shape
     total = d.new_zeros(b)
     for h in thr.scales:
-        rx, ry = ratio_gradient(d, h)
-        a = thr.c[h]
-        ex, ey = a - rx, a - ry
-        if mode == "hinge":
-            ex, ey = ex.clamp(min=0), ey.clamp(min=0)
-        total = total + ((ex**2) * masks.cx[h] + (ey**2) * masks.cy[h]).sum(dim=(1, 2, 3)) / (H * W)
+        for m, along_x in ((masks.cx[h], True), (masks.cy[h], False)):
+            bi, c, rx, dy = _masked_neighbours(d, m, h)
+            c, other = c.clamp(min=1e-3), (rx if along_x else dy).clamp(min=1e-3)
+            e = thr.c[h] - torch.maximum(c, other) / torch.minimum(c, other)
+            if mode == "hinge":
+                e = e.clamp(min=0)
+            total = total + _per_sample_sum(e**2, bi, b) / (H * W)
     return total
 
 

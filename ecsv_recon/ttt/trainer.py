@@ -98,11 +98,10 @@ class TTTConfig:
     """Working resolution ``(W, H)``."""
     pairs: str = "consecutive"
     """Temporal pair scheme: ``consecutive`` or ``hierarchical``."""
-    pairs_per_step: int = 2
-    """Temporal pairs averaged per Adam step (the paper steps once per pair; 2 neighbouring
-    pairs cost 3 network passes, not 4). 1 pair per step fitted better in one measurement
-    (synthetic AbsRel 0.81x -> 0.78x, KITTI photometric 0.80x -> 0.79x) but took 650-690 s
-    on the KITTI clip, over the 10-minute budget."""
+    pairs_per_step: int = 1
+    """Temporal pairs per Adam step: 1 is the paper's step per pair. 2 neighbouring pairs
+    cost 3 network passes instead of 4 and take ~0.8x the time, but fitted less well
+    (KITTI photometric ratio 0.80 instead of 0.79; see ``docs/depth_ttt.md``)."""
     seed: int = 0
     device: str = "cpu"
     flow_preset: str = "medium"
@@ -656,7 +655,13 @@ def run_ttt(
     progress.start("ttt", total=total)
     t_train = time.perf_counter()
     params = [p for p in model.parameters() if p.requires_grad]
-    # the next step's data is read in one background thread while this step computes
+
+    def right_view_target(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():  # grad mode is per thread
+            return predict_right_disparity(model, left, right)
+
+    # One background thread reads the next step's data and computes the right-view targets
+    # while this step's forward and backward pass run (the weights only change after both).
     prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ttt-prefetch")
     try:
         for epoch in range(start_epoch, cfg.epochs):
@@ -669,21 +674,26 @@ def run_ttt(
             nxt = prefetch.submit(load_step, *plan[0]) if plan else None
             for k_step, (frames, group, own) in enumerate(plan):
                 data = nxt.result()
-                nxt = prefetch.submit(load_step, *plan[k_step + 1]) if k_step + 1 < len(plan) else None
                 idx = {f: k for k, f in enumerate(frames)}
-                need_right = "lr" in cfg.losses and bool(own)
+                own_idx = [idx[f] for f in own]
                 step_l, step_r = data.left, data.right
+                right_job = None
+                if "lr" in cfg.losses and own and not cfg.right_view_grad:
+                    # the right-view target (no gradient) runs beside this step's forward pass
+                    right_job = prefetch.submit(right_view_target, step_l[own_idx], step_r[own_idx])
+                nxt = prefetch.submit(load_step, *plan[k_step + 1]) if k_step + 1 < len(plan) else None
                 disp = model(step_l, step_r)
                 depth = disparity_to_depth_t(disp, f_l, base, cfg.min_disparity)
                 terms: dict[str, list[torch.Tensor]] = {k: [] for k in LOSS_NAMES}
-                if need_right:
-                    own_idx = [idx[f] for f in own]
-                    with torch.set_grad_enabled(cfg.right_view_grad):
+                if "lr" in cfg.losses and own:
+                    if right_job is not None:
+                        disp_r = right_job.result()
+                    else:
                         disp_r = predict_right_disparity(model, step_l[own_idx], step_r[own_idx])
                     depth_r = disparity_to_depth_t(disp_r, f_r, base, cfg.min_disparity)
-                    fl, ml = data.lr_flow, data.lr_mask
                     b = len(own)
-                    pt = L.pair_loss(depth[own_idx], depth_r, fl, ml, K_l.expand(b, 3, 3), K_r.expand(b, 3, 3), T_rl.expand(b, 4, 4), cfg.lam)
+                    pt = L.pair_loss(depth[own_idx], depth_r, data.lr_flow, data.lr_mask, K_l.expand(b, 3, 3),
+                                     K_r.expand(b, 3, 3), T_rl.expand(b, 4, 4), cfg.lam)
                     terms["lr"].append(pt.loss)
                 if group:
                     src = [idx[a_] for i, j in group for a_ in (i, j)]
@@ -693,7 +703,6 @@ def run_ttt(
                                      K_l.expand(b, 3, 3), data.t_Q, cfg.lam)
                     terms["t"].append(pt.loss)
                 if own and frame_losses:
-                    own_idx = [idx[f] for f in own]
                     d0_own, em = data.d0, data.edges
                     d_own = depth[own_idx]
                     if "ms" in cfg.losses:
