@@ -141,9 +141,11 @@ def synth_part(args, work: Path) -> dict:
     size = (384, 112)
     gt = [resize_nearest(seq.gt_depth(i), size) for i in range(len(seq))]
     out: dict = {"frames": len(seq), "epochs": args.synth_epochs}
-    runs = {"lr,t,ms,c": ("lr", "t", "ms", "c"), "lr,t,ms (no L^C)": ("lr", "t", "ms"), "lr,t": ("lr", "t")}
+    full = tuple(args.losses.split(","))
+    runs = {args.losses: full, f"{args.losses} without c": tuple(x for x in full if x != "c"),
+            "lr,t (no edge losses, no anchor)": ("lr", "t")}
     if args.synth_full_only:
-        runs = {"lr,t,ms,c": runs["lr,t,ms,c"]}
+        runs = {args.losses: full}
     base = None
     import copy
 
@@ -184,7 +186,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--epochs", type=int, default=20)
-    ap.add_argument("--losses", default="lr,t,ms,c")
+    ap.add_argument("--losses", default=",".join(TTTConfig.losses), help="TTT losses (KITTI and the first synthetic run)")
     ap.add_argument("--frames", type=int, default=0, help="use only the first N KITTI frames (0 = all 51)")
     ap.add_argument("--poses", choices=("gt", "orbslam3"), default="gt")
     ap.add_argument("--synth-frames", type=int, default=20)

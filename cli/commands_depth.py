@@ -17,8 +17,9 @@ def depth(
     seq: Path = typer.Argument(..., help="Sequence folder."),
     out: Path = typer.Option(..., "-o", "--out", help="Run directory; depth goes to RUN/depth/."),
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Export the backbone's depth without test-time training."),
-    losses: str = typer.Option("lr,t,ms,c", help="TTT losses, comma separated: lr (left-right), t (temporal), "
-                               "ms (multi-scale gradient), c (contrastive edge)."),
+    losses: str = typer.Option("lr,t,ms,c,a", help="TTT losses, comma separated: lr (left-right), t (temporal), "
+                               "ms (multi-scale gradient), c (contrastive edge), a (hold D^0 where no left-right "
+                               "match supervises; not in the paper)."),
     epochs: int = typer.Option(20, help="TTT epochs."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: TTTConfig.lr, see docs/depth_ttt.md)."),
     pairs_per_step: Optional[int] = typer.Option(None, "--pairs-per-step", help="Temporal pairs per Adam step (default: "

@@ -203,3 +203,17 @@ def test_edge_losses_on_edge_pixels_equal_the_dense_formula(mode):
         ga, = torch.autograd.grad(a.sum(), d)
         gb, = torch.autograd.grad(b.sum(), d)
         assert torch.allclose(ga, gb, rtol=1e-4, atol=1e-9)
+
+
+def test_anchor_loss_counts_only_free_pixels_in_disparity_units():
+    d0 = torch.full((2, 1, 4, 5), 10.0)
+    d = d0.clone()
+    d[0, 0, 1, 2] = 20.0  # free: |1/20 - 1/10| * focal 100 = 5 px
+    d[1, 0, 3, 4] = 5.0  # supervised by a left-right match: not counted
+    free = torch.zeros(2, 4, 5, dtype=torch.bool)
+    free[0, 1, 2] = True
+    free[1, 0, 0] = True
+    a = L.anchor_loss(d, d0, free, focal=100.0)
+    assert a.shape == (2,)
+    assert float(a[0]) == pytest.approx(5.0 / 20) and float(a[1]) == 0.0
+    assert float(L.anchor_loss(d0, d0, ~free, 100.0).sum()) == 0.0

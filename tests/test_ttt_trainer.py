@@ -9,7 +9,7 @@ import torch
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.errors import ConfigError
 from ecsv_recon.ttt import TTTConfig, infer_depth, run_ttt
-from ecsv_recon.ttt.trainer import step_lr
+from ecsv_recon.ttt.trainer import step_lr, ttt_flow_cache
 
 
 class StandIn(torch.nn.Module):
@@ -51,7 +51,7 @@ def test_ttt_runs_deterministic_and_lowers_loss(short_street, tmp_path):
     for k in r1.state_dict:
         assert torch.equal(r1.state_dict[k], r2.state_dict[k])
     assert r1.epochs[-1]["loss"] < r1.epochs[0]["loss"]
-    assert all(e[k] is not None for e in r1.epochs for k in ("lr", "t", "ms", "c"))
+    assert all(e[k] is not None for e in r1.epochs for k in ("lr", "t", "ms", "c", "a"))
     assert r1.skipped_steps == 0 and r1.d0.shape == (12, SIZE[1], SIZE[0])
     assert r1.temporal_pairs == [(i - 1, i) for i in range(1, 12)]
     assert (tmp_path / "a" / "ttt" / "checkpoint.pt").is_file()
@@ -72,6 +72,25 @@ def test_right_view_with_or_without_gradient_gives_the_same_loss(short_street, t
     inline = run_ttt(seq, seq.gt_poses, StandIn(), cfg(right_view_grad=True, **one_step), tmp_path / "inline")
     assert side.epochs[0]["steps"] == 1
     assert side.epochs[0]["lr"] == inline.epochs[0]["lr"] and side.epochs[0]["loss"] == inline.epochs[0]["loss"]
+
+
+def test_anchor_holds_d0_where_no_left_right_match_supervises(short_street, tmp_path):
+    """L^A: after TTT with L^LR, the depth at pixels without a left-right match stays
+    closer to D^0 with the anchor than without it."""
+    seq = open_sequence(short_street)
+
+    def drift(losses, w_a):
+        c = cfg(losses=losses, w_a=w_a, epochs=3)
+        model = StandIn()
+        res = run_ttt(seq, seq.gt_poses, model, c, tmp_path / "+".join(losses))
+        cache = ttt_flow_cache(tmp_path / "+".join(losses), seq, c)
+        gaps = []
+        for i, (depth, _) in enumerate(infer_depth(model, seq, SIZE)):
+            free = ~cache.load(cache.key_lr(i)).mask_ab
+            gaps.append(np.abs(1.0 / depth - 1.0 / res.d0[i])[free])
+        return float(np.concatenate(gaps).mean())
+
+    assert drift(("lr", "a"), 100.0) < 0.2 * drift(("lr",), 0.0)  # a strong anchor: they hardly move
 
 
 class InterruptAt:

@@ -1,4 +1,5 @@
-"""The paper's test-time-training losses in torch: L^LR, L^T (geometric), L^MS, L^C (edges).
+"""The test-time-training losses in torch: the paper's L^LR, L^T (geometric), L^MS, L^C
+(edges), and the project's D^0 anchor L^A.
 
 Convention
 ----------
@@ -345,6 +346,25 @@ def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, thr: EdgeThresholds, mod
                 e = e.clamp(min=0)
             total = total + _per_sample_sum(e**2, bi, b) / (H * W)
     return total
+
+
+def anchor_loss(d: torch.Tensor, d0: torch.Tensor, free: torch.Tensor, focal: float) -> torch.Tensor:
+    """L^A (the project's addition, not in the paper): hold the depth at ``D^0`` where no
+    left-right match supervises it, as ``focal * |1/D - 1/D^0|`` (a disparity in pixels)
+    summed over the ``free`` pixels and divided by ``H*W``.
+
+    Without it the network, shared by all pixels, drifts where L^LR has no match (near
+    objects whose disparity the flow misses, occlusions) while it fits the rest.
+
+    Args:
+        d: ``(B, 1, H, W)`` current depth; ``d0``: frozen initial depth (same shape);
+        free: ``(B, H, W)`` bool, the pixels without a left-right match; focal: pixels.
+    Returns:
+        ``(B,)``.
+    """
+    _, _, H, W = d.shape
+    gap = (1.0 / d - 1.0 / d0).abs()[:, 0]
+    return focal * torch.where(free, gap, torch.zeros_like(gap)).sum(dim=(1, 2)) / (H * W)
 
 
 def as_batch(mat: np.ndarray, b: int, device, dtype=torch.float32) -> torch.Tensor:

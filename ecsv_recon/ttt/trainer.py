@@ -35,14 +35,14 @@ Convention
   By default it is a target without gradient (``right_view_grad=False``).
 - ``Q_ij = inv(T_wc[j]) @ T_wc[i]`` maps camera ``i`` into camera ``j``; a temporal pair is
   scored in both directions (``i -> j`` and ``j -> i``). Frames with a non-finite pose are
-  left out of L^T (they still get L^LR, L^MS and L^C).
+  left out of L^T (they still get the frame losses L^LR, L^MS, L^C and L^A).
 - A step is a group of ``pairs_per_step`` neighbouring temporal pairs (group order shuffled
   with the seed each epoch) and the frames they touch: every frame's depth is computed once
-  per step and reused by all its pairs. Each frame of a step gets its L^LR, L^MS and L^C
+  per step and reused by all its pairs. Each frame of a step gets its L^LR, L^MS, L^C, L^A
   (``frame_losses_every_step``, default; with 1 pair per step that is the paper's sum over
   the left-right and temporal pairs, a step per temporal pair), or each frame only once per
   epoch, in the first step that contains it. The step loss is
-  ``w_lr * mean(L^LR) + w_t * mean(L^T) + w_ms * mean(L^MS) + w_c * mean(L^C)`` over the
+  ``w_lr * mean(L^LR) + w_t * mean(L^T) + w_ms * mean(L^MS) + w_c * mean(L^C) + w_a * mean(L^A)`` over the
   items of the step.
 - The model runs in ``eval()`` mode during TTT (no batch statistics, no dropout); the
   gradients still flow to every parameter.
@@ -72,19 +72,23 @@ from ..sequence import StereoSequence
 from . import losses as L
 from .flow import FlowCache, PairFlow, make_pairs, precompute_flows, resize_image, sequence_flow_cache
 
-LOSS_NAMES = ("lr", "t", "ms", "c")
+LOSS_NAMES = ("lr", "t", "ms", "c", "a")
+FRAME_LOSSES = ("lr", "ms", "c", "a")  # scored per frame (the others per temporal pair)
 
 
 @dataclass
 class TTTConfig:
     """Settings of one test-time-training run (paper defaults; see ``docs/depth_ttt.md``)."""
 
-    losses: tuple[str, ...] = ("lr", "t", "ms", "c")
-    """Enabled losses, a subset of ``lr`` (L^LR), ``t`` (L^T), ``ms`` (L^MS), ``c`` (L^C)."""
+    losses: tuple[str, ...] = ("lr", "t", "ms", "c", "a")
+    """Enabled losses, a subset of ``lr`` (L^LR), ``t`` (L^T), ``ms`` (L^MS), ``c`` (L^C)
+    and ``a`` (L^A, the D^0 anchor where no left-right match supervises; not in the paper)."""
     w_lr: float = 1.0
     w_t: float = 1.0
     w_ms: float = 1.0
     w_c: float = 1.0
+    w_a: float = 0.1
+    """Weight of L^A (see :func:`ecsv_recon.ttt.losses.anchor_loss`)."""
     lam: float = 0.1
     """lambda: weight of the disparity term inside L^LR and L^T."""
     epochs: int = 20
@@ -131,7 +135,7 @@ class TTTConfig:
     min_disparity: float = 0.05
     """Disparities are clamped to at least this (pixels) before ``D = f B / d``."""
     frame_losses_every_step: bool = True
-    """Score L^LR, L^MS and L^C on every frame of every step (a frame in two steps counts
+    """Score the frame losses (L^LR, L^MS, L^C, L^A) on every frame of every step (a frame in two steps counts
     twice per epoch), else once per epoch, in the first step that holds the frame. Costs a
     right-view pass per frame and step."""
     right_view_grad: bool = False
@@ -272,7 +276,7 @@ def _plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.r
     ``pairs_per_step`` neighbouring pairs, so a group of 4 consecutive pairs touches 5
     frames (random groups would touch up to 8); the group order is shuffled.
     """
-    frame_losses = any(x in cfg.losses for x in ("lr", "ms", "c"))
+    frame_losses = any(x in cfg.losses for x in FRAME_LOSSES)
     steps = []
     seen: set[int] = set()
     if "t" in cfg.losses and tpairs:
@@ -533,7 +537,8 @@ def run_ttt(
         raise ValueError(f"flow_seq has {len(flow_frames.seq)} frames, the sequence {n}")
     t0 = time.perf_counter()
     cache = ttt_flow_cache(work_dir, seq, cfg)
-    need_lr = "lr" in cfg.losses or ("t" in cfg.losses and cfg.joint_mask)
+    lr_masks = "lr" in cfg.losses or "a" in cfg.losses  # L^A acts where the left-right flow has no match
+    need_lr = lr_masks or ("t" in cfg.losses and cfg.joint_mask)
     tpairs: list[tuple[int, int]] = []
     if "t" in cfg.losses:
         ok = valid_pose_mask(T_wc)
@@ -586,7 +591,7 @@ def run_ttt(
     K_r = torch.as_tensor(rig.K_right, dtype=torch.float32, device=device)[None]
     T_rl = torch.as_tensor(rig.T_rl, dtype=torch.float32, device=device)[None]
 
-    frame_losses = "ms" in cfg.losses or "c" in cfg.losses
+    d0_losses = any(x in cfg.losses for x in ("ms", "c", "a"))  # the frame losses that read D^0
 
     def load_step(frames: list[int], group: list[tuple[int, int]], own: list[int]) -> _StepData:
         """Everything one step reads: its frames, flows and masks, D^0 and edge masks."""
@@ -599,10 +604,10 @@ def run_ttt(
             return lr_pf[f]
 
         data = _StepData(left, right)
-        need_d0 = (bool(group) and cfg.rigid_tol > 0) or (bool(own) and frame_losses)
+        need_d0 = (bool(group) and cfg.rigid_tol > 0) or (bool(own) and d0_losses)
         d0_step = torch.from_numpy(d0_store.read(frames))[:, None].to(device) if need_d0 else None
         at = {f: k for k, f in enumerate(frames)}
-        if "lr" in cfg.losses and own:
+        if lr_masks and own:
             data.lr_flow = torch.from_numpy(np.stack([lr_of(f).flow_ab for f in own])).to(device)
             data.lr_mask = torch.from_numpy(np.stack([lr_of(f).mask_ab for f in own])).to(device)
         if group:
@@ -622,7 +627,7 @@ def run_ttt(
             if cfg.rigid_tol > 0:
                 d0_src = d0_step[[at[a] for i, j in group for a in (i, j)]]
                 data.t_mask &= rigid_flow_agreement(d0_src, data.t_flow, K_l, data.t_Q, cfg.rigid_tol)
-        if own and frame_losses:
+        if own and d0_losses:
             data.d0 = d0_step[[at[f] for f in own]]
             data.edges = L.edge_masks(data.d0, thr)
         return data
@@ -702,14 +707,16 @@ def run_ttt(
                     pt = L.pair_loss(depth[src], depth[tgt], data.t_flow, data.t_mask, K_l.expand(b, 3, 3),
                                      K_l.expand(b, 3, 3), data.t_Q, cfg.lam)
                     terms["t"].append(pt.loss)
-                if own and frame_losses:
+                if own and d0_losses:
                     d0_own, em = data.d0, data.edges
                     d_own = depth[own_idx]
                     if "ms" in cfg.losses:
                         terms["ms"].append(L.ms_gradient_loss(d_own, d0_own, em))
                     if "c" in cfg.losses:
                         terms["c"].append(L.contrastive_loss(d_own, em, thr, cfg.contrastive))
-                weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c}
+                    if "a" in cfg.losses:
+                        terms["a"].append(L.anchor_loss(d_own, d0_own, ~data.lr_mask, f_l))
+                weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a}
                 loss = depth.new_zeros(())
                 parts = {}
                 for k, v in terms.items():
