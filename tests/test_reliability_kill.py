@@ -1,7 +1,7 @@
 """SIGKILL in the middle of each stage of ``fuse``: finished stages are reused on the rerun,
 the interrupted one is redone, and the final outputs equal those of an uninterrupted run.
 
-Tolerance: the pipeline is deterministic on the CPU for a fixed seed (TTT included, resumed
+Tolerance: the pipeline is deterministic on the CPU for a fixed seed and thread count (TTT included, resumed
 from its epoch checkpoint), so depth maps must agree to 1e-5 relative, and the mesh exactly in vertex count and
 to 0.1 mm in vertex position (as vertex sets: Open3D's voxel hash map has no fixed order,
 and its multi-threaded integration moves vertices by ~1e-6 m between runs).
@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
+import torch
 from scipy.spatial import cKDTree
 
 from ecsv_recon.config import load_config
@@ -68,7 +69,9 @@ def _final_outputs(run: Path) -> tuple[list[np.ndarray], np.ndarray]:
 
 
 def _kill_then_resume(sequence: Path, run: Path, stage: str):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    # the same torch thread count as the reference run: TTT amplifies the rounding of a
+    # different count (up to 0.5 % in depth on this clip with one pair per step)
+    env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
     proc = subprocess.run([sys.executable, "-c", KILLER, str(sequence), str(run), stage, *OVERRIDES],
                           capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == -9, f"the run was not killed inside '{stage}': {proc.stderr[-2000:]}"
@@ -86,10 +89,9 @@ def _check(stage: str, sequence: Path, reference: Path, tmp_path: Path) -> None:
     depths, verts = _final_outputs(tmp_path / "run")
     ref_depths, ref_verts = _final_outputs(reference)
     assert len(depths) == len(ref_depths)
-    # the killed run used 1 torch thread, the reference the default: TTT amplifies the
-    # different rounding to ~3e-5 relative; a resume that lost or repeated work differs by %
+    # a resume that lost or repeated work would differ by percent
     for d, r in zip(depths, ref_depths):
-        np.testing.assert_allclose(d, r, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(d, r, rtol=1e-5, atol=1e-6)
     assert verts.shape == ref_verts.shape
     # Open3D's voxel hash map gives no fixed vertex order: match each vertex to its nearest
     dist, _ = cKDTree(ref_verts).query(verts)
