@@ -41,9 +41,9 @@ Convention
   per step and reused by all its pairs. Each frame of a step gets its L^LR, L^MS, L^C, L^A
   (``frame_losses_every_step``, default; with 1 pair per step that is the paper's sum over
   the left-right and temporal pairs, a step per temporal pair), or each frame only once per
-  epoch, in the first step that contains it. The step loss is
-  ``w_lr * mean(L^LR) + w_t * mean(L^T) + w_ms * mean(L^MS) + w_c * mean(L^C) + w_a * mean(L^A)`` over the
-  items of the step.
+  epoch, in the first step that contains it. The step loss is ``w_lr * mean(L^LR) +
+  w_t * mean(L^T) + w_ms * mean(L^MS) + w_c * mean(L^C) + w_a * mean(L^A)`` over the items
+  of the step.
 - The model runs in ``eval()`` mode during TTT (no batch statistics, no dropout); the
   gradients still flow to every parameter.
 """
@@ -135,9 +135,9 @@ class TTTConfig:
     min_disparity: float = 0.05
     """Disparities are clamped to at least this (pixels) before ``D = f B / d``."""
     frame_losses_every_step: bool = True
-    """Score the frame losses (L^LR, L^MS, L^C, L^A) on every frame of every step (a frame in two steps counts
-    twice per epoch), else once per epoch, in the first step that holds the frame. Costs a
-    right-view pass per frame and step."""
+    """Score the frame losses (L^LR, L^MS, L^C, L^A) on every frame of every step (a frame
+    in two steps counts twice per epoch), else once per epoch, in the first step that holds
+    the frame. Costs a right-view pass per frame and step."""
     right_view_grad: bool = False
     """Backpropagate through the right-view depth too (the target of L^LR's disparity term).
     Off by default: the right view is then a forward pass without gradient, ~40 % less work."""
