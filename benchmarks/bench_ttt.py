@@ -61,7 +61,8 @@ def _ttt_config(args, **run):
     return TTTConfig(size=(384, 112), device=args.device, flow_scale=args.flow_scale, lr=args.lr,
                      lr_schedule=args.lr_schedule, frame_losses_every_step=args.frame_losses_every_step,
                      stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol, lr_sgbm=not args.no_lr_sgbm,
-                     right_view_grad=args.right_view_grad, pairs_per_step=args.pairs_per_step, **run)
+                     right_view_grad=args.right_view_grad, pairs_per_step=args.pairs_per_step, threads=args.threads,
+                     **run)
 
 
 def kitti_part(args, work: Path) -> dict:

@@ -35,7 +35,7 @@ def depth(
     seed: int = typer.Option(0, help="Random seed (same seed, same result)."),
     edge_share: float = typer.Option(0.05, help="alpha: share of pixels per gradient scale taken as edges."),
     npy: bool = typer.Option(False, "--npy", help="Also write NNNNNN.npy (float32 metres)."),
-    threads: Optional[int] = typer.Option(None, help="torch CPU threads (1 is fastest on a busy machine)."),
+    threads: Optional[int] = typer.Option(None, help="torch CPU threads (default: torch's for inference, half the cores for TTT)."),
 ) -> None:
     """Metric depth for every frame; by default with the paper's test-time training."""
     from ecsv_recon.depth import load_backbone
@@ -54,7 +54,8 @@ def depth(
         torch.set_num_threads(threads)
     sequence = open_sequence(seq)
     loss_set = tuple(x.strip() for x in losses.split(",") if x.strip())
-    defaults_unless_given = {k: v for k, v in (("lr", lr), ("pairs_per_step", pairs_per_step)) if v is not None}
+    defaults_unless_given = {k: v for k, v in (("lr", lr), ("pairs_per_step", pairs_per_step), ("threads", threads))
+                             if v is not None}
     cfg = TTTConfig(losses=loss_set, epochs=epochs, lam=lam, size=parse_size(size), pairs=pairs,
                     seed=seed, device=device, edge_share=edge_share, **defaults_unless_given).validate()
     if backbone == "sgbm" and not no_ttt:

@@ -93,6 +93,37 @@ def test_anchor_holds_d0_where_no_left_right_match_supervises(short_street, tmp_
     assert drift(("lr", "a"), 100.0) < 0.2 * drift(("lr",), 0.0)  # a strong anchor: they hardly move
 
 
+class ThreadsSeen:
+    """A progress sink that records torch's thread count at each step."""
+
+    def __init__(self) -> None:
+        self.seen: set[int] = set()
+
+    def start(self, stage, total=None):
+        pass
+
+    def advance(self, n=1, **metrics):
+        self.seen.add(torch.get_num_threads())
+
+    def end(self):
+        pass
+
+    def warn(self, message):
+        pass
+
+
+def test_ttt_sets_its_thread_count_and_restores_it(short_street, tmp_path):
+    seq = open_sequence(short_street)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(3)
+        sink = ThreadsSeen()
+        run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=1, threads=2), tmp_path, progress=sink)
+        assert sink.seen == {2} and torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+
+
 class InterruptAt:
     """A progress sink that raises KeyboardInterrupt at the first step of ``epoch``."""
 

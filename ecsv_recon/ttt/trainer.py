@@ -53,6 +53,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -108,6 +109,12 @@ class TTTConfig:
     (KITTI photometric ratio 0.80 instead of 0.79; see ``docs/depth_ttt.md``)."""
     seed: int = 0
     device: str = "cpu"
+    threads: int = 0
+    """torch CPU threads during TTT; 0: half the cores this process may use, at least 1. The
+    loop runs a background thread (data, right-view pass) beside the main one, and at these
+    image sizes a thread per core is faster than more (2-core machine: 1 thread per loop
+    thread took 0.65-0.9x the time of torch's default 2). Results are bit-identical for the
+    same count only; the previous count is restored afterwards."""
     flow_preset: str = "medium"
     fb_threshold: float = 1.0
     flow_scale: float = 2.0
@@ -152,6 +159,8 @@ class TTTConfig:
             raise ConfigError(f"learning rate must be positive, not {self.lr}")
         if self.rigid_tol < 0 or self.stereo_tol < 0:
             raise ConfigError("rigid_tol and stereo_tol must be >= 0 (0 = check off)")
+        if self.threads < 0:
+            raise ConfigError(f"threads must be >= 0 (0 = half the cores), not {self.threads}")
         if self.pairs_per_step < 1:
             raise ConfigError("pairs_per_step must be >= 1")
         if not 0 < self.edge_share < 0.5:
@@ -165,9 +174,10 @@ class TTTConfig:
         return self
 
     def key(self) -> str:
-        """Hash of the settings that change the result (not the device)."""
+        """Hash of the settings that change the result (not the device or the thread count)."""
         d = asdict(self)
         d.pop("device")
+        d.pop("threads")
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 
@@ -485,6 +495,11 @@ class _StepData:
     edges: L.EdgeMasks | None = None
 
 
+def _cpu_count() -> int:
+    """CPU cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 # ----------------------------------------------------------------------------- TTT
 def run_ttt(
     seq: StereoSequence,
@@ -514,8 +529,17 @@ def run_ttt(
         (no optimiser step) and counted in ``skipped_steps``.
     """
     cfg = config.validate()
-    progress = progress or NullProgress()
-    work_dir = Path(work_dir)
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads or max(1, _cpu_count() // 2))
+    try:
+        return _run_ttt(seq, T_wc, model, cfg, Path(work_dir), progress or NullProgress(), flow_seq)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _run_ttt(seq: StereoSequence, T_wc: np.ndarray | None, model: torch.nn.Module, cfg: TTTConfig, work_dir: Path,
+             progress: Progress, flow_seq: StereoSequence | None) -> TTTResult:
+    """:func:`run_ttt` with the torch thread count set."""
     device = torch.device(cfg.device)
     n = len(seq)
     if n == 0:
