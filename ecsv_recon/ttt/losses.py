@@ -161,12 +161,12 @@ def si_gradient(d: torch.Tensor, h: int) -> tuple[torch.Tensor, torch.Tensor]:
     """
     H, W = d.shape[-2:]
     c = d[..., : H - h, : W - h]
-    rx = d[..., : H - h, h:]
-    dy = d[..., h:, : W - h]
-    eps = 1e-6
-    gx = (rx - c) / (rx.abs() + c.abs() + eps)
-    gy = (dy - c) / (dy.abs() + c.abs() + eps)
-    return gx, gy
+    return _si_step(d[..., : H - h, h:], c), _si_step(d[..., h:, : W - h], c)
+
+
+def _si_step(neighbour: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """``(I(x+h) - I(x)) / (|I(x+h)| + |I(x)|)`` of matching neighbour and centre values."""
+    return (neighbour - centre) / (neighbour.abs() + centre.abs() + 1e-6)
 
 
 def ratio_gradient(d: torch.Tensor, h: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -175,11 +175,14 @@ def ratio_gradient(d: torch.Tensor, h: int) -> tuple[torch.Tensor, torch.Tensor]
     Depth is clamped to ``>= 1e-3`` m first so the ratio stays finite.
     """
     H, W = d.shape[-2:]
-    d = d.clamp(min=1e-3)
     c = d[..., : H - h, : W - h]
-    rx = d[..., : H - h, h:]
-    dy = d[..., h:, : W - h]
-    return torch.maximum(rx, c) / torch.minimum(rx, c), torch.maximum(dy, c) / torch.minimum(dy, c)
+    return _ratio_step(d[..., : H - h, h:], c), _ratio_step(d[..., h:, : W - h], c)
+
+
+def _ratio_step(neighbour: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """``max / min`` of matching neighbour and centre depths, each clamped to ``>= 1e-3`` m."""
+    neighbour, centre = neighbour.clamp(min=1e-3), centre.clamp(min=1e-3)
+    return torch.maximum(neighbour, centre) / torch.minimum(neighbour, centre)
 
 
 @dataclass(frozen=True)
@@ -307,16 +310,13 @@ def ms_gradient_loss(d: torch.Tensor, d0: torch.Tensor, masks: EdgeMasks) -> tor
         the resolution; it is a constant factor.
     """
     b, _, H, W = d.shape
-    eps = 1e-6  # as in si_gradient
     total = d.new_zeros(b)
     for h, m in masks.ms.items():
         bi, c, rx, dy = _masked_neighbours(d, m, h)
         with torch.no_grad():
             _, c0, rx0, dy0 = _masked_neighbours(d0, m, h)
-            g0x = (rx0 - c0) / (rx0.abs() + c0.abs() + eps)
-            g0y = (dy0 - c0) / (dy0.abs() + c0.abs() + eps)
-        gx = (rx - c) / (rx.abs() + c.abs() + eps)
-        gy = (dy - c) / (dy.abs() + c.abs() + eps)
+            g0x, g0y = _si_step(rx0, c0), _si_step(dy0, c0)
+        gx, gy = _si_step(rx, c), _si_step(dy, c)
         diff = torch.sqrt((gx - g0x) ** 2 + (gy - g0y) ** 2 + 1e-12)
         total = total + _per_sample_sum(diff, bi, b) / (H * W)
     return total
@@ -340,8 +340,7 @@ def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, thr: EdgeThresholds, mod
     for h in thr.scales:
         for m, along_x in ((masks.cx[h], True), (masks.cy[h], False)):
             bi, c, rx, dy = _masked_neighbours(d, m, h)
-            c, other = c.clamp(min=1e-3), (rx if along_x else dy).clamp(min=1e-3)
-            e = thr.c[h] - torch.maximum(c, other) / torch.minimum(c, other)
+            e = thr.c[h] - _ratio_step(rx if along_x else dy, c)
             if mode == "hinge":
                 e = e.clamp(min=0)
             total = total + _per_sample_sum(e**2, bi, b) / (H * W)
