@@ -62,7 +62,7 @@ def _ttt_config(args, **run):
                      lr_schedule=args.lr_schedule, frame_losses_every_step=args.frame_losses_every_step,
                      stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol, lr_sgbm=not args.no_lr_sgbm,
                      right_view_grad=args.right_view_grad, pairs_per_step=args.pairs_per_step, threads=args.threads,
-                     **run)
+                     w_a=args.anchor_weight, **run)
 
 
 def kitti_part(args, work: Path) -> dict:
@@ -194,6 +194,7 @@ def main() -> None:
     ap.add_argument("--synth-epochs", type=int, default=10)
     ap.add_argument("--synth-full-only", action="store_true", help="synthetic: only the run with all four losses")
     ap.add_argument("--weights", type=Path, default=None)
+    ap.add_argument("--anchor-weight", type=float, default=TTTConfig.w_a, help="w_a, the weight of L^A")
     ap.add_argument("--edge-weight", type=float, default=1.0, help="w_ms = w_c for the synthetic runs")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--flow-scale", type=float, default=TTTConfig.flow_scale, help="flow at this x the working size")
