@@ -10,7 +10,8 @@ import pytest
 from ecsv_recon.config import load_config
 from ecsv_recon.geometry import make_pose
 from ecsv_recon.pipeline import RunDir, run_pipeline
-from ecsv_recon.pipeline.stages import load_poses, lost_ranges, motion_warning
+from ecsv_recon.pipeline.artifacts import load_poses, lost_ranges
+from ecsv_recon.pipeline.stages import motion_warning
 from ecsv_recon.synth import get_preset, render_sequence
 
 

@@ -3,6 +3,6 @@
 
 from .rundir import RunDir
 from .runner import RunSummary, StageReport, run_pipeline
-from .stages import STAGES
+from .artifacts import STAGES
 
 __all__ = ["RunDir", "RunSummary", "StageReport", "run_pipeline", "STAGES"]

@@ -19,7 +19,7 @@ from ..export.report import (
     write_report,
 )
 from .rundir import RunDir
-from .stages import STAGES, lost_ranges, depth_path, final_depth_kind, ingest_info, load_input, load_mask, load_poses
+from .artifacts import STAGES, depth_path, final_depth_kind, ingest_info, load_input, load_mask, load_poses, lost_ranges
 
 
 def _fmt(x, digits: int = 4) -> str:

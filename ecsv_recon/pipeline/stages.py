@@ -23,9 +23,11 @@ from ..geometry import resize_nearest
 from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
 from ..sequence import StereoSequence
+from .artifacts import (
+    STAGES, IngestInfo, Poses, depth_path, final_depth_kind, ingest_info, load_input, load_mask, load_poses,
+    lost_ranges, save_npy, source_sequence, subset_sequence,
+)
 from .rundir import RunDir
-
-STAGES = ("ingest", "poses", "flow", "depth", "ttt", "consistency", "fusion", "export")
 
 
 @dataclass
@@ -39,34 +41,6 @@ class StageOutput:
 # ----------------------------------------------------------------------------- helpers
 
 
-@dataclass
-class _SubsetSource:
-    base: object
-    indices: list[int]
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def read(self, index: int):
-        return self.base.read(self.indices[index])
-
-    def describe(self, index: int) -> str:
-        return self.base.describe(self.indices[index])
-
-
-def subset_sequence(seq: StereoSequence, indices: list[int]) -> StereoSequence:
-    """A lazy view of ``seq`` with only frames ``indices`` (renumbered 0..M-1)."""
-    idx = np.asarray(indices, dtype=np.int64)
-    return dataclasses.replace(
-        seq,
-        source=_SubsetSource(seq.source, list(map(int, idx))),
-        timestamps=np.asarray(seq.timestamps)[idx],
-        gt_poses=None if seq.gt_poses is None else seq.gt_poses[idx],
-        gt_depth_paths=None if seq.gt_depth_paths is None else [seq.gt_depth_paths[i] for i in idx],
-        notes=list(seq.notes),
-    )
-
-
 def frame_indices(n: int, cfg: IngestConfig, source: Path) -> list[int]:
     """Source frame indices selected by ``start``/``end``/``stride``."""
     if cfg.stride < 1:
@@ -78,38 +52,7 @@ def frame_indices(n: int, cfg: IngestConfig, source: Path) -> list[int]:
     return idx
 
 
-def load_input(run: RunDir) -> StereoSequence:
-    """The ingested sequence (processing size, generic layout) of a run."""
-    from ..io.readers import open_sequence
-
-    return open_sequence(run.path("input"), "generic")
-
-
-def depth_path(run: RunDir, kind: str, i: int) -> Path:
-    """``RUN/depth/<kind>/NNNNNN.npy`` (kind: ``initial`` or ``ttt``)."""
-    return run.path("depth", kind, f"{i:06d}.npy")
-
-
-def _save_npy(path: Path, arr: np.ndarray) -> None:
-    with atomic_path(path) as tmp:
-        np.save(tmp, arr)
-
-
 # ----------------------------------------------------------------------------- ingest
-
-
-@dataclass
-class IngestInfo:
-    """What :func:`ingest` wrote: ``RUN/input/`` (generic layout) and ``source.json``."""
-
-    source: str
-    layout: str
-    indices: list[int]
-    source_size: tuple[int, int]
-    size: tuple[int, int]
-    gt_poses: bool
-    gt_depth: bool
-    gt_mesh: str | None
 
 
 def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progress | None = None) -> StageOutput:
@@ -164,40 +107,7 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
                                "gt_poses": poses is not None, "gt_depth": depths is not None, "notes": seq.notes})
 
 
-def ingest_info(run: RunDir) -> IngestInfo:
-    """Read ``RUN/input/source.json``."""
-    d = json.loads(run.path("input", "source.json").read_text())
-    d["source_size"] = tuple(d["source_size"])
-    d["size"] = tuple(d["size"])
-    return IngestInfo(**d)
-
-
 # ----------------------------------------------------------------------------- poses
-
-
-@dataclass
-class Poses:
-    """Poses of the run: ``T_wc (N, 4, 4)`` (NaN where invalid), ``valid (N,)``, used-for-
-    fusion mask ``use (N,)`` (the main tracked segment), backend name, segments, notes."""
-
-    T_wc: np.ndarray
-    valid: np.ndarray
-    use: np.ndarray
-    backend: str
-    segments: list[tuple[int, int]]
-    notes: list[str]
-
-
-def source_sequence(run: RunDir) -> StereoSequence:
-    """The ingested frames at the source resolution (the source sequence, same frame
-    selection); the ingested sequence itself when ingest did not resize or the source is
-    no longer there."""
-    info = ingest_info(run)
-    if tuple(info.size) == tuple(info.source_size) or not Path(info.source).exists():
-        return load_input(run)
-    from ..io.readers import open_sequence
-
-    return subset_sequence(open_sequence(info.source, info.layout), info.indices)
 
 
 def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | None = None) -> StageOutput:
@@ -287,27 +197,6 @@ def motion_warning(T_wc: np.ndarray, baseline: float) -> str | None:
             "parallax, so L^T cannot correct depth; depth and mesh come from stereo alone")
 
 
-def lost_ranges(valid: np.ndarray) -> list[list[int]]:
-    """Inclusive ``[first, last]`` frame ranges where ``valid (N,)`` is False."""
-    out, start = [], None
-    for i, v in enumerate(list(valid) + [True]):
-        if not v and start is None:
-            start = i
-        elif v and start is not None:
-            out.append([start, i - 1])
-            start = None
-    return out
-
-
-def load_poses(run: RunDir) -> Poses:
-    """Read ``RUN/poses/poses.npz`` and ``poses.json``."""
-    with np.load(run.path("poses", "poses.npz")) as z:
-        T, valid, use, segs = z["T_wc"], z["valid"], z["use"], z["segments"]
-    meta = json.loads(run.path("poses", "poses.json").read_text())
-    return Poses(T, valid.astype(bool), use.astype(bool), meta["backend"], [tuple(map(int, s)) for s in segs],
-                 meta["notes"])
-
-
 # ----------------------------------------------------------------------------- depth
 
 
@@ -333,7 +222,7 @@ def initial_depth(run: RunDir, cfg: DepthConfig, device: str = "cpu", progress: 
             d = seq.gt_depth(i)
             d[~np.isfinite(d) | (d < cfg.min_depth)] = 0
             p = depth_path(run, "initial", i)
-            _save_npy(p, d.astype(np.float32))
+            save_npy(p, d.astype(np.float32))
             files.append(p)
             progress.advance(1)
         progress.end()
@@ -352,17 +241,12 @@ def initial_depth(run: RunDir, cfg: DepthConfig, device: str = "cpu", progress: 
         d = disparity_to_depth(disp, f, B)
         d[d < cfg.min_depth] = 0
         p = depth_path(run, "initial", i)
-        _save_npy(p, d.astype(np.float32))
+        save_npy(p, d.astype(np.float32))
         files.append(p)
         progress.advance(1)
     progress.end()
     secs = time.perf_counter() - t0
     return StageOutput(files, {"backend": cfg.backend, "frames": len(seq), "fps": len(seq) / max(secs, 1e-9)})
-
-
-def final_depth_kind(run: RunDir, ttt_enabled: bool) -> str:
-    """``ttt`` when TTT ran for this run, else ``initial``."""
-    return "ttt" if ttt_enabled and run.read_record("ttt") is not None else "initial"
 
 
 # ----------------------------------------------------------------------------- flow / TTT
@@ -447,7 +331,7 @@ def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     for i, (d, _disp) in enumerate(infer_depth(model, seq, tuple(tcfg.size), seq.rig, device, tcfg.min_disparity)):
         d = np.where(np.isfinite(d) & (d >= cfg.depth.min_depth), d, 0).astype(np.float32)
         p = depth_path(run, "ttt", i)
-        _save_npy(p, d)
+        save_npy(p, d)
         files.append(p)
         progress.advance(1)
     progress.end()
@@ -494,14 +378,6 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
     files = [run.path("cloud.ply"), run.path("consistency", "summary.json")]
     files += [run.path("consistency", d, f"{i:06d}.{e}") for i in ids for d, e in (("masks", "png"), ("scores", "npy"))]
     return StageOutput(files, {**summary.to_dict(), "depth": kind})
-
-
-def load_mask(run: RunDir, i: int) -> np.ndarray:
-    """Consistency mask of frame ``i`` as ``(H, W)`` bool."""
-    import cv2
-
-    m = cv2.imread(str(run.path("consistency", "masks", f"{i:06d}.png")), cv2.IMREAD_GRAYSCALE)
-    return m > 127
 
 
 # ----------------------------------------------------------------------------- fusion
