@@ -11,6 +11,7 @@ from typing import Optional
 
 import typer
 
+from . import interrupt
 from .main import app
 
 
@@ -26,15 +27,18 @@ class _LogProgress:
 
     def start(self, stage: str, total: int | None = None) -> None:
         self.stage, self.total, self.done, self.t0 = stage, total, 0, time.perf_counter()
+        interrupt.note_start(stage, total)
 
     def advance(self, n: int = 1, **metrics: float) -> None:
         self.done += n
+        interrupt.note_advance(n, **metrics)
         if metrics and (self.done % self.every == 0 or "val_epe" in metrics or self.done == self.total):
             m = " ".join(f"{k}={v:.4g}" for k, v in metrics.items())
             typer.echo(f"[{self.stage}] {self.done}/{self.total} {m} ({time.perf_counter() - self.t0:.0f} s)")
             sys.stdout.flush()
 
     def end(self) -> None:
+        interrupt.note_end()
         typer.echo(f"[{self.stage}] done in {time.perf_counter() - self.t0:.0f} s")
 
     def warn(self, message: str) -> None:

@@ -47,23 +47,41 @@ from . import commands_depth  # noqa: E402,F401
 from . import commands_fuse  # noqa: E402,F401
 
 
+def _command_name(args: list[str]) -> str | None:
+    """The subcommand on the command line (its first argument not starting with '-')."""
+    return next((a for a in args if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: run the app, turning user errors into one-line messages."""
+    """Entry point: run the app, turning user errors into one-line messages.
+
+    SIGINT and SIGTERM end the command with status 130 / 143 and one line saying which
+    stage stopped where (:mod:`ecsv_recon_cli.interrupt`). Warnings of third-party
+    libraries (numpy's overflow, ...) are not printed: they are turned into our own
+    messages where they matter (:mod:`ecsv_recon_cli.quiet`).
+    """
     from ecsv_recon.errors import UserError
+
+    from . import interrupt
+    from .quiet import quiet_third_party
 
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args
     args = [a for a in args if a != "--debug"]
+    interrupt.install()
     try:
-        app(args=args, prog_name="ecsv-recon", standalone_mode=False)
+        with quiet_third_party(enabled=not debug):
+            rc = app(args=args, prog_name="ecsv-recon", standalone_mode=False)
     except UserError as exc:
         if debug:
             raise
+        if interrupt.received() is not None:  # e.g. a child process that died of the same Ctrl-C
+            print(f"ecsv-recon: {interrupt.message(_command_name(args), interrupt.received())}", file=sys.stderr)
+            sys.exit(interrupt.exit_code(interrupt.received()))
         print(f"ecsv-recon: error: {exc}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        print("ecsv-recon: interrupted; completed outputs are kept, rerun to resume", file=sys.stderr)
-        sys.exit(130)
+    except KeyboardInterrupt:  # typer turns most into a returned 130 (below); this catches the rest
+        rc = 130
     except Exception as exc:  # click's own usage errors
         import click
 
@@ -71,8 +89,19 @@ def main(argv: list[str] | None = None) -> None:
             exc.show()
             sys.exit(exc.exit_code)
         if isinstance(exc, click.exceptions.Abort):
-            sys.exit(130)
-        raise
+            rc = 130
+        else:
+            raise
+    finally:
+        interrupt.uninstall()
+    # typer, with standalone_mode=False, *returns* the status of typer.Exit and of a
+    # KeyboardInterrupt (as 130) instead of exiting: never drop it
+    signum = interrupt.received()
+    if signum is not None or rc == 130:
+        print(f"ecsv-recon: {interrupt.message(_command_name(args), signum)}", file=sys.stderr)
+        sys.exit(interrupt.exit_code(signum))
+    if isinstance(rc, int) and rc != 0:
+        sys.exit(rc)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from . import interrupt
+
 
 class RichProgress:
     """One bar per stage with the running metrics; use as a context manager."""
@@ -21,11 +23,13 @@ class RichProgress:
         self.bars.start()
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.end()
-        self.bars.stop()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.end()
+        self.bars.stop()  # interrupted or failed: the bar stays where it stopped
 
     def start(self, stage: str, total: int | None = None) -> None:
+        interrupt.note_start(stage, total)
         if self.task is not None:
             self.end()
         self.task = self.bars.add_task(stage, total=total if total else None, info="")
@@ -33,12 +37,14 @@ class RichProgress:
             self.bars.update(self.task, total=1, completed=1)
 
     def advance(self, n: int = 1, **metrics: float) -> None:
+        interrupt.note_advance(n, **metrics)
         if self.task is None:
             return
         info = "  ".join(f"{k.replace('_', ' ')}={v:.4g}" for k, v in metrics.items())
         self.bars.update(self.task, advance=n, info=info)
 
     def end(self) -> None:
+        interrupt.note_end()
         if self.task is None:
             return
         t = self.bars.tasks[-1]

@@ -38,6 +38,11 @@ def _read_exact(stream, n: int) -> bytes:
 
 
 def main(argv: list[str]) -> int:
+    import signal
+
+    # a Ctrl-C in the terminal reaches the whole process group: the parent decides what an
+    # interrupt means (it kills this child), so this process does not die of it on its own
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     vocab, settings = argv[0], argv[1]
     traj_out = argv[2] if len(argv) > 2 else ""
     min_frame_s = float(argv[3]) if len(argv) > 3 else 0.0

@@ -262,156 +262,164 @@ def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_sta
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env,
         cwd=str(Path(__file__).resolve().parents[2]),
     )
-    lines: queue.Queue = queue.Queue()
+    try:
+        lines: queue.Queue = queue.Queue()
 
-    def reader() -> None:
-        for raw in proc.stdout:
-            lines.put(raw)
-        lines.put(None)
+        def reader() -> None:
+            for raw in proc.stdout:
+                lines.put(raw)
+            lines.put(None)
 
-    write_error: list[BaseException] = []
+        write_error: list[BaseException] = []
 
-    def writer() -> None:
-        try:
-            for i in range(n):
-                fr = seq.frame(i)
-                left, right = _grey(fr.left), _grey(fr.right)
-                h, w = left.shape
-                proc.stdin.write(HEADER.pack(b"FRM1", i, 0, float(fr.timestamp) - t0, h, w))
-                proc.stdin.write(left.tobytes())
-                proc.stdin.write(right.tobytes())
-            proc.stdin.write(HEADER.pack(b"END0", 0, 0, 0.0, 0, 0))
-            proc.stdin.flush()
-        except (BrokenPipeError, OSError) as exc:
-            write_error.append(exc)
-        except BaseException as exc:  # e.g. InputError from a bad image: re-raised below
-            write_error.append(exc)
-        finally:
+        def writer() -> None:
             try:
-                proc.stdin.close()
-            except OSError:
-                pass
+                for i in range(n):
+                    fr = seq.frame(i)
+                    left, right = _grey(fr.left), _grey(fr.right)
+                    h, w = left.shape
+                    proc.stdin.write(HEADER.pack(b"FRM1", i, 0, float(fr.timestamp) - t0, h, w))
+                    proc.stdin.write(left.tobytes())
+                    proc.stdin.write(right.tobytes())
+                proc.stdin.write(HEADER.pack(b"END0", 0, 0, 0.0, 0, 0))
+                proc.stdin.flush()
+            except (BrokenPipeError, OSError) as exc:
+                write_error.append(exc)
+            except BaseException as exc:  # e.g. InputError from a bad image: re-raised below
+                write_error.append(exc)
+            finally:
+                try:
+                    proc.stdin.close()
+                except OSError:
+                    pass
 
-    threading.Thread(target=reader, daemon=True).start()
+        threading.Thread(target=reader, daemon=True).start()
 
-    phase = ["start"]
+        phase = ["start"]
 
-    def fail(why: str) -> OrbSlam3Crash:
+        def fail(why: str) -> OrbSlam3Crash:
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            log.close()
+            for exc in write_error:
+                if isinstance(exc, UserError):
+                    raise exc
+            rc = proc.returncode
+            sig = f" (signal {-rc})" if rc is not None and rc < 0 else f" (exit code {rc})"
+            return OrbSlam3Crash(f"ORB-SLAM3 process {why}{sig}; last lines of its log {log_path}:\n"
+                                 f"{_log_tail(log_path)}", phase[0])
+
+        def next_msg(what: str, wait_s: float = timeout_s) -> dict:
+            try:
+                raw = lines.get(timeout=wait_s)
+            except queue.Empty:
+                raise fail(f"sent nothing for {wait_s:.0f} s while {what}") from None
+            if raw is None:
+                raise fail(f"ended while {what}")
+            try:
+                return json.loads(raw)
+            except ValueError:
+                raise fail(f"sent a malformed line while {what}") from None
+
+        progress.start("orbslam3: loading vocabulary", None)
+        # the official 139 MB ORBvoc.txt takes tens of seconds to parse
+        ready = next_msg("loading the vocabulary and settings", max(timeout_s, 600.0))
+        progress.end()
+        t_ready = time.perf_counter()
+        phase[0] = "tracking"
+        wt = threading.Thread(target=writer, daemon=True)
+        wt.start()
+        T_wc = np.full((n, 4, 4), np.nan)
+        valid = np.zeros(n, dtype=bool)
+        states = ["NOT_PROCESSED"] * n
+        progress.start("orbslam3: tracking", n)
+        recent: deque = deque(maxlen=20)
+        slam_s = 0.0
+        for _ in range(n):
+            msg = next_msg("tracking")
+            i = int(msg["i"])
+            states[i] = msg["state"]
+            if msg["state"] == "OK" and msg.get("pose_valid") and "T_wc" in msg:
+                T = np.array(msg["T_wc"], dtype=np.float64).reshape(4, 4)
+                if np.all(np.isfinite(T)):
+                    T_wc[i] = T
+                    valid[i] = True
+            recent.append(msg["track_s"])
+            slam_s += float(msg["track_s"])
+            progress.advance(1, ms_per_frame=1000 * float(np.mean(recent)))
+        progress.end()
+        t_tracked = time.perf_counter()
+        phase[0] = "shutdown"
+        shutdown_note = None
         try:
-            proc.wait(timeout=5)
+            done = next_msg("shutting down")
+        except OrbSlam3Crash as exc:  # every frame's pose has arrived: keep them
+            done = {}
+            shutdown_note = f"ORB-SLAM3 crashed after tracking ({str(exc).splitlines()[0]}): tracking-time poses"
+        wt.join(timeout=5)
+        try:
+            proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-        log.close()
+        if not log.closed:
+            log.close()
         for exc in write_error:
-            if isinstance(exc, UserError):
+            if not isinstance(exc, (BrokenPipeError, OSError)):
                 raise exc
-        rc = proc.returncode
-        sig = f" (signal {-rc})" if rc is not None and rc < 0 else f" (exit code {rc})"
-        return OrbSlam3Crash(f"ORB-SLAM3 process {why}{sig}; last lines of its log {log_path}:\n"
-                             f"{_log_tail(log_path)}", phase[0])
+        t_end = time.perf_counter()
 
-    def next_msg(what: str, wait_s: float = timeout_s) -> dict:
-        try:
-            raw = lines.get(timeout=wait_s)
-        except queue.Empty:
-            raise fail(f"sent nothing for {wait_s:.0f} s while {what}") from None
-        if raw is None:
-            raise fail(f"ended while {what}")
-        try:
-            return json.loads(raw)
-        except ValueError:
-            raise fail(f"sent a malformed line while {what}") from None
-
-    progress.start("orbslam3: loading vocabulary", None)
-    # the official 139 MB ORBvoc.txt takes tens of seconds to parse
-    ready = next_msg("loading the vocabulary and settings", max(timeout_s, 600.0))
-    progress.end()
-    t_ready = time.perf_counter()
-    phase[0] = "tracking"
-    wt = threading.Thread(target=writer, daemon=True)
-    wt.start()
-    T_wc = np.full((n, 4, 4), np.nan)
-    valid = np.zeros(n, dtype=bool)
-    states = ["NOT_PROCESSED"] * n
-    progress.start("orbslam3: tracking", n)
-    recent: deque = deque(maxlen=20)
-    slam_s = 0.0
-    for _ in range(n):
-        msg = next_msg("tracking")
-        i = int(msg["i"])
-        states[i] = msg["state"]
-        if msg["state"] == "OK" and msg.get("pose_valid") and "T_wc" in msg:
-            T = np.array(msg["T_wc"], dtype=np.float64).reshape(4, 4)
-            if np.all(np.isfinite(T)):
-                T_wc[i] = T
-                valid[i] = True
-        recent.append(msg["track_s"])
-        slam_s += float(msg["track_s"])
-        progress.advance(1, ms_per_frame=1000 * float(np.mean(recent)))
-    progress.end()
-    t_tracked = time.perf_counter()
-    phase[0] = "shutdown"
-    shutdown_note = None
-    try:
-        done = next_msg("shutting down")
-    except OrbSlam3Crash as exc:  # every frame's pose has arrived: keep them
-        done = {}
-        shutdown_note = f"ORB-SLAM3 crashed after tracking ({str(exc).splitlines()[0]}): tracking-time poses"
-    wt.join(timeout=5)
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    if not log.closed:
-        log.close()
-    for exc in write_error:
-        if not isinstance(exc, (BrokenPipeError, OSError)):
-            raise exc
-    t_end = time.perf_counter()
-
-    # segments: a new map starts at the first OK frame after a LOST / NOT_INITIALIZED
-    breaks = np.zeros(n, dtype=bool)
-    pending = False
-    seen_ok = False
-    for i, s in enumerate(states):
-        if s in NEW_MAP_STATES and seen_ok:
-            pending = True
-        if valid[i]:
-            breaks[i] = pending or not seen_ok
-            pending = False
-            seen_ok = True
-    segments = segments_from_runs(valid, breaks)
-    notes = ["metric scale from the stereo baseline; poses relative to the first tracked frame"]
-    if shutdown_note:
-        notes.append(shutdown_note)
-    elif refine and len(segments) == 1:
-        final = _read_final_trajectory(final_path, np.asarray(seq.timestamps, dtype=np.float64) - t0) \
-            if done.get("saved") else None
-        if final is not None and all(int(i) in final for i in np.nonzero(valid)[0]):
-            for i in np.nonzero(valid)[0]:
-                T_wc[i] = final[int(i)]
-            notes.append("poses from ORB-SLAM3's final trajectory (after its last local bundle adjustment)")
-        else:
-            notes.append("ORB-SLAM3's final trajectory was not usable: tracking-time poses")
-    T_out = rebase_segments(T_wc, valid, segments)
-    if len(segments) > 1:
-        notes.append(f"tracking was lost: {len(segments)} segments (maps) with unrelated frames; "
-                     "each is relative to its own first frame")
-    n_ok = int(valid.sum())
-    if n_ok == 0:
-        notes.append("no frame was tracked (state OK): 0 frames posed; ORB-SLAM3 initialises on a stereo "
-                     "pair with more than 500 matched ORB features (black or textureless frames?)")
-    n_rl = sum(s == "RECENTLY_LOST" for s in states)
-    if n_rl:
-        notes.append(f"{n_rl} frames RECENTLY_LOST (not trusted, marked invalid)")
-    timings = {
-        "start": t_ready - t_start,
-        "vocab_load": float(ready.get("load_s", 0.0)),
-        "track": t_tracked - t_ready,
-        "shutdown": t_end - t_tracked,
-        "slam_track_calls": slam_s,
-        "total": t_end - t_start,
-    }
-    return PoseResult("orbslam3", T_out, valid, states, segments, timings, notes)
+        # segments: a new map starts at the first OK frame after a LOST / NOT_INITIALIZED
+        breaks = np.zeros(n, dtype=bool)
+        pending = False
+        seen_ok = False
+        for i, s in enumerate(states):
+            if s in NEW_MAP_STATES and seen_ok:
+                pending = True
+            if valid[i]:
+                breaks[i] = pending or not seen_ok
+                pending = False
+                seen_ok = True
+        segments = segments_from_runs(valid, breaks)
+        notes = ["metric scale from the stereo baseline; poses relative to the first tracked frame"]
+        if shutdown_note:
+            notes.append(shutdown_note)
+        elif refine and len(segments) == 1:
+            final = _read_final_trajectory(final_path, np.asarray(seq.timestamps, dtype=np.float64) - t0) \
+                if done.get("saved") else None
+            if final is not None and all(int(i) in final for i in np.nonzero(valid)[0]):
+                for i in np.nonzero(valid)[0]:
+                    T_wc[i] = final[int(i)]
+                notes.append("poses from ORB-SLAM3's final trajectory (after its last local bundle adjustment)")
+            else:
+                notes.append("ORB-SLAM3's final trajectory was not usable: tracking-time poses")
+        T_out = rebase_segments(T_wc, valid, segments)
+        if len(segments) > 1:
+            notes.append(f"tracking was lost: {len(segments)} segments (maps) with unrelated frames; "
+                         "each is relative to its own first frame")
+        n_ok = int(valid.sum())
+        if n_ok == 0:
+            notes.append("no frame was tracked (state OK): 0 frames posed; ORB-SLAM3 initialises on a stereo "
+                         "pair with more than 500 matched ORB features (black or textureless frames?)")
+        n_rl = sum(s == "RECENTLY_LOST" for s in states)
+        if n_rl:
+            notes.append(f"{n_rl} frames RECENTLY_LOST (not trusted, marked invalid)")
+        timings = {
+            "start": t_ready - t_start,
+            "vocab_load": float(ready.get("load_s", 0.0)),
+            "track": t_tracked - t_ready,
+            "shutdown": t_end - t_tracked,
+            "slam_track_calls": slam_s,
+            "total": t_end - t_start,
+        }
+        return PoseResult("orbslam3", T_out, valid, states, segments, timings, notes)
+    except BaseException:  # Ctrl-C, a bad frame, a crash report: never leave the child running
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if not log.closed:
+            log.close()
+        raise

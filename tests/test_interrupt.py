@@ -1,0 +1,169 @@
+"""Ctrl-C and SIGTERM end a command with 130 / 143 and one line naming the stage and
+position, never with status 0 (issue #16).
+
+The cause of the old exit 0: typer turns a KeyboardInterrupt into ``Exit(130)`` and, with
+``standalone_mode=False``, *returns* 130; ``main`` dropped the return value.
+
+Each test starts a real ``ecsv-recon`` process in its own process group, waits until it is
+inside the stage (a file or a child process it makes there), sends the signal to the whole
+group as a terminal's Ctrl-C does, and reads the exit status and stderr.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from ecsv_recon_cli.main import main
+
+SMALL = ["--set", "ingest.width=160", "--set", "ingest.height=120", "--set", "export.report=false", "--poses", "gt"]
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory) -> Path:
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    return render_sequence(tmp_path_factory.mktemp("int") / "seq", get_preset("tiny"), seed=0)
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.Popen([sys.executable, "-m", "ecsv_recon_cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+
+
+def _wait_for(proc: subprocess.Popen, ready, timeout: float = 240.0) -> None:
+    t0 = time.monotonic()
+    while not ready():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the command ended (rc {proc.returncode}) before it reached the stage: {err[-2000:]}")
+        if time.monotonic() - t0 > timeout:
+            os.killpg(proc.pid, signal.SIGKILL)
+            pytest.fail("the command did not reach the stage in time")
+        time.sleep(0.05)
+
+
+def _interrupt(proc: subprocess.Popen, sig: int = signal.SIGINT) -> tuple[int, str, str, float]:
+    t0 = time.monotonic()
+    os.killpg(proc.pid, sig)
+    out, err = proc.communicate(timeout=60)
+    return proc.returncode, out, err, time.monotonic() - t0
+
+
+def _the_line(err: str) -> str:
+    lines = [l for l in err.splitlines() if l.startswith("ecsv-recon:")]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err, err
+    return lines[0]
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def test_sigint_during_ttt_of_fuse_exits_130_and_the_rerun_resumes(seq, tmp_path):
+    run = tmp_path / "run"
+    args = ["fuse", str(seq), "-o", str(run), *SMALL, "--set", "ttt.epochs=12", "--until", "ttt"]
+    proc = _start(args)
+    _wait_for(proc, lambda: (run / "ttt" / "checkpoint.pt").is_file())  # after TTT's first epoch
+    rc, out, err, seconds = _interrupt(proc)
+    assert rc == 130, err
+    line = _the_line(err)
+    assert re.fullmatch(r"ecsv-recon: interrupted by SIGINT in stage 'ttt' at \d+/36 \(epoch \d+\); completed "
+                        r"outputs are kept, rerun the same command to resume .*", line), line
+    assert seconds < 30
+    assert not (run / "stages" / "ttt.json").exists()
+    assert (run / "stages" / "depth.json").is_file()
+    assert not [p for p in run.rglob("*") if ".tmp" in p.name], "a temporary file was left behind"
+    # rerunning the same command resumes and finishes
+    again = subprocess.run([sys.executable, "-m", "ecsv_recon_cli", *args], capture_output=True, text=True,
+                           timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (run / "stages" / "ttt.json").is_file()
+    assert re.search(r"depth\W+cached", again.stdout), again.stdout
+    # TTT resumed from its epoch checkpoint: fewer than the 36 steps of 12 epochs were left
+    left = [int(m) for m in re.findall(r"^ttt\s.*?\d+/(\d+)", again.stderr, re.M)]
+    assert left and left[-1] < 36, again.stderr[-2000:]
+
+
+def test_sigterm_during_fuse_exits_143(seq, tmp_path):
+    run = tmp_path / "run"
+    proc = _start(["fuse", str(seq), "-o", str(run), *SMALL, "--set", "ttt.epochs=40", "--until", "ttt"])
+    _wait_for(proc, lambda: (run / "ttt" / "checkpoint.pt").is_file())
+    rc, out, err, _ = _interrupt(proc, signal.SIGTERM)
+    assert rc == 143, err
+    line = _the_line(err)
+    assert line.startswith("ecsv-recon: interrupted by SIGTERM in stage 'ttt' at "), line
+
+
+def test_sigint_during_depth_command(seq, tmp_path):
+    run = tmp_path / "run"
+    proc = _start(["depth", str(seq), "-o", str(run), "--size", "160x120", "--epochs", "40"])
+    _wait_for(proc, lambda: (run / "ttt" / "checkpoint.pt").is_file())
+    rc, out, err, _ = _interrupt(proc)
+    assert rc == 130, err
+    line = _the_line(err)
+    assert line.startswith("ecsv-recon: interrupted by SIGINT in stage 'ttt' at "), line
+    assert "TTT continues from its last epoch checkpoint" in line
+
+
+def test_sigint_during_orbslam3_poses_kills_the_worker(seq, tmp_path):
+    pytest.importorskip("pyorbslam3")
+    run = tmp_path / "run"
+    proc = _start(["poses", str(seq), "-o", str(run)])
+    _wait_for(proc, lambda: bool(_children(proc.pid)))  # the ORB-SLAM3 worker runs
+    workers = _children(proc.pid)
+    rc, out, err, _ = _interrupt(proc)
+    assert rc == 130, err
+    line = _the_line(err)
+    assert line.startswith("ecsv-recon: interrupted by SIGINT in stage 'orbslam3: "), line
+    time.sleep(0.5)
+    for pid in workers:  # no orphan left running
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
+    assert not (run / "poses" / "orbslam3.kitti").exists()
+
+
+def test_sigint_during_train_backbone(tmp_path):
+    out = tmp_path / "net.pt"
+    proc = _start(["train-backbone", str(out), "--steps", "3000", "--pairs", "2", "--batch", "1"])
+    seen: list[str] = []
+    reader = threading.Thread(target=lambda: seen.extend(iter(proc.stdout.readline, "")), daemon=True)
+    reader.start()
+    _wait_for(proc, lambda: any(l.startswith("[train-backbone]") for l in seen))
+    t0 = time.monotonic()
+    os.killpg(proc.pid, signal.SIGINT)
+    err = proc.stderr.read()
+    proc.wait(timeout=60)
+    assert time.monotonic() - t0 < 30
+    assert proc.returncode == 130, err
+    line = _the_line(err)
+    assert re.match(r"ecsv-recon: interrupted by SIGINT in stage 'train-backbone' at \d+/3000;", line), line
+    assert not out.exists()
+
+
+def test_keyboard_interrupt_in_process_is_not_success(monkeypatch, tmp_path, capsys):
+    """The returned 130 of typer is no longer dropped (in-process, no signal involved)."""
+    import ecsv_recon.io.readers as readers
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(readers, "open_sequence", boom)
+    with pytest.raises(SystemExit) as exc:
+        main(["info", str(tmp_path)])
+    assert exc.value.code == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["ecsv-recon: interrupted by SIGINT before the first stage started; completed outputs are kept, "
+                   "rerun the same command to resume"], err
