@@ -11,7 +11,7 @@ import numpy as np
 from ..rig import StereoRig
 from .atomic import atomic_path, atomic_write_text
 from .images import write_image
-from .posefiles import write_kitti_poses
+from ..traj.io import format_times, write_kitti_poses
 
 
 def frame_name(index: int) -> str:
@@ -46,7 +46,7 @@ def write_generic_sequence(
         for i, depth in enumerate(depths):
             with atomic_path(out / "depth" / f"{frame_name(i)}.npy") as tmp:
                 np.save(tmp, depth.astype(np.float32))
-    atomic_write_text(out / "times.txt", "".join(f"{t:.9f}\n" for t in timestamps))
+    atomic_write_text(out / "times.txt", format_times(timestamps))
     if poses is not None:
         write_kitti_poses(out / "poses.txt", poses)
     rig.save(out / "rig.yaml")  # last: its presence marks the folder as a sequence

@@ -26,8 +26,8 @@ from ..errors import InputError
 from ..geometry import invert_pose
 from ..rig import StereoRig
 from ..sequence import ImagePairSource, StereoSequence
+from ..traj.io import read_kitti_poses, read_timestamps
 from .images import IMAGE_SUFFIXES, read_image
-from .posefiles import read_kitti_poses, read_timestamps
 
 LAYOUTS = ("kitti", "plain", "euroc", "generic", "video")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm")
@@ -153,8 +153,28 @@ def _rig_from_projections(P_left: np.ndarray, P_right: np.ndarray, size: tuple[i
     return StereoRig(K, K.copy(), size[0], size[1], T).validate(path)
 
 
-def _optional_poses(path: Path, n: int) -> np.ndarray | None:
-    return read_kitti_poses(path, expected=n) if path.is_file() else None
+def _optional_poses(path: Path, n: int, times: np.ndarray) -> np.ndarray | None:
+    """GT ``poses.txt`` of the sequence folder: exactly one row per frame, or an error."""
+    return read_kitti_poses(path, expected=n, timestamps=times) if path.is_file() else None
+
+
+def _dataset_poses(path: Path, source: ImagePairSource, times: np.ndarray) -> tuple[np.ndarray | None, list[str]]:
+    """GT of the KITTI odometry dataset (``poses/<seq>.txt``, one row per frame of the whole
+    sequence): the rows of the frames present, matched by frame number (``000042.png`` is
+    row 42), so a folder holding part of a sequence gets the right poses."""
+    if not path.is_file():
+        return None, []
+    stems = [p.stem for p in source.left_paths]
+    if not all(s.isdigit() for s in stems):
+        return _optional_poses(path, len(stems), times), []
+    T = read_kitti_poses(path)
+    idx = np.array([int(s) for s in stems])
+    if idx.max() >= len(T):
+        raise InputError(f"has {len(T)} pose rows but the sequence has frame {stems[int(idx.argmax())]} "
+                         "(rows are matched to frames by frame number)", path)
+    notes = [] if len(idx) == len(T) else [f"ground truth: {len(idx)} of the {len(T)} rows of {path.name}, "
+                                           "matched by frame number"]
+    return T[idx], notes
 
 
 def _timestamps(path: Path, n: int, fps: float = DEFAULT_FPS) -> tuple[np.ndarray, list[str]]:
@@ -179,9 +199,12 @@ def _open_kitti(root: Path) -> StereoSequence:
     n = len(source)
     times, notes = _timestamps(root / "times.txt", n)
     gt_path = root / "poses.txt"
-    if not gt_path.is_file():
-        gt_path = root.parent.parent / "poses" / f"{root.name}.txt"
-    return StereoSequence(root, "kitti", rig, source, times, _optional_poses(gt_path, n), notes=notes)
+    if gt_path.is_file():
+        gt = _optional_poses(gt_path, n, times)
+    else:
+        gt, gt_notes = _dataset_poses(root.parent.parent / "poses" / f"{root.name}.txt", source, times)
+        notes += gt_notes
+    return StereoSequence(root, "kitti", rig, source, times, gt, notes=notes)
 
 
 def _open_plain(root: Path) -> StereoSequence:
@@ -193,7 +216,8 @@ def _open_plain(root: Path) -> StereoSequence:
     rig = _rig_from_projections(rows[0], rows[1], _first_frame_size(source), calib_path)
     n = len(source)
     times, notes = _timestamps(root / "times.txt", n)
-    return StereoSequence(root, "plain", rig, source, times, _optional_poses(root / "poses.txt", n), notes=notes)
+    return StereoSequence(root, "plain", rig, source, times, _optional_poses(root / "poses.txt", n, times),
+                          notes=notes)
 
 
 def _open_generic(root: Path) -> StereoSequence:
@@ -208,7 +232,8 @@ def _open_generic(root: Path) -> StereoSequence:
         missing = [p for p in depth_paths if not p.is_file()]
         if missing:
             raise InputError("ground-truth depth missing for this frame", missing[0])
-    seq = StereoSequence(root, "generic", rig, source, times, _optional_poses(root / "poses.txt", n), depth_paths, notes=notes)
+    seq = StereoSequence(root, "generic", rig, source, times, _optional_poses(root / "poses.txt", n, times),
+                         depth_paths, notes=notes)
     if not rig.rectified:
         _attach_rectification(seq, root / "rig.yaml")
     return seq
@@ -415,7 +440,7 @@ def _open_video(root: Path) -> StereoSequence:
     if right is None:
         notes.append("side-by-side video: left half is the left view")
     seq = StereoSequence(root, "video", rig, VideoPairSource(left, right, n_l), times,
-                         _optional_poses(root / "poses.txt", n_l), notes=notes)
+                         _optional_poses(root / "poses.txt", n_l, times), notes=notes)
     if not rig.rectified:
         _attach_rectification(seq, root / "rig.yaml")
     return seq

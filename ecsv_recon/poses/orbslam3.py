@@ -221,27 +221,24 @@ def _read_final_trajectory(path: Path, rel_times: np.ndarray) -> dict[int, np.nd
     Its timestamps carry 6 significant digits, so frames are matched to the nearest
     relative timestamp; None if the file is missing or the match is ambiguous.
     """
-    from scipy.spatial.transform import Rotation
+    from ..errors import InputError
+    from ..traj.io import read_trajectory
 
     if not path.is_file():
         return None
     try:
-        rows = np.loadtxt(path, ndmin=2)
-    except ValueError:
-        return None
-    if rows.size == 0 or rows.shape[1] != 8:
+        traj = read_trajectory(path, "tum")
+    except InputError:
         return None
     spacing = float(np.min(np.diff(rel_times))) if len(rel_times) > 1 else 1.0
     out: dict[int, np.ndarray] = {}
-    for r in rows:
-        t = r[0]
+    for t, T in zip(traj.timestamps, traj.T_wc):
         j = int(np.argmin(np.abs(rel_times - t)))
         precision = 10.0 ** (np.floor(np.log10(max(abs(t), 1e-9))) - 5)  # 6 significant digits
         if abs(rel_times[j] - t) > max(precision, 1e-6) or precision > 0.25 * spacing or j in out:
             return None
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat(r[4:8]).as_matrix()
-        T[:3, 3] = r[1:4]
+        if not np.all(np.isfinite(T)):
+            return None
         out[j] = T
     return out
 

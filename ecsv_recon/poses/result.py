@@ -20,16 +20,14 @@ is invented.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from ..errors import InputError
-from ..geometry import invert_pose, orthonormalize
+from ..geometry import invert_pose
 from ..io.atomic import atomic_write_text
+from ..traj.io import Trajectory, read_kitti_poses, write_trajectory
 
 FRAMES_FORMAT = "ecsv-recon-poses/1"
 
@@ -146,16 +144,9 @@ def write_pose_result(result: PoseResult, run_dir: Path, timestamps) -> dict[str
     if ts.shape != (n,) or result.T_wc.shape != (n, 4, 4) or result.valid.shape != (n,):
         raise ValueError(f"inconsistent sizes: {n} states, {ts.shape} timestamps, {result.T_wc.shape} poses")
     paths = _paths(run_dir, result.backend)
-    tum, kitti = [], []
-    for i in range(n):
-        T = result.T_wc[i]
-        if result.valid[i]:
-            q = Rotation.from_matrix(orthonormalize(T[:3, :3])).as_quat()  # x y z w
-            tum.append(f"{ts[i]:.9f} " + " ".join(f"{v:.9f}" for v in T[:3, 3]) + " "
-                       + " ".join(f"{v:.9f}" for v in q) + "\n")
-            kitti.append(" ".join(f"{v:.9e}" for v in T[:3, :].reshape(-1)) + "\n")
-        else:
-            kitti.append(" ".join(["nan"] * 12) + "\n")
+    T = np.array(result.T_wc, dtype=np.float64)
+    T[~result.valid] = np.nan  # never a guess for a frame without a pose
+    traj = Trajectory(ts, T)
     seg_ids = result.segment_ids()
     frames = {
         "format": FRAMES_FORMAT,
@@ -173,8 +164,8 @@ def write_pose_result(result: PoseResult, run_dir: Path, timestamps) -> dict[str
     }
     timing = {"backend": result.backend, "n_frames": n, "n_valid": result.n_valid,
               "seconds": {k: float(v) for k, v in result.timings.items()}}
-    atomic_write_text(paths["tum"], "# timestamp tx ty tz qx qy qz qw (T_wc, left camera)\n" + "".join(tum))
-    atomic_write_text(paths["kitti"], "".join(kitti))
+    write_trajectory(paths["tum"], traj, "tum")
+    write_trajectory(paths["kitti"], traj, "kitti")
     rows = frames.pop("frames")
     head = json.dumps(frames, indent=1)[:-2]  # one frame per line keeps the file readable
     body = ",\n  ".join(json.dumps(r) for r in rows)
@@ -199,19 +190,12 @@ def load_pose_result(run_dir: Path, backend: str) -> PoseResult:
     except (ValueError, KeyError, TypeError) as exc:
         raise InputError(f"malformed pose sidecar ({type(exc).__name__}: {exc})", paths["frames"]) from None
     n = len(states)
-    T = np.full((n, 4, 4), np.nan)
-    lines = [ln for ln in paths["kitti"].read_text().splitlines() if ln.strip()]
-    if len(lines) != n:
-        raise InputError(f"has {len(lines)} rows but the sidecar lists {n} frames", paths["kitti"])
-    for i, ln in enumerate(lines):
-        vals = [float(x) for x in ln.split()]
-        if len(vals) != 12:
-            raise InputError(f"line {i + 1}: expected 12 numbers", paths["kitti"])
-        finite = all(math.isfinite(v) for v in vals)
-        if finite != bool(valid[i]):
-            raise InputError(f"line {i + 1}: valid flag and pose row disagree", paths["kitti"])
-        if finite:
-            T[i] = np.eye(4)
-            T[i, :3, :] = np.array(vals).reshape(3, 4)
+    T = read_kitti_poses(paths["kitti"], allow_missing=True)
+    if len(T) != n:
+        raise InputError(f"has {len(T)} rows but the sidecar lists {n} frames", paths["kitti"])
+    finite = np.all(np.isfinite(T.reshape(n, 16)), axis=1)
+    if not np.array_equal(finite, valid):
+        raise InputError(f"line {int(np.argmax(finite != valid)) + 1}: valid flag and pose row disagree",
+                         paths["kitti"])
     return PoseResult(frames["backend"], T, valid, states, segments,
                       {k: float(v) for k, v in timing.get("seconds", {}).items()}, list(frames.get("notes", [])))

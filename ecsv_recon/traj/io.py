@@ -15,6 +15,22 @@ File formats (one pose per line, ``#`` lines are comments):
   q_RS_z[, ...]`` (nanoseconds, scalar first); extra columns (velocities, biases of the
   EuRoC ground truth) are ignored. Note that EuRoC ground truth is the IMU body pose, not
   the camera: evaluate with ``se3``/``sim3`` alignment only when that offset is negligible.
+
+This module is the one home of pose files: every TUM, KITTI and EuRoC pose file the
+project reads or writes goes through it (the sequence readers' GT ``poses.txt``, the pose
+stage's ``RUN/poses/<backend>.{tum,kitti}``, ``export/poses_*.txt``, ``eval-traj``, the
+generic-layout writer). One behaviour for all of them:
+
+- writers orthonormalise each rotation (nearest rotation, SVD) and print 15 significant
+  digits, so write -> read gives the same ``T_wc`` to ~1e-12; TUM/EuRoC quaternions are
+  written with ``qw >= 0`` (a rotation has two quaternions; one sign keeps files
+  reproducible);
+- readers accept rotations within :data:`RIGID_TOL` of a rotation (rows printed with few
+  digits) and orthonormalise them; a row with a NaN pose is "no pose for this frame" (a
+  row that mixes NaN and numbers is an error); KITTI keeps such rows as ``nan`` rows so row
+  ``i`` stays frame ``i``, TUM/EuRoC drop them unless asked to keep them.
+- a times file (``times.txt``: one timestamp in seconds per line, strictly increasing) is
+  read by :func:`read_timestamps`.
 """
 
 from __future__ import annotations
@@ -29,13 +45,14 @@ from scipy.spatial.transform import Rotation
 from ..errors import InputError, UserError
 from ..geometry import orthonormalize, rotation_error
 from ..io.atomic import atomic_write_text
-from ..io.posefiles import format_kitti_poses, read_timestamps
 
 FORMATS = ("tum", "kitti", "euroc")
 _EXTENSIONS = {".tum": "tum", ".kitti": "kitti", ".csv": "euroc"}
 #: tolerance on ``| |q| - 1 |`` and on ``max |R^T R - I|`` (rows printed with few digits pass)
 RIGID_TOL = 1e-2
 _SPLIT = re.compile(r"[,\s]+")
+#: significant digits of written pose values (float64 round trip to ~1e-15 relative)
+_DIGITS = 15
 
 
 @dataclass
@@ -139,6 +156,11 @@ def read_trajectory(path: str | Path, fmt: str | None = None, times: str | Path 
     number of columns, a non-unit quaternion or non-rigid rotation, inf values or
     timestamps that do not strictly increase.
     """
+    return _read(path, fmt, times)[0]
+
+
+def _read(path: str | Path, fmt: str | None, times: str | Path | None) -> tuple[Trajectory, list[int]]:
+    """:func:`read_trajectory` and the file line of each row."""
     path = Path(path)
     if not path.is_file():
         raise InputError("trajectory file does not exist", path)
@@ -148,13 +170,82 @@ def read_trajectory(path: str | Path, fmt: str | None = None, times: str | Path 
     if times is not None and fmt != "kitti":
         raise UserError(f"a times file only applies to KITTI poses, not {fmt}: {path}")
     rows = _parse_rows(path, fmt)
-    if fmt == "kitti":
-        traj = _kitti_from_rows(path, rows, times)
-    else:
-        traj = _quat_from_rows(path, rows, fmt)
+    with np.errstate(all="ignore"):  # huge values: the checks below reject them, without numpy's warnings
+        if fmt == "kitti":
+            traj = _kitti_from_rows(path, rows, times)
+        else:
+            traj = _quat_from_rows(path, rows, fmt)
     traj.name = path.stem
     traj.source = path
-    return traj
+    return traj, [r[0] for r in rows]
+
+
+def read_kitti_poses(path: str | Path, expected: int | None = None, *, timestamps: np.ndarray | None = None,
+                     allow_missing: bool = False) -> np.ndarray:
+    """``(N, 4, 4)`` camera-to-world poses from a KITTI file (one row per frame, in order).
+
+    ``expected``: the number of frames the rows belong to; any other row count is an
+    :class:`InputError` (rows are matched to frames by position, so an extra or missing row
+    would shift every pose after it). ``timestamps``: the frames' times; a 13-column file's
+    first column must then be the frame index or that time. ``allow_missing``: accept
+    ``nan`` rows (no pose); otherwise they are an error, as for a ground-truth file.
+    """
+    traj, linenos = _read(path, "kitti", None)
+    path = Path(path)
+    if not allow_missing and not traj.valid.all():
+        i = int(np.nonzero(~traj.valid)[0][0])
+        raise InputError(f"line {linenos[i]}: no pose (nan) in a file that must give every frame's pose", path)
+    n = len(traj)
+    if expected is not None and n != expected:
+        raise InputError(f"has {n} pose rows but the sequence has {expected} frames "
+                         "(one row per frame, in frame order)", path)
+    if timestamps is not None and traj.timed:
+        t = np.asarray(timestamps, dtype=np.float64)[:n]
+        if not (np.allclose(traj.timestamps, np.arange(n), rtol=0, atol=1e-6)
+                or np.allclose(traj.timestamps, t, rtol=0, atol=1e-4)):
+            k = int(np.argmax(~np.isclose(traj.timestamps, t, rtol=0, atol=1e-4)))
+            raise InputError(f"line {linenos[k]}: first column {traj.timestamps[k]:.6f} is neither the frame "
+                             f"index nor the frame's timestamp ({t[k]:.6f} s)", path)
+    return traj.T_wc
+
+
+def format_kitti_poses(T_wc: np.ndarray) -> str:
+    """KITTI text for ``(N, 4, 4)`` poses, one row each (``nan`` rows for no pose)."""
+    return format_trajectory(Trajectory.from_poses(T_wc), "kitti", drop_invalid=False)
+
+
+def write_kitti_poses(path: str | Path, T_wc: np.ndarray) -> Path:
+    """Write ``(N, 4, 4)`` poses as KITTI rows, atomically."""
+    atomic_write_text(path, format_kitti_poses(T_wc))
+    return Path(path)
+
+
+def read_timestamps(path: str | Path, expected: int | None = None) -> np.ndarray:
+    """Timestamps (seconds, one per line, strictly increasing) of a times file.
+
+    ``expected``: the number of frames (or pose rows) they belong to; another count is an
+    :class:`InputError`.
+    """
+    path = Path(path)
+    try:
+        t = np.array([float(x) for x in path.read_text().split()], dtype=np.float64)
+    except ValueError:
+        raise InputError("timestamps are not numeric", path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read timestamps ({exc})", path) from None
+    if expected is not None and t.size != expected:
+        raise InputError(f"has {t.size} timestamps but the sequence has {expected} frames", path)
+    if not np.all(np.isfinite(t)):
+        raise InputError("timestamps contain NaN or inf", path)
+    bad = np.nonzero(np.diff(t) <= 0)[0]
+    if bad.size:
+        raise InputError(f"timestamps not strictly increasing at line {bad[0] + 2}", path)
+    return t
+
+
+def format_times(timestamps: np.ndarray) -> str:
+    """Text of a times file: one timestamp (s) per line, nanosecond resolution."""
+    return "".join(f"{t:.9f}\n" for t in np.asarray(timestamps, dtype=np.float64))
 
 
 def _parse_rows(path: Path, fmt: str) -> list[tuple[int, list[str]]]:
@@ -192,6 +283,16 @@ def _floats(path: Path, lineno: int, fields: list[str]) -> np.ndarray:
     return vals
 
 
+def _no_pose(path: Path, lineno: int, vals: np.ndarray) -> bool:
+    """True for a row of NaN (no pose for this frame); a row mixing NaN and numbers is an error."""
+    nan = np.isnan(vals)
+    if nan.all():
+        return True
+    if nan.any():
+        raise InputError(f"line {lineno}: pose row mixes nan and numbers (a frame without a pose is all nan)", path)
+    return False
+
+
 def _check_times(path: Path, t: np.ndarray, linenos: list[int]) -> None:
     if np.any(np.isnan(t)):
         i = int(np.nonzero(np.isnan(t))[0][0])
@@ -217,8 +318,9 @@ def _quat_from_rows(path: Path, rows: list[tuple[int, list[str]]], fmt: str) -> 
         else:
             vals = _floats(path, lineno, fields)
             t[i], p, q = vals[0], vals[1:4], vals[4:8]
-        if np.any(np.isnan(vals)):
-            continue  # no pose for this frame
+            vals = vals[1:]
+        if _no_pose(path, lineno, vals):
+            continue
         norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > RIGID_TOL:
             raise InputError(f"line {lineno}: quaternion is not unit length (|q| = {norm:.6g})", path)
@@ -243,7 +345,7 @@ def _kitti_from_rows(path: Path, rows: list[tuple[int, list[str]]], times: str |
         vals = _floats(path, lineno, fields)
         if prefixed:
             stamps[i], vals = vals[0], vals[1:]
-        if np.any(np.isnan(vals)):
+        if _no_pose(path, lineno, vals):
             continue
         M = np.eye(4)
         M[:3, :] = vals.reshape(3, 4)
@@ -264,10 +366,21 @@ def _kitti_from_rows(path: Path, rows: list[tuple[int, list[str]]], times: str |
 # --------------------------------------------------------------------------- writing
 
 
+def _rotations_to_write(T_wc: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` orthonormalised rotations of valid ``(N, 4, 4)`` poses (what every writer prints)."""
+    return np.stack([orthonormalize(T[:3, :3]) for T in T_wc]) if len(T_wc) else np.zeros((0, 3, 3))
+
+
+def _num(v: float) -> str:
+    return f"{v:.{_DIGITS}g}"
+
+
 def format_trajectory(traj: Trajectory, fmt: str, drop_invalid: bool | None = None) -> str:
     """File text of ``traj`` in ``fmt``; ``drop_invalid`` defaults to True except for KITTI.
 
-    KITTI keeps invalid rows as ``nan`` rows so that rows stay associated by index.
+    KITTI keeps invalid rows as ``nan`` rows so that rows stay associated by index;
+    TUM/EuRoC with ``drop_invalid=False`` write ``nan`` for the pose of such rows.
+    Rotations are orthonormalised, quaternions have ``qw >= 0`` (module docstring).
     """
     fmt = fmt.lower()
     if fmt not in FORMATS:
@@ -275,24 +388,32 @@ def format_trajectory(traj: Trajectory, fmt: str, drop_invalid: bool | None = No
     if drop_invalid is None:
         drop_invalid = fmt != "kitti"
     tr = traj.subset(traj.valid) if drop_invalid else traj
-    if fmt == "kitti":
-        return format_kitti_poses(tr.T_wc)
     valid = tr.valid
+    R = np.full((len(tr), 3, 3), np.nan)
+    R[valid] = _rotations_to_write(tr.T_wc[valid])
+    if fmt == "kitti":
+        rows = []
+        for Ri, T in zip(R, tr.T_wc):
+            M = np.concatenate([Ri, T[:3, 3:4]], axis=1) if np.isfinite(Ri).all() else np.full((3, 4), np.nan)
+            rows.append(" ".join(_num(v) for v in M.reshape(-1)) + "\n")
+        return "".join(rows)
     quats = np.full((len(tr), 4), np.nan)
     if valid.any():
-        q = Rotation.from_matrix(tr.T_wc[valid, :3, :3]).as_quat()  # x y z w
+        q = Rotation.from_matrix(R[valid]).as_quat()  # x y z w
         q[q[:, 3] < 0] *= -1.0  # one sign, for reproducible files
         quats[valid] = q
     lines = []
     if fmt == "euroc":
         lines.append("#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []\n")
-    for t, T, q in zip(tr.timestamps, tr.T_wc, quats):
-        p = T[:3, 3]
+    else:
+        lines.append("# timestamp tx ty tz qx qy qz qw (T_wc of the left camera; s, m)\n")
+    for t, T, q, ok in zip(tr.timestamps, tr.T_wc, quats, valid):
+        p = T[:3, 3] if ok else np.full(3, np.nan)
         if fmt == "tum":
-            lines.append(f"{t:.9f} " + " ".join(f"{v:.9f}" for v in (*p, *q)) + "\n")
+            lines.append(f"{t:.9f} " + " ".join(_num(v) for v in (*p, *q)) + "\n")
         else:
             ns = int(round(t * 1e9))
-            lines.append(f"{ns}," + ",".join(f"{v:.9f}" for v in (*p, q[3], q[0], q[1], q[2])) + "\n")
+            lines.append(f"{ns}," + ",".join(_num(v) for v in (*p, q[3], q[0], q[1], q[2])) + "\n")
     return "".join(lines)
 
 
@@ -316,5 +437,5 @@ def write_trajectory(
     atomic_write_text(path, format_trajectory(traj, fmt, drop_invalid))
     if times_path is not None:
         tr = traj.subset(traj.valid) if (drop_invalid if drop_invalid is not None else fmt != "kitti") else traj
-        atomic_write_text(times_path, "".join(f"{t:.9f}\n" for t in tr.timestamps))
+        atomic_write_text(times_path, format_times(tr.timestamps))
     return path

@@ -1,0 +1,123 @@
+"""One home for pose files (issue #12): every writer of TUM/KITTI files in the project goes
+through ecsv_recon.traj.io, with one quaternion sign and one orthonormalisation, and
+write -> read gives the same T_wc within 1e-9 (NaN rows for frames without a pose survive
+where the format keeps them)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from ecsv_recon.export.poses import write_pose_exports
+from ecsv_recon.geometry import rotation_error
+from ecsv_recon.io import posefiles
+from ecsv_recon.poses.result import PoseResult, load_pose_result, write_pose_result
+from ecsv_recon.traj.io import (Trajectory, format_trajectory, read_kitti_poses, read_timestamps, read_trajectory,
+                                write_kitti_poses, write_trajectory)
+
+
+def _poses(n: int = 40, seed: int = 0, scale: float = 1000.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
+    T[:, :3, 3] = rng.uniform(-scale, scale, (n, 3))
+    return T
+
+
+def _times(n: int) -> np.ndarray:
+    return 1403636579.5 + 0.05 * np.arange(n)
+
+
+def test_old_import_path_is_the_same_code():
+    assert posefiles.read_kitti_poses is read_kitti_poses
+    assert posefiles.write_kitti_poses is write_kitti_poses
+    assert posefiles.read_timestamps is read_timestamps
+
+
+@pytest.mark.parametrize("fmt", ["tum", "kitti", "euroc"])
+def test_trajectory_round_trip_1e9(tmp_path: Path, fmt: str):
+    T = _poses()
+    ts = _times(len(T))
+    p = write_trajectory(tmp_path / f"a.{ {'euroc': 'csv'}.get(fmt, fmt)}", Trajectory(ts, T), fmt,
+                         times_path=tmp_path / "times.txt" if fmt == "kitti" else None)
+    back = read_trajectory(p, fmt, times=tmp_path / "times.txt" if fmt == "kitti" else None)
+    np.testing.assert_allclose(back.T_wc, T, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(back.timestamps, ts, atol=1e-6 if fmt == "euroc" else 1e-9, rtol=0)
+
+
+def test_nan_rows_survive_kitti_and_tum_when_kept(tmp_path: Path):
+    T = _poses(12)
+    T[[0, 5, 11]] = np.nan
+    ts = _times(12)
+    write_trajectory(tmp_path / "a.kitti", Trajectory(ts, T))
+    k = read_trajectory(tmp_path / "a.kitti")
+    assert list(np.nonzero(~k.valid)[0]) == [0, 5, 11]
+    np.testing.assert_allclose(k.T_wc[k.valid], T[k.valid], atol=1e-9, rtol=0)
+    write_trajectory(tmp_path / "b.tum", Trajectory(ts, T), drop_invalid=False)
+    t = read_trajectory(tmp_path / "b.tum")
+    assert list(np.nonzero(~t.valid)[0]) == [0, 5, 11]
+    np.testing.assert_allclose(t.timestamps, ts, atol=1e-9, rtol=0)
+    # the default TUM file leaves them out (TUM is associated by timestamp)
+    assert len(read_trajectory(write_trajectory(tmp_path / "c.tum", Trajectory(ts, T)))) == 9
+
+
+def test_every_writer_round_trips(tmp_path: Path):
+    """export/poses.py, poses/result.py and the generic-layout writer write the same numbers."""
+    n = 15
+    T = _poses(n, seed=2)
+    ts = _times(n)
+    valid = np.ones(n, bool)
+    valid[[3, 9]] = False
+    T_nan = T.copy()
+    T_nan[~valid] = np.nan
+    tum, kitti, times = write_pose_exports(tmp_path / "export", T, ts, valid)
+    kit = read_trajectory(kitti, "kitti", times=times)
+    np.testing.assert_allclose(kit.T_wc[valid], T[valid], atol=1e-9, rtol=0)
+    assert list(np.nonzero(~kit.valid)[0]) == [3, 9]
+    tu = read_trajectory(tum, "tum")
+    np.testing.assert_allclose(tu.T_wc, T[valid], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(tu.timestamps, ts[valid], atol=1e-9, rtol=0)
+    res = PoseResult("orbslam3", T_nan, valid, ["OK"] * n, [(0, n - 1)])
+    paths = write_pose_result(res, tmp_path / "run", ts)
+    back = load_pose_result(tmp_path / "run", "orbslam3")
+    np.testing.assert_allclose(back.T_wc[valid], T[valid], atol=1e-9, rtol=0)
+    assert np.isnan(back.T_wc[~valid]).all()
+    np.testing.assert_allclose(read_trajectory(paths["tum"]).T_wc, T[valid], atol=1e-9, rtol=0)
+    assert paths["kitti"].read_text() == kitti.read_text()  # one formatter: the same bytes
+    write_kitti_poses(tmp_path / "poses.txt", T)
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "poses.txt", expected=n), T, atol=1e-9, rtol=0)
+
+
+def test_one_quaternion_sign_and_one_orthonormalisation(tmp_path: Path):
+    T = _poses(30, seed=4)
+    # a rotation printed by someone else with few digits: 1e-5 off orthonormal
+    T[0, :3, :3] += 1e-5 * np.random.default_rng(1).standard_normal((3, 3))
+    assert 1e-6 < rotation_error(T[0, :3, :3]) < 1e-3
+    ts = _times(30)
+    text = format_trajectory(Trajectory(ts, T), "tum")
+    rows = [l.split() for l in text.splitlines() if not l.startswith("#")]
+    assert all(float(r[7]) >= 0 for r in rows)  # qw >= 0 in every row
+    csv = format_trajectory(Trajectory(ts, T), "euroc")
+    assert all(float(l.split(",")[4]) >= 0 for l in csv.splitlines()[1:])
+    write_trajectory(tmp_path / "a.tum", Trajectory(ts, T))
+    write_trajectory(tmp_path / "a.kitti", Trajectory(ts, T))
+    a, b = read_trajectory(tmp_path / "a.tum"), read_trajectory(tmp_path / "a.kitti")
+    assert max(rotation_error(R) for R in b.T_wc[:, :3, :3]) < 1e-12  # written orthonormalised
+    np.testing.assert_allclose(a.T_wc, b.T_wc, atol=1e-9, rtol=0)  # both formats: the same rotation
+
+
+def test_kitti_row_count_must_match(tmp_path: Path):
+    write_kitti_poses(tmp_path / "p.txt", _poses(5))
+    with pytest.raises(Exception, match="has 5 pose rows but the sequence has 4 frames"):
+        read_kitti_poses(tmp_path / "p.txt", expected=4)
+    with pytest.raises(Exception, match="has 5 pose rows but the sequence has 6 frames"):
+        read_kitti_poses(tmp_path / "p.txt", expected=6)
+
+
+def test_mixed_nan_row_is_an_error(tmp_path: Path):
+    (tmp_path / "p.kitti").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 nan 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(Exception, match="line 2: pose row mixes nan and numbers"):
+        read_trajectory(tmp_path / "p.kitti")
