@@ -98,14 +98,23 @@ def test_report_is_self_contained(run):
     out, _ = run
     html = (out / "report.html").read_text()
     srcs = re.findall(r"src='([^']*)'", html) + re.findall(r'src="([^"]*)"', html)
-    assert len(srcs) >= 3 and all(s.startswith("data:image/png;base64,") for s in srcs)
-    for needle in ("Stages", "Mesh vs ground-truth mesh", "Depth vs ground truth", "consistent pixels"):
+    assert len(srcs) >= 5 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    for needle in ("Stages", "Mesh vs ground-truth mesh", "Depth vs ground truth", "consistent pixels",
+                   "Depth boundaries against GT", "3D view", "id='ecsv-viewer'", "var ECSV_THREE="):
         assert needle in html
     md = (out / "report.md").read_text()
-    for name in re.findall(r"\]\((report_assets/[^)]+)\)", md):
+    linked = re.findall(r"\]\((report_assets/[^)]+)\)", md)
+    assert {"report_assets/depth_previews.png", "report_assets/mesh_thumbnail.png",
+            "report_assets/depth_edges.png", "report_assets/depth_per_frame.png"} <= set(linked)
+    for name in linked:
         assert (out / name).is_file()
+    assert "ECSV_THREE" not in md  # the interactive view is HTML only; the Markdown has the thumbnail
     metrics = json.loads((out / "report.json").read_text())
-    assert 0 <= metrics["mesh"]["tau_2_voxel"]["fscore"] <= 1
+    # SGBM depth on the tiny street: a mesh that is mostly right, depth close to GT
+    assert metrics["mesh"]["tau_2_voxel"]["fscore"] > 0.4
+    assert metrics["depth"]["initial"]["abs_rel"] < 0.1 and metrics["depth"]["initial"]["pixels"] > 10_000
+    near, far = metrics["depth_preview_range_m"]
+    assert 0 < near < far
 
 
 def test_depth_files_read_back(run):

@@ -241,6 +241,30 @@ def sequence_temporal_inconsistency(
     return total / count if count else float("nan")
 
 
+def edge_survival_map(pred: np.ndarray, gt: np.ndarray, ratio: float = 1.1, keep: float = 0.5
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel form of :func:`edge_survival`: ``(edge, kept)``, both ``(H, W)`` bool.
+
+    ``edge``: the pixel is a GT depth-edge pixel towards its right or lower neighbour (same
+    rule as :func:`edge_survival`); ``kept``: every edge of that pixel survives in ``pred``.
+    (The score counts each horizontal and vertical edge once; the map marks pixels.)
+    """
+    lg = np.log(np.where(_valid_depth(gt), gt, np.nan))
+    lp = np.log(np.where(_valid_depth(pred), pred, np.nan))
+    edge = np.zeros(gt.shape, bool)
+    lost = np.zeros(gt.shape, bool)
+    for sl_a, sl_b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                       ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
+        g = lg[sl_a] - lg[sl_b]
+        p = lp[sl_a] - lp[sl_b]
+        with np.errstate(invalid="ignore"):
+            e = np.isfinite(g) & (np.abs(g) >= np.log(ratio))
+            ok = e & np.isfinite(p) & (p * np.sign(g) >= keep * np.abs(g))
+        edge[sl_b] |= e
+        lost[sl_b] |= e & ~ok
+    return edge, edge & ~lost
+
+
 def edge_survival(pred: np.ndarray, gt: np.ndarray, ratio: float = 1.1, keep: float = 0.5) -> float:
     """Share of GT depth-edge pixels whose edge survives in ``pred``.
 

@@ -10,14 +10,16 @@ import numpy as np
 from ..config import Config
 from ..export.report import (
     ReportData,
-    _finish_depth,
     _img_png,
-    depth_metrics,
     depth_preview_figure,
+    edge_figure,
+    per_frame_figure,
     render_mesh_thumbnail,
+    robust_depth_range,
     trajectory_figure,
     write_report,
 )
+from ..metrics.depth import DepthErrorSums, edge_survival, temporal_inconsistency
 from .rundir import RunDir
 from .artifacts import STAGES, depth_path, final_depth_kind, ingest_info, load_input, load_mask, load_poses, lost_ranges
 
@@ -96,36 +98,95 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
 
     # depth
     ids = [int(i) for i in np.flatnonzero(poses.use)]
-    if seq.gt_depth_paths is not None:
-        kinds = ["initial"] + (["ttt"] if kind == "ttt" else [])
-        rows = [["depth", "AbsRel", "RMSE (m)", "delta<1.25", "delta>1.25 (paper)", "pixels"]]
+    id_set = set(ids)
+    kinds = ["initial"] + (["ttt"] if kind == "ttt" else [])
+    labels = {"initial": "D0", "ttt": "after TTT"}
+    has_gt_depth = seq.gt_depth_paths is not None
+    if has_gt_depth:
+        rows = [["depth", "AbsRel", "RMSE (m)", "delta<1.25", "delta>1.25 (paper)", "edges kept", "pixels"]]
         metrics["depth"] = {}
+        per_frame: dict[str, dict[str, list[float]]] = {"abs_rel": {}, "edges": {}}
         for k in kinds:
-            acc: dict = {}
-            for i in range(len(seq)):
-                m = depth_metrics(np.load(depth_path(run, k, i)), seq.gt_depth(i), depth_max)
-                for key, v in m.items():
-                    acc[key] = acc.get(key, 0) + v
-            res = _finish_depth(acc)
+            total = DepthErrorSums(depth_max, min_depth=0.0)
+            abs_rel, edges = [], []
+            for i in range(len(seq)):  # the table counts every frame, the per-frame plots the fused ones
+                d, g = np.load(depth_path(run, k, i)), seq.gt_depth(i)
+                total.add(d, g)
+                if i in id_set:
+                    frame = DepthErrorSums(depth_max, min_depth=0.0)
+                    frame.add(d, g)
+                    abs_rel.append(frame.result().abs_rel)
+                    edges.append(edge_survival(d, g))
+            e = total.result()
+            per_frame["abs_rel"][labels[k]], per_frame["edges"][labels[k]] = abs_rel, edges
+            res = {}
+            if e.n:
+                res = {"abs_rel": e.abs_rel, "rmse_m": e.rmse, "delta_lt_1.25": e.delta_acc_1,
+                       "delta_gt_1.25 (paper)": e.delta_exceed_1, "pixels": e.n, "sq_rel": e.sq_rel,
+                       "rmse_log": e.rmse_log, "edge_survival_frame_mean": float(np.nanmean(edges))}
+                rows.append([k, _fmt(e.abs_rel), _fmt(e.rmse), _fmt(e.delta_acc_1), _fmt(e.delta_exceed_1),
+                             _fmt(res["edge_survival_frame_mean"]), str(e.n)])
             metrics["depth"][k] = res
-            if res:
-                rows.append([k, _fmt(res["abs_rel"]), _fmt(res["rmse_m"]), _fmt(res["delta_lt_1.25"]),
-                             _fmt(res["delta_gt_1.25 (paper)"]), str(res["pixels"])])
         tables[f"Depth vs ground truth (pixels with GT <= {depth_max:.1f} m)"] = rows
     n_prev = max(0, min(cfg.export.depth_previews, len(ids)))
     if n_prev:
         prev = []
         for i in [ids[int(round(x))] for x in np.linspace(0, len(ids) - 1, n_prev)]:
-            row = {"index": i, "left": seq.frame(i).left, "initial": np.load(depth_path(run, "initial", i)),
-                   "mask": load_mask(run, i).astype(float)}
-            if kind == "ttt":
-                row["ttt"] = np.load(depth_path(run, "ttt", i))
+            row = {"index": i, "left": seq.frame(i).left, "mask": load_mask(run, i)}
+            for k in kinds:
+                row[k] = np.load(depth_path(run, k, i))
+            score = run.path("consistency", "scores", f"{i:06d}.npy")
+            if score.is_file():
+                row["score"] = np.load(score)
             prev.append(row)
-        figures["depth_previews"] = depth_preview_figure(prev, depth_max)
+        drange = robust_depth_range([r[k] for r in prev for k in kinds])
+        metrics["depth_preview_range_m"] = list(drange)
+        figures["depth_previews"] = depth_preview_figure(prev, drange)
+        if has_gt_depth:
+            edge_rows = [{"index": r["index"], "left": r["left"], "gt": seq.gt_depth(r["index"]),
+                          **{k: r[k] for k in kinds}} for r in prev[:3]]
+            figures["depth_edges"] = edge_figure(edge_rows, drange)
+    # temporal consistency of consecutive fused frames (GT poses where the sequence has them)
+    T_tc = gt if gt is not None else poses.T_wc
+    temporal: dict[str, list[float]] = {labels[k]: [] for k in kinds}
+    pair_frames = [j for a, j in zip(ids, ids[1:])
+                   if j == a + 1 and np.all(np.isfinite(T_tc[a])) and np.all(np.isfinite(T_tc[j]))]
+    sums = {k: [0.0, 0] for k in kinds}
+    for j in pair_frames:
+        prev_maps = {k: np.load(depth_path(run, k, j - 1)) for k in kinds}
+        cur_maps = {k: np.load(depth_path(run, k, j)) for k in kinds}
+        common = np.logical_and.reduce([np.isfinite(m) & (m > 0) for m in prev_maps.values()])
+        for k in kinds:
+            m, n = temporal_inconsistency(prev_maps[k], cur_maps[k], T_tc[j - 1], T_tc[j], seq.rig.K_left, common)
+            temporal[labels[k]].append(m)
+            if n:
+                sums[k][0] += m * n
+                sums[k][1] += n
+    if pair_frames:
+        metrics["temporal_inconsistency"] = {
+            "poses": "gt" if gt is not None else poses.backend,
+            **{k: (s / n if n else float("nan")) for k, (s, n) in sums.items()}}
+        panels = [(f"temporal inconsistency\n(frame j-1 -> j, {'GT' if gt is not None else poses.backend} poses)",
+                   temporal)]
+        if has_gt_depth:
+            idx = [ids.index(j) for j in pair_frames]
+            panels = [("AbsRel vs GT", {lab: [v[x] for x in idx] for lab, v in per_frame["abs_rel"].items()})] + panels
+            panels.append(("GT edges kept", {lab: [v[x] for x in idx] for lab, v in per_frame["edges"].items()}))
+        figures["depth_per_frame"] = per_frame_figure(pair_frames, panels)
 
     # mesh
     mesh = o3d.io.read_triangle_mesh(str(run.path("mesh.ply")))
-    figures["mesh_thumbnail"] = _img_png(render_mesh_thumbnail(mesh))
+    from ..export.viewer import VIEWER_MAX_POINTS, choose_view, scene_payload
+    from ..fusion.consistency import read_cloud_ply
+
+    cloud_xyz, cloud_rgb = read_cloud_ply(run.path("cloud.ply"), max_points=VIEWER_MAX_POINTS)
+    verts = np.asarray(mesh.vertices)
+    scene_pts = verts[:: max(1, len(verts) // 50_000)] if len(verts) else cloud_xyz
+    view = choose_view(poses.T_wc[ids], scene_pts)
+    figures["mesh_thumbnail"] = _img_png(render_mesh_thumbnail(mesh, view=view, path=poses.T_wc[ids, :3, 3]))
+    viewer = scene_payload(mesh, cloud_xyz, cloud_rgb, poses.T_wc[ids], view, cloud_total=csum.get("cloud_points"))
+    metrics["viewer"] = {"triangles": viewer["mesh"]["triangles"], "points": viewer["cloud"]["points"],
+                         "view": view.to_dict()}
     if info.gt_mesh and Path(info.gt_mesh).is_file() and seq.gt_depth_paths is not None and gt is not None:
         from ..fusion.evaluate import observed_gt_points, pose_alignment_se3, score_mesh
 
@@ -176,5 +237,6 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     for s in STAGES[:-1]:
         r = records.get(s)
         stages.append({"stage": s, "status": "done" if r else "disabled", "seconds": r.seconds if r else 0.0})
-    data = ReportData(f"ecsv-recon run: {Path(info.source).name}", summary, stages, tables, figures, notes, metrics)
+    data = ReportData(f"ecsv-recon run: {Path(info.source).name}", summary, stages, tables, figures, notes, metrics,
+                      viewer)
     return write_report(run.root, data), metrics
