@@ -84,7 +84,9 @@ def test_report_opens_in_chromium_and_the_3d_view_draws(report, tmp_path):
             requests: list[str] = []
             page.on("request", lambda r: requests.append(r.url))
             page.goto(report.as_uri())
-            page.wait_for_selector("#ecsv-viewer[data-state=ready]", timeout=30_000)
+            page.wait_for_selector("#ecsv-viewer:not([data-state=loading])", timeout=30_000)
+            state = page.get_attribute("#ecsv-viewer", "data-state")
+            assert state == "ready", f"viewer state {state!r}: {page.inner_text('.ecsv-viewer-msg')}; {errors}"
             viewer = page.locator("#ecsv-viewer canvas")
             viewer.scroll_into_view_if_needed()
             page.wait_for_timeout(200)
@@ -113,7 +115,7 @@ def test_report_opens_in_chromium_and_the_3d_view_draws(report, tmp_path):
     assert before[scene].std() > 10
     # the camera path (orange/yellow lines) is drawn
     r, g, b = (before[..., k].astype(int) for k in range(3))
-    assert ((r > 200) & (g > 90) & (b < 80)).sum() > 50
+    assert ((r > 200) & (g > 90) & (b < 80)).sum() > 50, "no camera path (orange) in the view"
     # dragging orbits the view
     moved = np.abs(after.astype(int) - before.astype(int)).sum(axis=2) > 30
     assert moved.mean() > 0.05

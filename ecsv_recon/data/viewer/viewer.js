@@ -5,13 +5,22 @@
 // The container gets data-state="ready" once the first frame is drawn, "error" otherwise.
 function ecsvViewer(root, scene) {
   "use strict";
-  const msg = root.querySelector(".ecsv-viewer-msg");
-  const canvas = root.querySelector("canvas");
   function fail(text) {
     root.dataset.state = "error";
-    msg.textContent = text;
+    root.querySelector(".ecsv-viewer-msg").textContent = text;
     console.error("ecsv-recon viewer: " + text);
   }
+  try {
+    ecsvViewerBuild(root, scene, fail);
+  } catch (e) {
+    fail("could not draw the scene (" + e + ")");
+  }
+}
+
+function ecsvViewerBuild(root, scene, fail) {
+  "use strict";
+  const msg = root.querySelector(".ecsv-viewer-msg");
+  const canvas = root.querySelector("canvas");
   const T = window.ECSV_THREE;
   if (!T) return fail("three.js did not load");
   let renderer;
