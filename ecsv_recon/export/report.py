@@ -208,7 +208,7 @@ def edge_figure(rows: list[dict], depth_range: tuple[float, float], ratio: float
             ax.set_yticks([])
             if name == "gt":
                 im = _inverse_depth_image(ax, row["gt"], near, far)
-                ax.set_title(f"frame {row['index']}: GT depth", fontsize=9)
+                ax.set_title(f"frame {row['index']}: GT depth", fontsize=8)
                 continue
             if name not in row:
                 ax.axis("off")
@@ -219,7 +219,7 @@ def edge_figure(rows: list[dict], depth_range: tuple[float, float], ratio: float
             img[kept] = (0.2, 0.9, 0.3)
             ax.imshow(img, interpolation="nearest")
             share = edge_survival(row[name], row["gt"], ratio, keep)
-            ax.set_title(f"{names[name]}: GT edges kept (green) {share * 100:.0f} %", fontsize=9)
+            ax.set_title(f"{names[name]}: {share * 100:.0f} % of GT edges kept", fontsize=8)
     if im is not None:
         _metre_colorbar(fig, im, [axes[r][0] for r in range(len(rows))], near, far, "GT depth (m)")
     return _png(fig)
@@ -331,8 +331,8 @@ def _img_png(img: np.ndarray) -> bytes:
 CAPTIONS = {
     "trajectory": "Trajectory (top view)",
     "depth_previews": "Depth before / after TTT, the change, the confidence",
-    "depth_edges": "Depth boundaries against GT",
-    "depth_per_frame": "Per frame: depth error, temporal consistency, boundaries",
+    "depth_edges": "Depth boundaries against GT (GT edge pixels: green kept, red lost)",
+    "depth_per_frame": "Depth per frame (consecutive fused frames)",
     "mesh_thumbnail": "Mesh (static view from behind the camera path)",
 }
 
