@@ -16,14 +16,24 @@ def info(
     seq: Path = typer.Argument(..., help="Sequence folder."),
     layout: Optional[str] = typer.Option(None, help="Force a layout: kitti, plain, euroc, generic, video."),
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
+    check_frames: bool = typer.Option(True, "--check-frames/--no-check-frames",
+                                      help="Decode every frame (default; ~10 ms per KITTI pair) or only the first."),
 ) -> None:
-    """Describe a stereo sequence: layout, frames, size, intrinsics, baseline, ground truth."""
-    from ecsv_recon.io.checks import validate_stereo_order
+    """Describe a stereo sequence: layout, frames, size, intrinsics, baseline, ground truth.
+
+    Every frame is decoded, so a truncated or wrongly sized image is reported now, not
+    in the middle of a run.
+    """
+    from ecsv_recon.io.checks import check_frames as decode_all, validate_stereo_order
     from ecsv_recon.io.readers import open_sequence
 
     sequence = open_sequence(seq, layout)
-    sequence.frame(0)  # read one pair: catches unreadable images and size mismatches now
+    if check_frames:
+        decode_all(sequence)
+    else:
+        sequence.frame(0)  # one pair: catches unreadable images and size mismatches of frame 0
     s = sequence.summary()
+    s["frames_checked"] = len(sequence) if check_frames else 1
     s["notes"] += validate_stereo_order(sequence)
     if as_json:
         typer.echo(json.dumps(s, indent=2))

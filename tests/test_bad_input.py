@@ -175,3 +175,148 @@ def test_malformed_rig_yaml(tiny_seq, tmp_path, capsys):
     _expect_error(["info", str(root)], "rig.yaml: malformed rig file", capsys)
     (root / "rig.yaml").write_text("image_size: [160, 120\n")
     _expect_error(["info", str(root)], "rig.yaml: not valid YAML", capsys)
+
+
+# ----------------------------------------------------------------------------- issue #16 gaps
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "kitti06_f000-019"
+
+
+@pytest.fixture()
+def example_copy(tmp_path) -> Path:
+    """The bundled 20-frame example (plain layout), images linked, small files copied."""
+    root = tmp_path / "ex"
+    root.mkdir()
+    for side in ("image_l", "image_r"):
+        (root / side).mkdir()
+        for p in sorted((EXAMPLE / side).iterdir()):
+            (root / side / p.name).symlink_to(p)
+    for name in ("calib.txt", "times.txt", "poses.txt"):
+        shutil.copy(EXAMPLE / name, root)
+    return root
+
+
+def _fd_error(args, capfd) -> tuple[int, str]:
+    """Exit status and stderr as written to file descriptor 2 (C libraries included)."""
+    capfd.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(list(args))
+    return exc.value.code, capfd.readouterr().err
+
+
+def test_gt_with_a_duplicated_row_is_an_error(example_copy, capsys):
+    rows = (example_copy / "poses.txt").read_text().splitlines()
+    assert len(rows) == 20
+    (example_copy / "poses.txt").write_text("\n".join(rows[:10] + [rows[9]] + rows[10:]) + "\n")
+    line = _expect_error(["info", str(example_copy)], "has 21 pose rows but the sequence has 20 frames", capsys)
+    assert str(example_copy / "poses.txt") in line
+
+
+def test_gt_with_a_prefix_column_that_is_not_the_clip_time(example_copy, capsys):
+    rows = (example_copy / "poses.txt").read_text().splitlines()
+    (example_copy / "poses.txt").write_text("".join(f"{100 + k}.5 {r}\n" for k, r in enumerate(rows)))
+    _expect_error(["info", str(example_copy)], "is neither the frame index nor the frame's timestamp", capsys)
+    times = (example_copy / "times.txt").read_text().split()
+    (example_copy / "poses.txt").write_text("".join(f"{t} {r}\n" for t, r in zip(times, rows)))
+    main(["info", str(example_copy)])  # the clip's own timestamps: accepted
+
+
+def test_times_with_an_extra_line_is_an_error(example_copy, capsys):
+    times = (example_copy / "times.txt").read_text().split()
+    (example_copy / "times.txt").write_text("\n".join(times + ["9.9"]) + "\n")
+    _expect_error(["info", str(example_copy)], "has 21 timestamps but the sequence has 20 frames", capsys)
+
+
+def test_kitti_dataset_poses_are_matched_by_frame_number(kitti_clip, tmp_path, capsys):
+    """``poses/<seq>.txt`` of the KITTI odometry layout covers the whole sequence: a folder
+    with frames 000002-000004 gets rows 2-4 (a stated note), not rows 0-2."""
+    root = tmp_path / "sequences" / "06"
+    for a, b in (("image_l", "image_0"), ("image_r", "image_1")):
+        (root / b).mkdir(parents=True)
+        for i in (2, 3, 4):
+            (root / b / f"{i:06d}.png").symlink_to((kitti_clip / a / f"{i:06d}.png").resolve())
+    rows = (kitti_clip / "calib.txt").read_text().split("\n")
+    (root / "calib.txt").write_text(f"P0: {rows[0]}\nP1: {rows[1]}\n")
+    (root / "times.txt").write_text("0.2\n0.3\n0.4\n")
+    (tmp_path / "poses").mkdir()
+    shutil.copy(kitti_clip / "poses.txt", tmp_path / "poses" / "06.txt")
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.traj.io import read_kitti_poses
+
+    seq = open_sequence(root)
+    np.testing.assert_allclose(seq.gt_poses, read_kitti_poses(kitti_clip / "poses.txt")[2:5], atol=1e-12)
+    assert any("3 of the 51 rows" in n for n in seq.notes)
+    (root / "image_0" / "000099.png").symlink_to((kitti_clip / "image_l" / "000005.png").resolve())
+    (root / "image_1" / "000099.png").symlink_to((kitti_clip / "image_r" / "000005.png").resolve())
+    (root / "times.txt").write_text("0.2\n0.3\n0.4\n0.5\n")
+    _expect_error(["info", str(root)], "has 51 pose rows but the sequence has frame 000099", capsys)
+
+
+def test_huge_calibration_number_gives_one_line_and_no_numpy_warning(example_copy, capfd):
+    rows = (example_copy / "calib.txt").read_text().splitlines()
+    vals = rows[1].split()
+    vals[3] = "1e300"
+    (example_copy / "calib.txt").write_text("\n".join([rows[0], " ".join(vals)] + rows[2:]) + "\n")
+    code, err = _fd_error(["info", str(example_copy)], capfd)
+    assert code == 2
+    assert err.splitlines() == [f"ecsv-recon: error: {example_copy / 'calib.txt'}: right projection row has a value "
+                                "out of range (1e+300; a pixel focal length or f * baseline is below 1e+09)"], err
+
+
+def test_numpy_warnings_of_a_command_are_not_printed(example_copy, capfd, monkeypatch):
+    """Whatever a library warns while a command runs stays off the terminal."""
+    import warnings
+
+    import ecsv_recon.io.readers as readers
+
+    real = readers.open_sequence
+
+    def noisy(*a, **k):
+        np.float64(1e300) * np.float64(1e300)  # RuntimeWarning: overflow encountered
+        warnings.warn("a library's own warning")
+        return real(*a, **k)
+
+    monkeypatch.setattr(readers, "open_sequence", noisy)
+    (example_copy / "times.txt").write_text("x\n")
+    code, err = _fd_error(["info", str(example_copy)], capfd)
+    assert code == 2 and err.splitlines() == [f"ecsv-recon: error: {example_copy / 'times.txt'}: timestamps are "
+                                              "not numeric"], err
+
+
+def _truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.unlink()  # a link into the example: replace it, never write through it
+    path.write_bytes(data[: len(data) // 2])
+
+
+def test_truncated_png_gives_one_line_without_libpng_noise(example_copy, capfd):
+    frame = example_copy / "image_l" / "000013.png"
+    _truncate(frame)
+    code, err = _fd_error(["info", str(example_copy)], capfd)
+    assert code == 2
+    assert err.splitlines() == [f"ecsv-recon: error: {frame}: not a readable image (corrupt, truncated or not an "
+                                "image)"], err
+    # the noise is real: with --debug (no diverting) libpng's own line is there
+    with pytest.raises(Exception):
+        main(["--debug", "info", str(example_copy)])
+    assert "libpng error" in capfd.readouterr().err
+
+
+def test_info_decodes_every_frame(example_copy, capsys):
+    """A truncated frame is reported by ``info`` (it used to read only frame 0 and the three
+    frames of the stereo-order check: 0, 10 and 19 here)."""
+    frame = example_copy / "image_r" / "000013.png"
+    _truncate(frame)
+    line = _expect_error(["info", str(example_copy)], "not a readable image", capsys)
+    assert str(frame) in line
+    main(["info", str(example_copy), "--no-check-frames"])  # the old behaviour: frame 0 only
+    assert "frames     20" in capsys.readouterr().out
+
+
+def test_colour_frame_among_grey_ones(example_copy, capsys):
+    frame = example_copy / "image_l" / "000007.png"
+    img = cv2.imread(str(frame), cv2.IMREAD_UNCHANGED)
+    frame.unlink()
+    cv2.imwrite(str(frame), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    line = _expect_error(["info", str(example_copy)], "left view is colour but the first frame is grey", capsys)
+    assert str(frame) in line

@@ -87,3 +87,33 @@ def validate_stereo_order(seq: StereoSequence, frames: int = 3, max_dy: float = 
             where,
         )
     return warnings
+
+
+def check_frames(seq: StereoSequence) -> int:
+    """Decode every stereo pair of ``seq`` (sizes checked against the rig); return the count.
+
+    Raises:
+        InputError: the first frame that is missing, truncated, not an image, of another
+            size than the sequence's, or grey where the first frame is colour (or the
+            other way round), named in the message.
+    """
+    channels = None
+    for i in range(len(seq)):
+        frame = seq.frame(i)
+        for side, img in (("left", frame.left), ("right", frame.right)):
+            c = 1 if img.ndim == 2 else img.shape[2]
+            if channels is None:
+                channels = c
+            elif c != channels:
+                def kind(k: int) -> str:
+                    return "grey" if k == 1 else "colour"
+
+                raise InputError(f"{side} view is {kind(c)} but the first frame is {kind(channels)}: a sequence's "
+                                 "frames must all be grey or all colour", _describe(seq, i, side))
+    return len(seq)
+
+
+def _describe(seq: StereoSequence, index: int, side: str) -> str:
+    """The file of one view of frame ``index`` where the source has files, else its description."""
+    paths = getattr(seq.source, f"{side}_paths", None)
+    return str(paths[index]) if paths is not None else seq.source.describe(index)

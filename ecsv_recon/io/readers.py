@@ -28,10 +28,13 @@ from ..rig import StereoRig
 from ..sequence import ImagePairSource, StereoSequence
 from ..traj.io import read_kitti_poses, read_timestamps
 from .images import IMAGE_SUFFIXES, read_image
+from .text import read_text
 
 LAYOUTS = ("kitti", "plain", "euroc", "generic", "video")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm")
 DEFAULT_FPS = 10.0
+#: larger numbers in a calibration are a typo or a corrupt file (fx of 1e4 px times a 10 m baseline is 1e5)
+MAX_CALIB_VALUE = 1e9
 
 
 def open_sequence(root: str | Path, layout: str | None = None) -> StereoSequence:
@@ -119,7 +122,7 @@ def _read_calib_rows(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise InputError("calibration file not found", path)
     rows: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, "calibration file").splitlines(), 1):
         if not line.strip():
             continue
         label, _, rest = line.partition(":")
@@ -140,6 +143,9 @@ def _rig_from_projections(P_left: np.ndarray, P_right: np.ndarray, size: tuple[i
             raise InputError(f"{name} projection row has {P.size} numbers, expected 12", path)
         if not np.all(np.isfinite(P)):
             raise InputError(f"{name} projection row contains NaN or inf", path)
+        if np.abs(P).max() > MAX_CALIB_VALUE:
+            raise InputError(f"{name} projection row has a value out of range ({np.abs(P).max():g}; a pixel focal "
+                             f"length or f * baseline is below {MAX_CALIB_VALUE:g})", path)
     P_left, P_right = P_left.reshape(3, 4), P_right.reshape(3, 4)
     K = P_left[:, :3].copy()
     if K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -220,9 +226,23 @@ def _open_plain(root: Path) -> StereoSequence:
                           notes=notes)
 
 
+def _load_rig(path: Path) -> StereoRig:
+    if path.is_file():
+        read_text(path, "rig file")  # a binary file: one clear line, not a decoder traceback
+    rig = StereoRig.load(path)
+    for name, M in (("left K", rig.K_left), ("right K", rig.K_right), ("T_right_left", rig.T_rl)):
+        if np.abs(M).max() > MAX_CALIB_VALUE:
+            raise InputError(f"{name} has a value out of range ({np.abs(M).max():g} > {MAX_CALIB_VALUE:g})", path)
+    return rig
+
+
 def _open_generic(root: Path) -> StereoSequence:
-    rig = StereoRig.load(root / "rig.yaml")
+    rig = _load_rig(root / "rig.yaml")
     source = _image_pairs(root / "left", root / "right")
+    size = _first_frame_size(source)
+    if size != (rig.width, rig.height):
+        raise InputError(f"image_size {rig.width}x{rig.height} differs from the frames' {size[0]}x{size[1]} "
+                         f"({source.left_paths[0].name})", root / "rig.yaml")
     n = len(source)
     times, notes = _timestamps(root / "times.txt", n)
     depth_dir = root / "depth"
@@ -245,7 +265,7 @@ def _open_generic(root: Path) -> StereoSequence:
 def _load_euroc_yaml(path: Path) -> dict:
     if not path.is_file():
         raise InputError("sensor file not found", path)
-    text = "\n".join(l for l in path.read_text().splitlines() if not l.startswith("%"))
+    text = "\n".join(l for l in read_text(path, "sensor file").splitlines() if not l.startswith("%"))
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -271,7 +291,7 @@ def _euroc_camera(cam_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, tu
     if not csv.is_file():
         raise InputError("frame list not found", csv)
     stamps, paths = [], []
-    for lineno, line in enumerate(csv.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(csv, "frame list").splitlines(), 1):
         if not line.strip() or line.startswith("#"):
             continue
         parts = [p.strip() for p in line.split(",")]
@@ -420,7 +440,7 @@ def _count_frames(path: Path) -> tuple[int, float]:
 
 
 def _open_video(root: Path) -> StereoSequence:
-    rig = StereoRig.load(root / "rig.yaml")
+    rig = _load_rig(root / "rig.yaml")
     videos = sorted(p for p in root.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
     by_stem = {p.stem.lower(): p for p in videos}
     if "left" in by_stem and "right" in by_stem:

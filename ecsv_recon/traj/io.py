@@ -226,13 +226,13 @@ def read_timestamps(path: str | Path, expected: int | None = None) -> np.ndarray
     ``expected``: the number of frames (or pose rows) they belong to; another count is an
     :class:`InputError`.
     """
+    from ..io.text import read_text
+
     path = Path(path)
     try:
-        t = np.array([float(x) for x in path.read_text().split()], dtype=np.float64)
+        t = np.array([float(x) for x in read_text(path, "times file").split()], dtype=np.float64)
     except ValueError:
         raise InputError("timestamps are not numeric", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read timestamps ({exc})", path) from None
     if expected is not None and t.size != expected:
         raise InputError(f"has {t.size} timestamps but the sequence has {expected} frames", path)
     if not np.all(np.isfinite(t)):
