@@ -60,20 +60,25 @@ def _handler(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
     raise Interrupted(signum)
 
 
+_previous: dict[int, object] = {}
+
+
 def install() -> None:
     """Route SIGINT and SIGTERM to :class:`Interrupted` (main thread only; else a no-op)."""
     _state.reset()
     if threading.current_thread() is not threading.main_thread():
         return
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        _previous[sig] = signal.signal(sig, _handler)
 
 
 def uninstall() -> None:
-    """Restore Python's default handlers (for in-process callers such as the tests)."""
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    """Put back the handlers :func:`install` replaced (for in-process callers such as tests)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    while _previous:
+        sig, old = _previous.popitem()
+        signal.signal(sig, old if old is not None else signal.SIG_DFL)
 
 
 def note_start(stage: str, total: int | None = None) -> None:

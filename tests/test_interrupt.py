@@ -167,3 +167,34 @@ def test_keyboard_interrupt_in_process_is_not_success(monkeypatch, tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["ecsv-recon: interrupted by SIGINT before the first stage started; completed outputs are kept, "
                    "rerun the same command to resume"], err
+
+
+def test_handlers_are_put_back_after_an_in_process_call(tmp_path, capsys):
+    def mine(signum, frame):
+        pass
+
+    old_int, old_term = signal.signal(signal.SIGINT, mine), signal.signal(signal.SIGTERM, mine)
+    try:
+        with pytest.raises(SystemExit):
+            main(["info", str(tmp_path / "missing")])
+        assert signal.getsignal(signal.SIGINT) is mine and signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+
+
+def test_sigterm_in_process_gives_143(monkeypatch, tmp_path, capsys):
+    """The handler itself: SIGTERM raised inside a command (in this process) ends it with 143."""
+    import ecsv_recon.io.readers as readers
+
+    def term(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises before this ends
+        raise AssertionError("SIGTERM was not handled")
+
+    monkeypatch.setattr(readers, "open_sequence", term)
+    t0 = time.monotonic()
+    with pytest.raises(SystemExit) as exc:
+        main(["info", str(tmp_path)])
+    assert exc.value.code == 143 and time.monotonic() - t0 < 4
+    assert capsys.readouterr().err.startswith("ecsv-recon: interrupted by SIGTERM before the first stage started;")
