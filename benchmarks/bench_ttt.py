@@ -43,20 +43,20 @@ def _model(args):
 
 
 def _series_metrics(seq, depths, size, T_wc, cache, gt=None):
-    from ecsv_recon.ttt.stage import evaluate_depth_series
+    from ecsv_recon.ttt.evaluate import evaluate_depth_series
 
     return evaluate_depth_series(seq, depths, size, T_wc, cache, gt_depths=gt)
 
 
 def _after_depths(model, seq, cfg):
-    from ecsv_recon.ttt.trainer import infer_depth
+    from ecsv_recon.ttt.infer import infer_depth
 
     return [d for d, _ in infer_depth(model, seq, cfg.size, device=cfg.device, min_disparity=cfg.min_disparity)]
 
 
 def _ttt_config(args, **run):
     """The TTT settings of the command line (384x112), plus those of one run (``run``)."""
-    from ecsv_recon.ttt.trainer import TTTConfig
+    from ecsv_recon.ttt.config import TTTConfig
 
     return TTTConfig(size=(384, 112), device=args.device, flow_scale=args.flow_scale, lr=args.lr,
                      lr_schedule=args.lr_schedule, frame_losses_every_step=args.frame_losses_every_step,
@@ -67,7 +67,7 @@ def _ttt_config(args, **run):
 
 def kitti_part(args, work: Path) -> dict:
     from ecsv_recon.io.readers import open_sequence
-    from ecsv_recon.ttt.trainer import ttt_flow_cache
+    from ecsv_recon.ttt.plan import ttt_flow_cache
     from ecsv_recon.ttt.trainer import run_ttt
 
     seq = open_sequence(KITTI)
@@ -132,7 +132,7 @@ def synth_part(args, work: Path) -> dict:
     from ecsv_recon.geometry import resize_nearest
     from ecsv_recon.metrics.depth import edge_survival
     from ecsv_recon.synth import get_preset, render_sequence
-    from ecsv_recon.ttt.trainer import ttt_flow_cache
+    from ecsv_recon.ttt.plan import ttt_flow_cache
     from ecsv_recon.ttt.trainer import run_ttt
 
     # rendered at twice the working size, as a camera delivers more pixels than TTT uses
@@ -183,7 +183,7 @@ def synth_part(args, work: Path) -> dict:
 
 
 def main() -> None:
-    from ecsv_recon.ttt.trainer import TTTConfig
+    from ecsv_recon.ttt.config import TTTConfig
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--epochs", type=int, default=20)

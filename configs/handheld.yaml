@@ -1,7 +1,6 @@
 # Slow hand-held rigs: small baseline, short range, small motion between frames.
 ingest:
-  width: null           # keep the source size
-  height: null
+  max_pixels: 43008     # aspect kept; null keeps the source size
 poses:
   backend: orbslam3
 depth:

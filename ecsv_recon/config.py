@@ -24,6 +24,7 @@ from typing import Any, Union
 import yaml
 
 from .errors import ConfigError
+from .ttt.config import TTTConfig
 
 
 @dataclass
@@ -39,9 +40,14 @@ class IngestConfig:
     stride: int = 1
     """Take every stride-th frame."""
     width: int | None = None
-    """Processing width in pixels (None = source width). Depth, TTT and fusion run at this size."""
+    """Processing width in pixels (None: from ``height`` and the source aspect, or from
+    ``max_pixels``). Depth, TTT and fusion run at this size."""
     height: int | None = None
-    """Processing height in pixels (None = source height)."""
+    """Processing height in pixels (None: from ``width`` and the source aspect, or from ``max_pixels``)."""
+    max_pixels: int | None = 43008
+    """Without width and height: the source size scaled down, aspect kept, to at most this many
+    pixels (43008 = 384 x 112, the paper's KITTI working area, where TTT takes ~10 s per frame
+    on 2 CPU cores); None keeps the source size."""
 
 
 @dataclass
@@ -49,7 +55,9 @@ class PosesConfig:
     """Camera poses."""
 
     backend: str = "orbslam3"
-    """orbslam3, colmap-rig, or gt (the sequence's ground truth)."""
+    """orbslam3, colmap-rig, colmap, gt (the sequence's ground truth) or file (``file``)."""
+    file: str | None = None
+    """Trajectory file (TUM, KITTI or EuRoC; camera-to-world of the left camera) for backend file."""
     source_resolution: bool = True
     """Estimate poses on the source-resolution frames (True) or on the processing-size ones."""
     options: dict[str, Any] = field(default_factory=dict)
@@ -81,11 +89,16 @@ class DepthConfig:
 
 
 @dataclass
-class TTTSection:
-    """Test-time training. Every key besides ``enabled`` maps onto ``ecsv_recon.ttt.TTTConfig``."""
+class TTTSection(TTTConfig):
+    """Test-time training: ``enabled`` and every setting of :class:`ecsv_recon.ttt.config.TTTConfig`
+    (defaults included, so they are in ``config.yaml`` and in the ``ttt`` stage's key).
+    ``size`` None is the processing size of the run; ``device`` is the networks' device."""
 
     enabled: bool = True
-    params: dict[str, Any] = field(default_factory=dict)
+
+    def trainer_config(self) -> TTTConfig:
+        """The trainer's settings (this section without ``enabled``), validated."""
+        return TTTConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(TTTConfig)}).validate()
 
 
 @dataclass
@@ -146,8 +159,10 @@ class ExportConfig:
     mesh_formats: list[str] = field(default_factory=lambda: ["ply"])
     """Mesh files: any of ply, obj, glb."""
     depth: bool = True
-    """Per-frame depth files of the final depth in ``export/depth/`` (EXR with the consistency
-    score as confidence, 16-bit mm PNG, PFM disparity, preview; named by source frame index)."""
+    """Per-frame depth files of the final depth in ``export/depth/`` (EXR with the left-right
+    confidence, 16-bit mm PNG, PFM disparity, preview; named by source frame index)."""
+    depth_npy: bool = False
+    """Also write ``export/depth/SSSSSS.npy`` (float32 metres)."""
     colmap: bool = True
     colmap_max_points: int = 500_000
     """At most this many consistent-cloud points go into ``points3D.txt`` (uniform sample)."""
@@ -198,8 +213,10 @@ def preset_path(name_or_path: str | Path) -> Path:
     return Path(str(cand))
 
 
-def load_config(preset: str | Path | None = None, overrides: list[str] | None = None) -> Config:
-    """Defaults, then the preset file (name or path), then ``key=value`` overrides.
+def load_config(preset: str | Path | None = None, overrides: list[str] | None = None,
+                overrides_source: str = "override") -> Config:
+    """Defaults, then the preset file (name or path), then ``key=value`` overrides
+    (``overrides_source`` names where they came from in error messages, e.g. a CLI flag).
 
     Raises:
         ConfigError: unreadable YAML, unknown key, wrong type (naming key and source).
@@ -217,24 +234,25 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
         cfg = merge(cfg, data, source=str(path))
         cfg.preset = str(preset)
     for item in overrides or []:
-        cfg = apply_override(cfg, item)
+        cfg = apply_override(cfg, item, overrides_source)
+    cfg.ttt.trainer_config()  # a bad TTT setting fails here, before any stage runs
     return cfg
 
 
-def apply_override(cfg: Config, item: str) -> Config:
+def apply_override(cfg: Config, item: str, source: str = "override") -> Config:
     """Apply one ``section.key=value`` override (value parsed as YAML)."""
     if "=" not in item:
-        raise ConfigError(f"override '{item}' must look like section.key=value", "--set")
+        raise ConfigError(f"override '{item}' must look like section.key=value", source)
     key, raw = item.split("=", 1)
     key = key.strip()
     value = _parse_scalar(raw)
     parts = key.split(".")
     if len(parts) < 2:
-        raise ConfigError(f"override key '{key}' must be section.key (e.g. fusion.voxel_size)", "--set")
+        raise ConfigError(f"override key '{key}' must be section.key (e.g. fusion.voxel_size)", source)
     nested: Any = value
     for p in reversed(parts):
         nested = {p: nested}
-    return merge(cfg, nested, source="--set")
+    return merge(cfg, nested, source=source)
 
 
 def _parse_scalar(raw: str) -> Any:
@@ -263,11 +281,7 @@ def merge(cfg: Config, data: dict, source: str) -> Config:
             continue
         if not isinstance(values, dict):
             raise ConfigError(f"section '{section}' must be a mapping", source)
-        current = getattr(out, section)
-        if section == "ttt":
-            setattr(out, section, _merge_ttt(current, values, source))
-        else:
-            setattr(out, section, _merge_section(current, values, section, source))
+        setattr(out, section, _merge_section(getattr(out, section), values, section, source))
     return out
 
 
@@ -281,61 +295,6 @@ def _merge_section(obj: Any, values: dict, section: str, source: str) -> Any:
             raise ConfigError(f"unknown key '{full}' (known: {', '.join(sorted(names))})", source)
         updates[key] = check_type(value, hints[key], full, source)
     return dataclasses.replace(obj, **updates)
-
-
-def _merge_ttt(obj: TTTSection, values: dict, source: str) -> TTTSection:
-    params = dict(obj.params)
-    enabled = obj.enabled
-    known = ttt_config_fields()
-    for key, value in values.items():
-        full = f"ttt.{key}"
-        if key == "enabled":
-            enabled = check_type(value, bool, full, source)
-        elif key == "params" and isinstance(value, dict):  # as written by resolved_dict
-            for k, v in value.items():
-                params[k] = _check_ttt_key(k, v, known, source)
-        else:
-            params[key] = _check_ttt_key(key, value, known, source)
-    return TTTSection(enabled, params)
-
-
-def _check_ttt_key(key: str, value: Any, known: dict[str, Any] | None, source: str) -> Any:
-    if known is None:  # the TTT module does not define TTTConfig (yet): keep as given
-        return value
-    if key not in known:
-        raise ConfigError(f"unknown key 'ttt.{key}' (known: enabled, {', '.join(sorted(known))})", source)
-    return check_type(value, known[key], f"ttt.{key}", source)
-
-
-def ttt_config_fields() -> dict[str, Any] | None:
-    """Field name -> type of ``ecsv_recon.ttt.TTTConfig``, or None when it does not exist."""
-    try:
-        from . import ttt
-
-        cls = getattr(ttt, "TTTConfig", None)
-    except Exception:  # noqa: BLE001 - a broken optional module must not break config loading
-        return None
-    if cls is None or not dataclasses.is_dataclass(cls):
-        return None
-    try:
-        hints = typing.get_type_hints(cls)
-    except Exception:  # noqa: BLE001
-        hints = {}
-    return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(cls)}
-
-
-def make_ttt_config(section: TTTSection) -> Any:
-    """``ecsv_recon.ttt.TTTConfig(**section.params)``.
-
-    Raises:
-        ConfigError: the TTT module has no TTTConfig.
-    """
-    from . import ttt
-
-    cls = getattr(ttt, "TTTConfig", None)
-    if cls is None:
-        raise ConfigError("ecsv_recon.ttt.TTTConfig is not available in this build; run with --no-ttt")
-    return cls(**section.params)
 
 
 def check_type(value: Any, tp: Any, key: str, source: str) -> Any:
@@ -410,9 +369,16 @@ def _type_name(tp: Any) -> str:
 
 
 def to_dict(cfg: Config) -> dict:
-    """Plain-data form of a config (what ``config.yaml`` in a run dir holds)."""
-    d = dataclasses.asdict(cfg)
-    return d
+    """Plain-data form of a config (what ``config.yaml`` in a run dir holds; tuples as lists)."""
+    return _plain(dataclasses.asdict(cfg))
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
 
 
 def from_dict(data: dict, source: str) -> Config:

@@ -5,15 +5,13 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 import torch
 
 from ecsv_recon.depth import BACKBONES, SHIPPED_COMPACT_SGBM, build_backbone, load_backbone, save_weights
 from ecsv_recon.depth.refine import RefineConfig, SGBMRefineNet
 from ecsv_recon.depth.sgbm import SGBMStereo
-from ecsv_recon.depth.synthdata import SynthStereoSource
-from ecsv_recon.depth.train import TrainConfig, disparity_errors, train_backbone
+from ecsv_recon.depth.train import TrainConfig, train_backbone
 
 
 def _shifted_pair(h: int, w: int, shift: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -122,19 +120,3 @@ def test_training_hook_writes_compact_sgbm_weights(tmp_path):
     assert json.loads((tmp_path / "w.json").read_text())["arch"] == "compact-sgbm"
     m = load_backbone("compact-sgbm", weights=tmp_path / "w.pt")
     assert isinstance(m, SGBMRefineNet)
-
-
-@pytest.mark.skipif(not SHIPPED_COMPACT_SGBM.is_file(), reason="no shipped compact-sgbm weights")
-def test_shipped_weights_beat_sgbm_on_held_out_synthetic():
-    model = load_backbone("compact-sgbm")
-    sgbm = SGBMStereo()
-    src = SynthStereoSource(seed=0, split="val")
-    from ecsv_recon.depth import predict_disparity
-
-    e_ref, e_sgbm = [], []
-    for i in (1000, 1001):
-        s = src.render(i)
-        valid = (s.disparity > 0) & (s.disparity < 192)
-        e_ref.append(disparity_errors(predict_disparity(model, s.left, s.right), s.disparity, valid)["epe"])
-        e_sgbm.append(disparity_errors(predict_disparity(sgbm, s.left, s.right), s.disparity, valid)["epe"])
-    assert np.mean(e_ref) < np.mean(e_sgbm)

@@ -56,7 +56,7 @@ def test_wrong_type_in_file_names_key_and_file(tmp_path):
 ])
 def test_bad_overrides(item, needle):
     with pytest.raises(ConfigError) as exc:
-        apply_override(Config(), item)
+        apply_override(Config(), item, "--set")
     assert needle in str(exc.value) and "--set" in str(exc.value)
 
 
@@ -79,11 +79,10 @@ def test_round_trip_through_yaml():
 
 
 def test_ttt_section_maps_onto_ttt_config():
-    from ecsv_recon.config import make_ttt_config
     from ecsv_recon.ttt import TTTConfig
 
     cfg = load_config("kitti", ["ttt.epochs=3", "ttt.losses=[lr, t]", "ttt.lr=1e-4", "ttt.pairs=hierarchical"])
-    t = make_ttt_config(cfg.ttt)
+    t = cfg.ttt.trainer_config()
     assert isinstance(t, TTTConfig)
     assert (t.epochs, t.losses, t.lr, t.pairs) == (3, ("lr", "t"), 1e-4, "hierarchical")
     assert t.w_ms == TTTConfig().w_ms  # untouched keys keep the TTT module's defaults
@@ -91,3 +90,18 @@ def test_ttt_section_maps_onto_ttt_config():
         load_config(None, ["ttt.epoch=3"])
     with pytest.raises(ConfigError, match="ttt.epochs.*integer"):
         load_config(None, ["ttt.epochs=many"])
+
+
+def test_ttt_defaults_are_in_config_yaml_and_typed():
+    """Every TTT setting, default or not, is written to config.yaml and read back typed."""
+    from dataclasses import fields
+
+    from ecsv_recon.ttt import TTTConfig
+
+    data = yaml.safe_load(dump_yaml(load_config(None)))
+    assert set(data["ttt"]) == {f.name for f in fields(TTTConfig)} | {"enabled"}
+    assert data["ttt"]["lr"] == TTTConfig().lr and data["ttt"]["losses"] == list(TTTConfig().losses)
+    back = from_dict(data, "config.yaml")
+    assert back.ttt.losses == TTTConfig().losses and back.ttt.scales == TTTConfig().scales
+    with pytest.raises(ConfigError, match="ttt.losses"):
+        load_config(None, ["ttt.losses=7"])

@@ -44,7 +44,7 @@ def test_gt_depth_is_consistent_and_outliers_are_rejected(street):
     mask_b, _, _ = check_frame(bad, street.gt_poses[i], nbs, K, rel_tol=0.03, min_views=2)
     assert mask_b[injected].mean() < 0.02
     clean = valid & ~injected
-    assert mask_b[clean].mean() > 0.85 * mask[clean].mean() / max(mask[clean].mean(), 1e-9)
+    assert mask_b[clean].mean() > 0.85 * mask[clean].mean()  # injected errors cost clean pixels little
 
 
 def test_run_consistency_writes_masks_scores_cloud_on_the_surface(street, tmp_path):

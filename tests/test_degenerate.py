@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
-import pytest
 
 from ecsv_recon.config import load_config
 from ecsv_recon.geometry import make_pose
@@ -60,5 +60,8 @@ def test_tracking_gap_is_flagged_segmented_and_reported(tmp_path):
     rows = states["frames"] if isinstance(states, dict) else states
     assert all(not r["valid"] for r in rows[10:14])
     report = (tmp_path / "run" / "report.md").read_text()
-    assert "tracking lost" in report and "10-1" in report
+    lost = re.search(r"tracking lost \(no pose, not fused\) for frames ([0-9, -]+):", report)
+    assert lost, report
+    spans = [tuple(map(int, s.split("-"))) if "-" in s else (int(s), int(s)) for s in lost.group(1).split(", ")]
+    assert any(a <= 10 and 13 <= b for a, b in spans), spans  # the black frames 10-13 are in a lost range
     assert summary.mesh_vertices > 0

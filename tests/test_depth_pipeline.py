@@ -1,56 +1,109 @@
-"""The depth stage end to end: run folder files, eval-depth before/after, CLI."""
+"""``ecsv-recon depth``: the pipeline's stages up to the depth export, in the run folder that
+``fuse`` continues; TTT settings in the stage key; eval-depth on the run; CLI errors."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
+import yaml
+from ecsv_recon_cli.main import app
+from typer.testing import CliRunner
 
+from ecsv_recon.config import TTTSection, load_config
 from ecsv_recon.export.depth import read_depth_exr, read_pfm
 from ecsv_recon.io.readers import open_sequence
-from ecsv_recon.ttt.stage import evaluate_depth_run, run_depth_stage
-from ecsv_recon.ttt.trainer import TTTConfig
-
-from test_ttt_trainer import StandIn
+from ecsv_recon.pipeline import run_pipeline
+from ecsv_recon.ttt.evaluate import evaluate_depth_run
 
 SIZE = (104, 32)
+RUN_FLAGS = ["--poses", "gt", "--size", "104x32", "--epochs", "1", "--set", "ttt.lr=0.01"]
+SAME_CONFIG = ["poses.backend=gt", "ingest.width=104", "ingest.height=32", "ttt.epochs=1", "ttt.lr=0.01"]
 
 
-def test_stage_with_ttt_and_eval(short_street, tmp_path):
-    seq = open_sequence(short_street)
-    cfg = TTTConfig(epochs=1, size=SIZE, lr=1e-2, seed=1)
-    res = run_depth_stage(seq, tmp_path, StandIn(), cfg, seq.gt_poses, poses_source="gt")
-    assert res.ttt_result is not None and len(res.ttt_result.epochs) == 1
+@pytest.fixture(scope="module")
+def depth_run(short_street, tmp_path_factory):
+    run = tmp_path_factory.mktemp("depth") / "run"
+    r = CliRunner().invoke(app, ["depth", str(short_street), "-o", str(run), *RUN_FLAGS])
+    assert r.exit_code == 0, r.output
+    return short_street, run
+
+
+def _status(summary) -> dict[str, str]:
+    return {s.name: s.status for s in summary.stages}
+
+
+def test_depth_writes_the_pipeline_layout(depth_run):
+    seq_dir, run = depth_run
+    rig = open_sequence(run / "input").rig
+    assert (rig.width, rig.height) == SIZE
     for i in (0, 11):
-        ch = read_depth_exr(tmp_path / "depth" / f"{i:06d}.exr")
-        assert set(ch) == {"Z", "confidence"} and ch["Z"].shape == (32, 104)
-        assert 0 <= ch["confidence"].min() and ch["confidence"].max() <= 1 and ch["confidence"].max() > 0
-        disp = read_pfm(tmp_path / "depth" / f"{i:06d}.pfm")
-        rig = seq.rig.scaled(*SIZE)
-        assert np.allclose(ch["Z"], rig.focal * rig.baseline / disp, rtol=1e-4)
-        assert (tmp_path / "depth" / f"{i:06d}.png").is_file()
-        assert (tmp_path / "depth_before" / f"{i:06d}.npy").is_file()
-    assert (tmp_path / "depth" / "preview.mp4").stat().st_size > 1000
-    meta = json.loads((tmp_path / "depth_meta.json").read_text())
-    assert meta["ttt"] and meta["size"] == list(SIZE) and len(meta["epochs"]) == 1
-    m = evaluate_depth_run(tmp_path)
-    for part in ("before", "after"):
-        for k in ("photometric_l1", "photometric_l2", "temporal_inconsistency", "gt_abs_rel", "gt_delta_exceed_1"):
-            assert np.isfinite(m[part][k]), (part, k)
-        assert m[part]["gt_delta_acc_1"] == pytest.approx(1 - m[part]["gt_delta_exceed_1"])
-    assert (tmp_path / "depth_metrics.json").is_file()
+        ch = read_depth_exr(run / "export" / "depth" / f"{i:06d}.exr")
+        assert set(ch) == {"Z", "confidence"} and ch["Z"].shape == (SIZE[1], SIZE[0])
+        assert ch["confidence"].min() >= 0 and ch["confidence"].max() <= 1
+        assert (ch["confidence"] > 0.5).mean() > 0.3  # most pixels agree with the left-right flow
+        after = np.load(run / "depth" / "ttt" / f"{i:06d}.npy")
+        assert np.allclose(ch["Z"], after, rtol=1e-6)
+        disp = read_pfm(run / "export" / "depth" / f"{i:06d}.pfm")
+        assert np.allclose(ch["Z"][after > 0], rig.focal * rig.baseline / disp[after > 0], rtol=1e-4)
+        assert (run / "export" / "depth" / f"{i:06d}.png").is_file()
+    assert (run / "export" / "depth" / "preview.mp4").stat().st_size > 1000
+    # D^0 is computed once, by the depth stage; TTT read it from there
+    assert (run / "depth" / "initial" / "000011.npy").is_file() and not (run / "ttt" / "d0.npy").exists()
+    # the TTT values used are in config.yaml, defaults included
+    used = yaml.safe_load((run / "config.yaml").read_text())["ttt"]
+    assert used["epochs"] == 1 and used["lr"] == 0.01 and used["w_a"] == TTTSection().w_a
+    assert not (run / "mesh.ply").exists()
+
+
+def test_fuse_continues_a_depth_run(depth_run):
+    seq_dir, run = depth_run
+    s = run_pipeline(seq_dir, run, load_config(None, SAME_CONFIG + ["export.report=false"]))
+    st = _status(s)
+    assert [st[k] for k in ("ingest", "poses", "flow", "depth", "ttt", "depth_export")] == ["cached"] * 6
+    assert st["consistency"] == st["fusion"] == st["export"] == "ran"
+    assert (run / "mesh.ply").stat().st_size > 0
+
+
+def test_eval_depth_matches_an_independent_abs_rel(depth_run):
+    _, run = depth_run
+    m = evaluate_depth_run(run)
+    assert m["ttt"] and set(m) >= {"before", "after", "ratio_after_before"}
+    for part, kind in (("before", "initial"), ("after", "ttt")):
+        assert np.isfinite(m[part]["photometric_l1"]) and np.isfinite(m[part]["temporal_inconsistency"])
+        num = den = 0.0
+        for i in range(12):
+            d = np.load(run / "depth" / kind / f"{i:06d}.npy")
+            g = np.load(run / "input" / "depth" / f"{i:06d}.npy")
+            ok = np.isfinite(g) & (g > 0) & np.isfinite(d) & (d > 0)
+            num += float((np.abs(d[ok] - g[ok]) / g[ok]).sum())
+            den += ok.sum()
+        assert m[part]["gt_abs_rel"] == pytest.approx(num / den, rel=1e-6)
+    assert json.loads((run / "depth_metrics.json").read_text())["after"]["gt_abs_rel"] == m["after"]["gt_abs_rel"]
+
+
+def test_a_changed_ttt_default_reruns_the_ttt_stage(tiny_seq, tmp_path, monkeypatch):
+    """TTT defaults are part of the stage key: changing one (not an override) reruns TTT."""
+    over = ["poses.backend=gt", "ttt.epochs=1", "ingest.width=80", "ingest.height=60", "export.report=false",
+            "export.depth=false"]
+    run = tmp_path / "run"
+    assert _status(run_pipeline(tiny_seq, run, load_config(None, over)))["ttt"] == "ran"
+    names = [f.name for f in dataclasses.fields(TTTSection)]
+    defaults = list(TTTSection.__init__.__defaults__)
+    defaults[names.index("w_c")] = 2.0 * TTTSection().w_c
+    monkeypatch.setattr(TTTSection.__init__, "__defaults__", tuple(defaults))
+    assert TTTSection().w_c == 2.0
+    st = _status(run_pipeline(tiny_seq, run, load_config(None, over)))
+    assert st["flow"] == st["depth"] == "cached" and st["ttt"] == "ran"
 
 
 def test_cli_sgbm_no_ttt_and_eval(short_street, tmp_path):
-    from typer.testing import CliRunner
-
-    from ecsv_recon_cli.main import app
-
     r = CliRunner().invoke(app, ["depth", str(short_street), "-o", str(tmp_path), "--no-ttt", "--backbone", "sgbm",
-                                 "--size", "104x32"])
+                                 "--size", "104x32", "--poses", "gt"])
     assert r.exit_code == 0, r.output
-    assert (tmp_path / "depth" / "000000.exr").is_file() and not (tmp_path / "depth_before").exists()
+    assert (tmp_path / "export" / "depth" / "000000.exr").is_file() and not (tmp_path / "depth" / "ttt").exists()
     r = CliRunner().invoke(app, ["eval-depth", str(tmp_path), "--json"])
     assert r.exit_code == 0, r.output
     res = json.loads(r.output[r.output.index("{"):])
@@ -59,15 +112,20 @@ def test_cli_sgbm_no_ttt_and_eval(short_street, tmp_path):
     assert "photometric_l1" in r.output and "delta_exceed" in r.output
 
 
-def test_cli_errors(short_street, tmp_path):
+def test_cli_errors(short_street, tmp_path, capsys):
     from ecsv_recon_cli.main import main
 
-    with pytest.raises(SystemExit) as e:
-        main(["depth", str(short_street), "-o", str(tmp_path), "--losses", "lr,zz"])
-    assert e.value.code == 2
-    with pytest.raises(SystemExit) as e:
-        main(["eval-depth", str(tmp_path / "nothing")])
-    assert e.value.code == 2
-    with pytest.raises(SystemExit) as e:
-        main(["depth", str(short_street), "-o", str(tmp_path), "--poses", str(tmp_path / "missing.kitti"), "--backbone", "sgbm", "--no-ttt"])
-    assert e.value.code == 2
+    cases = [
+        (["depth", str(short_street), "-o", str(tmp_path / "a"), "--losses", "lr,zz"], "unknown loss"),
+        (["eval-depth", str(tmp_path / "nothing")], "nothing"),
+        (["depth", str(short_street), "-o", str(tmp_path / "b"), "--poses", str(tmp_path / "missing.kitti")],
+         "missing.kitti"),
+        (["depth", str(short_street), "-o", str(tmp_path / "c"), "--backbone", "sgbm"], "--no-ttt"),
+    ]
+    for argv, text in cases:
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2, argv
+        err = capsys.readouterr().err
+        assert text in err and err.count("\n") == 1, (argv, err)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "c").exists()

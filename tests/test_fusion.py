@@ -102,8 +102,6 @@ def test_gt_depth_and_poses_give_fscore_above_0_9(street, voxel):
     res = fuse_frames(((seq.gt_depth(i), seq.frame(i).left, seq.gt_poses[i]) for i in range(len(seq))), K, params)
     gt_pts = observed_gt_points((seq.gt_depth(i) for i in range(len(seq))), seq.gt_poses, K, 12.0, voxel)
     s = score_mesh(res.mesh, gt_mesh, gt_pts, 2 * voxel, n_samples=30_000)
-    print(f"GT depth, voxel {voxel}: P={s.precision:.3f} R={s.recall:.3f} F={s.fscore:.3f} "
-          f"Chamfer={s.chamfer:.4f} m")
     assert s.fscore >= 0.9
     assert s.chamfer < 1.5 * voxel
     assert res.mesh.has_vertex_colors()
@@ -130,6 +128,4 @@ def test_sgbm_depth_reports_numbers(street):
     res = fuse_frames(((masked[i], seq.frame(i).left, seq.gt_poses[i]) for i in range(len(seq))), K, params)
     gt_pts = observed_gt_points((seq.gt_depth(i) for i in range(len(seq))), seq.gt_poses, K, 12.0, voxel)
     s = score_mesh(res.mesh, gt_mesh, gt_pts, 2 * voxel, n_samples=30_000)
-    print(f"SGBM depth, voxel {voxel}: P={s.precision:.3f} R={s.recall:.3f} F={s.fscore:.3f} "
-          f"Chamfer={s.chamfer:.4f} m")
     assert np.isfinite(s.chamfer) and s.precision > 0.5  # SGBM + consistency: accurate where it keeps

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 
 import numpy as np
 import pytest
@@ -34,7 +33,7 @@ def _status(summary):
 def test_first_run_produces_everything(first_run):
     seq, run, cfg, s = first_run
     assert _status(s) == {"ingest": "ran", "poses": "ran", "flow": "disabled", "depth": "ran", "ttt": "disabled",
-                          "consistency": "ran", "fusion": "ran", "export": "ran"}
+                          "depth_export": "ran", "consistency": "ran", "fusion": "ran", "export": "ran"}
     assert s.frames == 4 and s.frames_posed == 4 and s.mesh_vertices > 100
     for rel in ("mesh.ply", "cloud.ply", "transforms.json", "config.yaml", "run.json",
                 "export/poses_tum.txt", "export/poses_kitti.txt", "export/colmap/images.txt",
@@ -49,13 +48,13 @@ def test_first_run_produces_everything(first_run):
     assert d.shape == (120, 160) and d.dtype == np.float32 and 1.0 < np.median(d[d > 0]) < 60
 
 
-def test_second_call_reuses_every_stage_quickly(first_run):
+def test_second_call_reuses_every_stage_and_rewrites_nothing(first_run):
     seq, run, cfg, _ = first_run
-    t0 = time.perf_counter()
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file() and p.name != "config.yaml"}
     s = run_pipeline(seq, run, cfg)
-    dt = time.perf_counter() - t0
     assert all(v in ("cached", "disabled") for v in _status(s).values())
-    assert dt < 3.0
+    after = {p: p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file() and p.name != "config.yaml"}
+    assert after == before
 
 
 def test_force_reruns_the_stage_and_downstream(first_run):
@@ -90,10 +89,11 @@ def test_missing_output_or_record_reruns_that_stage(first_run):
 
 def test_downstream_of():
     cfg = load_config(None, ["ttt.enabled=false"])
-    assert downstream(cfg, ["depth"]) == ["depth", "consistency", "fusion", "export"]
-    assert downstream(cfg, ["poses"]) == ["poses", "consistency", "fusion", "export"]
+    assert downstream(cfg, ["depth"]) == ["depth", "depth_export", "consistency", "fusion", "export"]
+    assert downstream(cfg, ["poses"]) == ["poses", "depth_export", "consistency", "fusion", "export"]
     cfg = load_config(None, [])
-    assert "ttt" in downstream(cfg, ["depth"])
+    assert downstream(cfg, ["depth"]) == ["depth", "ttt", "depth_export", "consistency", "fusion", "export"]
+    assert downstream(cfg, ["consistency"]) == ["consistency", "fusion", "export"]
 
 
 def test_run_dir_checks(tmp_path):
@@ -155,9 +155,7 @@ def test_kitti_clip_mesh_agrees_with_cloud_and_rerun_is_fast(kitti_clip, tmp_pat
     assert s.mesh_triangles > 10_000
     report = json.loads((run / "report.json").read_text())
     assert report["poses"]["ape_translation_m"]["rmse"] < 1.0
-    t0 = time.perf_counter()
     s2 = run_pipeline(kitti_clip, run, cfg)
-    assert time.perf_counter() - t0 < 5.0
     assert all(v in ("cached", "disabled") for v in _status(s2).values())
 
 

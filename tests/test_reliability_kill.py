@@ -96,8 +96,8 @@ def _check(stage: str, sequence: Path, reference: Path, tmp_path: Path) -> None:
     # Open3D's voxel hash map gives no fixed vertex order: match each vertex to its nearest
     dist, _ = cKDTree(ref_verts).query(verts)
     assert dist.max() < 1e-4
-    leftovers = [p for p in (tmp_path / "run").rglob("*") if ".tmp" in p.name]
-    assert not leftovers or all(p.name.startswith(".") for p in leftovers)
+    # the resumed run removed the temporary file(s) the killed one left half-written
+    assert not [p for p in (tmp_path / "run").rglob("*") if ".tmp" in p.name]
 
 
 @pytest.mark.parametrize("stage", ["depth", "ttt", "fusion"])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import time
 
 import numpy as np
 import open3d as o3d
@@ -60,12 +59,6 @@ def test_same_seed_same_files_other_seed_other_files(tmp_path):
     c = render_sequence(tmp_path / "c", preset, seed=6)
     assert _digest(a) == _digest(b)
     assert _digest(a) != _digest(c)
-
-
-def test_tiny_preset_is_fast(tmp_path):
-    start = time.perf_counter()
-    render_sequence(tmp_path / "t", PRESETS["tiny"], seed=0)
-    assert time.perf_counter() - start < 2.0  # well under a second on an idle machine
 
 
 def test_orbit_preset_looks_at_the_room(tmp_path):

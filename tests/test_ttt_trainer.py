@@ -9,7 +9,7 @@ import torch
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.errors import ConfigError
 from ecsv_recon.ttt import TTTConfig, infer_depth, run_ttt
-from ecsv_recon.ttt.trainer import step_lr, ttt_flow_cache
+from ecsv_recon.ttt.plan import step_lr, ttt_flow_cache
 
 
 class StandIn(torch.nn.Module):
@@ -56,7 +56,10 @@ def test_ttt_runs_deterministic_and_lowers_loss(short_street, tmp_path):
     assert r1.temporal_pairs == [(i - 1, i) for i in range(1, 12)]
     assert (tmp_path / "a" / "ttt" / "checkpoint.pt").is_file()
     assert any((tmp_path / "a" / "flow").rglob("lr_000000.npz"))
-    # second run in the same folder reuses the flow cache
+    assert r1.timings["flow_cache_hits"] == 0
+    # a second run in the same folder reads every flow from the cache
+    r3 = run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=0), tmp_path / "a")
+    assert r3.timings["flow_cache_hits"] == 12 + 11  # 12 left-right pairs, 11 temporal pairs
     depth, disp = next(infer_depth(m1, seq, SIZE))
     assert depth.shape == (SIZE[1], SIZE[0]) and depth.dtype == np.float32
     rig = seq.rig.scaled(*SIZE)
@@ -195,7 +198,7 @@ def test_invalid_poses_excluded_and_config_checked(short_street, tmp_path):
     T[5] = np.nan
     r = run_ttt(seq, T, StandIn(), cfg(epochs=1, losses=("t", "lr")), tmp_path)
     assert (4, 5) not in r.temporal_pairs and (5, 6) not in r.temporal_pairs and len(r.temporal_pairs) == 9
-    assert r.notes
+    assert r.notes == ["2 temporal pair(s) dropped: a frame has no pose"]
     from ecsv_recon.errors import ConfigError, InputError
 
     with pytest.raises(ConfigError):
@@ -212,7 +215,7 @@ class Oracle(torch.nn.Module):
 
     def __init__(self, seq, scale: float) -> None:
         super().__init__()
-        from ecsv_recon.ttt.trainer import FrameReader, _to_tensor
+        from ecsv_recon.ttt.data import FrameReader, images_to_tensor as _to_tensor
 
         self.scale = torch.nn.Parameter(torch.tensor(float(scale)))
         frames = FrameReader(seq, None)
@@ -274,7 +277,7 @@ def test_rigid_flow_agreement_keeps_true_motion_and_drops_movers(short_street):
     """The exact rigid flow of GT depth and GT poses passes; a patch moving on its own
     (flow off by 6 px) and a gross under-estimate of a large motion fail."""
     from ecsv_recon.ttt.losses import pixel_grid, reproject
-    from ecsv_recon.ttt.trainer import rigid_flow_agreement
+    from ecsv_recon.ttt.step import rigid_flow_agreement
 
     seq = open_sequence(short_street)
     d = torch.from_numpy(seq.gt_depth(2))[None, None].float()
@@ -297,7 +300,7 @@ def test_rigid_flow_agreement_keeps_true_motion_and_drops_movers(short_street):
 @pytest.mark.parametrize("every", [True, False])
 @pytest.mark.parametrize("per_step", [1, 2, 4])
 def test_epoch_plan_covers_every_pair_and_frame(every, per_step):
-    from ecsv_recon.ttt.trainer import _plan_epoch
+    from ecsv_recon.ttt.plan import plan_epoch as _plan_epoch
 
     n, pairs = 11, [(i - 1, i) for i in range(1, 11)]
     config = TTTConfig(pairs_per_step=per_step, frame_losses_every_step=every)

@@ -101,18 +101,18 @@ def load_backbone(name: str = "compact", weights: Path | None = None, device: st
     spec = BACKBONES[name]
     if not spec.learned:
         if weights is not None:
-            raise UserError(f"backbone '{name}' has no weights; drop --weights", weights)
+            raise UserError(f"backbone '{name}' takes no weights file", weights)
         return build_backbone(name).to(dev).eval()
     path = Path(weights) if weights is not None else spec.shipped_weights
     if path is None:
         raise UserError(
-            f"backbone '{name}' ships without weights: pass weights=PATH (--weights), e.g. the official "
+            f"backbone '{name}' ships without weights: give a weights file, e.g. the official "
             "PSMNet KITTI-2015 checkpoint"
         )
     if not path.is_file():
         if weights is None:
-            flag = "" if name == "compact" else f" --backbone {name}"
-            raise UserError(f"shipped weights of '{name}' are missing; run `ecsv-recon train-backbone {path}{flag}`", path)
+            raise UserError(f"shipped weights of backbone '{name}' are missing (scripts and docs/backbone.md "
+                            "reproduce them)", path)
         raise InputError("weights file not found", path)
     model = _load_weights_file(name, path)
     return model.to(dev).eval()

@@ -1,8 +1,8 @@
 """The end-to-end pipeline: ingest -> poses -> flow -> initial depth -> TTT -> consistency
 -> fusion -> export/report, resumable in a run directory (see ``docs/pipeline.md``)."""
 
+from .artifacts import STAGES
 from .rundir import RunDir
 from .runner import RunSummary, StageReport, run_pipeline
-from .artifacts import STAGES
 
 __all__ = ["RunDir", "RunSummary", "StageReport", "run_pipeline", "STAGES"]

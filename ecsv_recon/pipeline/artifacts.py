@@ -18,7 +18,11 @@ from ..io.atomic import atomic_path
 from ..sequence import StereoSequence
 from .rundir import RunDir
 
-STAGES = ("ingest", "poses", "flow", "depth", "ttt", "consistency", "fusion", "export")
+STAGES = (
+    "ingest", "poses", "flow", "depth", "ttt", "depth_export", "consistency", "fusion", "export",
+)
+DEPTH_STAGES = STAGES[: STAGES.index("depth_export") + 1]
+"""What ``ecsv-recon depth`` runs: the same stages as ``fuse``, up to the depth export."""
 
 
 @dataclass
@@ -59,6 +63,13 @@ def load_input(run: RunDir) -> StereoSequence:
 def depth_path(run: RunDir, kind: str, i: int) -> Path:
     """``RUN/depth/<kind>/NNNNNN.npy`` (kind: ``initial`` or ``ttt``)."""
     return run.path("depth", kind, f"{i:06d}.npy")
+
+
+def load_depth(run: RunDir, kind: str, i: int, min_depth: float = 0.0) -> np.ndarray:
+    """Depth ``(H, W)`` float32 metres of frame ``i`` (kind ``initial`` or ``ttt``), 0 where
+    below ``min_depth`` or not finite (no depth)."""
+    d = np.load(depth_path(run, kind, i))
+    return np.where(np.isfinite(d) & (d >= min_depth), d, 0).astype(np.float32)
 
 
 def save_npy(path: Path, arr: np.ndarray) -> None:

@@ -165,6 +165,15 @@ class RunDir:
         atomic_write_text(self.record_path(stage), json.dumps(rec.to_dict(), indent=1, default=str))
         return rec
 
+    def remove_temporaries(self) -> list[Path]:
+        """Delete the half-written temporary files (``.<stem>.<random>.tmp<suffix>``, see
+        :func:`ecsv_recon.io.atomic.atomic_path`) that an interrupted run left; returns them.
+        Call only while no other process writes into this run folder."""
+        stale = [p for p in self.root.rglob(".*.tmp*") if p.is_file() and ".tmp" in p.name]
+        for p in stale:
+            p.unlink(missing_ok=True)
+        return stale
+
     def invalidate(self, stage: str) -> None:
         """Remove ``stage``'s record so that it reruns."""
         self.record_path(stage).unlink(missing_ok=True)

@@ -21,12 +21,17 @@ from ..config import Config, dump_yaml
 from ..errors import ConfigError
 from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress
+from ..ttt.config import FLOW_KEYS
+from . import depth_stages as DS
+from . import fusion_stages as FS
 from . import stages as S
+from .artifacts import STAGES
 from .rundir import RunDir, hash_json, listing_digest
 
-#: Bump a stage's number when its outputs change meaning for the same inputs and config.
-STAGE_CODE_VERSION = {"ingest": 2, "poses": 2, "flow": 2, "depth": 1, "ttt": 4, "consistency": 1,
-                      "fusion": 2, "export": 2}
+#: Bump a stage's number when its outputs change meaning for the same inputs and config
+#: (not for changed defaults: every config value, default or not, is in the stage key).
+STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 3, "depth": 2, "ttt": 5, "depth_export": 1,
+                      "consistency": 2, "fusion": 3, "export": 3}
 
 
 @dataclass
@@ -59,7 +64,8 @@ class RunSummary:
 
 
 def _enabled(cfg: Config) -> dict[str, bool]:
-    return {s: True for s in S.STAGES} | {"ttt": cfg.ttt.enabled, "flow": cfg.ttt.enabled and cfg.flow.enabled}
+    return {s: True for s in STAGES} | {"ttt": cfg.ttt.enabled, "flow": cfg.ttt.enabled and cfg.flow.enabled,
+                                        "depth_export": cfg.export.depth}
 
 
 def _deps(cfg: Config) -> dict[str, list[str]]:
@@ -71,24 +77,37 @@ def _deps(cfg: Config) -> dict[str, list[str]]:
         "flow": ["ingest", "poses"],
         "depth": ["ingest"],
         "ttt": ["ingest", "poses", "depth"] + (["flow"] if en["flow"] else []),
+        "depth_export": ["ingest", "poses"] + depth_src + (["flow"] if en["flow"] else []),
         "consistency": ["ingest", "poses"] + depth_src,
         "fusion": ["ingest", "poses", "consistency"] + depth_src,
         "export": ["ingest", "poses", "consistency", "fusion"] + depth_src,
     }
 
 
-def _stage_config(cfg: Config, name: str, device: str) -> dict:
+#: Config sections whose values (all of them, defaults included) enter each stage's key.
+_STAGE_SECTIONS = {
+    "ingest": ["ingest"], "poses": ["poses"], "flow": ["flow"], "depth": ["depth"], "ttt": ["ttt", "depth"],
+    "depth_export": ["depth"], "consistency": ["consistency", "depth"], "fusion": ["fusion", "depth"],
+    "export": ["export", "ttt"],
+}
+
+
+def _stage_config(cfg: Config, name: str, grid_device: str, torch_device: str) -> dict:
     d = dataclasses.asdict(cfg)
-    pick = {
-        "ingest": ["ingest"], "poses": ["poses"], "flow": ["ttt", "flow"], "depth": ["depth"],
-        "ttt": ["ttt", "depth"], "consistency": ["consistency"], "fusion": ["fusion"], "export": ["export"],
-    }[name]
-    out = {k: d[k] for k in pick}
+    out = {k: d[k] for k in _STAGE_SECTIONS[name]}
+    if name == "depth":  # D^0 of a learned net is f B / max(d, ttt.min_disparity)
+        out["min_disparity"] = d["ttt"]["min_disparity"]
+    if name in ("flow", "depth_export"):  # only the settings of the flow it reads
+        out["ttt"] = {k: d["ttt"][k] for k in ("enabled", *FLOW_KEYS)}
+    if name == "depth_export":
+        out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy")}
     if name == "consistency":
         out["fusion"] = {k: d["fusion"][k] for k in ("depth_max", "max_rel_error")}
     if name == "fusion":
         out["mesh_formats"] = d["export"]["mesh_formats"]
-        out["fusion"]["device"] = device or d["fusion"]["device"]
+        out["fusion"]["device"] = grid_device
+    if name in ("depth", "ttt"):  # the networks' results depend (in the last bits) on the device
+        out["device"] = torch_device
     return out
 
 
@@ -97,10 +116,23 @@ def downstream(cfg: Config, names: list[str]) -> list[str]:
     deps = _deps(cfg)
     en = _enabled(cfg)
     hit = set(names)
-    for s in S.STAGES:
+    for s in STAGES:
         if any(d in hit for d in deps[s]):
             hit.add(s)
-    return [s for s in S.STAGES if s in hit and (en[s] or s in names)]
+    return [s for s in STAGES if s in hit and (en[s] or s in names)]
+
+
+def _check_request(source: Path, force: list[str], until: str | None) -> list[str]:
+    """``force`` with ``all`` expanded; ConfigError for an unknown stage, InputError for a bad source."""
+    from ..errors import InputError
+
+    force = list(STAGES) if "all" in force else list(force)
+    for s in force + ([until] if until else []):
+        if s not in STAGES:
+            raise ConfigError(f"unknown stage '{s}' (stages: {', '.join(STAGES)})")
+    if not source.is_dir():  # before creating the run folder
+        raise InputError("sequence folder not found" if not source.exists() else "not a folder", source)
+    return force
 
 
 def run_pipeline(
@@ -117,7 +149,8 @@ def run_pipeline(
     Args:
         cfg: the resolved config (saved as ``RUN/config.yaml``).
         force: stage names (or ``all``) to rerun; their downstream stages rerun too.
-        device: ``cpu`` or ``cuda`` for the networks and the voxel grid (None: config).
+        device: ``cpu`` or ``cuda`` for the networks and the voxel grid (None: ``ttt.device``
+            for the networks, ``fusion.device`` for the grid).
         until: stop after this stage.
     Raises:
         ConfigError: unknown stage name in ``force`` / ``until``; OutputError: bad run dir;
@@ -125,70 +158,67 @@ def run_pipeline(
     """
     progress = progress or NullProgress()
     t_start = time.perf_counter()
-    force = list(force or [])
-    if "all" in force:
-        force = list(S.STAGES)
-    for s in force + ([until] if until else []):
-        if s not in S.STAGES:
-            raise ConfigError(f"unknown stage '{s}' (stages: {', '.join(S.STAGES)})", "--force")
     source = Path(source)
-    if not source.is_dir():  # before creating the run folder
-        from ..errors import InputError
-
-        raise InputError("sequence folder not found" if not source.exists() else "not a folder", source)
+    force = _check_request(source, list(force or []), until)
     run = RunDir(run_dir, str(source.resolve()))
+    run.remove_temporaries()  # what an interrupted run was writing; its stage reruns
     atomic_write_text(run.path("config.yaml"), dump_yaml(cfg))
-    device = device or cfg.fusion.device
-    torch_device = "cuda" if str(device).startswith("cuda") else "cpu"
-    en = _enabled(cfg)
-    deps = _deps(cfg)
-    rerun = set(downstream(cfg, force)) if force else set()
-    for s in rerun:
+    grid_device = device or cfg.fusion.device
+    torch_device = "cuda" if str(device or cfg.ttt.device).startswith("cuda") else "cpu"
+    en, deps = _enabled(cfg), _deps(cfg)
+    for s in downstream(cfg, force) if force else []:
         run.invalidate(s)
     if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint
-        for name in ("checkpoint.pt", "d0.npy", "d0.json"):
-            run.path("ttt", name).unlink(missing_ok=True)
-
+        run.path("ttt", "checkpoint.pt").unlink(missing_ok=True)
+    key_of: dict[str, str] = {}
     fns: dict[str, Callable[[], S.StageOutput]] = {
         "ingest": lambda: S.ingest(source, run, cfg.ingest, progress),
         "poses": lambda: S.estimate_poses_stage(run, cfg.poses, progress),
-        "flow": lambda: S.compute_flow(run, cfg, torch_device, progress),
-        "depth": lambda: S.initial_depth(run, cfg.depth, torch_device, progress),
-        "ttt": lambda: S.test_time_training(run, cfg, torch_device, progress),
-        "consistency": lambda: S.consistency_stage(run, cfg, progress),
-        "fusion": lambda: S.fusion_stage(run, cfg, device, progress),
-        "export": lambda: S.export_stage(run, cfg, progress),
+        "flow": lambda: DS.compute_flow(run, cfg, torch_device, progress),
+        "depth": lambda: DS.initial_depth(run, cfg, torch_device, progress),
+        "ttt": lambda: DS.test_time_training(run, cfg, torch_device, progress, resume_tag=key_of["ttt"]),
+        "depth_export": lambda: DS.export_depth_stage(run, cfg, torch_device, progress),
+        "consistency": lambda: FS.consistency_stage(run, cfg, progress),
+        "fusion": lambda: FS.fusion_stage(run, cfg, grid_device, progress),
+        "export": lambda: FS.export_stage(run, cfg, progress),
     }
     digests: dict[str, str] = {}
     reports: list[StageReport] = []
-    for name in S.STAGES:
+    for name in STAGES:
         if not en[name]:
             reports.append(StageReport(name, "disabled", 0.0))
-            continue
-        inputs = {d: digests[d] for d in deps[name]}
-        if name == "ingest":
-            inputs["source"] = str(source.resolve())
-            inputs["listing"] = listing_digest(source)
-        code = f"{__version__}+{STAGE_CODE_VERSION[name]}"
-        conf = _stage_config(cfg, name, device)
-        key = hash_json({"stage": name, "code": code, "config": conf, "inputs": inputs})
-        rec = run.record_is_current(name, key)
-        if rec is not None:
-            progress.start(f"{name} (reused)", 0)
-            progress.end()
-            reports.append(StageReport(name, "cached", 0.0, rec.summary))
-            digests[name] = rec.digest
         else:
-            run.invalidate(name)
-            t0 = time.perf_counter()
-            out = fns[name]()
-            secs = time.perf_counter() - t0
-            rec = run.write_record(name, key, code, conf, inputs, out.files, secs, out.summary)
-            reports.append(StageReport(name, "ran", secs, out.summary))
-            digests[name] = rec.digest
+            inputs = {d: digests[d] for d in deps[name]}
+            if name == "ingest":
+                inputs["source"] = str(source.resolve())
+                inputs["listing"] = listing_digest(source)
+            code = f"{__version__}+{STAGE_CODE_VERSION[name]}"
+            conf = _stage_config(cfg, name, grid_device, torch_device)
+            key_of[name] = hash_json({"stage": name, "code": code, "config": conf, "inputs": inputs})
+            report, digests[name] = _run_stage(run, name, key_of[name], code, conf, inputs, fns[name], progress)
+            reports.append(report)
         if until == name:
             break
+    return _summary(run, reports, time.perf_counter() - t_start, progress)
 
+
+def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: dict,
+               fn: Callable[[], S.StageOutput], progress: Progress) -> tuple[StageReport, str]:
+    """Reuse the stage's record when it is current, else run ``fn`` and record it: (report, output digest)."""
+    rec = run.record_is_current(name, key)
+    if rec is not None:
+        progress.start(f"{name} (reused)", 0)
+        progress.end()
+        return StageReport(name, "cached", 0.0, rec.summary), rec.digest
+    run.invalidate(name)
+    t0 = time.perf_counter()
+    out = fn()
+    secs = time.perf_counter() - t0
+    rec = run.write_record(name, key, code, conf, inputs, out.files, secs, out.summary)
+    return StageReport(name, "ran", secs, out.summary), rec.digest
+
+
+def _summary(run: RunDir, reports: list[StageReport], seconds: float, progress: Progress) -> RunSummary:
     def summ(name: str) -> dict:
         r = run.read_record(name)
         return r.summary if r else {}
@@ -196,9 +226,9 @@ def run_pipeline(
     poses, fusion, cons = summ("poses"), summ("fusion"), summ("consistency")
     outputs = {k: run.path(v) for k, v in {
         "mesh": "mesh.ply", "cloud": "cloud.ply", "report": "report.html", "poses_tum": "export/poses_tum.txt",
-        "poses_kitti": "export/poses_kitti.txt", "colmap": "export/colmap", "transforms": "transforms.json",
-        "config": "config.yaml"}.items() if run.path(v).exists()}
+        "poses_kitti": "export/poses_kitti.txt", "depth": "export/depth", "colmap": "export/colmap",
+        "transforms": "transforms.json", "config": "config.yaml"}.items() if run.path(v).exists()}
     warnings = list(getattr(progress, "warnings", []))
-    return RunSummary(run.root, reports, time.perf_counter() - t_start, int(summ("ingest").get("frames", 0)),
+    return RunSummary(run.root, reports, seconds, int(summ("ingest").get("frames", 0)),
                       int(poses.get("posed", 0)), int(fusion.get("vertices", 0)), int(fusion.get("triangles", 0)),
                       float(cons.get("kept_share", 0.0)), outputs, warnings)

@@ -1,14 +1,27 @@
-"""Test-time training of the stereo backbone (the paper's L^LR, L^T, L^MS, L^C).
+"""Test-time training of the stereo backbone (the paper's L^LR, L^T, L^MS, L^C, and L^A).
 
-Public API: :func:`run_ttt`, :class:`TTTConfig`, :class:`TTTResult`, :func:`infer_depth`, :func:`predict_depth`
-(:mod:`.trainer`); flow preprocessing and pair schemes (:mod:`.flow`); the losses
-(:mod:`.losses`). See ``docs/depth_ttt.md``.
+Modules: :mod:`.config` (settings, no torch), :mod:`.plan` (which flows and pairs, the
+steps of an epoch), :mod:`.data` (frames and D^0 on disk), :mod:`.edges` (edge thresholds),
+:mod:`.step` (one step's data and loss), :mod:`.trainer` (:func:`run_ttt`: the loop and its
+checkpoints), :mod:`.infer` (depth inference), :mod:`.flow` (optical flow and its cache),
+:mod:`.losses`, :mod:`.evaluate` (depth metrics of a run). See ``docs/depth_ttt.md``.
+
+Names are imported on first use, so ``from ecsv_recon.ttt import TTTConfig`` does not load torch.
 """
 
-from .flow import FlowCache, PairFlow, consecutive_pairs, hierarchical_pairs, make_pairs
-from .trainer import TTTConfig, TTTResult, infer_depth, predict_depth, run_ttt
+from __future__ import annotations
 
-__all__ = [
-    "FlowCache", "PairFlow", "TTTConfig", "TTTResult", "consecutive_pairs", "hierarchical_pairs",
-    "infer_depth", "make_pairs", "predict_depth", "run_ttt",
-]
+import importlib
+
+_EXPORTS = {
+    "TTTConfig": ".config", "TTTResult": ".trainer", "run_ttt": ".trainer", "infer_depth": ".infer",
+    "predict_depth": ".infer", "FlowCache": ".flow", "PairFlow": ".flow", "consecutive_pairs": ".flow",
+    "hierarchical_pairs": ".flow", "make_pairs": ".flow", "TTTPlan": ".plan", "ttt_plan": ".plan",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

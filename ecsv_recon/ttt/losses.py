@@ -35,7 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-DEFAULT_SCALES: tuple[int, ...] = (1, 2, 4, 6, 8)
+from .config import DEFAULT_SCALES
 
 
 def _check(t: torch.Tensor, name: str, ndim: int, channels: int | None = None) -> None:

@@ -28,7 +28,7 @@ def load_sequence_poses(seq: StereoSequence, spec: str | Path) -> tuple[np.ndarr
     n = len(seq)
     if str(spec) == "gt":
         if seq.gt_poses is None:
-            raise InputError("the sequence has no ground-truth poses; pass --poses FILE", seq.root)
+            raise InputError("the sequence has no ground-truth poses; give a trajectory file or use SLAM", seq.root)
         return np.asarray(seq.gt_poses, dtype=np.float64), "gt"
     from ..traj.io import read_trajectory
 

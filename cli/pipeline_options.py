@@ -1,0 +1,71 @@
+"""What ``fuse`` and ``depth`` share: turning their flags into config overrides, and the stage table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+POSE_CHOICES = ("gt", "orbslam3", "colmap-rig", "colmap")
+
+
+def pose_overrides(poses: str | None) -> list[str]:
+    """``--poses``: a backend name, or a TUM/KITTI/EuRoC trajectory file."""
+    from ecsv_recon.errors import ConfigError
+
+    if poses is None:
+        return []
+    if poses in POSE_CHOICES:
+        return [f"poses.backend={poses}"]
+    if Path(poses).is_file():
+        return ["poses.backend=file", f"poses.file={Path(poses).resolve()}"]
+    raise ConfigError(f"--poses '{poses}' is neither a backend ({', '.join(POSE_CHOICES)}) nor a file", "--poses")
+
+
+def device_overrides(device: str | None) -> list[str]:
+    """``--device``: the networks' and the voxel grid's device."""
+    from ecsv_recon.errors import ConfigError
+
+    if device is None:
+        return []
+    if device not in ("cpu", "cuda"):
+        raise ConfigError(f"unknown --device '{device}' (cpu, cuda)", "--device")
+    return [f"ttt.device={device}", f"fusion.device={device}"]
+
+
+def _note(name: str, s: dict) -> str:
+    if not s:
+        return ""
+    size = s.get("size", ["?", "?"])
+    notes = {
+        "ingest": lambda: f"{s.get('frames')} frames at {size[0]}x{size[1]}",
+        "poses": lambda: f"{s.get('backend')}: {s.get('posed')} posed, lost {s.get('lost_ranges') or 'none'}",
+        "depth": lambda: f"{s.get('backend')}",
+        "depth_export": lambda: f"{s.get('frames')} frames ({s.get('depth')}) at {size[0]}x{size[1]}",
+        "consistency": lambda: f"{100 * s.get('kept_share', 0):.1f} % pixels kept, {s.get('cloud_points')} points",
+        "fusion": lambda: f"{s.get('vertices')} vertices, {s.get('triangles')} triangles, "
+                          f"voxel {s.get('params', {}).get('voxel_size', 0):.3f} m",
+        "flow": lambda: f"{s.get('pairs')} pairs",
+        "ttt": lambda: f"{s.get('epochs')} epoch(s), final loss {s.get('final_loss') or float('nan'):.3g}, "
+                       f"{s.get('skipped_steps', 0)} step(s) skipped",
+        "export": lambda: f"{len(s.get('files', []))} files",
+    }
+    return notes[name]()
+
+
+def print_summary(title: str, summary) -> None:
+    """The stage table, the outputs and the warnings of a :class:`ecsv_recon.pipeline.RunSummary` on stdout."""
+    table = Table(title=title, show_lines=False)
+    for col, kw in (("stage", {}), ("status", {}), ("time (s)", {"justify": "right"}), ("result", {})):
+        table.add_column(col, **kw)
+    for st in summary.stages:
+        table.add_row(st.name, st.status, f"{st.seconds:.1f}" if st.status == "ran" else "-", _note(st.name, st.summary))
+    console = Console()
+    console.print(table)
+    console.print(f"frames {summary.frames}, posed {summary.frames_posed}; mesh {summary.mesh_vertices} vertices / "
+                  f"{summary.mesh_triangles} triangles; total {summary.seconds:.1f} s")
+    for k, p in summary.outputs.items():
+        console.print(f"  {k:<12} {p}")
+    for w in summary.warnings:
+        console.print(f"[yellow]warning:[/] {w}")

@@ -1,0 +1,236 @@
+"""The depth stages of the pipeline: initial depth D^0, optical flow, test-time training and
+the export of per-frame depth. ``ecsv-recon depth`` runs these (after ingest and poses) and
+stops; ``ecsv-recon fuse`` goes on from them in the same run folder.
+
+Files (``NNNNNN`` = frame index of the ingested sequence, ``SSSSSS`` = source frame index)::
+
+    RUN/depth/initial/NNNNNN.npy   D^0, float32 metres at the processing size (f B / max(d, d_min))
+    RUN/depth/ttt/NNNNNN.npy       depth after TTT (0 below depth.min_depth)
+    RUN/flow/                      the flow cache TTT reads (:func:`ecsv_recon.ttt.plan.ttt_flow_cache`)
+    RUN/ttt/                       epoch checkpoint (resume) and weights_final.pt
+    RUN/export/depth/SSSSSS.exr|png|pfm, preview/SSSSSS.png, preview.mp4
+
+Depth export confidence (``[0, 1]``): 0 where the left-right flow is not forward-backward
+consistent, else ``exp(-e)`` with ``e`` the distance in pixels between the depth-reprojected
+and the flow-displaced pixel in the right view (the spatial term of L^LR).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config
+from ..errors import ConfigError, InputError
+from ..geometry import backproject, depth_to_disparity, disparity_to_depth, project, transform_points
+from ..io.atomic import atomic_path
+from ..progress import NullProgress, Progress
+from ..rig import StereoRig
+from .artifacts import (
+    depth_path,
+    final_depth_kind,
+    ingest_info,
+    load_depth,
+    load_input,
+    load_poses,
+    save_npy,
+    source_sequence,
+)
+from .rundir import RunDir
+from .stages import StageOutput
+
+LEARNED_FREE = ("gt", "sgbm")
+"""Depth backends without a network (no TTT)."""
+
+
+def _load_model(cfg: Config, device: str):
+    from ..depth import load_backbone
+
+    return load_backbone(cfg.depth.backend, Path(cfg.depth.weights) if cfg.depth.weights else None, device)
+
+
+def initial_depth(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
+    """Initial stereo depth ``D^0`` of every ingested frame: ``RUN/depth/initial/NNNNNN.npy``.
+
+    A learned backbone gives ``f B / max(d, ttt.min_disparity)`` (float32 metres at the
+    processing size) exactly as TTT starts from it (:func:`ecsv_recon.ttt.infer.initial_depth_batches`),
+    so TTT reads these maps instead of predicting them again. ``sgbm``
+    (:class:`ecsv_recon.depth.sgbm.SGBMStereo`, ``num_disparities``, ``block_size``) writes 0
+    where it has no match; ``gt`` copies the sequence's ground-truth depth (evaluation).
+    """
+    from ..ttt.data import FrameReader
+    from ..ttt.infer import initial_depth_batches
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    dc = cfg.depth
+    n = len(seq)
+    progress.start(f"depth ({dc.backend})", n)
+    t0 = time.perf_counter()
+    files: list[Path] = []
+
+    def put(i: int, d: np.ndarray) -> None:
+        p = depth_path(run, "initial", i)
+        save_npy(p, d.astype(np.float32))
+        files.append(p)
+        progress.advance(1)
+
+    if dc.backend == "gt":
+        if seq.gt_depth_paths is None:
+            raise InputError("depth.backend is gt but the sequence has no ground-truth depth", ingest_info(run).source)
+        for i in range(n):
+            d = seq.gt_depth(i)
+            put(i, np.where(np.isfinite(d) & (d >= dc.min_depth), d, 0))
+    elif dc.backend == "sgbm":
+        from ..depth import build_backbone, predict_disparity
+
+        model = build_backbone("sgbm", max_disparity=dc.num_disparities, block_size=dc.block_size)
+        for i in range(n):
+            fr = seq.frame(i)
+            d = disparity_to_depth(predict_disparity(model, fr.left, fr.right), seq.rig.focal, seq.rig.baseline)
+            put(i, np.where(d >= dc.min_depth, d, 0))
+    else:
+        rig = seq.rig.scaled(seq.rig.width, seq.rig.height)  # as TTT scales it (pixel-centre exact)
+        batches = initial_depth_batches(_load_model(cfg, device), FrameReader(seq, None, capacity=4), rig, device,
+                                        cfg.ttt.min_disparity)
+        for batch in batches:
+            for d in batch:
+                put(len(files), d)
+    progress.end()
+    secs = time.perf_counter() - t0
+    return StageOutput(files, {"backend": dc.backend, "frames": n, "fps": n / max(secs, 1e-9)})
+
+
+def _ttt_inputs(run: RunDir, cfg: Config, device: str):
+    """(validated TTTConfig at the processing size on ``device``, input sequence, poses for L^T
+    (NaN outside the fused segment), the sequence TTT's flow is computed on)."""
+    seq = load_input(run)
+    tcfg = dataclasses.replace(cfg.ttt.trainer_config(), size=(seq.rig.width, seq.rig.height), device=device)
+    poses = load_poses(run)
+    T = np.where(poses.use[:, None, None], poses.T_wc, np.nan)  # other segments: another frame
+    flow_seq = source_sequence(run) if tcfg.flow_scale > 1 else seq
+    return tcfg, seq, T, flow_seq
+
+
+def compute_flow(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
+    """Optical flow (both directions, forward-backward masks) of every pair in TTT's plan
+    (:func:`ecsv_recon.ttt.plan.ttt_plan`), one pair at a time, into TTT's cache ``RUN/flow/``."""
+    from ..ttt.data import FrameReader
+    from ..ttt.flow import precompute_flows
+    from ..ttt.plan import ttt_flow_cache, ttt_plan
+
+    progress = progress or NullProgress()
+    tcfg, seq, T, flow_seq = _ttt_inputs(run, cfg, device)
+    plan = ttt_plan(len(seq), T, tcfg)
+    cache = ttt_flow_cache(run.root, seq, tcfg)
+    progress.start("flow", len(plan.lr_frames) + len(plan.temporal_pairs))
+    files: list[Path] = []
+
+    def done(path: Path) -> None:
+        files.append(path)
+        progress.advance(1)
+
+    precompute_flows(cache, FrameReader(flow_seq, None, capacity=4).pair, len(seq), plan.needs_lr,
+                     plan.temporal_pairs, done)
+    files.append(cache.root / "source.json")
+    progress.end()
+    return StageOutput(files, {"pairs": len(plan.temporal_pairs), "lr_pairs": len(plan.lr_frames),
+                               "cache": run.rel(cache.root)})
+
+
+def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None,
+                       resume_tag: str = "") -> StageOutput:
+    """Fine-tune the backbone on this sequence (:func:`ecsv_recon.ttt.run_ttt`, starting from
+    the depth stage's D^0), then write the adapted depth ``RUN/depth/ttt/NNNNNN.npy`` and
+    ``RUN/ttt/weights_final.pt``. The last epoch checkpoint in ``RUN/ttt/`` is resumed when
+    it was written with the same ``resume_tag`` (the runner passes the stage key, so changed
+    poses, flow or D^0 train afresh)."""
+    import torch
+
+    from ..ttt.infer import infer_depth
+    from ..ttt.trainer import run_ttt
+
+    progress = progress or NullProgress()
+    if cfg.depth.backend in LEARNED_FREE:
+        raise ConfigError(f"test-time training needs a learned backbone, not depth.backend={cfg.depth.backend}; "
+                          "set ttt.enabled=false")
+    tcfg, seq, T, flow_seq = _ttt_inputs(run, cfg, device)
+    model = _load_model(cfg, device)
+    d0 = lambda frames: np.stack([np.load(depth_path(run, "initial", i)) for i in frames])  # noqa: E731
+    result = run_ttt(seq, T, model, tcfg, run.root, progress, flow_seq=flow_seq if flow_seq is not seq else None, d0=d0,
+                     resume_tag=resume_tag)
+    wpath = run.path("ttt", "weights_final.pt")
+    with atomic_path(wpath) as tmp:
+        torch.save(result.state_dict, tmp)
+    files: list[Path] = [wpath]
+    progress.start("depth (after TTT)", len(seq))
+    for i, (d, _disp) in enumerate(infer_depth(model, seq, tcfg.size, seq.rig, device, tcfg.min_disparity)):
+        p = depth_path(run, "ttt", i)
+        save_npy(p, np.where(np.isfinite(d) & (d >= cfg.depth.min_depth), d, 0).astype(np.float32))
+        files.append(p)
+        progress.advance(1)
+    progress.end()
+    last = result.epochs[-1] if result.epochs else {}
+    summary = {"epochs": len(result.epochs), "skipped_steps": int(result.skipped_steps),
+               "final_loss": float(last.get("loss", float("nan"))) if last else None,
+               "losses": [{k: v for k, v in e.items() if v is not None} for e in result.epochs],
+               "resumed_from": result.resumed_from, "temporal_pairs": len(result.temporal_pairs),
+               "edge_share": {str(k): list(v) for k, v in result.edge_share.items()},
+               "seconds": {k: float(v) for k, v in result.timings.items()}, "notes": list(result.notes)}
+    return StageOutput(files, summary)
+
+
+def lr_confidence(depth: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, rig: StereoRig) -> np.ndarray:
+    """Per-pixel confidence ``(H, W)`` float32 of ``depth`` (see the module docstring) from the
+    left->right flow ``(H, W, 2)`` and its mask ``(H, W)``; ``rig`` at this size."""
+    h, w = depth.shape
+    ok = np.isfinite(depth) & (depth > 0)
+    uv, z = project(transform_points(rig.T_rl, backproject(np.where(ok, depth, 1.0), rig.K_left)), rig.K_right)
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    f = np.stack([u + flow_lr[..., 0], v + flow_lr[..., 1]], -1)
+    err = np.linalg.norm(np.nan_to_num(uv, nan=1e6) - f, axis=-1)
+    conf = np.exp(-err) * (mask_lr & ok & (z > 0))
+    return conf.astype(np.float32)
+
+
+def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
+    """Final depth of every frame for other tools, ``RUN/export/depth/`` named by source frame
+    index (:func:`ecsv_recon.export.depth.export_depth_frame`: EXR with the left-right
+    confidence, 16-bit mm PNG, PFM disparity, preview), and ``preview.mp4`` (input | D^0 | after TTT)."""
+    from ..export.depth import PreviewVideoWriter, export_depth_frame, inverse_depth_range
+    from ..ttt.data import FrameReader
+    from ..ttt.plan import ttt_flow_cache
+
+    progress = progress or NullProgress()
+    tcfg, seq, _, flow_seq = _ttt_inputs(run, cfg, device)
+    cache = ttt_flow_cache(run.root, seq, tcfg)
+    flow_frames = FrameReader(flow_seq, None, capacity=2)
+    kind = final_depth_kind(run, cfg.ttt.enabled)
+    src_index = ingest_info(run).indices
+    rig = seq.rig
+    out = run.path("export", "depth")
+    labels = ["before TTT", "after TTT"] if kind == "ttt" else ["depth"]
+    files: list[Path] = []
+    progress.start("depth export", len(seq))
+    with contextlib.ExitStack() as stack:
+        video = None
+        for i in range(len(seq)):
+            depth = load_depth(run, kind, i, cfg.depth.min_depth)
+            left, right = flow_frames.pair(i)
+            pf = cache.get(cache.key_lr(i), left, right)
+            conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, rig)
+            if video is None:  # colours fixed by the first frame, for previews and video alike
+                pr = inverse_depth_range([depth])
+                video = stack.enter_context(PreviewVideoWriter(out / "preview.mp4", labels, pr, fps=10.0))
+            files += export_depth_frame(out, src_index[i], depth, depth_to_disparity(depth, rig.focal, rig.baseline),
+                                        conf, npy=cfg.export.depth_npy, preview_range=pr)
+            shown = [load_depth(run, "initial", i, cfg.depth.min_depth), depth] if kind == "ttt" else [depth]
+            video.write(shown, seq.frame(i).left)
+            progress.advance(1)
+    files.append(out / "preview.mp4")
+    progress.end()
+    return StageOutput(files, {"frames": len(seq), "depth": kind, "size": [rig.width, rig.height]})

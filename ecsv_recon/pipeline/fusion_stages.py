@@ -1,0 +1,172 @@
+"""The fusion stages of the pipeline: multi-view consistency, TSDF fusion, and the exports
+and report of a whole run. They read the final depth that the depth stages left
+(:mod:`ecsv_recon.pipeline.depth_stages`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config
+from ..errors import ConfigError, InputError
+from ..io.atomic import atomic_write_text
+from ..progress import NullProgress, Progress
+from .artifacts import final_depth_kind, load_depth, load_input, load_mask, load_poses
+from .rundir import RunDir
+from .stages import StageOutput
+
+# ----------------------------------------------------------------------------- consistency
+
+
+def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
+    """Multi-view consistency of the final depth (:mod:`ecsv_recon.fusion.consistency`):
+    ``RUN/consistency/{masks,scores}/``, ``summary.json`` and ``RUN/cloud.ply``."""
+    from ..fusion.consistency import run_consistency
+    from ..fusion.tsdf import stereo_depth_max
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    poses = load_poses(run)
+    kind = final_depth_kind(run, cfg.ttt.enabled)
+    c = cfg.consistency
+    max_depth = c.max_depth
+    if max_depth is None:
+        max_depth = cfg.fusion.depth_max or stereo_depth_max(seq.rig.focal, seq.rig.baseline, cfg.fusion.max_rel_error)
+    ids = [int(i) for i in np.flatnonzero(poses.use)]
+    if not ids:
+        raise InputError("no frame has a valid pose; nothing to fuse", run.path("poses"))
+    if len(ids) < 2:
+        progress.warn("only one posed frame: the multi-view consistency check cannot run, all its depth is kept")
+    elif len(ids) <= c.min_views:
+        progress.warn(f"only {len(ids)} posed frames: consistency asks {len(ids) - 1} neighbour(s) to agree "
+                      f"instead of consistency.min_views={c.min_views}")
+    summary = run_consistency(
+        ids, lambda i: load_depth(run, kind, i, cfg.depth.min_depth), lambda i: seq.frame(i).left, poses.T_wc,
+        seq.rig.K_left, run.path("consistency"), c.neighbours, c.min_views, c.rel_tol, max_depth,
+        c.cloud_stride, progress, cloud_path=run.path("cloud.ply"),
+    )
+    files = [run.path("cloud.ply"), run.path("consistency", "summary.json")]
+    files += [run.path("consistency", d, f"{i:06d}.{e}") for i in ids for d, e in (("masks", "png"), ("scores", "npy"))]
+    return StageOutput(files, {**summary.to_dict(), "depth": kind})
+
+
+# ----------------------------------------------------------------------------- fusion
+
+
+def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: Progress | None = None) -> StageOutput:
+    """TSDF fusion of the final depth (consistency-masked) into ``RUN/mesh.ply`` (+ the
+    other ``export.mesh_formats``); ``RUN/fusion/summary.json`` holds the resolved
+    parameters, timings and the mesh-vs-cloud agreement."""
+    from ..export.mesh import save_mesh
+    from ..fusion.tsdf import default_fusion_params, fuse_frames
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    poses = load_poses(run)
+    kind = final_depth_kind(run, cfg.ttt.enabled)
+    f = cfg.fusion
+    csum = json.loads(run.path("consistency", "summary.json").read_text())
+    _, p50, p98 = csum.get("kept_depth_percentiles", [None] * 3)
+    params = default_fusion_params(
+        seq.rig.focal, seq.rig.baseline, p98, f.voxel_size, f.trunc_voxels, f.depth_min, f.depth_max,
+        f.max_rel_error, p50, weight_threshold=f.weight_threshold, min_component_share=f.min_component_share,
+        min_component_triangles=f.min_component_triangles, block_count=f.block_count,
+        block_resolution=f.block_resolution, device=device or f.device,
+    )
+    ids = [int(i) for i in np.flatnonzero(poses.use)]
+
+    def frames():
+        for i in ids:
+            d = load_depth(run, kind, i, cfg.depth.min_depth)
+            if f.use_consistency:
+                d = np.where(load_mask(run, i), d, 0).astype(np.float32)
+            yield d, seq.frame(i).left, poses.T_wc[i]
+
+    res = fuse_frames(frames(), seq.rig.K_left, params, len(ids), progress)
+    if len(res.mesh.triangles) == 0:
+        progress.warn("the fused mesh is empty: no depth survived the consistency check and depth range "
+                      f"({params.depth_min:g}-{params.depth_max:g} m)")
+    files = []
+    formats = [fmt.lower().lstrip(".") for fmt in cfg.export.mesh_formats]
+    if "ply" not in formats:
+        formats.insert(0, "ply")
+    for fmt in formats:
+        if fmt not in ("ply", "obj", "glb"):
+            raise ConfigError(f"export.mesh_formats: unknown format '{fmt}' (ply, obj, glb)")
+        p = run.path(f"mesh.{fmt}")
+        save_mesh(res.mesh, p)
+        files.append(p)
+    agree = mesh_cloud_agreement(res.mesh, run.path("cloud.ply"), params.voxel_size)
+    summary = {
+        "vertices": len(res.mesh.vertices), "triangles": len(res.mesh.triangles), "frames": res.frames,
+        "integrate_fps": res.fps, "params": {**dataclasses.asdict(params), "truncation": params.truncation},
+        "depth": kind, "mesh_vs_cloud": agree,
+    }
+    sp = run.path("fusion", "summary.json")
+    atomic_write_text(sp, json.dumps(summary, indent=1))
+    files.append(sp)
+    return StageOutput(files, summary)
+
+
+def mesh_cloud_agreement(mesh, cloud_path: Path, voxel: float, max_points: int = 200_000) -> dict:
+    """Distances from mesh vertices to the nearest consistent-cloud point (m): median, 90th
+    percentile and the share within 1 and 2 voxels."""
+    from scipy.spatial import cKDTree
+
+    from ..fusion.consistency import read_cloud_ply
+
+    v = np.asarray(mesh.vertices)
+    pts, _ = read_cloud_ply(cloud_path, max_points=max_points)
+    if len(v) == 0 or len(pts) == 0:
+        return {"vertices": int(len(v)), "cloud_points": int(len(pts))}
+    d, _ = cKDTree(pts).query(v, k=1, workers=1)
+    return {"median_m": float(np.median(d)), "p90_m": float(np.percentile(d, 90)),
+            "within_1_voxel": float(np.mean(d <= voxel)), "within_2_voxels": float(np.mean(d <= 2 * voxel)),
+            "cloud_points_used": int(len(pts))}
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
+    """Files for other tools and the report: ``RUN/export/poses_{tum,kitti}.txt``,
+    ``RUN/export/colmap/`` (text model), ``RUN/transforms.json`` (nerfstudio),
+    ``RUN/report.{html,md,json}`` (per-frame depth: the ``depth_export`` stage)."""
+    from ..export.colmap_text import write_colmap_text
+    from ..export.nerfstudio import write_transforms_json
+    from ..export.poses import write_pose_exports
+    from ..fusion.consistency import read_cloud_ply
+
+    progress = progress or NullProgress()
+    seq = load_input(run)
+    poses = load_poses(run)
+    n = len(seq)
+    progress.start("export", 4)
+    files = write_pose_exports(run.path("export"), poses.T_wc, seq.timestamps, poses.valid)
+    progress.advance(1)
+    names = [f"{i:06d}.png" for i in range(n)]
+    if cfg.export.colmap:
+        pts, cols = read_cloud_ply(run.path("cloud.ply"), max_points=cfg.export.colmap_max_points)
+        files += write_colmap_text(run.path("export", "colmap"), seq.rig.K_left, seq.rig.width, seq.rig.height,
+                                   poses.T_wc, names, poses.use, pts, cols)
+    progress.advance(1)
+    if cfg.export.nerfstudio:
+        files.append(write_transforms_json(run.path("transforms.json"), seq.rig.K_left, seq.rig.width,
+                                           seq.rig.height, poses.T_wc, [f"input/left/{nm}" for nm in names],
+                                           poses.use, "cloud.ply"))
+    progress.advance(1)
+    summary: dict = {}
+    if cfg.export.report:
+        from .report_builder import build_report
+
+        rep_files, metrics = build_report(run, cfg)
+        files += rep_files
+        summary["metrics"] = metrics
+    progress.advance(1)
+    progress.end()
+    summary["files"] = [run.rel(f) for f in files]
+    return StageOutput(files, summary)

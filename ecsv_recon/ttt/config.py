@@ -1,0 +1,136 @@
+"""Settings of test-time training (no torch import: the pipeline configuration embeds them).
+
+:class:`TTTConfig` is the trainer's settings; :class:`ecsv_recon.config.Config` holds them as
+its ``ttt`` section (with ``enabled``), so every value, default or not, is in ``config.yaml``
+and in the ``ttt`` stage's cache key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from ..errors import ConfigError
+
+LOSS_NAMES = ("lr", "t", "ms", "c", "a")
+FRAME_LOSSES = ("lr", "ms", "c", "a")  # scored per frame (the others per temporal pair)
+FLOW_KEYS = ("losses", "joint_mask", "pairs", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol", "lr_sgbm")
+"""The settings that decide which flows TTT reads and how they are computed (the flow cache's key)."""
+DEFAULT_SCALES: tuple[int, ...] = (1, 2, 4, 6, 8)
+"""Gradient spacings ``h`` (pixels) of L^MS and L^C."""
+
+
+@dataclass
+class TTTConfig:
+    """Settings of one test-time-training run (paper defaults; see ``docs/depth_ttt.md``)."""
+
+    losses: tuple[str, ...] = ("lr", "t", "ms", "c", "a")
+    """Enabled losses, a subset of ``lr`` (L^LR), ``t`` (L^T), ``ms`` (L^MS), ``c`` (L^C)
+    and ``a`` (L^A, the D^0 anchor where no left-right match supervises; not in the paper)."""
+    w_lr: float = 1.0
+    w_t: float = 1.0
+    w_ms: float = 1.0
+    w_c: float = 1.0
+    w_a: float = 0.1
+    """Weight of L^A (see :func:`ecsv_recon.ttt.losses.anchor_loss`)."""
+    lam: float = 0.1
+    """lambda: weight of the disparity term inside L^LR and L^T."""
+    epochs: int = 20
+    lr: float = 1.28e-3
+    """Adam learning rate. The paper's 4e-5 moves our compact net little; see
+    ``docs/depth_ttt.md`` for the sweep (4e-5 .. 2.56e-3) on KITTI and synthetic GT."""
+    lr_schedule: str = "constant"
+    """``constant`` (the paper) or ``cosine``: the rate falls from ``lr`` to 0 over all steps
+    of all epochs, ``lr * (1 + cos(pi * s / S)) / 2`` at step ``s`` of ``S``."""
+    size: tuple[int, int] | None = None
+    """Working resolution ``(W, H)``; None: the sequence's own size (the pipeline's input is
+    already at the processing size)."""
+    pairs: str = "consecutive"
+    """Temporal pair scheme: ``consecutive`` or ``hierarchical``."""
+    pairs_per_step: int = 1
+    """Temporal pairs per Adam step: 1 is the paper's step per pair. 2 neighbouring pairs
+    cost 3 network passes instead of 4 and take ~0.8x the time, but fitted less well
+    (KITTI photometric ratio 0.80 instead of 0.79; see ``docs/depth_ttt.md``)."""
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0
+    """torch CPU threads during TTT; 0: half the cores this process may use, at least 1. The
+    loop runs a background thread (data, right-view pass) beside the main one, and at these
+    image sizes a thread per core is faster than more (2-core machine: 1 thread per loop
+    thread took 0.65-0.9x the time of torch's default 2). Results are bit-identical for the
+    same count only; the previous count is restored afterwards."""
+    flow_preset: str = "medium"
+    fb_threshold: float = 1.0
+    flow_scale: float = 2.0
+    """Optical flow is computed at this many times the working size (at most the input's
+    size) and averaged down: finer matches than flow at the working size."""
+    stereo_tol: float = 1.0
+    """Row-aligned rigs: the left-right flow is checked with SGBM (tolerance in pixels,
+    :func:`ecsv_recon.ttt.flow.stereo_flow`); 0 turns the stereo check off."""
+    lr_sgbm: bool = True
+    """With the stereo check: SGBM's matches replace the DIS left-right flow where SGBM has
+    one (else DIS is only checked against them)."""
+    rigid_tol: float = 0.3
+    """L^T pixels must also have a flow within ``max(2 px, rigid_tol * |rigid flow|)`` of the
+    flow that D^0 and the poses predict (:func:`rigid_flow_agreement`): drops moving objects
+    and gross flow failures (large motion of near objects); 0 turns the check off."""
+    joint_mask: bool = True
+    """L^T pixels must also be consistent in the left-right flow (the paper's joint mask M)."""
+    scales: tuple[int, ...] = DEFAULT_SCALES
+    edge_share: float = 0.05
+    """alpha: share of pixels per scale taken as edges (global quantile of D^0's gradients)."""
+    ms_alpha_floor: float = 0.02
+    c_alpha_floor: float = 1.05
+    contrastive: str = "hinge"
+    """L^C form: ``hinge`` (keep edges at least alpha) or ``squared`` (paper's literal formula)."""
+    min_disparity: float = 0.05
+    """Disparities are clamped to at least this (pixels) before ``D = f B / d``."""
+    frame_losses_every_step: bool = True
+    """Score the frame losses (L^LR, L^MS, L^C, L^A) on every frame of every step (a frame
+    in two steps counts twice per epoch), else once per epoch, in the first step that holds
+    the frame. Costs a right-view pass per frame and step."""
+    right_view_grad: bool = False
+    """Backpropagate through the right-view depth too (the target of L^LR's disparity term).
+    Off by default: the right view is then a forward pass without gradient, ~40 % less work."""
+
+    def validate(self) -> "TTTConfig":
+        bad = [x for x in self.losses if x not in LOSS_NAMES]
+        if bad:
+            raise ConfigError(f"unknown loss(es) {', '.join(bad)}; choose from {', '.join(LOSS_NAMES)}")
+        if self.epochs < 0:
+            raise ConfigError(f"epochs must be >= 0, not {self.epochs}")
+        if self.lr <= 0 or not np.isfinite(self.lr):
+            raise ConfigError(f"learning rate must be positive, not {self.lr}")
+        if self.rigid_tol < 0 or self.stereo_tol < 0:
+            raise ConfigError("rigid_tol and stereo_tol must be >= 0 (0 = check off)")
+        if self.threads < 0:
+            raise ConfigError(f"threads must be >= 0 (0 = half the cores), not {self.threads}")
+        if self.pairs_per_step < 1:
+            raise ConfigError("pairs_per_step must be >= 1")
+        if not 0 < self.edge_share < 0.5:
+            raise ConfigError(f"edge_share must be in (0, 0.5), not {self.edge_share}")
+        if self.contrastive not in ("hinge", "squared"):
+            raise ConfigError(f"contrastive must be 'hinge' or 'squared', not {self.contrastive!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ConfigError(f"lr_schedule must be 'constant' or 'cosine', not {self.lr_schedule!r}")
+        if self.size is not None and (len(self.size) != 2 or min(self.size) < 8):
+            raise ConfigError(f"size must be (W, H) of at least 8 pixels each, not {self.size}")
+        if self.pairs not in ("consecutive", "hierarchical"):
+            raise ConfigError(f"pairs must be 'consecutive' or 'hierarchical', not {self.pairs!r}")
+        return self
+
+    def at_size_of(self, seq) -> "TTTConfig":
+        """This config with ``size`` set to the sequence's own size where it is None."""
+        if self.size is not None:
+            return self
+        return replace(self, size=(int(seq.rig.width), int(seq.rig.height)))
+
+    def key(self) -> str:
+        """Hash of the settings that change the result (not the device or the thread count)."""
+        d = {f.name: getattr(self, f.name) for f in fields(TTTConfig)}
+        d.pop("device")
+        d.pop("threads")
+        return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]

@@ -1,0 +1,177 @@
+"""Depth metrics of a run: photometric error, temporal inconsistency, and errors against GT
+depth or disparity, before (D^0) and after test-time training.
+
+Reads the pipeline's run layout (:mod:`ecsv_recon.pipeline.depth_stages`): the ingested
+frames at the processing size, ``depth/initial`` and ``depth/ttt``, the poses of the poses
+stage and the TTT flow cache (forward-backward masks of consecutive frames).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..export.depth import read_depth_exr, read_depth_png, read_pfm
+from ..geometry import depth_to_disparity, resize_nearest
+from ..io.atomic import atomic_write_text
+from ..metrics.depth import DepthErrorSums, disparity_errors, photometric_error, sequence_temporal_inconsistency
+from ..sequence import StereoSequence
+from .data import FrameReader, MapSequence
+from .flow import FlowCache
+
+
+def _read_depth_file(path: Path) -> np.ndarray:
+    if path.suffix == ".exr":
+        return read_depth_exr(path)["Z"]
+    if path.suffix == ".png":
+        return read_depth_png(path)
+    if path.suffix == ".npy":
+        return np.load(path).astype(np.float32)
+    if path.suffix == ".pfm":
+        return read_pfm(path)
+    raise InputError("unknown depth file type", path)
+
+
+def _frame_maps(folder: Path, n: int, suffixes: tuple[str, ...], what: str, required: bool = False) -> MapSequence:
+    """Per-frame maps ``NNNNNN<suffix>`` of ``folder`` for frames ``0..n-1``, read on access
+    (None where absent; with ``required`` a missing frame is an error, found up front)."""
+    if not folder.is_dir():
+        raise InputError(f"{what} folder not found", folder)
+    paths = [_find_frame_file(folder, i, suffixes) for i in range(n)]
+    if required and None in paths:
+        raise InputError(f"{what} of frame {paths.index(None)} missing", folder)
+    return MapSequence(n, lambda i: _read_depth_file(paths[i]) if paths[i] else None)
+
+
+def _find_frame_file(folder: Path, i: int, exts: tuple[str, ...]) -> Path | None:
+    for e in exts:
+        p = folder / f"{i:06d}{e}"
+        if p.is_file():
+            return p
+    return None
+
+
+def evaluate_depth_series(
+    seq: StereoSequence,
+    depths: Sequence[np.ndarray],
+    size: tuple[int, int],
+    T_wc: np.ndarray | None,
+    cache: FlowCache,
+    gt_depths: Sequence[np.ndarray | None] | None = None,
+    gt_disp: Sequence[np.ndarray | None] | None = None,
+    max_depth: float | None = None,
+) -> dict:
+    """All metrics of one depth series at working resolution ``size``, one frame at a time.
+
+    Args:
+        depths: ``(H, W)`` metres per frame (any indexable sequence, e.g. maps read lazily).
+        gt_depths / gt_disp: per frame GT depth (metres) / left disparity (pixels of its own
+            resolution), any resolution, None where a frame has none.
+    Returns a dict with ``photometric_l1``, ``photometric_l2``, ``temporal_inconsistency``
+    (if poses), the GT depth errors (if GT, pixel-weighted over frames) and ``epe``/``d1``.
+    """
+    W, H = size
+    rig = seq.rig.scaled(W, H)
+    frames = FrameReader(seq, size, capacity=2)
+    depth_sums = DepthErrorSums(max_depth) if gt_depths is not None else None
+    l1 = l2 = cov = epe = d1 = 0.0
+    n_disp = 0
+    seen_gt = seen_disp = False
+    for i in range(len(depths)):
+        d = depths[i]
+        pe = photometric_error(*frames.pair(i), d, rig)
+        if pe.coverage:
+            l1 += pe.l1 * pe.coverage
+            l2 += pe.l2 * pe.coverage
+            cov += pe.coverage
+        g = gt_depths[i] if gt_depths is not None else None
+        if g is not None:
+            seen_gt = True
+            depth_sums.add(d, resize_nearest(g, size))
+        g = gt_disp[i] if gt_disp is not None else None
+        if g is not None:
+            seen_disp = True
+            gt_d = resize_nearest(g.astype(np.float32), size) * (W / g.shape[1])
+            e = disparity_errors(depth_to_disparity(d, rig.focal, rig.baseline), gt_d)
+            if e.n:
+                epe, d1, n_disp = epe + e.epe * e.n, d1 + e.d1 * e.n, n_disp + e.n
+    out: dict = {"photometric_l1": l1 / cov if cov else float("nan"), "photometric_l2": l2 / cov if cov else float("nan")}
+    if T_wc is not None:
+
+        def mask_of(k: int) -> np.ndarray:
+            key = cache.key_t(k, k + 1)
+            pf = cache.load(key, (H, W)) or cache.put(key, seq.frame(k).left, seq.frame(k + 1).left)
+            return pf.mask_ab
+
+        out["temporal_inconsistency"] = sequence_temporal_inconsistency(depths, T_wc, rig.K_left, mask_of)
+    if seen_gt:
+        out.update({f"gt_{k}": v for k, v in depth_sums.result().as_dict().items()})
+    if seen_disp:
+        out.update(epe=epe / n_disp if n_disp else float("nan"), d1=d1 / n_disp if n_disp else float("nan"))
+    return out
+
+
+def evaluate_depth_run(
+    run_dir: str | Path,
+    gt: str | Path | None = None,
+    gt_disparity: str | Path | None = None,
+    max_depth: float | None = None,
+) -> dict:
+    """Metrics before and after TTT of a run folder (``ecsv-recon depth`` or ``fuse``).
+
+    Args:
+        gt: folder of GT depth per ingested frame (``NNNNNN.npy``/``.exr``/``.png``, metres or
+            mm PNG, any resolution); default: the sequence's own GT depth if it has one.
+        gt_disparity: folder of GT left disparity (``NNNNNN.pfm``/``.npy``, pixels of that
+            file's resolution).
+    Returns:
+        ``{"before": {...} (TTT runs), "after": {...}, "frames": N, ...}``; also written to
+        ``RUN/depth_metrics.json``.
+    """
+    from ..config import from_dict
+    from ..pipeline.artifacts import final_depth_kind, load_input, load_poses
+    from ..pipeline.rundir import RunDir
+    from .plan import ttt_flow_cache
+
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.yaml").is_file() or not (run_dir / "stages" / "depth.json").is_file():
+        raise InputError("not a run folder with depth (no stages/depth.json); run `ecsv-recon depth` first", run_dir)
+    import yaml
+
+    cfg = from_dict(yaml.safe_load((run_dir / "config.yaml").read_text()), str(run_dir / "config.yaml"))
+    run = RunDir(run_dir)
+    seq = load_input(run)
+    n = len(seq)
+    size = (seq.rig.width, seq.rig.height)
+    poses = load_poses(run) if run.path("poses", "poses.npz").is_file() else None
+    T_wc = None if poses is None else np.where(poses.use[:, None, None], poses.T_wc, np.nan)
+    kind = final_depth_kind(run, cfg.ttt.enabled)
+    folder = lambda k: run_dir / "depth" / k  # noqa: E731
+    after = _frame_maps(folder(kind), n, (".npy",), "depth", required=True)
+    before = _frame_maps(folder("initial"), n, (".npy",), "depth before TTT", required=True) if kind == "ttt" else None
+    gt_depths = None
+    if gt is not None:
+        gt_depths = _frame_maps(Path(gt), n, (".npy", ".exr", ".png"), "GT depth")
+    elif seq.gt_depth_paths is not None:
+        gt_depths = MapSequence(n, seq.gt_depth)
+    gt_disp = None if gt_disparity is None else _frame_maps(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity")
+    tcfg = cfg.ttt.trainer_config()
+    cache = ttt_flow_cache(run_dir, seq, tcfg)
+    res: dict = {"run": str(run_dir), "frames": n, "size": list(size), "ttt": kind == "ttt",
+                 "poses": None if poses is None else poses.backend}
+    kw = dict(gt_depths=gt_depths, gt_disp=gt_disp, max_depth=max_depth)
+    if before is not None:
+        res["before"] = evaluate_depth_series(seq, before, size, T_wc, cache, **kw)
+    res["after"] = evaluate_depth_series(seq, after, size, T_wc, cache, **kw)
+    if before is not None:
+        res["ratio_after_before"] = {
+            k: res["after"][k] / res["before"][k]
+            for k in res["after"]
+            if isinstance(res["after"][k], float) and res["before"].get(k) not in (None, 0.0) and np.isfinite(res["before"][k])
+        }
+    atomic_write_text(run_dir / "depth_metrics.json", json.dumps(res, indent=2, default=float))
+    return res

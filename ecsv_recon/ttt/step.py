@@ -1,0 +1,210 @@
+"""One TTT step: the data it reads (:class:`StepLoader`) and its loss (:func:`step_loss`).
+
+Frames and conventions (see also :mod:`ecsv_recon.ttt.trainer`):
+- ``Q_ji = inv(T_wc[j]) @ T_wc[i]`` maps camera ``i`` into camera ``j`` (``T_wc``:
+  camera-to-world of the left camera); a temporal pair is scored in both directions.
+- Right-view depth, the target of L^LR's disparity term (NOTES point 2): the backbone run
+  on the flipped, swapped pair (:func:`ecsv_recon.depth.right_view_disparity`), converted
+  with the right focal length, ``D_r = f_r * B / d_r``.
+- The step loss is ``w_lr * mean(L^LR) + w_t * mean(L^T) + w_ms * mean(L^MS) +
+  w_c * mean(L^C) + w_a * mean(L^A)`` over the items of the step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..depth import right_view_disparity
+from ..rig import StereoRig
+from . import losses as L
+from .config import TTTConfig
+from .data import FrameReader
+from .flow import FlowCache, PairFlow
+from .infer import disparity_to_depth_t
+
+
+@dataclass
+class StepData:
+    """The inputs of one TTT step (tensors on the training device).
+
+    ``frames`` are the step's frames (``B`` of them), ``own`` those scored by the frame
+    losses (``b``), ``P`` the temporal pairs.
+    """
+
+    left: torch.Tensor  # (B, 3, H, W) frames of the step, [0, 1]
+    right: torch.Tensor
+    lr_flow: torch.Tensor | None = None  # (b, H, W, 2) left->right flow of the own frames, pixels
+    lr_mask: torch.Tensor | None = None  # (b, H, W) bool
+    t_flow: torch.Tensor | None = None  # (2P, H, W, 2) temporal flows, i->j then j->i per pair
+    t_mask: torch.Tensor | None = None  # (2P, H, W) bool (joint with the LR masks if asked)
+    t_Q: torch.Tensor | None = None  # (2P, 4, 4) source camera -> target camera
+    d0: torch.Tensor | None = None  # (b, 1, H, W) D^0 of the own frames, metres
+    edges: L.EdgeMasks | None = None
+
+
+@dataclass
+class RigTensors:
+    """The working-size rig as ``(1, ...)`` tensors: ``K_l``, ``K_r`` (3x3), ``T_rl`` (4x4,
+    right-from-left), and the scalars ``f_l``, ``f_r`` (pixels) and ``baseline`` (metres)."""
+
+    K_l: torch.Tensor
+    K_r: torch.Tensor
+    T_rl: torch.Tensor
+    f_l: float
+    f_r: float
+    baseline: float
+
+    @classmethod
+    def of(cls, rig: StereoRig, device: torch.device) -> "RigTensors":
+        t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)[None]  # noqa: E731
+        return cls(t(rig.K_left), t(rig.K_right), t(rig.T_rl), float(rig.K_left[0, 0]), float(rig.K_right[0, 0]),
+                   rig.baseline)
+
+
+def rigid_flow_agreement(d0: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, Q: torch.Tensor, rel_tol: float,
+                         floor_px: float = 2.0) -> torch.Tensor:
+    """Where an observed temporal flow agrees with the rigid flow of the initial depth.
+
+    Args:
+        d0: ``(B, 1, H, W)`` source depth D^0 (metres); ``flow``: ``(B, H, W, 2)`` observed
+            flow source -> target (pixels); ``K``: ``(1, 3, 3)`` intrinsics (both views);
+            ``Q``: ``(B, 4, 4)`` target-from-source transforms.
+    Returns:
+        ``(B, H, W)`` bool: in front of the target camera and
+        ``|flow - rigid| <= max(floor_px, rel_tol * |rigid|)``, ``rigid`` the displacement
+        that D^0 and ``Q`` give.
+    """
+    b, _, h, w = d0.shape
+    Kb = K.expand(b, 3, 3)
+    p, z = L.reproject(d0, Kb, Kb, Q)
+    rigid = p - L.pixel_grid(h, w, d0.device, d0.dtype)[None]
+    err = torch.linalg.norm(flow - rigid, dim=-1)
+    tol = torch.clamp(rel_tol * torch.linalg.norm(rigid, dim=-1), min=floor_px)
+    return (z > 0) & (err <= tol) & (d0[:, 0] > 0)
+
+
+class StepLoader:
+    """Reads everything one step needs: its frames, the flows and masks of its pairs, D^0 of
+    its frames and their edge masks (:meth:`load`). Safe to run on a background thread
+    (it only reads files and the frozen D^0)."""
+
+    def __init__(self, cfg: TTTConfig, frames: FrameReader, flow_frames: FrameReader, cache: FlowCache,
+                 read_d0: Callable[[list[int]], np.ndarray], thresholds: L.EdgeThresholds, T_wc: np.ndarray | None,
+                 rig: RigTensors, device: torch.device) -> None:
+        self.cfg, self.frames, self.flow_frames, self.cache = cfg, frames, flow_frames, cache
+        self.read_d0, self.thr, self.T_wc, self.rig, self.device = read_d0, thresholds, T_wc, rig, device
+        self.size = (cfg.size[1], cfg.size[0])  # (H, W); cfg.size resolved by the trainer
+        self.lr_masks = "lr" in cfg.losses or "a" in cfg.losses  # L^A acts where the left-right flow has no match
+        self.d0_losses = any(x in cfg.losses for x in ("ms", "c", "a"))  # the frame losses that read D^0
+
+    def flow(self, key: str, a: int, b: int, side: str) -> PairFlow:
+        """One cached pair (recomputed if its file turned out unreadable)."""
+        pf = self.cache.load(key, self.size)
+        if pf is None:
+            fa, fb = self.flow_frames.pair(a), self.flow_frames.pair(b)
+            pf = self.cache.put(key, fa[0], fb[1] if side == "lr" else fb[0])
+        return pf
+
+    def q_tensor(self, i: int, j: int) -> torch.Tensor:
+        """``Q_ji = inv(T_wc[j]) @ T_wc[i]``: camera ``i`` -> camera ``j``."""
+        return torch.as_tensor(np.linalg.inv(self.T_wc[j]) @ self.T_wc[i], dtype=torch.float32, device=self.device)
+
+    def load(self, frames: list[int], group: list[tuple[int, int]], own: list[int]) -> StepData:
+        """The data of a step over ``frames`` with temporal pairs ``group`` and frame-loss frames ``own``."""
+        cfg, dev = self.cfg, self.device
+        left, right = self.frames.tensors(frames, dev)
+        lr_pf: dict[int, PairFlow] = {}
+
+        def lr_of(f: int) -> PairFlow:
+            if f not in lr_pf:
+                lr_pf[f] = self.flow(self.cache.key_lr(f), f, f, "lr")
+            return lr_pf[f]
+
+        data = StepData(left, right)
+        need_d0 = (bool(group) and cfg.rigid_tol > 0) or (bool(own) and self.d0_losses)
+        d0_step = torch.from_numpy(self.read_d0(frames))[:, None].to(dev) if need_d0 else None
+        at = {f: k for k, f in enumerate(frames)}
+        if self.lr_masks and own:
+            data.lr_flow = torch.from_numpy(np.stack([lr_of(f).flow_ab for f in own])).to(dev)
+            data.lr_mask = torch.from_numpy(np.stack([lr_of(f).mask_ab for f in own])).to(dev)
+        if group:
+            fls, mks, Qs = [], [], []
+            for i, j in group:
+                pf = self.flow(self.cache.key_t(i, j), i, j, "t")
+                m_ij, m_ji = pf.mask_ab, pf.mask_ba
+                if cfg.joint_mask:
+                    m_ij = m_ij & lr_of(i).mask_ab
+                    m_ji = m_ji & lr_of(j).mask_ab
+                fls += [pf.flow_ab, pf.flow_ba]
+                mks += [m_ij, m_ji]
+                Qs += [self.q_tensor(i, j), self.q_tensor(j, i)]
+            data.t_flow = torch.from_numpy(np.stack(fls)).to(dev)
+            data.t_mask = torch.from_numpy(np.stack(mks)).to(dev)
+            data.t_Q = torch.stack(Qs)
+            if cfg.rigid_tol > 0:
+                d0_src = d0_step[[at[a] for i, j in group for a in (i, j)]]
+                data.t_mask &= rigid_flow_agreement(d0_src, data.t_flow, self.rig.K_l, data.t_Q, cfg.rigid_tol)
+        if own and self.d0_losses:
+            data.d0 = d0_step[[at[f] for f in own]]
+            data.edges = L.edge_masks(data.d0, self.thr)
+        return data
+
+
+def right_view_target(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """Right-view disparity without gradient (grad mode is per thread: call it on the thread that uses it)."""
+    with torch.no_grad():
+        return right_view_disparity(model, left, right)
+
+
+def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.EdgeThresholds, data: StepData,
+              frames: list[int], group: list[tuple[int, int]], own: list[int],
+              right_target: Callable[[], torch.Tensor] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The weighted loss of one step and its parts (each the mean over the step's items).
+
+    Args:
+        data: from :meth:`StepLoader.load` for ``frames``, ``group``, ``own``.
+        right_target: returns the right-view disparity ``(b, 1, H, W)`` of the own frames
+            (a target without gradient, e.g. a background job's result), called after the
+            forward pass; None: computed here, with gradient.
+    """
+    idx = {f: k for k, f in enumerate(frames)}
+    own_idx = [idx[f] for f in own]
+    disp = model(data.left, data.right)
+    depth = disparity_to_depth_t(disp, rig.f_l, rig.baseline, cfg.min_disparity)
+    terms: dict[str, list[torch.Tensor]] = {}
+    if "lr" in cfg.losses and own:
+        if right_target is not None:
+            disp_r = right_target()
+        else:
+            disp_r = right_view_disparity(model, data.left[own_idx], data.right[own_idx])
+        depth_r = disparity_to_depth_t(disp_r, rig.f_r, rig.baseline, cfg.min_disparity)
+        b = len(own)
+        terms["lr"] = [L.pair_loss(depth[own_idx], depth_r, data.lr_flow, data.lr_mask, rig.K_l.expand(b, 3, 3),
+                                   rig.K_r.expand(b, 3, 3), rig.T_rl.expand(b, 4, 4), cfg.lam).loss]
+    if group:
+        src = [idx[a] for i, j in group for a in (i, j)]
+        tgt = [idx[c] for i, j in group for c in (j, i)]
+        b = len(src)
+        terms["t"] = [L.pair_loss(depth[src], depth[tgt], data.t_flow, data.t_mask, rig.K_l.expand(b, 3, 3),
+                                  rig.K_l.expand(b, 3, 3), data.t_Q, cfg.lam).loss]
+    if own and data.d0 is not None:
+        d_own = depth[own_idx]
+        if "ms" in cfg.losses:
+            terms["ms"] = [L.ms_gradient_loss(d_own, data.d0, data.edges)]
+        if "c" in cfg.losses:
+            terms["c"] = [L.contrastive_loss(d_own, data.edges, thr, cfg.contrastive)]
+        if "a" in cfg.losses:
+            terms["a"] = [L.anchor_loss(d_own, data.d0, ~data.lr_mask, rig.f_l)]
+    weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a}
+    loss = depth.new_zeros(())
+    parts: dict[str, torch.Tensor] = {}
+    for k in ("lr", "t", "ms", "c", "a"):  # the order of the original sum (float addition order)
+        if k in terms:
+            m = torch.cat(terms[k]).mean()
+            parts[k] = m
+            loss = loss + weights[k] * m
+    return loss, parts
