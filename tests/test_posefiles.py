@@ -121,3 +121,20 @@ def test_mixed_nan_row_is_an_error(tmp_path: Path):
     (tmp_path / "p.kitti").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 nan 0 1 0 0 0 0 1 0\n")
     with pytest.raises(Exception, match="line 2: pose row mixes nan and numbers"):
         read_trajectory(tmp_path / "p.kitti")
+
+
+@pytest.mark.parametrize("fmt,text,match", [
+    ("kitti", "1 0 0 1e300 0 1 0 0 0 0 1 0\n", "line 1: position out of range"),
+    ("tum", "0.0 0 2e9 0 0 0 0 1\n", "line 1: position out of range"),
+    # a data row whose timestamp was mangled is not a header line to skip
+    ("euroc", "#timestamp,x,y,z,qw,qx,qy,qz\nabc,0,0,0,1,0,0,0\n1000,0,0,0,1,0,0,0\n", "line 2: pose row is not numeric"),
+])
+def test_out_of_range_and_mangled_rows(tmp_path: Path, fmt: str, text: str, match: str):
+    (tmp_path / "p.txt").write_text(text)
+    with pytest.raises(Exception, match=match):
+        read_trajectory(tmp_path / "p.txt", fmt)
+
+
+def test_euroc_header_without_hash_is_skipped(tmp_path: Path):
+    (tmp_path / "p.csv").write_text("timestamp,x,y,z,qw,qx,qy,qz\n1000,0,0,0,1,0,0,0\n2000,1,0,0,1,0,0,0\n")
+    assert len(read_trajectory(tmp_path / "p.csv")) == 2

@@ -50,6 +50,8 @@ FORMATS = ("tum", "kitti", "euroc")
 _EXTENSIONS = {".tum": "tum", ".kitti": "kitti", ".csv": "euroc"}
 #: tolerance on ``| |q| - 1 |`` and on ``max |R^T R - I|`` (rows printed with few digits pass)
 RIGID_TOL = 1e-2
+#: larger camera positions (metres) are a typo or a corrupt file (UTM coordinates are ~1e7 m)
+MAX_TRANSLATION_M = 1e9
 _SPLIT = re.compile(r"[,\s]+")
 #: significant digits of written pose values (float64 round trip to ~1e-15 relative)
 _DIGITS = 15
@@ -259,9 +261,9 @@ def _parse_rows(path: Path, fmt: str) -> list[tuple[int, list[str]]]:
         s = line.strip()
         if not s or s.startswith("#"):
             continue
-        if fmt == "euroc" and not out and s[0].isalpha():  # a header without '#'
-            continue
         fields = [f.strip() for f in s.split(",")] if fmt == "euroc" else s.split()
+        if fmt == "euroc" and not out and not any(_is_number(f) for f in fields):  # a header without '#'
+            continue
         n = len(fields)
         ok = {"tum": n == 8, "kitti": n in (12, 13), "euroc": n >= 8}[fmt]
         if not ok:
@@ -273,6 +275,14 @@ def _parse_rows(path: Path, fmt: str) -> list[tuple[int, list[str]]]:
     return out
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _floats(path: Path, lineno: int, fields: list[str]) -> np.ndarray:
     try:
         vals = np.array([float(f) for f in fields], dtype=np.float64)
@@ -281,6 +291,11 @@ def _floats(path: Path, lineno: int, fields: list[str]) -> np.ndarray:
     if np.any(np.isinf(vals)):
         raise InputError(f"line {lineno}: pose row contains inf", path)
     return vals
+
+
+def _check_translation(path: Path, lineno: int, p: np.ndarray) -> None:
+    if np.abs(p).max() > MAX_TRANSLATION_M:
+        raise InputError(f"line {lineno}: position out of range ({np.abs(p).max():g} m > {MAX_TRANSLATION_M:g} m)", path)
 
 
 def _no_pose(path: Path, lineno: int, vals: np.ndarray) -> bool:
@@ -324,6 +339,7 @@ def _quat_from_rows(path: Path, rows: list[tuple[int, list[str]]], fmt: str) -> 
         norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > RIGID_TOL:
             raise InputError(f"line {lineno}: quaternion is not unit length (|q| = {norm:.6g})", path)
+        _check_translation(path, lineno, p)
         T[i] = np.eye(4)
         T[i, :3, :3] = Rotation.from_quat(q / norm).as_matrix()
         T[i, :3, 3] = p
@@ -352,6 +368,7 @@ def _kitti_from_rows(path: Path, rows: list[tuple[int, list[str]]], times: str |
         err = rotation_error(M[:3, :3])
         if err > RIGID_TOL:
             raise InputError(f"line {lineno}: not a rigid pose (rotation error {err:.3g})", path)
+        _check_translation(path, lineno, M[:3, 3])
         M[:3, :3] = orthonormalize(M[:3, :3])
         T[i] = M
     if times is not None:
