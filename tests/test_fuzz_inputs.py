@@ -501,25 +501,59 @@ CONFIG_KEYS = ["ingest.width", "ingest.height", "poses.backend", "ttt.epochs", "
                "export.report", "depth.backend"]
 
 
+def _known_keys() -> dict[str, set[str]]:
+    import dataclasses
+
+    from ecsv_recon.config import Config
+
+    cfg = Config()
+    return {f.name: {g.name for g in dataclasses.fields(getattr(cfg, f.name))}
+            for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(getattr(cfg, f.name))}
+
+
+#: keys of a known type: a value of another type must be refused
+TYPED = {"ingest.width": int, "ingest.height": int, "ttt.epochs": int, "fusion.voxel_size": float,
+         "ttt.enabled": bool, "export.report": bool, "flow.enabled": bool}
+#: words YAML 1.1 reads as booleans, null or special floats (they would be valid values)
+YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null", "nan", "inf", "none"}
+WORDS = st.text(alphabet="abcdefghijklmnopqrstuvwxyz_", min_size=2, max_size=10).filter(
+    lambda t: t not in YAML_WORDS and not t.startswith("_"))
+
+
+def _wrong_value(draw, key: str):
+    """A value YAML parses to something other than the key's type."""
+    tp = TYPED[key]
+    choices = [WORDS, st.lists(st.integers(), min_size=1, max_size=3),
+               st.dictionaries(WORDS, st.integers(), min_size=1, max_size=2)]
+    if tp is bool:
+        choices.append(st.integers(2, 10**6))
+        choices.append(st.floats(0.1, 1e3))
+    if tp is int:
+        choices.append(st.floats(0.1, 1e3).filter(lambda v: v != int(v)))
+    return draw(st.one_of(*choices))
+
+
 @st.composite
 def bad_config(draw):
     # not yet "binary": ecsv_recon/config.py reads the file with read_text() and lets the
     # UnicodeDecodeError of a non-UTF-8 file through (a traceback); its owner is rewriting it
+    known = _known_keys()
     kind = draw(st.sampled_from(["yaml", "section", "key", "type", "mapping"]))
     if kind == "yaml":
-        return draw(st.sampled_from([b"ingest: {width: 3\n", b"ttt:\n  epochs: [1\n", b"\t- a", b"a: b: c\n"]))
-    if kind == "binary":
-        return b"\xff\xfe" + draw(st.binary(max_size=60))
+        return draw(st.sampled_from([b"ingest: {width: 3\n", b"ttt:\n  epochs: [1\n", b"\t- a", b"a: b: c\n",
+                                     b"ingest:\n  width: 3\n bad indent: 1\n", b"{[}\n"]))
     if kind == "section":
-        return yaml.safe_dump({draw(st.sampled_from(["nosuch", "Ingest", "ttt2", "x"])): {"a": 1}}).encode()
+        return yaml.safe_dump({draw(WORDS.filter(lambda w: w not in known and w != "preset")): {"a": 1}}).encode()
     if kind == "key":
-        sec = draw(st.sampled_from(["ingest", "poses", "ttt", "fusion", "export"]))
-        return yaml.safe_dump({sec: {draw(st.sampled_from(["nosuch_key", "Width", "epoch"])): 1}}).encode()
+        sec = draw(st.sampled_from(sorted(known)))
+        return yaml.safe_dump({sec: {draw(WORDS.filter(lambda w: w not in known[sec])): 1}}).encode()
     if kind == "mapping":
-        return draw(st.sampled_from([b"[1, 2]\n", b"just text\n", b"42\n", b"ingest: 5\n", b"ttt: [1, 2]\n"]))
-    key = draw(st.sampled_from(["ingest.width", "ttt.epochs", "ttt.enabled", "fusion.voxel_size", "export.report"]))
+        sec = draw(st.sampled_from(sorted(known)))
+        return draw(st.sampled_from([b"[1, 2]\n", b"just text\n", b"42\n", f"{sec}: 5\n".encode(),
+                                     f"{sec}: [1, 2]\n".encode()]))
+    key = draw(st.sampled_from(sorted(TYPED)))
     sec, k = key.split(".")
-    return yaml.safe_dump({sec: {k: draw(st.sampled_from(["abc", [1, 2], {"a": 1}, "1.5.2"]))}}).encode()
+    return yaml.safe_dump({sec: {k: _wrong_value(draw, key)}}).encode()
 
 
 @pytest.fixture(scope="module")
@@ -545,13 +579,22 @@ test_config_fast, test_config_slow = _config
 
 @st.composite
 def bad_set(draw):
-    kind = draw(st.sampled_from(["form", "key", "type"]))
+    known = _known_keys()
+    kind = draw(st.sampled_from(["form", "section", "key", "type"]))
     if kind == "form":
-        return draw(st.sampled_from(["ingest.width", "width=3", "=3", "ingest=3", ".=1", "a.b.c.d=1"]))
+        return draw(st.sampled_from(["ingest.width", "width=3", "=3", "ingest=3", ".=1", "a.b.c.d=1"])
+                    | WORDS.map(lambda w: f"{w}=1") | WORDS.map(lambda w: f"ingest.{w}"))
+    if kind == "section":
+        return f"{draw(WORDS.filter(lambda w: w not in known))}.width=1"
     if kind == "key":
-        return f"{draw(st.sampled_from(['nosuch', 'ingest', 'ttt']))}.{draw(st.sampled_from(['zz', 'Width', 'x_y']))}=1"
-    key = draw(st.sampled_from(["ingest.width", "ttt.epochs", "ttt.enabled", "fusion.voxel_size", "export.report"]))
-    return f"{key}={draw(st.sampled_from(['abc', '[1, 2]', '{a: 1}', '1.5.2', 'x y']))}"
+        sec = draw(st.sampled_from(sorted(known)))
+        return f"{sec}.{draw(WORDS.filter(lambda w: w not in known[sec]))}=1"
+    key = draw(st.sampled_from(sorted(TYPED)))
+    value = _wrong_value(draw, key)
+    text = value if isinstance(value, str) else yaml.safe_dump(value, default_flow_style=True).strip()
+    if text.endswith("..."):
+        text = text[:-3].strip()
+    return f"{key}={text}"
 
 
 @both("set", bad_set())
