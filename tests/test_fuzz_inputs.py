@@ -166,10 +166,17 @@ def _copy(base: Path, link_images: bool = True) -> Path:
 
 # ----------------------------------------------------------------------------- strategies
 
-def _mutate_rows(rows: list[list[str]], draw, n_cols: int) -> list[list[str]]:
-    """One certain fault in rows of numbers: a bad token, a row too short/long, a row gone."""
+def _mutate_rows(rows: list[list[str]], draw, n_cols: int, extra_columns_ok: bool = False,
+                 first_huge_col: int = 0) -> list[list[str]]:
+    """One certain fault in rows of numbers: a bad token, a row too short/long, a row gone.
+
+    ``extra_columns_ok``: the format ignores columns beyond ``n_cols`` (EuRoC csv), so a
+    longer row is no fault there. ``first_huge_col``: a huge number goes in this column or a
+    later one (1 for timestamped rows: a huge last timestamp is a valid one).
+    """
     rows = [list(r) for r in rows]
-    kind = draw(st.sampled_from(["token", "short", "long", "drop", "huge"]))
+    kinds = ["token", "short", "drop", "huge"] + ([] if extra_columns_ok else ["long"])
+    kind = draw(st.sampled_from(kinds))
     r = draw(st.integers(0, len(rows) - 1))
     if kind == "token":
         c = draw(st.integers(0, len(rows[r]) - 1))
@@ -188,7 +195,7 @@ def _mutate_rows(rows: list[list[str]], draw, n_cols: int) -> list[list[str]]:
     elif kind == "drop":
         del rows[r]
     else:  # a number far out of any physical range
-        c = draw(st.integers(0, len(rows[r]) - 1))
+        c = draw(st.integers(first_huge_col, len(rows[r]) - 1))
         rows[r][c] = repr(draw(st.sampled_from([1e300, -1e300, 1e200, 3e38, -7e15, 1e13])))
     return rows
 
@@ -399,7 +406,8 @@ def bad_traj(draw):
     rows = [l.split(sep) for l in text.splitlines() if l and not l.startswith("#")]
     kind = draw(st.sampled_from(["rows", "quat", "order", "partial_nan", "binary", "inf"]))
     if kind == "rows":
-        rows = _mutate_rows(rows, draw, len(rows[0]))
+        rows = _mutate_rows(rows, draw, len(rows[0]), extra_columns_ok=fmt == "euroc",
+                            first_huge_col=0 if fmt == "kitti" else 1)
         if fmt == "kitti" and all(len(r) == 12 and all(_is_float(x) for x in r) for r in rows):
             rows[0][0] = "x"
         if fmt != "kitti" and all(len(r) == len(_good_traj(fmt).splitlines()[1].split(sep))
