@@ -62,7 +62,7 @@ def _ttt_config(args, **run):
                      lr_schedule=args.lr_schedule, frame_losses_every_step=args.frame_losses_every_step,
                      stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol, lr_sgbm=not args.no_lr_sgbm,
                      right_view_grad=args.right_view_grad, pairs_per_step=args.pairs_per_step, threads=args.threads,
-                     w_a=args.anchor_weight, **run)
+                     w_a=args.anchor_weight, contrastive=args.contrastive, **run)
 
 
 def kitti_part(args, work: Path) -> dict:
@@ -204,6 +204,8 @@ def main() -> None:
     ap.add_argument("--right-view-grad", action="store_true", help="backpropagate through the right-view depth too")
     ap.add_argument("--no-lr-sgbm", action="store_true", help="DIS left-right flow only checked against SGBM")
     ap.add_argument("--lr", type=float, default=TTTConfig.lr, help="Adam learning rate")
+    ap.add_argument("--contrastive", choices=("hinge", "squared"), default=TTTConfig.contrastive,
+                    help="L^C form (squared: the paper's formula)")
     ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default=TTTConfig.lr_schedule)
     ap.add_argument("--frame-losses-every-step", action=argparse.BooleanOptionalAction,
                     default=TTTConfig.frame_losses_every_step,

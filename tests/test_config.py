@@ -105,3 +105,12 @@ def test_ttt_defaults_are_in_config_yaml_and_typed():
     assert back.ttt.losses == TTTConfig().losses and back.ttt.scales == TTTConfig().scales
     with pytest.raises(ConfigError, match="ttt.losses"):
         load_config(None, ["ttt.losses=7"])
+
+
+def test_paper_preset_is_the_papers_ecsv():
+    """configs/paper.yaml: the KITTI experiment of the paper (L^LR + L^T + L^C, Adam 4e-5, 20 epochs)."""
+    cfg = load_config("paper")
+    t = cfg.ttt.trainer_config()
+    assert t.losses == ("lr", "t", "c") and t.contrastive == "squared"
+    assert (t.lr, t.epochs, t.pairs, t.pairs_per_step, t.lam) == (4e-5, 20, "consecutive", 1, 0.1)
+    assert (cfg.ingest.width, cfg.ingest.height) == (384, 112)
