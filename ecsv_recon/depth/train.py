@@ -197,36 +197,12 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    if cfg.arch == "compact":
-        model = CompactStereoNet()
-    elif cfg.arch == "compact-sgbm":
-        from .refine import SGBMRefineNet
-
-        model = SGBMRefineNet()
-    else:
-        from ..errors import UserError
-
-        raise UserError(f"train-backbone trains 'compact' or 'compact-sgbm', not '{cfg.arch}'")
+    model = _new_model(cfg.arch)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng([cfg.seed, 12345])
-    start, best, history = 0, float("inf"), []
-    if ckpt_path.is_file():
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ck["config"].get("arch", "compact") == cfg.arch and ck["config"]["seed"] == cfg.seed and (ck["step"] < cfg.steps or ck["config"]["steps"] == cfg.steps):
-            if ck["config"]["steps"] != cfg.steps:
-                progress.warn(f"{ckpt_path}: resuming a {ck['config']['steps']}-step run as a {cfg.steps}-step run "
-                              "(the learning-rate schedule changes from here on)")
-            model.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optim"])
-            rng.bit_generator.state = ck["rng"]
-            start, best, history = ck["step"], ck["best"], ck["history"]
-        else:
-            progress.warn(f"{ckpt_path}: checkpoint is for another seed or a longer run; starting afresh")
-    train_src = SynthStereoSource(cfg.seed, "train", data_dir)
-    val_src = SynthStereoSource(cfg.seed, "val", data_dir)
+    start, best, history = _resume(ckpt_path, cfg, model, opt, rng, progress)
+    train_src, val_src = _data_sources(cfg, data_dir, start)
     val_idx = list(range(cfg.val_pairs))
-    for i in range(min(cfg.pairs, cfg.initial_pairs + start)):
-        train_src[i]  # make sure the pool exists on disk (cached after the first run)
     progress.start("train-backbone", total=cfg.steps)
     if start:
         progress.advance(start)
@@ -234,54 +210,145 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
     model.train()
     run_loss = None
     for step in range(start, cfg.steps):
-        pool = min(cfg.pairs, cfg.initial_pairs + step + 1)
-        idx = rng.integers(0, pool, cfg.batch)
-        ls, rs, ds = zip(*[augment(train_src[int(i)], cfg.crop, rng, cfg.grey_prob) for i in idx])
-        left, right, gt = (torch.from_numpy(np.stack(a)) for a in (ls, rs, ds))
+        left, right, gt = _sample_batch(train_src, cfg, step, rng)
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg)
-        if cfg.arch == "compact":
-            pred, coarse = model.forward_with_coarse(left, right)
-            loss = supervised_loss(pred, gt, model.max_disparity) + cfg.coarse_weight * supervised_loss(coarse, gt, model.max_disparity)
-        else:  # compact-sgbm: the SGBM initialisation has no parameters, only the final output is supervised
-            pred = model(left, right)
-            loss = supervised_loss(pred, gt, model.max_disparity)
-        if cfg.photo_weight > 0:
-            loss = loss + cfg.photo_weight * photometric_loss(left, right, pred)
-        if not torch.isfinite(loss):
-            progress.warn(f"step {step}: non-finite loss, step skipped")
-            opt.zero_grad(set_to_none=True)
-        else:
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
-            lv = float(loss.detach())
+        lv = _optimiser_step(model, opt, _batch_loss(model, cfg, left, right, gt), step, progress)
+        if lv is not None:
             run_loss = lv if run_loss is None else 0.98 * run_loss + 0.02 * lv
         done = step + 1
         metrics = {"loss": float(run_loss or float("nan")), "lr": _lr_at(step, cfg)}
         if done % cfg.val_every == 0 or done == cfg.steps:
-            model.eval()
-            val = evaluate_synthetic(model, val_src, val_idx)
-            model.train()
+            val = _validate(model, val_src, val_idx)
             history.append({"step": done, "loss": metrics["loss"], "val_epe": val["epe"], "val_d1": val["d1"],
                             "elapsed_s": time.perf_counter() - t0})
             metrics["val_epe"] = val["epe"]
             if val["epe"] < best:
                 best = val["epe"]
-                record = _record(cfg, done, best, history)
-                save_weights(model, out, meta=record)
-                atomic_write_text(out.with_suffix(".json"), json.dumps(record, indent=2) + "\n")
+                _write_best(out, model, _record(cfg, done, best, history))
         if done % cfg.ckpt_every == 0 or done == cfg.steps:
-            with atomic_path(ckpt_path) as tmp:
-                torch.save({"model": model.state_dict(), "optim": opt.state_dict(), "rng": rng.bit_generator.state,
-                            "step": done, "best": best, "history": history, "config": asdict(cfg)}, tmp)
+            _save_checkpoint(ckpt_path, model, opt, rng, done, best, history, cfg)
         progress.advance(1, **metrics)
     progress.end()
     record = _record(cfg, cfg.steps, best, history)
     if out.is_file():
         atomic_write_text(out.with_suffix(".json"), json.dumps(record, indent=2) + "\n")
     return record
+
+
+def _new_model(arch: str) -> torch.nn.Module:
+    """A freshly initialised network of ``arch`` (``compact`` or ``compact-sgbm``; anything else is a
+    :class:`~ecsv_recon.errors.UserError`); initialisation draws from torch's global RNG."""
+    if arch == "compact":
+        return CompactStereoNet()
+    if arch == "compact-sgbm":
+        from .refine import SGBMRefineNet
+
+        return SGBMRefineNet()
+    from ..errors import UserError
+
+    raise UserError(f"train-backbone trains 'compact' or 'compact-sgbm', not '{arch}'")
+
+
+def _resume(ckpt_path: Path, cfg: TrainConfig, model: torch.nn.Module, opt: torch.optim.Optimizer,
+            rng: np.random.Generator, progress: Progress) -> tuple[int, float, list]:
+    """Load model, optimiser and ``rng`` state from ``ckpt_path`` when it is a checkpoint of the
+    same arch and seed that this run can continue (shorter, or the same length); warns otherwise.
+
+    Returns:
+        ``(steps done, best validation EPE (px), history)``; ``(0, inf, [])`` when starting afresh.
+    """
+    if not ckpt_path.is_file():
+        return 0, float("inf"), []
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    c = ck["config"]
+    if not (c.get("arch", "compact") == cfg.arch and c["seed"] == cfg.seed
+            and (ck["step"] < cfg.steps or c["steps"] == cfg.steps)):
+        progress.warn(f"{ckpt_path}: checkpoint is for another seed or a longer run; starting afresh")
+        return 0, float("inf"), []
+    if c["steps"] != cfg.steps:
+        progress.warn(f"{ckpt_path}: resuming a {c['steps']}-step run as a {cfg.steps}-step run "
+                      "(the learning-rate schedule changes from here on)")
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optim"])
+    rng.bit_generator.state = ck["rng"]
+    return ck["step"], ck["best"], ck["history"]
+
+
+def _data_sources(cfg: TrainConfig, data_dir: Path, start: int) -> tuple[SynthStereoSource, SynthStereoSource]:
+    """The ``train`` and ``val`` sources of ``cfg.seed`` cached in ``data_dir``; renders the training
+    pairs a run at step ``start`` already samples from (cached after the first run)."""
+    train_src = SynthStereoSource(cfg.seed, "train", data_dir)
+    val_src = SynthStereoSource(cfg.seed, "val", data_dir)
+    for i in range(min(cfg.pairs, cfg.initial_pairs + start)):
+        train_src[i]  # make sure the pool exists on disk (cached after the first run)
+    return train_src, val_src
+
+
+def _sample_batch(train_src: SynthStereoSource, cfg: TrainConfig, step: int,
+                  rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``cfg.batch`` augmented crops of pairs drawn from the pool grown by ``step``.
+
+    Returns:
+        left, right ``(B, 3, h, w)`` float32 in [0, 1], GT disparity ``(B, 1, h, w)`` (px of
+        the crop, 0 = none), with ``(w, h) = cfg.crop``.
+    """
+    pool = min(cfg.pairs, cfg.initial_pairs + step + 1)
+    idx = rng.integers(0, pool, cfg.batch)
+    ls, rs, ds = zip(*[augment(train_src[int(i)], cfg.crop, rng, cfg.grey_prob) for i in idx])
+    return tuple(torch.from_numpy(np.stack(a)) for a in (ls, rs, ds))
+
+
+def _batch_loss(model: torch.nn.Module, cfg: TrainConfig, left: torch.Tensor, right: torch.Tensor,
+                gt: torch.Tensor) -> torch.Tensor:
+    """Scalar training loss of one batch (``(B, C, h, w)`` tensors, see :func:`_sample_batch`):
+    supervised final (+ ``coarse_weight`` * coarse for ``compact``) + ``photo_weight`` * photometric."""
+    if cfg.arch == "compact":
+        pred, coarse = model.forward_with_coarse(left, right)
+        loss = supervised_loss(pred, gt, model.max_disparity) + cfg.coarse_weight * supervised_loss(coarse, gt, model.max_disparity)
+    else:  # compact-sgbm: the SGBM initialisation has no parameters, only the final output is supervised
+        pred = model(left, right)
+        loss = supervised_loss(pred, gt, model.max_disparity)
+    if cfg.photo_weight > 0:
+        loss = loss + cfg.photo_weight * photometric_loss(left, right, pred)
+    return loss
+
+
+def _optimiser_step(model: torch.nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, step: int,
+                    progress: Progress) -> float | None:
+    """Backpropagate ``loss`` and take an Adam step (gradient norm clipped to 5); returns the
+    loss value, or None (step skipped, with a warning) when it is not finite."""
+    if not torch.isfinite(loss):
+        progress.warn(f"step {step}: non-finite loss, step skipped")
+        opt.zero_grad(set_to_none=True)
+        return None
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+    return float(loss.detach())
+
+
+def _validate(model: torch.nn.Module, val_src: SynthStereoSource, val_idx: list[int]) -> dict[str, float]:
+    """:func:`evaluate_synthetic` in eval mode; leaves ``model`` in train mode."""
+    model.eval()
+    val = evaluate_synthetic(model, val_src, val_idx)
+    model.train()
+    return val
+
+
+def _write_best(out: Path, model: torch.nn.Module, record: dict) -> None:
+    """Weights (float16) to ``out`` and ``record`` to ``out`` ``.json``, atomically."""
+    save_weights(model, out, meta=record)
+    atomic_write_text(out.with_suffix(".json"), json.dumps(record, indent=2) + "\n")
+
+
+def _save_checkpoint(ckpt_path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator,
+                     done: int, best: float, history: list, cfg: TrainConfig) -> None:
+    """Everything :func:`_resume` needs to continue after ``done`` steps, atomically."""
+    with atomic_path(ckpt_path) as tmp:
+        torch.save({"model": model.state_dict(), "optim": opt.state_dict(), "rng": rng.bit_generator.state,
+                    "step": done, "best": best, "history": history, "config": asdict(cfg)}, tmp)
 
 
 def _record(cfg: TrainConfig, step: int, best: float, history: list) -> dict:
