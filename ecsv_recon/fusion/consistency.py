@@ -21,7 +21,7 @@ import json
 import os
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -66,9 +66,7 @@ def check_frame(
         (agree / neighbours seen, NaN where none was seen).
     """
     h, w = depth.shape
-    valid = np.isfinite(depth) & (depth > 0)
-    if max_depth is not None:
-        valid &= depth <= max_depth
+    valid = _valid_depth(depth, max_depth)
     agree = np.zeros((h, w), np.uint8)
     seen = np.zeros((h, w), np.uint8)
     idx = np.flatnonzero(valid)
@@ -157,22 +155,8 @@ def run_consistency(
     (out / "masks").mkdir(parents=True, exist_ok=True)
     (out / "scores").mkdir(parents=True, exist_ok=True)
     ids = np.array(sorted(frame_ids), dtype=np.int64)
-    cache: OrderedDict[int, np.ndarray] = OrderedDict()
-
-    def depth_of(i: int) -> np.ndarray:
-        if i in cache:
-            cache.move_to_end(i)
-            return cache[i]
-        d = read_depth(i).astype(np.float32)
-        cache[i] = d
-        while len(cache) > 2 * neighbours + 2:
-            cache.popitem(last=False)
-        return d
-
-    import cv2
-
-    total_valid = total_kept = total_pts = 0
-    kept_sample: list[np.ndarray] = []
+    depth_of = _cached_depth_reader(read_depth, 2 * neighbours + 2)
+    totals = _Totals()
     raw_path = out / ".cloud.raw"
     progress.start("consistency", len(ids))
     with open(raw_path, "wb") as raw:
@@ -181,40 +165,101 @@ def run_consistency(
             d = depth_of(i)
             nbs = [(depth_of(j), poses[j]) for j in neighbour_indices(i, ids, neighbours)]
             mask, _, score = check_frame(d, poses[i], nbs, K, rel_tol, min_views, max_depth)
-            valid = np.isfinite(d) & (d > 0)
-            if max_depth is not None:
-                valid &= d <= max_depth
-            total_valid += int(valid.sum())
-            total_kept += int(mask.sum())
-            kd = d[mask]
-            kept_sample.append(kd[:: max(1, kd.size // 2000)])
-            with atomic_path(out / "masks" / f"{i:06d}.png") as tmp:
-                cv2.imwrite(str(tmp), mask.astype(np.uint8) * 255)
-            with atomic_path(out / "scores" / f"{i:06d}.npy") as tmp:
-                np.save(tmp, score)
-            sub = np.zeros_like(mask)
-            sub[::cloud_stride, ::cloud_stride] = True
-            sel = mask & sub
+            n_valid = totals.add_frame(d, mask, max_depth)
+            _write_frame_maps(out, i, mask, score)
+            sel = _cloud_pixels(mask, cloud_stride)
             if sel.any():
-                pts_c = backproject(np.where(sel, d, 0).astype(np.float64), K)[sel]
-                pts_w = pts_c @ poses[i][:3, :3].T + poses[i][:3, 3]
-                col = read_colour(i)
-                col = col[sel] if col.ndim == 3 else np.repeat(col[sel][:, None], 3, axis=1)
-                rec = np.empty(len(pts_w), CLOUD_DTYPE)
-                rec["x"], rec["y"], rec["z"] = pts_w[:, 0], pts_w[:, 1], pts_w[:, 2]
-                rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+                rec = _cloud_records(d, sel, poses[i], K, read_colour(i))
                 raw.write(rec.tobytes())
-                total_pts += len(rec)
-            progress.advance(1, kept=float(mask.sum()) / max(1, int(valid.sum())))
-    write_ply_from_raw(Path(cloud_path) if cloud_path else out / "cloud.ply", raw_path, total_pts)
+                totals.points += len(rec)
+            progress.advance(1, kept=float(mask.sum()) / max(1, n_valid))
+    write_ply_from_raw(Path(cloud_path) if cloud_path else out / "cloud.ply", raw_path, totals.points)
     os.unlink(raw_path)
     progress.end()
-    ks = np.concatenate(kept_sample) if kept_sample else np.zeros(0)
-    q = [float(x) for x in np.percentile(ks, [2, 50, 98])] if ks.size else [None, None, None]
-    summary = ConsistencySummary(len(ids), total_valid, total_kept, total_pts, neighbours, min_views,
-                                 rel_tol, max_depth, q)
+    summary = ConsistencySummary(len(ids), totals.valid, totals.kept, totals.points, neighbours, min_views,
+                                 rel_tol, max_depth, totals.kept_percentiles())
     atomic_write_text(out / "summary.json", json.dumps(summary.to_dict(), indent=2))
     return summary
+
+
+def _cached_depth_reader(read_depth: Callable[[int], np.ndarray], size: int) -> Callable[[int], np.ndarray]:
+    """``read_depth`` as float32 ``(H, W)``, keeping the ``size`` most recently used maps."""
+    cache: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def depth_of(i: int) -> np.ndarray:
+        if i in cache:
+            cache.move_to_end(i)
+            return cache[i]
+        d = read_depth(i).astype(np.float32)
+        cache[i] = d
+        while len(cache) > size:
+            cache.popitem(last=False)
+        return d
+
+    return depth_of
+
+
+def _valid_depth(depth: np.ndarray, max_depth: float | None) -> np.ndarray:
+    """``(H, W)`` bool: finite depth in ``(0, max_depth]`` (no upper bound when None)."""
+    valid = np.isfinite(depth) & (depth > 0)
+    if max_depth is not None:
+        valid &= depth <= max_depth
+    return valid
+
+
+@dataclass
+class _Totals:
+    """Running totals of :func:`run_consistency` over the frames checked so far."""
+
+    valid: int = 0
+    kept: int = 0
+    points: int = 0
+    kept_sample: list[np.ndarray] = field(default_factory=list)
+    """Up to ~2000 kept depths (m) per frame, for the percentiles."""
+
+    def add_frame(self, depth: np.ndarray, mask: np.ndarray, max_depth: float | None) -> int:
+        """Count one frame's valid and kept (``mask``, ``(H, W)`` bool) pixels; returns its valid count."""
+        n_valid = int(_valid_depth(depth, max_depth).sum())
+        self.valid += n_valid
+        self.kept += int(mask.sum())
+        kd = depth[mask]
+        self.kept_sample.append(kd[:: max(1, kd.size // 2000)])
+        return n_valid
+
+    def kept_percentiles(self) -> list[float | None]:
+        """2nd, 50th and 98th percentile of the sampled kept depths (m); Nones when nothing was kept."""
+        ks = np.concatenate(self.kept_sample) if self.kept_sample else np.zeros(0)
+        return [float(x) for x in np.percentile(ks, [2, 50, 98])] if ks.size else [None, None, None]
+
+
+def _write_frame_maps(out: Path, i: int, mask: np.ndarray, score: np.ndarray) -> None:
+    """``out/masks/NNNNNN.png`` (uint8, 255 = kept) and ``out/scores/NNNNNN.npy`` (float32) of frame ``i``."""
+    import cv2
+
+    with atomic_path(out / "masks" / f"{i:06d}.png") as tmp:
+        cv2.imwrite(str(tmp), mask.astype(np.uint8) * 255)
+    with atomic_path(out / "scores" / f"{i:06d}.npy") as tmp:
+        np.save(tmp, score)
+
+
+def _cloud_pixels(mask: np.ndarray, stride: int) -> np.ndarray:
+    """``(H, W)`` bool: kept pixels on the ``stride`` grid (rows and columns ``0, stride, ...``)."""
+    sub = np.zeros_like(mask)
+    sub[::stride, ::stride] = True
+    return mask & sub
+
+
+def _cloud_records(depth: np.ndarray, sel: np.ndarray, T_wc: np.ndarray, K: np.ndarray,
+                   colour: np.ndarray) -> np.ndarray:
+    """:data:`CLOUD_DTYPE` records of the ``sel`` pixels: world-frame points (``T_wc`` applied
+    to the back-projected camera points) with their colour (``(H, W, 3)`` or grey ``(H, W)`` uint8)."""
+    pts_c = backproject(np.where(sel, depth, 0).astype(np.float64), K)[sel]
+    pts_w = pts_c @ T_wc[:3, :3].T + T_wc[:3, 3]
+    col = colour[sel] if colour.ndim == 3 else np.repeat(colour[sel][:, None], 3, axis=1)
+    rec = np.empty(len(pts_w), CLOUD_DTYPE)
+    rec["x"], rec["y"], rec["z"] = pts_w[:, 0], pts_w[:, 1], pts_w[:, 2]
+    rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+    return rec
 
 
 def write_ply_from_raw(path: Path, raw_path: Path, count: int) -> None:
