@@ -198,3 +198,45 @@ def test_sigterm_in_process_gives_143(monkeypatch, tmp_path, capsys):
         main(["info", str(tmp_path)])
     assert exc.value.code == 143 and time.monotonic() - t0 < 4
     assert capsys.readouterr().err.startswith("ecsv-recon: interrupted by SIGTERM before the first stage started;")
+
+
+SIGNAL_AT = r"""
+import os, signal, sys
+import ecsv_recon_cli.progress as P
+from ecsv_recon_cli.main import main
+
+target = sys.argv[1]
+real = P.RichProgress.advance
+
+def advance(self, n=1, **metrics):
+    real(self, n, **metrics)
+    if self.task is not None and self.bars.tasks[-1].description.split(" ")[0] == target:
+        os.kill(os.getpid(), signal.SIGINT)  # a real signal, at the first item of the stage
+
+P.RichProgress.advance = advance
+main(sys.argv[2:])
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage", ["ingest", "poses", "flow", "depth", "ttt", "consistency", "fusion", "export"])
+def test_sigint_in_every_stage_of_fuse(seq, tmp_path, stage):
+    """A SIGINT at the first item of each stage: 130, the line names that stage, no record of
+    it; the rerun finishes (rc 0) with every stage before it reused."""
+    run = tmp_path / "run"
+    args = ["fuse", str(seq), "-o", str(run), *SMALL, "--set", "ttt.epochs=2"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-c", SIGNAL_AT, stage, *args], capture_output=True, text=True,
+                          timeout=600, env=env)
+    assert proc.returncode == 130, proc.stderr[-2000:]
+    line = _the_line(proc.stderr)
+    assert line.startswith(f"ecsv-recon: interrupted by SIGINT in stage '{stage}"), line
+    assert not (run / "stages" / f"{stage}.json").exists()
+    assert not [p for p in run.rglob("*") if ".tmp" in p.name]
+    again = subprocess.run([sys.executable, "-m", "ecsv_recon_cli", *args], capture_output=True, text=True,
+                           timeout=600, env=env)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (run / "stages" / f"{stage}.json").is_file()
+    order = ["ingest", "poses", "flow", "depth", "ttt", "consistency", "fusion", "export"]
+    for before in order[: order.index(stage)]:
+        assert re.search(rf"\b{before}\W+cached", again.stdout), (before, again.stdout[-3000:])
