@@ -23,9 +23,10 @@ import threading
 RERUN = {
     "fuse": "rerun the same command to resume (finished stages are reused, TTT continues from its last "
             "epoch checkpoint)",
-    "depth": "rerun the same command to resume (TTT continues from its last epoch checkpoint)",
+    "depth": "rerun the same command to resume (finished stages are reused, TTT continues from its last "
+             "epoch checkpoint)",
     "train-backbone": "rerun the same command to resume from the last checkpoint (OUT.pt.ckpt, every 100 steps)",
-    "poses": "nothing was written; rerun the same command to estimate the poses again",
+    "poses": "no pose file was written; rerun the same command to estimate the poses again",
     "compare-poses": "rerun the same command to run the comparison again",
 }
 
