@@ -105,12 +105,13 @@ def check_frames(seq: StereoSequence) -> int:
             if channels is None:
                 channels = c
             elif c != channels:
-                def kind(k: int) -> str:
-                    return "grey" if k == 1 else "colour"
-
-                raise InputError(f"{side} view is {kind(c)} but the first frame is {kind(channels)}: a sequence's "
+                raise InputError(f"{side} view is {_kind(c)} but the first frame is {_kind(channels)}: a sequence's "
                                  "frames must all be grey or all colour", _describe(seq, i, side))
     return len(seq)
+
+
+def _kind(channels: int) -> str:
+    return "grey" if channels == 1 else "colour"
 
 
 def _describe(seq: StereoSequence, index: int, side: str) -> str:
