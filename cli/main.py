@@ -45,6 +45,7 @@ from . import commands_traj  # noqa: E402,F401
 from . import commands_backbone  # noqa: E402,F401
 from . import commands_depth  # noqa: E402,F401
 from . import commands_fuse  # noqa: E402,F401
+from . import commands_batch  # noqa: E402,F401
 
 
 def _command_name(args: list[str]) -> str | None:
