@@ -376,8 +376,8 @@ def _start_ray(ray, address: str | None, num_cpus: int | None) -> bool:
 
 
 def _check_fits(ray, cpus: float, gpus: float, local: bool, progress: Progress) -> None:
-    """A task no node can ever run would wait forever: an error on a local instance, a
-    warning on a cluster (an autoscaler may still add such a node)."""
+    """A task no node can ever run would wait forever: an error on a local instance (ours, or
+    the caller's), a warning on a cluster (an autoscaler may still add such a node)."""
     nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
     if any(n.get("CPU", 0) >= cpus and n.get("GPU", 0) >= gpus for n in nodes):
         return
@@ -394,7 +394,7 @@ def _run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Prog
     started = _start_ray(ray, address, num_cpus)
     pending: dict = {}
     try:
-        _check_fits(ray, cpus, gpus, started and not address, progress)
+        _check_fits(ray, cpus, gpus, not address, progress)
         task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_calls=1, max_retries=0)(_ray_clip)
         threads = max(1, int(cpus))
         progress.start("batch", len(jobs))
