@@ -161,6 +161,9 @@ class ExportConfig:
     depth: bool = True
     """Per-frame depth files of the final depth in ``export/depth/`` (EXR with the left-right
     confidence, 16-bit mm PNG, PFM disparity, preview; named by source frame index)."""
+    depth_resolution: str = "source"
+    """Grid of the exported depth: ``source`` (the plate's own pixels; upsampled from the
+    processing size with the source image as guide) or ``processing``."""
     depth_npy: bool = False
     """Also write ``export/depth/SSSSSS.npy`` (float32 metres)."""
     colmap: bool = True
@@ -225,7 +228,11 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
     if preset is not None:
         path = preset_path(preset)
         try:
-            data = yaml.safe_load(path.read_text()) or {}
+            data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        except UnicodeDecodeError:
+            raise ConfigError("not a text file (not UTF-8)", path) from None
+        except OSError as exc:
+            raise ConfigError(f"cannot be read ({exc.strerror or exc})", path) from None
         except yaml.YAMLError as exc:
             raise ConfigError(f"not valid YAML ({str(exc).splitlines()[0]})", path) from None
         if not isinstance(data, dict):

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from ecsv_recon.io.images import read_image, write_image
-from ecsv_recon.io.posefiles import write_kitti_poses
+from ecsv_recon.traj.io import write_kitti_poses
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.io.atomic import atomic_write_text
 

@@ -39,15 +39,20 @@ def test_depth_writes_the_pipeline_layout(depth_run):
     seq_dir, run = depth_run
     rig = open_sequence(run / "input").rig
     assert (rig.width, rig.height) == SIZE
+    src = open_sequence(seq_dir).rig  # 208x64: depth is exported on the plate's own grid
+    cam = json.loads((run / "export" / "depth" / "camera.json").read_text())
+    assert (cam["width"], cam["height"]) == (src.width, src.height)
+    assert np.allclose(cam["K"], src.K_left) and cam["baseline_m"] == pytest.approx(src.baseline)
     for i in (0, 11):
         ch = read_depth_exr(run / "export" / "depth" / f"{i:06d}.exr")
-        assert set(ch) == {"Z", "confidence"} and ch["Z"].shape == (SIZE[1], SIZE[0])
+        assert set(ch) == {"Z", "confidence"} and ch["Z"].shape == (src.height, src.width)
         assert ch["confidence"].min() >= 0 and ch["confidence"].max() <= 1
         assert (ch["confidence"] > 0.5).mean() > 0.3  # most pixels agree with the left-right flow
         after = np.load(run / "depth" / "ttt" / f"{i:06d}.npy")
-        assert np.allclose(ch["Z"], after, rtol=1e-6)
+        assert (ch["Z"] > 0).all()  # dense: occlusions get a depth, with a low confidence
+        assert np.median(ch["Z"]) == pytest.approx(np.median(after), rel=0.05)
         disp = read_pfm(run / "export" / "depth" / f"{i:06d}.pfm")
-        assert np.allclose(ch["Z"][after > 0], rig.focal * rig.baseline / disp[after > 0], rtol=1e-4)
+        assert np.allclose(ch["Z"], src.focal * src.baseline / disp, rtol=1e-4)
         assert (run / "export" / "depth" / f"{i:06d}.png").is_file()
     assert (run / "export" / "depth" / "preview.mp4").stat().st_size > 1000
     # D^0 is computed once, by the depth stage; TTT read it from there
@@ -129,3 +134,51 @@ def test_cli_errors(short_street, tmp_path, capsys):
         err = capsys.readouterr().err
         assert text in err and err.count("\n") == 1, (argv, err)
     assert not (tmp_path / "a").exists() and not (tmp_path / "c").exists()
+
+
+def test_export_at_the_processing_size_on_request(short_street, tmp_path):
+    run = tmp_path / "run"
+    cfg = load_config(None, SAME_CONFIG + ["ttt.enabled=false", "export.depth_resolution=processing"])
+    run_pipeline(short_street, run, cfg, until="depth_export")
+    z = read_depth_exr(run / "export" / "depth" / "000003.exr")["Z"]
+    assert np.array_equal(z, np.load(run / "depth" / "initial" / "000003.npy"))
+    cam = json.loads((run / "export" / "depth" / "camera.json").read_text())
+    assert (cam["width"], cam["height"]) == SIZE
+
+
+@pytest.mark.parametrize("layout", ["kitti", "generic-4:3"])
+def test_export_keeps_the_source_grid_and_aspect(layout, tmp_path):
+    """Default processing size (aspect kept, at most 43008 pixels); export on the source grid."""
+    from pathlib import Path
+
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    if layout == "kitti":
+        clip = Path(__file__).resolve().parents[1] / "examples" / "kitti06_f000-019"
+    else:
+        clip = render_sequence(tmp_path / "room", get_preset("room", frames=3, supersample=1), seed=1)
+    run = tmp_path / "run"
+    cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "ingest.end=3", "depth.backend=sgbm"])
+    run_pipeline(clip, run, cfg, until="depth_export")
+    src = open_sequence(clip).rig
+    proc = open_sequence(run / "input").rig
+    assert proc.width * proc.height <= 43008 < src.width * src.height
+    assert abs(proc.width / proc.height - src.width / src.height) < 0.01 * src.width / src.height
+    assert proc.K_left[0, 0] / proc.K_left[1, 1] == pytest.approx(src.K_left[0, 0] / src.K_left[1, 1], rel=0.01)
+    cam = json.loads((run / "export" / "depth" / "camera.json").read_text())
+    assert (cam["width"], cam["height"]) == (src.width, src.height) and np.allclose(cam["K"], src.K_left)
+    names = sorted(p.name for p in (run / "export" / "depth").glob("*.exr"))
+    assert names == ["000000.exr", "000001.exr", "000002.exr"]
+    for n in names:
+        assert read_depth_exr(run / "export" / "depth" / n)["Z"].shape == (src.height, src.width)
+
+
+def test_eval_depth_scores_the_export_on_the_source_grid(depth_run):
+    _, run = depth_run
+    m = evaluate_depth_run(run)
+    ex = m["export"]
+    assert ex["size"] == [208, 64]
+    assert 0 < ex["gt_abs_rel"] < 0.5
+    for part in ("before", "after", "export"):
+        e = m[part]
+        assert 0 <= e["gt_boundary_completeness_px"] <= 10.0 and 0 <= e["gt_boundary_accuracy_px"] <= 10.0

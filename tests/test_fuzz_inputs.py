@@ -543,10 +543,10 @@ def _wrong_value(draw, key: str):
 
 @st.composite
 def bad_config(draw):
-    # not yet "binary": ecsv_recon/config.py reads the file with read_text() and lets the
-    # UnicodeDecodeError of a non-UTF-8 file through (a traceback); its owner is rewriting it
     known = _known_keys()
-    kind = draw(st.sampled_from(["yaml", "section", "key", "type", "mapping"]))
+    kind = draw(st.sampled_from(["yaml", "section", "key", "type", "mapping", "binary"]))
+    if kind == "binary":
+        return draw(st.binary(min_size=1, max_size=200).filter(lambda b: _not_utf8(b)))
     if kind == "yaml":
         return draw(st.sampled_from([b"ingest: {width: 3\n", b"ttt:\n  epochs: [1\n", b"\t- a", b"a: b: c\n",
                                      b"ingest:\n  width: 3\n bad indent: 1\n", b"{[}\n"]))
@@ -564,12 +564,12 @@ def bad_config(draw):
     return yaml.safe_dump({sec: {k: _wrong_value(draw, key)}}).encode()
 
 
-@pytest.fixture(scope="module")
-def _fuse_importable():
+def _not_utf8(b: bytes) -> bool:
     try:
-        import ecsv_recon.pipeline  # noqa: F401
-    except ImportError as exc:  # the pipeline package is being rewritten in this tree
-        pytest.skip(f"ecsv_recon.pipeline does not import: {exc}")
+        b.decode("utf-8")
+    except UnicodeDecodeError:
+        return True
+    return False
 
 
 @both("config", bad_config())
@@ -613,12 +613,6 @@ def _set(item: str):
 
 
 test_set_fast, test_set_slow = _set
-
-
-@pytest.fixture(autouse=True)
-def _needs_pipeline(request):
-    if "config" in request.node.name or "set_" in request.node.name:
-        request.getfixturevalue("_fuse_importable")
 
 
 def teardown_module(module):

@@ -13,7 +13,6 @@ from scipy.spatial.transform import Rotation
 
 from ecsv_recon.export.poses import write_pose_exports
 from ecsv_recon.geometry import rotation_error
-from ecsv_recon.io import posefiles
 from ecsv_recon.poses.result import PoseResult, load_pose_result, write_pose_result
 from ecsv_recon.traj.io import (Trajectory, format_trajectory, read_kitti_poses, read_timestamps, read_trajectory,
                                 write_kitti_poses, write_trajectory)
@@ -29,12 +28,6 @@ def _poses(n: int = 40, seed: int = 0, scale: float = 1000.0) -> np.ndarray:
 
 def _times(n: int) -> np.ndarray:
     return 1403636579.5 + 0.05 * np.arange(n)
-
-
-def test_old_import_path_is_the_same_code():
-    assert posefiles.read_kitti_poses is read_kitti_poses
-    assert posefiles.write_kitti_poses is write_kitti_poses
-    assert posefiles.read_timestamps is read_timestamps
 
 
 @pytest.mark.parametrize("fmt", ["tum", "kitti", "euroc"])

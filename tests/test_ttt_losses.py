@@ -78,7 +78,7 @@ def test_lr_loss_zero_with_gt_on_rotated_rig(rotated_rig_scene):
 
 def test_temporal_loss_zero_with_gt_poses(rotated_rig_scene):
     out, rig = rotated_rig_scene
-    from ecsv_recon.io.posefiles import read_kitti_poses
+    from ecsv_recon.traj.io import read_kitti_poses
 
     poses = read_kitti_poses(out / "poses.txt")
     d_i = np.load(out / "depth" / "000000.npy")

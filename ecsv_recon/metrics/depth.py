@@ -285,3 +285,74 @@ def edge_survival(pred: np.ndarray, gt: np.ndarray, ratio: float = 1.1, keep: fl
         hits += int(ok.sum())
         total += int(edge.sum())
     return hits / total if total else float("nan")
+
+
+# ----------------------------------------------------------------------------- depth boundaries
+BOUNDARY_MAX_DIST = 10.0
+"""Distances (pixels) are truncated here, as iBims-1's theta = 10 px."""
+
+
+def depth_boundaries(depth: np.ndarray, sigma: float = 1.0, high: float = 0.015, low: float = 0.0075) -> np.ndarray:
+    """Depth-edge pixels ``(H, W)`` bool: Canny on log depth (hysteresis thresholds ``high``,
+    ``low`` on the Gaussian-smoothed (``sigma`` px) log-depth gradient, per pixel).
+
+    A 10 % depth step has a peak log-gradient of ~0.038 at ``sigma`` 1, ~0.017 when blurred
+    over another 2 px, so both a sharp and a blurred step are found, at its middle. Pixels
+    next to missing depth (0 or non-finite) are never edges.
+    """
+    valid = _valid_depth(depth)
+    if not valid.any():
+        return np.zeros(depth.shape, bool)
+    ld = np.log(np.where(valid, depth, 1.0)).astype(np.float32)
+    ld[~valid] = float(np.median(ld[valid]))
+    ld = cv2.GaussianBlur(ld, (0, 0), sigma)
+    scale = 1000.0 / 8.0  # the 3x3 Sobel is 8x the derivative; int16 gradients in 1e-3 per pixel
+    gx = np.clip(cv2.Sobel(ld, cv2.CV_32F, 1, 0, ksize=3) * scale, -32767, 32767).astype(np.int16)
+    gy = np.clip(cv2.Sobel(ld, cv2.CV_32F, 0, 1, ksize=3) * scale, -32767, 32767).astype(np.int16)
+    edges = cv2.Canny(gx, gy, low * 1000.0, high * 1000.0, L2gradient=True) > 0
+    near_hole = cv2.dilate((~valid).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    return edges & ~near_hole
+
+
+@dataclass
+class BoundaryErrorSums:
+    """Depth-boundary errors in the style of iBims-1 (Koch et al. 2018), pixel-weighted over frames.
+
+    - ``completeness`` (eps_comp): mean distance (px) from each GT edge pixel to the nearest
+      predicted edge, truncated at ``max_dist``: edges that are lost or blurred away count.
+    - ``accuracy`` (eps_acc): mean distance from each predicted edge pixel within
+      ``max_dist`` of a GT edge to the nearest GT edge: how well the edges found are placed.
+    Edges of both maps come from :func:`depth_boundaries`. Lower is better for both.
+    """
+
+    max_dist: float = BOUNDARY_MAX_DIST
+    comp_sum: float = 0.0
+    comp_n: int = 0
+    acc_sum: float = 0.0
+    acc_n: int = 0
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        """One frame: ``pred`` and ``gt`` depth ``(H, W)`` of the same size (metres)."""
+        eg, ep = depth_boundaries(gt), depth_boundaries(pred)
+        if not eg.any():
+            return
+        to_gt = cv2.distanceTransform((~eg).astype(np.uint8), cv2.DIST_L2, 5)
+        to_pred = (cv2.distanceTransform((~ep).astype(np.uint8), cv2.DIST_L2, 5) if ep.any()
+                   else np.full(gt.shape, np.inf, np.float32))
+        self.comp_sum += float(np.minimum(to_pred[eg], self.max_dist).sum())
+        self.comp_n += int(eg.sum())
+        near = ep & (to_gt <= self.max_dist)
+        self.acc_sum += float(to_gt[near].sum())
+        self.acc_n += int(near.sum())
+
+    def result(self) -> dict[str, float]:
+        """``{"boundary_completeness_px", "boundary_accuracy_px"}`` (NaN without edges)."""
+        return {"boundary_completeness_px": self.comp_sum / self.comp_n if self.comp_n else float("nan"),
+                "boundary_accuracy_px": self.acc_sum / self.acc_n if self.acc_n else float("nan")}
+
+
+def boundary_errors(pred: np.ndarray, gt: np.ndarray, max_dist: float = BOUNDARY_MAX_DIST) -> dict[str, float]:
+    """:class:`BoundaryErrorSums` of one frame."""
+    s = BoundaryErrorSums(max_dist)
+    s.add(pred, gt)
+    return s.result()

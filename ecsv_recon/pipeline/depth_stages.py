@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -27,7 +28,7 @@ import numpy as np
 from ..config import Config
 from ..errors import ConfigError, InputError
 from ..geometry import backproject, depth_to_disparity, disparity_to_depth, project, transform_points
-from ..io.atomic import atomic_path
+from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from .artifacts import (
@@ -197,11 +198,43 @@ def lr_confidence(depth: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, r
     return conf.astype(np.float32)
 
 
+def _export_grid(run: RunDir, cfg: Config, seq) -> tuple[StereoRig, object | None, list[str]]:
+    """(rig of the exported grid, the sequence whose left frames guide the upsampling or None
+    at the processing size, notes). ``export.depth_resolution``: ``source`` (default) or ``processing``."""
+    res = cfg.export.depth_resolution
+    if res not in ("source", "processing"):
+        raise ConfigError(f"export.depth_resolution must be source or processing, not {res!r}")
+    info = ingest_info(run)
+    if res == "processing" or tuple(info.size) == tuple(info.source_size):
+        return seq.rig, None, []
+    if not Path(info.source).exists():
+        return seq.rig, None, [f"the source clip {info.source} is gone: depth exported at the processing size"]
+    src = source_sequence(run)
+    return src.rig, src, []
+
+
+def _write_camera(path: Path, rig: StereoRig, kind: str) -> Path:
+    """``export/depth/camera.json``: the intrinsics of the exported grid (left camera)."""
+    data = {"width": rig.width, "height": rig.height, "K": np.asarray(rig.K_left).tolist(), "baseline_m": rig.baseline,
+            "depth": "z in the left camera, metres; 0 = no depth", "disparity": "pixels of this grid, f*B/z",
+            "pixel_centres": "pixel (u, v) has its centre at image coordinates (u, v)", "frames": "SSSSSS = source index",
+            "source": kind}
+    atomic_write_text(path, json.dumps(data, indent=1))
+    return path
+
+
 def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
-    """Final depth of every frame for other tools, ``RUN/export/depth/`` named by source frame
-    index (:func:`ecsv_recon.export.depth.export_depth_frame`: EXR with the left-right
-    confidence, 16-bit mm PNG, PFM disparity, preview), and ``preview.mp4`` (input | D^0 | after TTT)."""
+    """Final depth of every frame for other tools in ``RUN/export/depth/``, named by source
+    frame index (:func:`ecsv_recon.export.depth.export_depth_frame`: EXR with the left-right
+    confidence, 16-bit mm PNG, PFM disparity, preview), ``camera.json`` (the intrinsics of
+    that grid) and ``preview.mp4`` (input | D^0 | after TTT, processing size).
+
+    On the source grid (``export.depth_resolution: source``, default) the depth and its
+    confidence are upsampled with the source left image as guide
+    (:func:`ecsv_recon.export.upsample.joint_bilateral_upsample`).
+    """
     from ..export.depth import PreviewVideoWriter, export_depth_frame, inverse_depth_range
+    from ..export.upsample import joint_bilateral_upsample
     from ..ttt.data import FrameReader
     from ..ttt.plan import ttt_flow_cache
 
@@ -211,26 +244,29 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     flow_frames = FrameReader(flow_seq, None, capacity=2)
     kind = final_depth_kind(run, cfg.ttt.enabled)
     src_index = ingest_info(run).indices
-    rig = seq.rig
+    out_rig, guide, notes = _export_grid(run, cfg, seq)
     out = run.path("export", "depth")
     labels = ["before TTT", "after TTT"] if kind == "ttt" else ["depth"]
-    files: list[Path] = []
+    files: list[Path] = [_write_camera(out / "camera.json", out_rig, cfg.export.depth_resolution)]
     progress.start("depth export", len(seq))
     with contextlib.ExitStack() as stack:
         video = None
         for i in range(len(seq)):
             depth = load_depth(run, kind, i, cfg.depth.min_depth)
-            left, right = flow_frames.pair(i)
-            pf = cache.get(cache.key_lr(i), left, right)
-            conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, rig)
+            pf = cache.get(cache.key_lr(i), *flow_frames.pair(i))
+            conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, seq.rig)
             if video is None:  # colours fixed by the first frame, for previews and video alike
                 pr = inverse_depth_range([depth])
                 video = stack.enter_context(PreviewVideoWriter(out / "preview.mp4", labels, pr, fps=10.0))
-            files += export_depth_frame(out, src_index[i], depth, depth_to_disparity(depth, rig.focal, rig.baseline),
-                                        conf, npy=cfg.export.depth_npy, preview_range=pr)
             shown = [load_depth(run, "initial", i, cfg.depth.min_depth), depth] if kind == "ttt" else [depth]
             video.write(shown, seq.frame(i).left)
+            if guide is not None:
+                depth, conf = joint_bilateral_upsample(depth, guide.frame(i).left, confidence=conf)
+            files += export_depth_frame(out, src_index[i], depth,
+                                        depth_to_disparity(depth, out_rig.focal, out_rig.baseline), conf,
+                                        npy=cfg.export.depth_npy, preview_range=pr)
             progress.advance(1)
     files.append(out / "preview.mp4")
     progress.end()
-    return StageOutput(files, {"frames": len(seq), "depth": kind, "size": [rig.width, rig.height]})
+    return StageOutput(files, {"frames": len(seq), "depth": kind, "size": [out_rig.width, out_rig.height],
+                               "notes": notes})

@@ -30,7 +30,7 @@ from .rundir import RunDir, hash_json, listing_digest
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
-STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 3, "depth": 2, "ttt": 5, "depth_export": 1,
+STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 3, "depth": 2, "ttt": 5, "depth_export": 2,
                       "consistency": 2, "fusion": 3, "export": 3}
 
 
@@ -100,7 +100,7 @@ def _stage_config(cfg: Config, name: str, grid_device: str, torch_device: str) -
     if name in ("flow", "depth_export"):  # only the settings of the flow it reads
         out["ttt"] = {k: d["ttt"][k] for k in ("enabled", *FLOW_KEYS)}
     if name == "depth_export":
-        out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy")}
+        out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy", "depth_resolution")}
     if name == "consistency":
         out["fusion"] = {k: d["fusion"][k] for k in ("depth_max", "max_rel_error")}
     if name == "fusion":

@@ -64,7 +64,7 @@ def processing_size(source_size: tuple[int, int], cfg: IngestConfig) -> tuple[in
     if cfg.max_pixels is None or sw * sh <= cfg.max_pixels:
         return sw, sh
     s = (cfg.max_pixels / (sw * sh)) ** 0.5
-    return max(8, int(round(sw * s))), max(8, int(round(sh * s)))
+    return max(8, int(sw * s)), max(8, int(sh * s))  # rounded down: never above the budget
 
 
 def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progress | None = None) -> StageOutput:

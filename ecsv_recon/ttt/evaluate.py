@@ -18,7 +18,7 @@ from ..errors import InputError
 from ..export.depth import read_depth_exr, read_depth_png, read_pfm
 from ..geometry import depth_to_disparity, resize_nearest
 from ..io.atomic import atomic_write_text
-from ..metrics.depth import DepthErrorSums, disparity_errors, photometric_error, sequence_temporal_inconsistency
+from ..metrics.depth import BoundaryErrorSums, DepthErrorSums, disparity_errors, photometric_error, sequence_temporal_inconsistency
 from ..sequence import StereoSequence
 from .data import FrameReader, MapSequence
 from .flow import FlowCache
@@ -78,6 +78,7 @@ def evaluate_depth_series(
     rig = seq.rig.scaled(W, H)
     frames = FrameReader(seq, size, capacity=2)
     depth_sums = DepthErrorSums(max_depth) if gt_depths is not None else None
+    boundary = BoundaryErrorSums()
     l1 = l2 = cov = epe = d1 = 0.0
     n_disp = 0
     seen_gt = seen_disp = False
@@ -91,7 +92,9 @@ def evaluate_depth_series(
         g = gt_depths[i] if gt_depths is not None else None
         if g is not None:
             seen_gt = True
-            depth_sums.add(d, resize_nearest(g, size))
+            g = resize_nearest(g, size)
+            depth_sums.add(d, g)
+            boundary.add(d, g)
         g = gt_disp[i] if gt_disp is not None else None
         if g is not None:
             seen_disp = True
@@ -110,6 +113,7 @@ def evaluate_depth_series(
         out["temporal_inconsistency"] = sequence_temporal_inconsistency(depths, T_wc, rig.K_left, mask_of)
     if seen_gt:
         out.update({f"gt_{k}": v for k, v in depth_sums.result().as_dict().items()})
+        out.update({f"gt_{k}": v for k, v in boundary.result().items()})
     if seen_disp:
         out.update(epe=epe / n_disp if n_disp else float("nan"), d1=d1 / n_disp if n_disp else float("nan"))
     return out
@@ -167,6 +171,9 @@ def evaluate_depth_run(
     if before is not None:
         res["before"] = evaluate_depth_series(seq, before, size, T_wc, cache, **kw)
     res["after"] = evaluate_depth_series(seq, after, size, T_wc, cache, **kw)
+    exported = _evaluate_export(run, n, max_depth) if gt is None else None
+    if exported:
+        res["export"] = exported
     if before is not None:
         res["ratio_after_before"] = {
             k: res["after"][k] / res["before"][k]
@@ -175,3 +182,35 @@ def evaluate_depth_run(
         }
     atomic_write_text(run_dir / "depth_metrics.json", json.dumps(res, indent=2, default=float))
     return res
+
+
+def _evaluate_export(run, n: int, max_depth: float | None) -> dict | None:
+    """GT depth errors and boundary errors of ``export/depth/SSSSSS.exr`` on its own grid
+    (the source's, by default) against the source sequence's GT depth at that grid; None
+    when there is no export or the source has no GT depth at that size."""
+    from ..export.depth import read_depth_exr
+    from ..pipeline.artifacts import ingest_info, source_sequence
+
+    folder = run.path("export", "depth")
+    if not (folder / "camera.json").is_file():
+        return None
+    src = source_sequence(run)
+    if src.gt_depth_paths is None:
+        return None
+    sums, boundary = DepthErrorSums(max_depth), BoundaryErrorSums()
+    size = None
+    for i, s_idx in enumerate(ingest_info(run).indices[:n]):
+        path = folder / f"{s_idx:06d}.exr"
+        if not path.is_file():
+            continue
+        z, g = read_depth_exr(path)["Z"], src.gt_depth(i)
+        if z.shape != g.shape:  # exported at the processing size: its GT is the ingested one
+            return None
+        size = [z.shape[1], z.shape[0]]
+        sums.add(z, g)
+        boundary.add(z, g)
+    if size is None:
+        return None
+    out = {"size": size, **{f"gt_{k}": v for k, v in sums.result().as_dict().items()}}
+    out.update({f"gt_{k}": v for k, v in boundary.result().items()})
+    return out

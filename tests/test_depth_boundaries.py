@@ -1,0 +1,66 @@
+"""Depth-boundary errors (iBims-1 style) against known answers, and the edge-aware upsampling
+of exported depth beating a plain bilinear one on a scene with a depth edge at an image edge."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from ecsv_recon.export.upsample import bilinear_upsample, joint_bilateral_upsample
+from ecsv_recon.metrics.depth import boundary_errors, depth_boundaries
+
+
+def _step(w: int = 160, h: int = 120, col: int = 80, near: float = 5.0, far: float = 10.0) -> np.ndarray:
+    d = np.full((h, w), far, np.float32)
+    d[:, col:] = near
+    return d
+
+
+def test_boundaries_of_a_step_and_its_errors():
+    gt = _step()
+    cols = np.unique(np.nonzero(depth_boundaries(gt))[1])
+    assert cols.tolist() == [79]
+    assert boundary_errors(gt, gt) == {"boundary_completeness_px": 0.0, "boundary_accuracy_px": 0.0}
+    shifted = _step(col=83)  # the edge 3 px to the right
+    e = boundary_errors(shifted, gt)
+    assert e["boundary_completeness_px"] == pytest.approx(3.0) and e["boundary_accuracy_px"] == pytest.approx(3.0)
+    far_off = _step(col=120)  # 41 px away: counted as lost (truncated at 10 px), not as a placed edge
+    e = boundary_errors(far_off, gt)
+    assert e["boundary_completeness_px"] == 10.0 and np.isnan(e["boundary_accuracy_px"])
+    e = boundary_errors(np.full_like(gt, 7.0), gt)
+    assert e["boundary_completeness_px"] == 10.0 and np.isnan(e["boundary_accuracy_px"])
+
+
+def test_blur_costs_completeness_and_small_steps_are_no_edges():
+    gt = _step()
+    e1 = boundary_errors(cv2.GaussianBlur(gt, (0, 0), 1.0), gt)["boundary_completeness_px"]
+    e6 = boundary_errors(cv2.GaussianBlur(gt, (0, 0), 6.0), gt)["boundary_completeness_px"]
+    assert e1 <= 1.0 < e6
+    assert not depth_boundaries(_step(near=9.9)).any()  # a 1 % step is not a depth edge
+
+
+def test_joint_bilateral_upsampling_keeps_the_edge_where_the_image_has_it():
+    """Depth at 1/4 size with its edge between low-res pixels; the image edge is exact."""
+    W, H, col = 160, 120, 82  # not a multiple of 4: the low-res step falls inside a pixel
+    gt = _step(W, H, col)
+    image = np.where(np.arange(W)[None, :] >= col, 200, 60).astype(np.uint8).repeat(H, 0)
+    lo = cv2.resize(gt, (W // 4, H // 4), interpolation=cv2.INTER_AREA)
+    jbu, _ = joint_bilateral_upsample(lo, image)
+    bil = bilinear_upsample(lo, (W, H))
+    assert jbu.shape == bil.shape == (H, W)
+    e_j, e_b = boundary_errors(jbu, gt), boundary_errors(bil, gt)
+    assert e_j["boundary_completeness_px"] <= 1.0 < e_b["boundary_completeness_px"]
+    wrong = lambda d: float((np.abs(d - gt) / gt > 0.1).mean())  # noqa: E731
+    assert wrong(jbu) < 0.5 * wrong(bil)
+    # flat areas: the same depth as the input
+    assert np.allclose(jbu[:, :60], 10.0, rtol=1e-4) and np.allclose(jbu[:, 100:], 5.0, rtol=1e-4)
+
+
+def test_upsampling_carries_holes_and_confidence():
+    lo = np.full((30, 40), 4.0, np.float32)
+    lo[:, :10] = 0.0  # no depth on the left quarter
+    conf = np.where(lo > 0, 0.9, 0.0).astype(np.float32)
+    up, c = joint_bilateral_upsample(lo, np.full((120, 160), 128, np.uint8), confidence=conf)
+    assert np.allclose(up[:, 48:], 4.0, rtol=1e-5) and (up[:, :30] == 0).all()
+    assert np.allclose(c[:, 48:], 0.9, atol=1e-5) and c.min() >= 0
