@@ -165,10 +165,53 @@ class CompactStereoNet(nn.Module):
     def coarse_disparity(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """Soft-argmin disparity at 1/4 resolution in quarter-resolution pixels ``(B,1,H/4,W/4)``
         (inputs must already be multiples of 8)."""
+        return self.coarse_from_features(*self.pair_features(left, right))
+
+    def pair_features(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The feature maps ``(fl, fr)``, each ``(B, C, H/4, W/4)``, of a pair already padded to
+        a multiple of 8 (:meth:`pad_pair`): the input of :meth:`coarse_from_features`."""
         x = left - 0.45
         y = right - 0.45
         f = self.features(torch.cat([x, y], 0))
-        fl, fr = f[: left.shape[0]], f[left.shape[0]:]
+        return f[: left.shape[0]], f[left.shape[0]:]
+
+    def pad_pair(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pair padded at the bottom / right to a multiple of 8 (edge values), as :meth:`forward` pads it."""
+        _check_pair(left, right)
+        h, w = left.shape[-2:]
+        m = self.PAD_MULTIPLE
+        ph, pw = (-h) % m, (-w) % m
+        if ph or pw:
+            left = F.pad(left, (0, pw, 0, ph), mode="replicate")
+            right = F.pad(right, (0, pw, 0, ph), mode="replicate")
+        return left, right
+
+    def upsampled_coarse(self, left: torch.Tensor, right: torch.Tensor, fl: torch.Tensor, fr: torch.Tensor) -> torch.Tensor:
+        """The soft-argmin disparity from the features ``fl``, ``fr`` of the padded pair,
+        upsampled to the padded input size in input pixels ``(B, 1, H', W')`` (the refinement's
+        input; ``left``, ``right``: the padded pair, for the size only)."""
+        coarse = self.coarse_from_features(fl, fr)
+        return 4.0 * F.interpolate(coarse, size=left.shape[-2:], mode="bilinear", align_corners=False)
+
+    def refine_from_coarse(self, left: torch.Tensor, right: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+        """The refined disparity ``(B, 1, H, W)`` of the (unpadded) pair from the upsampled coarse
+        disparity ``up`` of its padded form (:meth:`upsampled_coarse`): what :meth:`forward`
+        computes after the aggregation, cropped back to ``H, W``."""
+        h, w = left.shape[-2:]
+        lp, rp = self.pad_pair(left, right)
+        return self._refine(lp, rp, up)[..., :h, :w]
+
+    def forward_from_features(self, left: torch.Tensor, right: torch.Tensor, fl: torch.Tensor,
+                              fr: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` with the features ``(fl, fr)`` of the padded pair given (e.g. computed
+        once per frame by :meth:`pair_features` of :meth:`pad_pair` and reused while the feature
+        encoder is frozen): cost volume, aggregation and refinement only."""
+        h, w = left.shape[-2:]
+        lp, rp = self.pad_pair(left, right)
+        return self._refine(lp, rp, self.upsampled_coarse(lp, rp, fl, fr))[..., :h, :w]
+
+    def coarse_from_features(self, fl: torch.Tensor, fr: torch.Tensor) -> torch.Tensor:
+        """Soft-argmin disparity at 1/4 resolution from the features of the padded pair."""
         cost = correlation_volume(fl, fr, self.config.disparities)
         a0 = self.agg_in(torch.cat([cost, fl], 1))
         a1 = self.agg_down(a0)
@@ -181,10 +224,13 @@ class CompactStereoNet(nn.Module):
     def _forward_padded(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         coarse = self.coarse_disparity(left, right)
         up = 4.0 * F.interpolate(coarse, size=left.shape[-2:], mode="bilinear", align_corners=False)
+        return self._refine(left, right, up), up
+
+    def _refine(self, left: torch.Tensor, right: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
         warped, _ = warp_right_to_left(right, up)
         err = (warped - left).abs().mean(1, keepdim=True)
         res = self.refine(torch.cat([left - 0.45, up / self.max_disparity * 4.0, err], 1))
-        return F.softplus(up + res) + DISP_EPS, up
+        return F.softplus(up + res) + DISP_EPS
 
     def describe(self) -> dict:
         """Architecture name and config (stored with the weights)."""

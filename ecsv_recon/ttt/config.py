@@ -19,6 +19,8 @@ LOSS_NAMES = ("lr", "t", "ms", "c", "a")
 FRAME_LOSSES = ("lr", "ms", "c", "a")  # scored per frame (the others per temporal pair)
 FLOW_KEYS = ("losses", "joint_mask", "pairs", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol", "lr_sgbm")
 """The settings that decide which flows TTT reads and how they are computed (the flow cache's key)."""
+FREEZE_MODES = ("none", "features", "coarse")
+AUTOCAST_MODES = ("none", "bf16")
 DEFAULT_SCALES: tuple[int, ...] = (1, 2, 4, 6, 8)
 """Gradient spacings ``h`` (pixels) of L^MS and L^C."""
 
@@ -95,6 +97,20 @@ class TTTConfig:
     right_view_grad: bool = False
     """Backpropagate through the right-view depth too (the target of L^LR's disparity term).
     Off by default: the right view is then a forward pass without gradient, ~40 % less work."""
+    freeze: str = "none"
+    """What TTT leaves at the start weights (compact net only; see ``docs/depth_ttt.md``, Speed):
+    ``none`` (the whole network adapts), ``features`` (the feature encoder is frozen and its
+    features of every frame, left and right view, are computed once and reused, so a step runs
+    only the cost volume, aggregation and refinement) or ``coarse`` (encoder and aggregation
+    frozen: the coarse disparity of every frame is cached and a step runs only the refinement)."""
+    autocast: str = "none"
+    """``none`` (float32) or ``bf16``: the network's training passes (forward, backward, the
+    right-view target) under ``torch.autocast`` with bfloat16 (CPUs with AVX512-BF16 / AMX);
+    losses, weights and the inference after TTT stay float32."""
+    step_budget: float = 0.0
+    """0: ``epochs`` full epochs. > 0: at most ``step_budget * N`` optimiser steps on ``N``
+    frames (the epochs' steps in order, the last epoch cut short), so the cost per frame is
+    fixed whatever ``epochs`` says; ``epochs`` still bounds it."""
 
     def validate(self) -> "TTTConfig":
         bad = [x for x in self.losses if x not in LOSS_NAMES]
@@ -118,6 +134,12 @@ class TTTConfig:
             raise ConfigError(f"lr_schedule must be 'constant' or 'cosine', not {self.lr_schedule!r}")
         if self.size is not None and (len(self.size) != 2 or min(self.size) < 8):
             raise ConfigError(f"size must be (W, H) of at least 8 pixels each, not {self.size}")
+        if self.freeze not in FREEZE_MODES:
+            raise ConfigError(f"freeze must be one of {', '.join(FREEZE_MODES)}, not {self.freeze!r}")
+        if self.autocast not in AUTOCAST_MODES:
+            raise ConfigError(f"autocast must be one of {', '.join(AUTOCAST_MODES)}, not {self.autocast!r}")
+        if self.step_budget < 0 or not np.isfinite(self.step_budget):
+            raise ConfigError(f"step_budget must be >= 0 (0 = epochs x steps per epoch), not {self.step_budget}")
         if self.pairs not in ("consecutive", "hierarchical"):
             raise ConfigError(f"pairs must be 'consecutive' or 'hierarchical', not {self.pairs!r}")
         return self
@@ -133,4 +155,7 @@ class TTTConfig:
         d = {f.name: getattr(self, f.name) for f in fields(TTTConfig)}
         d.pop("device")
         d.pop("threads")
+        for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0)):
+            if d[name] == off:  # settings added later: off, the key of the runs before them
+                d.pop(name)
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]

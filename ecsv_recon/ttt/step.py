@@ -12,8 +12,10 @@ Frames and conventions (see also :mod:`ecsv_recon.ttt.trainer`):
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,9 +24,119 @@ from ..depth import right_view_disparity
 from ..rig import StereoRig
 from . import losses as L
 from .config import TTTConfig
-from .data import FrameReader
+from .data import DepthStore, FrameReader
 from .flow import FlowCache, PairFlow
-from .infer import disparity_to_depth_t
+from .infer import D0_BATCH, disparity_to_depth_t
+
+
+FROZEN_MODULES = {"features": ("features",),
+                  "coarse": ("features", "agg_in", "agg_down", "agg_up", "agg_out", "cost_gain")}
+"""The parts of :class:`ecsv_recon.depth.compact.CompactStereoNet` each ``freeze`` mode keeps at the start weights."""
+
+
+@dataclass
+class FrozenInputs:
+    """What the frozen part of the network gives for the frames of a step (see
+    :attr:`TTTConfig.freeze`): ``left`` for the left-view pass, ``right`` for the right-view
+    pass (the flipped, swapped pair). ``features``: each a pair ``(f_a, f_b)`` of ``(B, C, h, w)``
+    features of the padded pair; ``coarse``: each a 1-tuple ``(up,)``, the upsampled coarse
+    disparity ``(B, 1, H', W')`` of the padded pair."""
+
+    mode: str
+    left: tuple[torch.Tensor, ...]
+    right: tuple[torch.Tensor, ...]
+
+    def select(self, idx: list[int]) -> "FrozenInputs":
+        return FrozenInputs(self.mode, tuple(t[idx] for t in self.left), tuple(t[idx] for t in self.right))
+
+
+def frozen_parameters(model: torch.nn.Module, mode: str) -> list[torch.nn.Parameter]:
+    """The parameters ``freeze=mode`` keeps fixed (ConfigError-free: the caller checked the model)."""
+    out: list[torch.nn.Parameter] = []
+    for name in FROZEN_MODULES.get(mode, ()):
+        part = getattr(model, name)
+        out += [part] if isinstance(part, torch.nn.Parameter) else list(part.parameters())
+    return out
+
+
+def supports_freeze(model: torch.nn.Module) -> bool:
+    """Whether ``model`` exposes the split forward pass ``freeze`` needs (the compact net)."""
+    return all(hasattr(model, a) for a in ("pad_pair", "pair_features", "upsampled_coarse", "refine_from_coarse",
+                                           "forward_from_features"))
+
+
+class FrozenStore:
+    """The frozen part's outputs of every frame, computed once (from the start weights, float32,
+    no gradient) into one ``.npy`` file (:class:`DepthStore`) and read back per step, so memory
+    does not grow with the clip. Per frame: ``features``: 4 feature maps (left view: left,
+    right; right view: flipped right, flipped left), ``coarse``: 2 upsampled coarse disparities."""
+
+    def __init__(self, model: torch.nn.Module, mode: str, frames: FrameReader, size: tuple[int, int],
+                 device: torch.device, path: Path, key: str) -> None:
+        W, H = size
+        m = model.PAD_MULTIPLE
+        self.hp, self.wp = H + (-H) % m, W + (-W) % m
+        self.mode, self.device = mode, device
+        self.c = model.config.feat_channels
+        shape = (4 * self.c * (self.hp // 4), self.wp // 4) if mode == "features" else (2 * self.hp, self.wp)
+        self.store = DepthStore(path, (len(frames.seq), *shape))
+        if not self.store.valid(key):
+            self.store.write(key, self._batches(model, frames))
+
+    @torch.no_grad()
+    def _batches(self, model: torch.nn.Module, frames: FrameReader) -> Iterator[np.ndarray]:
+        n = len(frames.seq)
+        flip = lambda t: torch.flip(t, dims=[-1])  # noqa: E731
+        for b0 in range(0, n, D0_BATCH):
+            left, right = frames.tensors(list(range(b0, min(b0 + D0_BATCH, n))), self.device)
+            lp, rp = model.pad_pair(left, right)
+            fl, fr = model.pair_features(lp, rp)
+            ql, qr = model.pad_pair(flip(right), flip(left))
+            gl, gr = model.pair_features(ql, qr)
+            if self.mode == "features":
+                out = torch.stack([fl, fr, gl, gr], 1)
+            else:
+                out = torch.stack([model.upsampled_coarse(lp, rp, fl, fr), model.upsampled_coarse(ql, qr, gl, gr)], 1)
+            yield out.reshape(len(left), *self.store.shape[1:]).cpu().numpy()
+
+    def read(self, frames: list[int]) -> FrozenInputs:
+        """The frozen inputs of ``frames`` on the training device."""
+        a = torch.from_numpy(self.store.read(frames)).to(self.device)
+        b = len(frames)
+        if self.mode == "features":
+            f = a.reshape(b, 4, self.c, self.hp // 4, self.wp // 4).unbind(1)
+            return FrozenInputs("features", (f[0], f[1]), (f[2], f[3]))
+        u = a.reshape(b, 2, 1, self.hp, self.wp).unbind(1)
+        return FrozenInputs("coarse", (u[0],), (u[1],))
+
+
+def net_context(autocast: str, device: torch.device):
+    """``torch.autocast`` with bfloat16 for ``autocast="bf16"``, else nothing (thread-local:
+    enter it on the thread that runs the pass)."""
+    if autocast == "bf16":
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def left_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor,
+                   frozen: FrozenInputs | None = None) -> torch.Tensor:
+    """The network's left disparity ``(B, 1, H, W)``: ``model(left, right)``, or from the frozen part's outputs."""
+    if frozen is None:
+        return model(left, right)
+    if frozen.mode == "features":
+        return model.forward_from_features(left, right, *frozen.left)
+    return model.refine_from_coarse(left, right, *frozen.left)
+
+
+def right_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor,
+                    frozen: FrozenInputs | None = None) -> torch.Tensor:
+    """The right-view disparity (:func:`ecsv_recon.depth.right_view_disparity`), or from the frozen outputs."""
+    if frozen is None:
+        return right_view_disparity(model, left, right)
+    flip = lambda t: torch.flip(t, dims=[-1])  # noqa: E731
+    if frozen.mode == "features":
+        return flip(model.forward_from_features(flip(right), flip(left), *frozen.right))
+    return flip(model.refine_from_coarse(flip(right), flip(left), *frozen.right))
 
 
 @dataclass
@@ -44,6 +156,7 @@ class StepData:
     t_Q: torch.Tensor | None = None  # (2P, 4, 4) source camera -> target camera
     d0: torch.Tensor | None = None  # (b, 1, H, W) D^0 of the own frames, metres
     edges: L.EdgeMasks | None = None
+    frozen: FrozenInputs | None = None  # the frozen part's outputs of the B frames (TTTConfig.freeze)
 
 
 @dataclass
@@ -94,7 +207,8 @@ class StepLoader:
 
     def __init__(self, cfg: TTTConfig, frames: FrameReader, flow_frames: FrameReader, cache: FlowCache,
                  read_d0: Callable[[list[int]], np.ndarray], thresholds: L.EdgeThresholds, T_wc: np.ndarray | None,
-                 rig: RigTensors, device: torch.device) -> None:
+                 rig: RigTensors, device: torch.device, frozen: FrozenStore | None = None) -> None:
+        self.frozen = frozen
         self.cfg, self.frames, self.flow_frames, self.cache = cfg, frames, flow_frames, cache
         self.read_d0, self.thr, self.T_wc, self.rig, self.device = read_d0, thresholds, T_wc, rig, device
         self.size = (cfg.size[1], cfg.size[0])  # (H, W); cfg.size resolved by the trainer
@@ -124,7 +238,7 @@ class StepLoader:
                 lr_pf[f] = self.flow(self.cache.key_lr(f), f, f, "lr")
             return lr_pf[f]
 
-        data = StepData(left, right)
+        data = StepData(left, right, frozen=self.frozen.read(frames) if self.frozen is not None else None)
         need_d0 = (bool(group) and cfg.rigid_tol > 0) or (bool(own) and self.d0_losses)
         d0_step = torch.from_numpy(self.read_d0(frames))[:, None].to(dev) if need_d0 else None
         at = {f: k for k, f in enumerate(frames)}
@@ -154,10 +268,12 @@ class StepLoader:
         return data
 
 
-def right_view_target(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-    """Right-view disparity without gradient (grad mode is per thread: call it on the thread that uses it)."""
-    with torch.no_grad():
-        return right_view_disparity(model, left, right)
+def right_view_target(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor,
+                      frozen: FrozenInputs | None = None, autocast: str = "none") -> torch.Tensor:
+    """Right-view disparity without gradient (grad and autocast modes are per thread: call it on
+    the thread that uses it); ``frozen``: the frozen part's outputs of these frames."""
+    with torch.no_grad(), net_context(autocast, left.device):
+        return right_disparity(model, left, right, frozen).float()
 
 
 def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.EdgeThresholds, data: StepData,
@@ -173,14 +289,17 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.Ed
     """
     idx = {f: k for k, f in enumerate(frames)}
     own_idx = [idx[f] for f in own]
-    disp = model(data.left, data.right)
+    with net_context(cfg.autocast, data.left.device):
+        disp = left_disparity(model, data.left, data.right, data.frozen).float()
     depth = disparity_to_depth_t(disp, rig.f_l, rig.baseline, cfg.min_disparity)
     terms: dict[str, list[torch.Tensor]] = {}
     if "lr" in cfg.losses and own:
         if right_target is not None:
             disp_r = right_target()
         else:
-            disp_r = right_view_disparity(model, data.left[own_idx], data.right[own_idx])
+            frozen_own = data.frozen.select(own_idx) if data.frozen is not None else None
+            with net_context(cfg.autocast, data.left.device):
+                disp_r = right_disparity(model, data.left[own_idx], data.right[own_idx], frozen_own).float()
         depth_r = disparity_to_depth_t(disp_r, rig.f_r, rig.baseline, cfg.min_disparity)
         b = len(own)
         terms["lr"] = [L.pair_loss(depth[own_idx], depth_r, data.lr_flow, data.lr_mask, rig.K_l.expand(b, 3, 3),

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..io.atomic import atomic_path
 from ..progress import NullProgress, Progress
 from ..sequence import StereoSequence
@@ -46,7 +46,7 @@ from .edges import streaming_edge_share, streaming_edge_thresholds
 from .flow import precompute_flows
 from .infer import initial_depth_batches, weights_fingerprint
 from .plan import plan_epoch, step_lr, ttt_flow_cache, ttt_plan
-from .step import RigTensors, StepLoader, right_view_target, step_loss
+from .step import FrozenStore, RigTensors, StepLoader, frozen_parameters, right_view_target, step_loss, supports_freeze
 
 D0Reader = Callable[[list[int]], np.ndarray]
 """``read(frames) -> (len(frames), H, W)`` float32 D^0 maps (metres, working size)."""
@@ -121,6 +121,18 @@ def run_ttt(
         torch.set_num_threads(previous_threads)
 
 
+def budget_plans(plans: list[list], budget: int) -> list[list]:
+    """The epochs' step lists ``plans`` cut to ``budget`` steps in all (in order; the last
+    epoch kept is cut short, later ones dropped)."""
+    out, left = [], budget
+    for p in plans:
+        if left <= 0:
+            break
+        out.append(p[:left])
+        left -= len(out[-1])
+    return out
+
+
 class _Checkpoint:
     """``work_dir/ttt/checkpoint.pt``: weights, optimiser, history after an epoch, for one run key."""
 
@@ -167,6 +179,9 @@ class _TTTRun:
         self.rig = seq.rig.scaled(*cfg.size)
         self.frames = FrameReader(seq, cfg.size, capacity=2 * (cfg.pairs_per_step + 1) + 2)
         self.flow_frames = FrameReader(flow_seq if flow_seq is not None else seq, None, capacity=4)
+        if cfg.freeze != "none" and not supports_freeze(model):
+            raise ConfigError(f"ttt.freeze={cfg.freeze} needs the compact backbone (a split forward pass); "
+                              f"{type(model).__name__} has none: use freeze=none")
         if len(self.flow_frames.seq) != n:
             raise ValueError(f"flow_seq has {len(self.flow_frames.seq)} frames, the sequence {n}")
         self.timings: dict[str, float] = {}
@@ -191,8 +206,24 @@ class _TTTRun:
         edge_share = streaming_edge_share(read_d0, self.n, thr)
         self.timings["edges_s"] = time.perf_counter() - t0
         rig_t = RigTensors.of(self.rig, self.device)
-        loader = StepLoader(cfg, self.frames, self.flow_frames, self.cache, read_d0, thr, self.T_wc, rig_t, self.device)
-        history, skipped, resumed_from = self._train(loader, rig_t, thr, _Checkpoint(self.work_dir / "ttt" / "checkpoint.pt", run_key))
+        frozen = frozen_parameters(model, cfg.freeze)
+        was = [p.requires_grad for p in frozen]
+        try:
+            for p in frozen:
+                p.requires_grad_(False)
+            store = None
+            if cfg.freeze != "none":
+                t0 = time.perf_counter()
+                store = FrozenStore(model, cfg.freeze, self.frames, cfg.size, self.device,
+                                    self.work_dir / "ttt" / f"frozen-{cfg.freeze}.npy", run_key)
+                self.timings["frozen_s"] = time.perf_counter() - t0
+            loader = StepLoader(cfg, self.frames, self.flow_frames, self.cache, read_d0, thr, self.T_wc, rig_t,
+                                self.device, store)
+            history, skipped, resumed_from = self._train(loader, rig_t, thr,
+                                                         _Checkpoint(self.work_dir / "ttt" / "checkpoint.pt", run_key))
+        finally:
+            for p, w in zip(frozen, was):
+                p.requires_grad_(w)
         self.timings["read_frames_s"] = self.frames.seconds
         if skipped:
             self.progress.warn(f"{skipped} TTT step(s) skipped: non-finite loss or gradient")
@@ -219,6 +250,8 @@ class _TTTRun:
         start_epoch, history, skipped_total = resumed if resumed else (0, [], 0)
         plans = [plan_epoch(self.n, self.plan.temporal_pairs, cfg, np.random.default_rng([cfg.seed, e]))
                  for e in range(cfg.epochs)]
+        if cfg.step_budget > 0:
+            plans = budget_plans(plans, max(1, round(cfg.step_budget * self.n)))
         all_steps = sum(len(p) for p in plans)
         global_step = sum(len(p) for p in plans[:start_epoch])
         self.progress.start("ttt", total=sum(len(p) for p in plans[start_epoch:]))
@@ -227,7 +260,7 @@ class _TTTRun:
         # while this step's forward and backward pass run (the weights only change after both).
         prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ttt-prefetch")
         try:
-            for epoch in range(start_epoch, cfg.epochs):
+            for epoch in range(start_epoch, len(plans)):
                 rec = self._epoch(epoch, plans[epoch], loader, rig_t, thr, optim, prefetch, global_step, all_steps)
                 global_step += len(plans[epoch])
                 history.append(rec)
@@ -256,7 +289,9 @@ class _TTTRun:
             if "lr" in cfg.losses and own and not cfg.right_view_grad:
                 # the right-view target (no gradient) runs beside this step's forward pass
                 own_idx = [frames.index(f) for f in own]
-                right_job = prefetch.submit(right_view_target, model, data.left[own_idx], data.right[own_idx])
+                right_job = prefetch.submit(right_view_target, model, data.left[own_idx], data.right[own_idx],
+                                            data.frozen.select(own_idx) if data.frozen is not None else None,
+                                            cfg.autocast)
             nxt = prefetch.submit(loader.load, *plan[k_step + 1]) if k_step + 1 < len(plan) else None
             loss, parts = step_loss(model, cfg, rig_t, thr, data, frames, group, own,
                                     right_job.result if right_job is not None else None)
