@@ -63,8 +63,9 @@ def print_summary(title: str, summary) -> None:
         table.add_row(st.name, st.status, f"{st.seconds:.1f}" if st.status == "ran" else "-", _note(st.name, st.summary))
     console = Console()
     console.print(table)
-    console.print(f"frames {summary.frames}, posed {summary.frames_posed}; mesh {summary.mesh_vertices} vertices / "
-                  f"{summary.mesh_triangles} triangles; total {summary.seconds:.1f} s")
+    fused = any(s.name == "fusion" and s.status in ("ran", "cached") for s in summary.stages)
+    mesh = f"; mesh {summary.mesh_vertices} vertices / {summary.mesh_triangles} triangles" if fused else ""
+    console.print(f"frames {summary.frames}, posed {summary.frames_posed}{mesh}; total {summary.seconds:.1f} s")
     for k, p in summary.outputs.items():
         console.print(f"  {k:<12} {p}")
     for w in summary.warnings:

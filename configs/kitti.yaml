@@ -1,7 +1,6 @@
 # Driving footage (KITTI-like): fast forward motion, wide baseline, far depth.
 ingest:
-  width: 384          # the paper's KITTI working size
-  height: 112
+  max_pixels: 43008   # the area of the paper's 384x112, with the clip's own aspect (configs/paper.yaml: 384x112 as written)
 poses:
   backend: orbslam3   # --poses gt uses the sequence's ground truth
   source_resolution: true

@@ -13,7 +13,7 @@ def test_bundled_presets_load_and_differ():
     names = preset_names()
     assert {"kitti", "handheld"} <= set(names)
     k, h = load_config("kitti"), load_config("handheld")
-    assert (k.ingest.width, k.ingest.height) == (384, 112)
+    assert (k.ingest.width, k.ingest.height, k.ingest.max_pixels) == (None, None, 384 * 112)  # aspect kept
     assert h.consistency.min_views == 3 and k.consistency.min_views == 2
     assert k.preset == "kitti"
 

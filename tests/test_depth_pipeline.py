@@ -182,3 +182,22 @@ def test_eval_depth_scores_the_export_on_the_source_grid(depth_run):
     for part in ("before", "after", "export"):
         e = m[part]
         assert 0 <= e["gt_boundary_completeness_px"] <= 10.0 and 0 <= e["gt_boundary_accuracy_px"] <= 10.0
+
+
+def test_depth_on_a_clip_without_ground_truth_uses_slam(tmp_path):
+    """No poses.txt, no GT depth: `depth` takes its poses from ORB-SLAM3 (the default)."""
+    import shutil
+
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    full = render_sequence(tmp_path / "full", get_preset("street", frames=8, supersample=1), seed=6)
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for name in ("left", "right", "rig.yaml", "times.txt"):
+        (shutil.copytree if (full / name).is_dir() else shutil.copy)(full / name, clip / name)
+    assert open_sequence(clip).gt_poses is None
+    r = CliRunner().invoke(app, ["depth", str(clip), "-o", str(tmp_path / "run"), "--no-ttt"])
+    assert r.exit_code == 0, r.output
+    poses = np.load(tmp_path / "run" / "poses" / "poses.npz")
+    assert poses["valid"].sum() >= 6 and json.loads((tmp_path / "run" / "poses" / "poses.json").read_text())["backend"] == "orbslam3"
+    assert len(list((tmp_path / "run" / "export" / "depth").glob("*.exr"))) == 8

@@ -44,7 +44,7 @@ from .artifacts import (
 from .rundir import RunDir
 from .stages import StageOutput
 
-LEARNED_FREE = ("gt", "sgbm")
+NON_LEARNED = ("gt", "sgbm")
 """Depth backends without a network (no TTT)."""
 
 
@@ -156,7 +156,7 @@ def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     from ..ttt.trainer import run_ttt
 
     progress = progress or NullProgress()
-    if cfg.depth.backend in LEARNED_FREE:
+    if cfg.depth.backend in NON_LEARNED:
         raise ConfigError(f"test-time training needs a learned backbone, not depth.backend={cfg.depth.backend}; "
                           "set ttt.enabled=false")
     tcfg, seq, T, flow_seq = _ttt_inputs(run, cfg, device)
