@@ -391,6 +391,7 @@ def _check_fits(ray, cpus: float, gpus: float, local: bool, progress: Progress) 
 def _run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Progress,
                 finished: Callable[[ClipResult], None], cancelled) -> None:
     ray = import_ray()
+    address = address or os.environ.get("RAY_ADDRESS") or None  # as ray.init does (e.g. under `ray job submit`)
     started = _start_ray(ray, address, num_cpus)
     pending: dict = {}
     try:

@@ -85,11 +85,12 @@ def serial(clips, tmp_path_factory) -> dict[str, Path]:
 
 
 @pytest.fixture(scope="module")
-def ray_batch(clips, local_ray, tmp_path_factory) -> Path:
+def ray_batch(clips, local_ray, tmp_path_factory) -> tuple[Path, dict]:
+    """The batch folder and its first batch.json (a rerun rewrites it)."""
     out = tmp_path_factory.mktemp("batch") / "out"
     assert _cli(["batch", *map(str, clips), "-o", str(out), "--engine", "ray", "--cpus-per-clip", str(THREADS),
                  *SMALL]) == 0
-    return out
+    return out, _batch_json(out)
 
 
 def _batch_json(out: Path) -> dict:
@@ -120,13 +121,13 @@ def _same_outputs(run: Path, ref: Path) -> None:
 
 
 def test_ray_batch_equals_serial_fuse_runs(ray_batch, serial, clips):
-    data = _batch_json(ray_batch)
+    out, data = ray_batch
     assert data["engine"] == "ray" and data["total"] == data["done"] == data["ok"] == 2 and data["failed"] == 0
     assert data["resources_per_clip"] == {"cpus": THREADS, "gpus": 0.0}
     by_clip = {c["clip"]: c for c in data["clips"]}
     assert list(by_clip) == [c.name for c in clips]  # in the order given
     for c in clips:
-        run, ref = ray_batch / c.name, serial[c.name]
+        run, ref = out / c.name, serial[c.name]
         _same_outputs(run, ref)
         entry = by_clip[c.name]
         assert entry["status"] == "ok" and entry["error"] is None
@@ -145,11 +146,12 @@ def test_ray_batch_equals_serial_fuse_runs(ray_batch, serial, clips):
 
 
 def test_rerun_reuses_every_stage(ray_batch, clips, capsys):
+    out_dir = ray_batch[0]
     capsys.readouterr()
-    assert _cli(["batch", *map(str, clips), "-o", str(ray_batch), "--engine", "ray", "--cpus-per-clip",
+    assert _cli(["batch", *map(str, clips), "-o", str(out_dir), "--engine", "ray", "--cpus-per-clip",
                  str(THREADS), *SMALL]) == 0
     out = capsys.readouterr().out
-    for entry in _batch_json(ray_batch)["clips"]:
+    for entry in _batch_json(out_dir)["clips"]:
         assert entry["status"] == "ok"
         assert set(entry["stages"].values()) == {"cached"}, entry["stages"]
     # the summary table on stdout names both clips and the totals
@@ -289,3 +291,36 @@ def test_interrupt_exits_with_one_line(sig, engine, code, clips, tmp_path):
             break
         time.sleep(0.2)
     assert not left, left
+
+
+@pytest.mark.slow
+def test_existing_cluster_with_address(clips, tmp_path):
+    """`--address` joins a running cluster (a head started here with `ray start --head --block`)
+    and leaves it running; the outputs land in OUT/<clip>/ as with a local instance."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray_cli = Path(sys.executable).with_name("ray")
+    head = subprocess.Popen([str(ray_cli), "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
+                             "--include-dashboard=false", "--disable-usage-stats"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        out = tmp_path / "out"
+        proc = subprocess.run([sys.executable, "-m", "ecsv_recon_cli", "batch", str(clips[0]), "-o", str(out),
+                               "--address", f"127.0.0.1:{port}", *SMALL, "--no-ttt"],
+                              capture_output=True, text=True, timeout=180)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        data = _batch_json(out)
+        assert data["address"] == f"127.0.0.1:{port}" and data["ok"] == 1
+        assert (out / clips[0].name / "mesh.ply").is_file()
+        assert head.poll() is None, "the batch stopped the cluster it joined"
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        head.wait(timeout=60)
+    for _ in range(50):
+        if not _session_processes(head.pid):
+            break
+        time.sleep(0.2)
+    assert not _session_processes(head.pid)
