@@ -26,6 +26,7 @@ import json
 import os
 import re
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -358,14 +359,15 @@ def _start_ray(ray, address: str | None, num_cpus: int | None) -> bool:
 
     if ray.is_initialized():
         return False
-    main_thread = __import__("threading").current_thread() is __import__("threading").main_thread()
+    main_thread = threading.current_thread() is threading.main_thread()
     old = signal.getsignal(signal.SIGTERM) if main_thread else None
-    kw = dict(log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
+    kw = {"log_to_driver": False, "logging_level": logging.WARNING, "configure_logging": True}
     try:
         if address:
             ray.init(address=address, **kw)
         else:
-            ray.init(num_cpus=num_cpus or _local_cpus(), include_dashboard=False, **kw)
+            # "local": a new instance even when `ray start` left a cluster on this machine
+            ray.init(address="local", num_cpus=num_cpus or _local_cpus(), include_dashboard=False, **kw)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = f"the Ray cluster at '{address}'" if address else "a local Ray instance"
         raise ConfigError(f"cannot connect to {where}: {' '.join(str(exc).split())}", "--address") from None
@@ -416,12 +418,12 @@ def _run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Prog
         for ref in pending:  # interrupted: stop the clips still running (their finished stages are kept)
             try:
                 ray.cancel(ref, force=True)
-            except Exception:  # noqa: BLE001 - the cluster may already be going down
+            except Exception:  # noqa: BLE001, S110 - the cluster may already be going down
                 pass
         if started:
             try:
                 ray.shutdown()
-            except Exception:  # noqa: BLE001
+            except Exception:  # noqa: BLE001, S110 - nothing left to stop
                 pass
 
 

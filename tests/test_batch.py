@@ -14,15 +14,19 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-
 from ecsv_recon_cli.main import main
 
-ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'ecsv-recon[ray]'); the test extra has it")
+try:
+    import ray
+except ImportError:  # the test extra installs it; without it only the Ray tests skip
+    ray = None
+NO_RAY = "Ray is not installed (pip install 'ecsv-recon[ray]'; the test extra has it)"
 o3d = pytest.importorskip("open3d")
 
 #: small and fast: GT poses, one TTT epoch (so the TTT stage runs), 160x120 (80x60 leaves
@@ -53,8 +57,10 @@ def broken(clips, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def local_ray():
+    if ray is None:
+        pytest.skip(NO_RAY)
     old = signal.getsignal(signal.SIGTERM)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
     signal.signal(signal.SIGTERM, old)  # ray.init installs its own
     yield ray
     ray.shutdown()
@@ -261,6 +267,8 @@ def _session_processes(sid: int) -> list[str]:
 
 @pytest.mark.parametrize("sig, engine, code", [(signal.SIGTERM, "ray", 143), (signal.SIGINT, "local", 130)])
 def test_interrupt_exits_with_one_line(sig, engine, code, clips, tmp_path):
+    if engine == "ray" and ray is None:
+        pytest.skip(NO_RAY)
     out = tmp_path / "out"
     args = ["batch", *map(str, clips), "-o", str(out), "--engine", engine, "--num-cpus", "2", *SMALL,
             "--set", "ttt.epochs=40"]
@@ -297,20 +305,25 @@ def test_interrupt_exits_with_one_line(sig, engine, code, clips, tmp_path):
 def test_existing_cluster_with_address(clips, tmp_path):
     """`--address` joins a running cluster (a head started here with `ray start --head --block`)
     and leaves it running; the outputs land in OUT/<clip>/ as with a local instance."""
+    if ray is None:
+        pytest.skip(NO_RAY)
     import socket
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     ray_cli = Path(sys.executable).with_name("ray")
+    # its own short temp dir (socket paths are limited to ~107 characters): the head's
+    # ray_current_cluster file stays there, not in /tmp/ray where other drivers look
+    temp = Path(tempfile.mkdtemp(prefix="ecsvray", dir="/tmp"))
     head = subprocess.Popen([str(ray_cli), "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
-                             "--include-dashboard=false", "--disable-usage-stats"],
+                             "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         out = tmp_path / "out"
         proc = subprocess.run([sys.executable, "-m", "ecsv_recon_cli", "batch", str(clips[0]), "-o", str(out),
                                "--address", f"127.0.0.1:{port}", *SMALL, "--no-ttt"],
-                              capture_output=True, text=True, timeout=180)
+                              check=False, capture_output=True, text=True, timeout=180)
         assert proc.returncode == 0, proc.stderr[-2000:]
         data = _batch_json(out)
         assert data["address"] == f"127.0.0.1:{port}" and data["ok"] == 1
@@ -324,3 +337,4 @@ def test_existing_cluster_with_address(clips, tmp_path):
             break
         time.sleep(0.2)
     assert not _session_processes(head.pid)
+    shutil.rmtree(temp, ignore_errors=True)
