@@ -7,8 +7,9 @@ An unknown key or a value of the wrong type is a :class:`~ecsv_recon.errors.Conf
 naming the key and the file (or ``--set``).
 
 ``None`` for a size or range value means "derive it from the sequence" (see
-:mod:`ecsv_recon.fusion.tsdf` for the rules); :func:`resolved_dict` of a run shows the
-values actually used.
+:mod:`ecsv_recon.fusion.tsdf` for the rules; the summaries in ``RUN/stages/`` hold the
+values derived). The ``ttt`` section is :class:`ecsv_recon.ttt.config.TTTConfig` itself
+(plus ``enabled``): every value, default or not, is in ``RUN/config.yaml``.
 """
 
 from __future__ import annotations
