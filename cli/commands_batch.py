@@ -91,6 +91,8 @@ def _print_table(result) -> None:
         if c.error:
             what = f"failed in stage '{c.stage}'" if not c.ok else "note"
             console.print(f"  {c.clip}: {what}: {c.error}", markup=False, highlight=False, soft_wrap=True)
+        for w in c.warnings:
+            console.print(f"  {c.clip}: warning: {w}", markup=False, highlight=False, soft_wrap=True)
     ok = sum(c.ok for c in result.clips)
     console.print(f"{ok} ok, {len(result.failed)} failed, {result.seconds:.1f} s; {result.out / 'batch.json'}",
                   markup=False, highlight=False, soft_wrap=True)

@@ -77,6 +77,8 @@ class ClipResult:
     seconds: float = 0.0
     stages: dict[str, str] = field(default_factory=dict)
     """Stage name -> ``ran`` / ``cached`` / ``disabled`` (empty for a failed clip)."""
+    warnings: list[str] = field(default_factory=list)
+    """The pipeline's warnings for this clip (what ``fuse`` prints in yellow)."""
     worker: str | None = None
     """``host:pid`` of the process that ran the clip."""
 
@@ -116,7 +118,7 @@ def clip_names(sources: Sequence[str | Path]) -> list[str]:
     """
     if not sources:
         raise ConfigError("no clip given")
-    names = [Path(s).resolve().name for s in sources]
+    names = [_absolute(s).name for s in sources]
     seen: dict[str, str] = {}
     for name, src in zip(names, sources):
         if not name:
@@ -126,6 +128,11 @@ def clip_names(sources: Sequence[str | Path]) -> list[str]:
                               "would share OUT/" + name + "/ (run them in separate batches or rename a folder)")
         seen[name] = str(src)
     return names
+
+
+def _absolute(path: str | Path) -> Path:
+    """``path`` made absolute and normalised, symlinks kept (a linked clip keeps its link's name)."""
+    return Path(os.path.abspath(path))
 
 
 def run_batch(
@@ -148,7 +155,8 @@ def run_batch(
         cfg: the resolved config, the same for every clip.
         engine: ``ray`` (one task per clip) or ``local`` (one after another in this process).
         address: an existing Ray cluster (``ray.init(address=...)``, e.g. ``auto`` or
-            ``ray://head:10001``); None starts a local instance (unless one is initialised).
+            ``ray://head:10001``); None: ``RAY_ADDRESS`` if set, else a local instance is
+            started (unless Ray is initialised in this process already: then that one is used).
         cpus_per_clip, gpus_per_clip: the resources each clip's Ray task declares.
         device: ``cpu`` / ``cuda`` for the networks and the voxel grid (as ``fuse --device``).
         num_cpus: CPUs of the local Ray instance (default: the CPUs this process may use).
@@ -164,16 +172,18 @@ def run_batch(
     if cpus_per_clip <= 0 or gpus_per_clip < 0:
         raise ConfigError("resources per clip must be > 0 CPUs and >= 0 GPUs", "--cpus-per-clip")
     names = clip_names(sources)
-    out = Path(out).resolve()
+    out = _absolute(out)
+    if engine == "ray":
+        address = address or os.environ.get("RAY_ADDRESS") or None  # as ray.init does (e.g. `ray job submit`)
     if (out / "run.json").is_file():
         raise OutputError("is a run folder; batch's -o is a folder that holds one run folder per clip", out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"cannot create the batch folder ({exc.strerror})", out) from None
-    jobs = [(Path(s).resolve(), out / n) for s, n in zip(sources, names)]
+    jobs = [(_absolute(s), out / n) for s, n in zip(sources, names)]
     progress = progress or NullProgress()
-    resources = {"cpus": cpus_per_clip, "gpus": gpus_per_clip}
+    resources = {"cpus": cpus_per_clip, "gpus": gpus_per_clip} if engine == "ray" else {}
     result = BatchResult(out, engine, address, [], len(jobs), 0.0, resources)
     t0 = time.perf_counter()
 
@@ -244,6 +254,7 @@ def run_clip(source: str | Path, run_dir: str | Path, cfg: Config, device: str |
     res.frames, res.frames_posed = summary.frames, summary.frames_posed
     res.mesh_vertices, res.mesh_triangles = summary.mesh_vertices, summary.mesh_triangles
     res.stages = {s.name: s.status for s in summary.stages}
+    res.warnings = list(summary.warnings)
     try:
         res.ate_rmse_m, res.depth = clip_metrics(run_dir, cfg)
     except Exception as exc:  # noqa: BLE001 - a metric failing must not fail a finished clip
@@ -393,7 +404,6 @@ def _check_fits(ray, cpus: float, gpus: float, local: bool, progress: Progress) 
 def _run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Progress,
                 finished: Callable[[ClipResult], None], cancelled) -> None:
     ray = import_ray()
-    address = address or os.environ.get("RAY_ADDRESS") or None  # as ray.init does (e.g. under `ray job submit`)
     started = _start_ray(ray, address, num_cpus)
     pending: dict = {}
     try:

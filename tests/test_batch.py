@@ -191,7 +191,9 @@ def test_engine_local_runs_in_this_process_and_equals_fuse(clips, serial, tmp_pa
         assert _cli(["batch", str(clips[1]), "-o", str(out), "--engine", "local", *SMALL]) == 0
     finally:
         torch.set_num_threads(before)
-    entry = _batch_json(out)["clips"][0]
+    data = _batch_json(out)
+    assert data["engine"] == "local" and data["resources_per_clip"] == {}
+    entry = data["clips"][0]
     assert entry["status"] == "ok" and entry["worker"].endswith(f":{os.getpid()}")
     _same_outputs(out / clips[1].name, serial[clips[1].name])
 
@@ -238,6 +240,16 @@ def test_two_clips_with_the_same_folder_name_is_an_error_up_front(clips, tmp_pat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "same folder name 'drive_a'" in err[0], err
     assert not out.exists()
+
+
+def test_run_folder_names(tmp_path):
+    """A clip's run folder is its folder's name as given: a symlink keeps its own name."""
+    from ecsv_recon.batch import clip_names
+
+    (tmp_path / "data" / "take_0042").mkdir(parents=True)
+    (tmp_path / "shot_a").symlink_to(tmp_path / "data" / "take_0042")
+    assert clip_names([tmp_path / "shot_a", tmp_path / "data" / "take_0042" / "..", tmp_path / "data" / "x/"]) == [
+        "shot_a", "data", "x"]
 
 
 def test_resources_no_node_has_are_refused(clips, local_ray, tmp_path, capsys):
