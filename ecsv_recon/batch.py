@@ -377,11 +377,19 @@ def _start_ray(ray, address: str | None, num_cpus: int | None) -> bool:
         if address:
             ray.init(address=address, **kw)
         else:
+            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no telemetry from an instance we start
             # "local": a new instance even when `ray start` left a cluster on this machine
             ray.init(address="local", num_cpus=num_cpus or _local_cpus(), include_dashboard=False, **kw)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = f"the Ray cluster at '{address}'" if address else "a local Ray instance"
         raise ConfigError(f"cannot connect to {where}: {' '.join(str(exc).split())}", "--address") from None
+    except BaseException:  # interrupted while starting: stop what was started
+        if ray.is_initialized() or not address:
+            try:
+                ray.shutdown()
+            except Exception:  # noqa: BLE001, S110 - nothing left to stop
+                pass
+        raise
     finally:
         if main_thread and old is not None:
             signal.signal(signal.SIGTERM, old)
