@@ -8,10 +8,10 @@ Two pipeline runs on ``../shared/data/kitti_odom_06_f000-050`` (51 frames, 1226x
   float32, 20 epochs x all pairs), whatever the defaults are now;
 - **candidate**: the current defaults plus ``--set`` overrides.
 
-The candidate starts from a copy of the baseline's run folder, so the stages both
-configurations share (ingest, poses, flow, D^0: their keys do not read the settings that
-differ) are reused, not rerun; their seconds are the baseline's, read from the copied
-``stages/*.json`` records, and are marked ``shared`` in the table. Both runs see the same
+The candidate then runs in the baseline's run folder (the baseline's records and quality
+read first), so the stages both configurations share (ingest, poses, flow, D^0: their keys
+do not read the settings that differ) are reused, not rerun; their seconds are the
+baseline's, from its ``stages/*.json`` records, and are marked ``*`` (shared) in the table. Both runs see the same
 poses (ORB-SLAM3 is not deterministic) and the same flow. ``--no-share`` runs the candidate
 from scratch instead. Seconds per frame are the sum of the stage records' seconds over the
 frames; quality: :func:`ecsv_recon.ttt.evaluate.evaluate_depth_run` of each run
@@ -44,9 +44,10 @@ TODAY = ["ttt.freeze=none", "ttt.autocast=none", "ttt.step_budget=0", "ttt.epoch
 """The TTT settings before issue 14 (the slow configuration), as overrides."""
 
 
-def fuse_once(source: Path, run_dir: Path, overrides: list[str], device: str = "cpu") -> dict:
+def fuse_once(source: Path, run_dir: Path, overrides: list[str], device: str | None = None) -> dict:
     """One ``fuse`` (``--config kitti`` + ``overrides``) into ``run_dir``: the stages' seconds
-    and status, the frames, and the depth metrics before / after TTT."""
+    and status, the frames, and the depth metrics before / after TTT. ``device``: as
+    ``fuse --device`` (None: ``ttt.device`` for the networks, ``fusion.device`` for the grid)."""
     from ecsv_recon.config import load_config
     from ecsv_recon.pipeline import run_pipeline
     from ecsv_recon.ttt.evaluate import evaluate_depth_run
@@ -58,8 +59,8 @@ def fuse_once(source: Path, run_dir: Path, overrides: list[str], device: str = "
     stages = {}
     for s in summary.stages:
         rec_path = run_dir / "stages" / f"{s.name}.json"
-        secs = json.loads(rec_path.read_text())["seconds"] if rec_path.is_file() else 0.0
-        stages[s.name] = {"status": s.status, "seconds": float(secs)}
+        rec = json.loads(rec_path.read_text()) if rec_path.is_file() else {}
+        stages[s.name] = {"status": s.status, "seconds": float(rec.get("seconds", 0.0)), "summary": rec.get("summary", {})}
     out = {"overrides": overrides, "frames": summary.frames, "wall_s": wall, "stages": stages,
            "seconds": sum(v["seconds"] for v in stages.values())}
     out["seconds_per_frame"] = out["seconds"] / max(summary.frames, 1)
@@ -138,10 +139,12 @@ def main() -> None:
             base_dir = work / "baseline"
             runs["baseline (today)"] = fuse_once(args.source, base_dir, common + TODAY + epochs + args.baseline_set,
                                                  args.device)
-        cand_dir = work / "candidate"
-        shutil.rmtree(cand_dir, ignore_errors=True)
-        if runs and not args.no_share:
-            shutil.copytree(work / "baseline", cand_dir)
+        # sharing: the candidate runs in the baseline's folder (after the baseline's records and
+        # quality were read), so the shared stages are reused there and TTT reads the same flow
+        # cache (its key holds the input folder's path: a copied folder would recompute it)
+        cand_dir = work / "baseline" if runs and not args.no_share else work / "candidate"
+        if cand_dir.name == "candidate":
+            shutil.rmtree(cand_dir, ignore_errors=True)
         runs["candidate"] = fuse_once(args.source, cand_dir, common + epochs + args.sets, args.device)
     finally:
         if tmp:

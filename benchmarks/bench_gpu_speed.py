@@ -1,8 +1,9 @@
 """CPU against CUDA: the same ``fuse`` run (TTT, fusion, the whole pipeline) timed on both,
 and the ratios (issue 14, the GPU path).
 
-The CPU run goes first into ``WORK/cpu``; the CUDA run starts from a copy of it, so the
-stages that do not depend on the device (ingest, poses, flow) are shared and those that do
+The CPU run goes first into ``WORK/run``; the CUDA run follows in the same folder (the CPU
+run's records and quality read first), so the stages that do not depend on the device
+(ingest, poses, flow) are shared and those that do
 (depth, TTT, and everything after them) run again with the networks on the GPU
 (``ttt.device=cuda``) and, where Open3D was built with CUDA, the voxel grid too
 (``fusion.device=cuda``; otherwise it stays on the CPU and the table says so). Seconds are
@@ -71,12 +72,12 @@ def main() -> None:
     work = Path(tmp.name) if tmp else args.work
     work.mkdir(parents=True, exist_ok=True)
     try:
-        for d in ("cpu", "cuda"):
-            shutil.rmtree(work / d, ignore_errors=True)
-        cpu = fuse_once(args.source, work / "cpu", common + ["ttt.device=cpu", "fusion.device=cpu"])
-        shutil.copytree(work / "cpu", work / "cuda")
+        run = work / "run"
+        shutil.rmtree(run, ignore_errors=True)
+        cpu = fuse_once(args.source, run, common + ["ttt.device=cpu", "fusion.device=cpu"], device=None)
         grid = "cuda" if o3d_cuda else "cpu"
-        gpu = fuse_once(args.source, work / "cuda", common + ["ttt.device=cuda", f"fusion.device={grid}"])
+        # the same folder: ingest, poses and flow are reused (their keys do not hold the device)
+        gpu = fuse_once(args.source, run, common + ["ttt.device=cuda", f"fusion.device={grid}"], device=None)
     finally:
         if tmp:
             tmp.cleanup()

@@ -214,7 +214,7 @@ def main() -> None:
                     help="L^LR/L^MS/L^C on every frame of every step (--no-...: once per frame and epoch)")
     ap.add_argument("--freeze", choices=("none", "features", "coarse"), default=TTTConfig.freeze,
                     help="parts of the compact net kept at the start weights (their outputs cached per frame)")
-    ap.add_argument("--autocast", choices=("none", "bf16"), default=TTTConfig.autocast,
+    ap.add_argument("--autocast", choices=("none", "bf16", "auto"), default=TTTConfig.autocast,
                     help="bfloat16 autocast of the network's training passes")
     ap.add_argument("--step-budget", type=float, default=TTTConfig.step_budget,
                     help="at most this many optimiser steps per frame in all (0 = epochs x steps per epoch)")

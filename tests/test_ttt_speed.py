@@ -128,3 +128,12 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
     old = hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
     assert c.key() == old
     assert TTTConfig(freeze="features").key() != old
+
+
+def test_autocast_auto_resolves_to_a_mode_this_cpu_has():
+    from ecsv_recon.ttt.step import resolve_autocast
+
+    cpu = torch.device("cpu")
+    assert resolve_autocast("none", cpu) == "none" and resolve_autocast("bf16", cpu) == "bf16"
+    native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    assert resolve_autocast("auto", cpu) == ("bf16" if native else "none")

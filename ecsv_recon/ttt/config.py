@@ -20,7 +20,7 @@ FRAME_LOSSES = ("lr", "ms", "c", "a")  # scored per frame (the others per tempor
 FLOW_KEYS = ("losses", "joint_mask", "pairs", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol", "lr_sgbm")
 """The settings that decide which flows TTT reads and how they are computed (the flow cache's key)."""
 FREEZE_MODES = ("none", "features", "coarse")
-AUTOCAST_MODES = ("none", "bf16")
+AUTOCAST_MODES = ("none", "bf16", "auto")
 DEFAULT_SCALES: tuple[int, ...] = (1, 2, 4, 6, 8)
 """Gradient spacings ``h`` (pixels) of L^MS and L^C."""
 
@@ -104,9 +104,11 @@ class TTTConfig:
     only the cost volume, aggregation and refinement) or ``coarse`` (encoder and aggregation
     frozen: the coarse disparity of every frame is cached and a step runs only the refinement)."""
     autocast: str = "none"
-    """``none`` (float32) or ``bf16``: the network's training passes (forward, backward, the
-    right-view target) under ``torch.autocast`` with bfloat16 (CPUs with AVX512-BF16 / AMX);
-    losses, weights and the inference after TTT stay float32."""
+    """``none`` (float32), ``bf16``: the network's training passes (forward, backward, the
+    right-view target) under ``torch.autocast`` with bfloat16 (fast on CPUs with AVX512-BF16 /
+    AMX, emulated and slow on others); losses, weights and the inference after TTT stay
+    float32. ``auto``: ``bf16`` where the device computes it natively (oneDNN bf16 on the CPU,
+    ``torch.cuda.is_bf16_supported()``), else ``none``."""
     step_budget: float = 0.0
     """0: ``epochs`` full epochs. > 0: at most ``step_budget * N`` optimiser steps on ``N``
     frames (the epochs' steps in order, the last epoch cut short), so the cost per frame is

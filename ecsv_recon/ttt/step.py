@@ -110,6 +110,18 @@ class FrozenStore:
         return FrozenInputs("coarse", (u[0],), (u[1],))
 
 
+def resolve_autocast(autocast: str, device: torch.device) -> str:
+    """``none`` or ``bf16``: :attr:`TTTConfig.autocast` on ``device`` (``auto``: ``bf16`` where native)."""
+    if autocast != "auto":
+        return autocast
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "none"
+    try:
+        return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "none"
+    except (AttributeError, RuntimeError):  # a build without oneDNN
+        return "none"
+
+
 def net_context(autocast: str, device: torch.device):
     """``torch.autocast`` with bfloat16 for ``autocast="bf16"``, else nothing (thread-local:
     enter it on the thread that runs the pass)."""

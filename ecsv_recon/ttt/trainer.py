@@ -30,7 +30,7 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +46,8 @@ from .edges import streaming_edge_share, streaming_edge_thresholds
 from .flow import precompute_flows
 from .infer import initial_depth_batches, weights_fingerprint
 from .plan import plan_epoch, step_lr, ttt_flow_cache, ttt_plan
-from .step import FrozenStore, RigTensors, StepLoader, frozen_parameters, right_view_target, step_loss, supports_freeze
+from .step import (FrozenStore, RigTensors, StepLoader, frozen_parameters, resolve_autocast, right_view_target, step_loss,
+                   supports_freeze)
 
 D0Reader = Callable[[list[int]], np.ndarray]
 """``read(frames) -> (len(frames), H, W)`` float32 D^0 maps (metres, working size)."""
@@ -113,6 +114,8 @@ def run_ttt(
         (no optimiser step) and counted in ``skipped_steps``.
     """
     cfg = config.at_size_of(seq).validate()
+    if cfg.autocast == "auto":  # the mode this device computes natively (the run key follows it)
+        cfg = replace(cfg, autocast=resolve_autocast(cfg.autocast, torch.device(cfg.device)))
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads or max(1, _cpu_count() // 2))
     try:
