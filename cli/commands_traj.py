@@ -32,8 +32,9 @@ def eval_traj(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON."),
 ) -> None:
     """Compare an estimated trajectory with ground truth: APE, RPE and KITTI relative errors."""
+    from ecsv_recon.errors import UserError
     from ecsv_recon.io.atomic import atomic_write_text
-    from ecsv_recon.traj.evaluate import evaluate
+    from ecsv_recon.traj.evaluate import DegenerateAlignmentError, evaluate
     from ecsv_recon.traj.io import read_trajectory
 
     g = read_trajectory(gt, gt_format, gt_times)
@@ -45,8 +46,12 @@ def eval_traj(
     reports = {}
     for k, e in enumerate(inputs):
         a = align if k == 0 or baseline_align is None else baseline_align
-        r = evaluate(e, g, align=a, associate=associate, max_time_diff=max_diff,
-                     time_offset=time_offset, rpe_delta_frames=delta, rpe_delta_m=delta_m)
+        try:
+            r = evaluate(e, g, align=a, associate=associate, max_time_diff=max_diff,
+                         time_offset=time_offset, rpe_delta_frames=delta, rpe_delta_m=delta_m)
+        except DegenerateAlignmentError as exc:  # the library names its parameter; we name our flag
+            flag = "--align" if k == 0 or baseline_align is None else "--baseline-align"
+            raise UserError(f"{exc.reason}; use {flag} origin or none") from None
         reports[e.name or f"estimate {k + 1}"] = r
         if k:
             typer.echo("")

@@ -48,6 +48,28 @@ def test_eval_traj_cli_bad_input_is_one_line(tmp_path: Path, capsys) -> None:
     assert "bad.tum" in err and "line 2" in err and len(err.strip().splitlines()) == 1
 
 
+def test_eval_traj_cli_names_its_own_align_flag(tmp_path: Path, capsys) -> None:
+    """A degenerate alignment: the library's advice names ``align=``, the CLI's names the flag used."""
+    gt = drive_trajectory(n=10, length_m=10.0, seed=9)
+    line = Trajectory(gt.timestamps, gt.T_wc.copy(), name="line")
+    line.T_wc[:, :3, 3] = np.outer(np.arange(10), [0, 0, 1.0])  # collinear positions
+    write_trajectory(tmp_path / "gt.tum", gt)
+    write_trajectory(tmp_path / "line.tum", line)
+    write_trajectory(tmp_path / "base.tum", line)
+    with pytest.raises(SystemExit) as ei:
+        main(["eval-traj", str(tmp_path / "line.tum"), str(tmp_path / "gt.tum")])
+    assert ei.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("matched positions are degenerate (all on one line or one point); use --align origin or none")
+    assert "align='origin'" not in err
+    with pytest.raises(SystemExit) as ei:
+        main(["eval-traj", str(tmp_path / "gt.tum"), str(tmp_path / "gt.tum"), "--baseline", str(tmp_path / "base.tum"),
+              "--baseline-align", "sim3"])
+    assert ei.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot sim3-align 'base'" in err and err.endswith("use --baseline-align origin or none"), err
+
+
 def test_plot_several_estimates(tmp_path: Path) -> None:
     import matplotlib.image as mpimg
 

@@ -133,8 +133,10 @@ def test_degenerate_inputs_are_clear_errors() -> None:
         evaluate(one, gt)
     line = Trajectory(gt.timestamps, gt.T_wc.copy())
     line.T_wc[:, :3, 3] = np.outer(np.arange(10), [0, 0, 1.0])  # collinear positions
-    with pytest.raises(UserError, match="degenerate"):
+    with pytest.raises(UserError, match="degenerate") as info:
         evaluate(line, gt, align="se3")
+    # the library names its parameter, never a CLI flag (the CLI words its own: test_traj_cli)
+    assert str(info.value).endswith("use align='origin' or align='none'") and "--" not in str(info.value)
     assert evaluate(line, gt, align="origin").n_matched == 10
     still = Trajectory(gt.timestamps, np.tile(np.eye(4), (10, 1, 1)))
     with pytest.raises(UserError, match="degenerate"):

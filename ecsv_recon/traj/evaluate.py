@@ -22,6 +22,19 @@ ASSOCIATE_MODES = ("auto", "timestamp", "index")
 logging.getLogger("evo").setLevel(logging.ERROR)  # evo logs warnings we report ourselves
 
 
+class DegenerateAlignmentError(UserError):
+    """The matched estimate positions do not determine an ``se3``/``sim3`` alignment.
+
+    ``reason`` is the problem alone, for a caller (the CLI) that words its own advice.
+    """
+
+    def __init__(self, est_name: str, align: str, n_matched: int) -> None:
+        self.reason = (f"cannot {align}-align '{est_name}': its {n_matched} matched positions are degenerate "
+                       "(all on one line or one point)")
+        self.align = align
+        super().__init__(f"{self.reason}; use align='origin' or align='none'")
+
+
 @dataclass
 class Stats:
     """Summary statistics of one error series (unit in the owning key)."""
@@ -204,94 +217,27 @@ def evaluate(
     origin and none; with sim3 the scale is corrected first).
     Raises :class:`UserError` when fewer than 2 poses match or the alignment is degenerate.
     """
-    from evo.core import metrics
-    from evo.core.geometry import GeometryException
-    from evo.core.units import Unit
-
-    if align not in ALIGN_MODES:
-        raise UserError(f"unknown alignment '{align}' (choose from {', '.join(ALIGN_MODES)})")
-    if associate not in ASSOCIATE_MODES:
-        raise UserError(f"unknown association '{associate}' (choose from {', '.join(ASSOCIATE_MODES)})")
-    if rpe_delta_frames < 1:
-        raise UserError("the RPE delta must be at least 1 frame")
+    _check_modes(align, associate, rpe_delta_frames)
     mode = associate
     if mode == "auto":
         mode = "timestamp" if (est.timed and gt.timed) else "index"
-    est_name, gt_name = est.name or "estimate", gt.name or "ground truth"
-    notes: list[str] = []
-    e_m, g_m = _associate(est, gt, mode, max_time_diff, time_offset)
+    est_name = est.name or "estimate"
+    e_m, g_m, notes = _matched_poses(est, gt, mode, max_time_diff, time_offset)
     m = len(e_m)
-    n_est_bad, n_gt_bad = int((~est.valid).sum()), int((~gt.valid).sum())
-    if m < 2:
-        how = f"by timestamp within {max_time_diff} s" if mode == "timestamp" else "by index"
-        raise UserError(
-            f"only {m} pose(s) of '{est_name}' ({len(est)} rows, {n_est_bad} without pose) match "
-            f"'{gt_name}' ({len(gt)} rows, {n_gt_bad} without pose) {how}; need at least 2"
-        )
-    if mode == "index" and len(est) != len(gt):
-        notes.append(f"associated by index, but the estimate has {len(est)} rows and the GT {len(gt)}")
-    if n_est_bad:
-        notes.append(f"{n_est_bad} estimate rows have no pose and were dropped")
-
-    g_ev, e_ev = to_evo(g_m), to_evo(e_m)
-    e_al = copy.deepcopy(e_ev)
-    R, t, s = np.eye(3), np.zeros(3), 1.0
-    try:
-        if align in ("se3", "sim3"):
-            R, t, s = e_al.align(g_ev, correct_scale=(align == "sim3"))
-            R, t, s = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64), float(s)
-        elif align == "origin":
-            T = e_al.align_origin(g_ev)
-            R, t = T[:3, :3].copy(), T[:3, 3].copy()
-    except GeometryException:
-        raise UserError(
-            f"cannot {align}-align '{est_name}': its {m} matched positions are degenerate "
-            "(all on one line or one point); use --align origin or none"
-        ) from None
-    if align == "sim3" and not (np.isfinite(s) and s > 0):
-        raise UserError(f"sim3 alignment of '{est_name}' gave an invalid scale {s}")
-
+    g_ev, e_al, (R, t, s) = _align(e_m, g_m, align, est_name)
     T_al = np.stack(e_al.poses_se3)
-    ape_t = metrics.APE(metrics.PoseRelation.translation_part)
-    ape_t.process_data((g_ev, e_al))
-    # Rotation angles: evo's formula (scipy rotation-vector norm of the error rotation), but
-    # batched: evo's per-pose so3_log took 81 % of evaluate() on 4541 poses (measured).
-    ape_rot = _angles_deg(np.einsum("nji,njk->nik", T_al[:, :3, :3], g_m.T_wc[:, :3, :3]))
-
-    def rpe(delta, unit) -> tuple[Stats | None, Stats | None]:
-        r = metrics.RPE(metrics.PoseRelation.translation_part, delta=delta, delta_unit=unit, all_pairs=False)
-        try:
-            r.process_data((g_ev, e_al))
-        except metrics.MetricsException:
-            return None, None
-        if not len(r.error):
-            return None, None
-        return Stats.of(r.error), Stats.of(_angles_deg(np.stack(r.E)[:, :3, :3]))
-
-    rpe_t = rpe_r = None
-    if m > rpe_delta_frames:
-        rpe_t, rpe_r = rpe(rpe_delta_frames, Unit.frames)
-    else:
-        notes.append(f"RPE over {rpe_delta_frames} frames needs more than {m} matched poses")
-    rpe_tm = rpe_rm = None
-    if rpe_delta_m is not None:
-        rpe_tm, rpe_rm = rpe(float(rpe_delta_m), Unit.meters)
-        if rpe_tm is None:
-            notes.append(f"no pose pairs {rpe_delta_m} m apart for the RPE")
-
-    est_aligned = Trajectory(e_m.timestamps, T_al, e_m.timed, est_name)
+    ape_t, ape_rot, rpe = _ape_rpe(g_ev, e_al, g_m, T_al, m, rpe_delta_frames, rpe_delta_m, notes)
     kitti = kitti_relative_errors(g_m.T_wc, T_al)
-    short = short_segment_errors(g_m.T_wc, T_al)
     length = g_m.path_length()
     if kitti.n_segments == 0:
         notes.append(
             f"GT path of the matched poses is {length:.1f} m, shorter than 100 m: no KITTI "
             "benchmark segment; see the short-segment variant (not the benchmark metric)"
         )
-
+    n_est_bad, n_gt_bad = int((~est.valid).sum()), int((~gt.valid).sum())
     return TrajectoryReport(
         est_name=est_name,
-        gt_name=gt_name,
+        gt_name=gt.name or "ground truth",
         align=align,
         association=mode,
         max_time_diff_s=max_time_diff if mode == "timestamp" else None,
@@ -306,19 +252,110 @@ def evaluate(
         align_R=R,
         align_t=t,
         align_scale=s,
-        ape_trans_m=Stats.of(ape_t.error),
+        ape_trans_m=Stats.of(ape_t),
         ape_rot_deg=Stats.of(ape_rot),
         rpe_delta_frames=rpe_delta_frames,
-        rpe_trans_m=rpe_t,
-        rpe_rot_deg=rpe_r,
+        rpe_trans_m=rpe[0],
+        rpe_rot_deg=rpe[1],
         rpe_delta_m=rpe_delta_m,
-        rpe_trans_m_per_delta_m=rpe_tm,
-        rpe_rot_deg_per_delta_m=rpe_rm,
+        rpe_trans_m_per_delta_m=rpe[2],
+        rpe_rot_deg_per_delta_m=rpe[3],
         kitti=kitti,
-        kitti_short=short,
+        kitti_short=short_segment_errors(g_m.T_wc, T_al),
         notes=notes,
         timestamps=g_m.timestamps.copy(),
-        ape_errors=np.asarray(ape_t.error, dtype=np.float64),
+        ape_errors=ape_t,
         gt_matched=g_m,
-        est_aligned=est_aligned,
+        est_aligned=Trajectory(e_m.timestamps, T_al, e_m.timed, est_name),
     )
+
+
+def _check_modes(align: str, associate: str, rpe_delta_frames: int) -> None:
+    """Reject an unknown ``align`` / ``associate`` mode or an RPE delta below 1 frame."""
+    if align not in ALIGN_MODES:
+        raise UserError(f"unknown alignment '{align}' (choose from {', '.join(ALIGN_MODES)})")
+    if associate not in ASSOCIATE_MODES:
+        raise UserError(f"unknown association '{associate}' (choose from {', '.join(ASSOCIATE_MODES)})")
+    if rpe_delta_frames < 1:
+        raise UserError("the RPE delta must be at least 1 frame")
+
+
+def _matched_poses(est: Trajectory, gt: Trajectory, mode: str, max_time_diff: float,
+                   time_offset: float) -> tuple[Trajectory, Trajectory, list[str]]:
+    """Matched rows ``(est_m, gt_m)`` (M >= 2 rows each, both with poses) and the notes on what was dropped."""
+    est_name, gt_name = est.name or "estimate", gt.name or "ground truth"
+    e_m, g_m = _associate(est, gt, mode, max_time_diff, time_offset)
+    m = len(e_m)
+    n_est_bad, n_gt_bad = int((~est.valid).sum()), int((~gt.valid).sum())
+    if m < 2:
+        how = f"by timestamp within {max_time_diff} s" if mode == "timestamp" else "by index"
+        raise UserError(
+            f"only {m} pose(s) of '{est_name}' ({len(est)} rows, {n_est_bad} without pose) match "
+            f"'{gt_name}' ({len(gt)} rows, {n_gt_bad} without pose) {how}; need at least 2"
+        )
+    notes: list[str] = []
+    if mode == "index" and len(est) != len(gt):
+        notes.append(f"associated by index, but the estimate has {len(est)} rows and the GT {len(gt)}")
+    if n_est_bad:
+        notes.append(f"{n_est_bad} estimate rows have no pose and were dropped")
+    return e_m, g_m, notes
+
+
+def _align(e_m: Trajectory, g_m: Trajectory, align: str, est_name: str):
+    """``(gt_evo, aligned_est_evo, (R (3, 3), t (3,) m, s))`` with ``p_gt ~ s R p_est + t``."""
+    from evo.core.geometry import GeometryException
+
+    g_ev, e_ev = to_evo(g_m), to_evo(e_m)
+    e_al = copy.deepcopy(e_ev)
+    R, t, s = np.eye(3), np.zeros(3), 1.0
+    try:
+        if align in ("se3", "sim3"):
+            R, t, s = e_al.align(g_ev, correct_scale=(align == "sim3"))
+            R, t, s = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64), float(s)
+        elif align == "origin":
+            T = e_al.align_origin(g_ev)
+            R, t = T[:3, :3].copy(), T[:3, 3].copy()
+    except GeometryException:
+        raise DegenerateAlignmentError(est_name, align, len(e_m)) from None
+    if align == "sim3" and not (np.isfinite(s) and s > 0):
+        raise UserError(f"sim3 alignment of '{est_name}' gave an invalid scale {s}")
+    return g_ev, e_al, (R, t, s)
+
+
+def _rpe_stats(g_ev, e_al, delta, unit) -> tuple[Stats | None, Stats | None]:
+    """RPE translation (m) and rotation (deg) statistics over ``delta`` (evo units), or ``(None, None)``."""
+    from evo.core import metrics
+
+    r = metrics.RPE(metrics.PoseRelation.translation_part, delta=delta, delta_unit=unit, all_pairs=False)
+    try:
+        r.process_data((g_ev, e_al))
+    except metrics.MetricsException:
+        return None, None
+    if not len(r.error):
+        return None, None
+    return Stats.of(r.error), Stats.of(_angles_deg(np.stack(r.E)[:, :3, :3]))
+
+
+def _ape_rpe(g_ev, e_al, g_m: Trajectory, T_al: np.ndarray, m: int, rpe_delta_frames: int,
+             rpe_delta_m: float | None, notes: list[str]) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """APE translation (M,) m and rotation (M,) deg of the aligned ``T_al`` (M, 4, 4), and the RPE
+    statistics ``(trans, rot)`` per ``rpe_delta_frames`` and per ``rpe_delta_m`` (None where not computable)."""
+    from evo.core import metrics
+    from evo.core.units import Unit
+
+    ape_t = metrics.APE(metrics.PoseRelation.translation_part)
+    ape_t.process_data((g_ev, e_al))
+    # Rotation angles: evo's formula (scipy rotation-vector norm of the error rotation), but
+    # batched: evo's per-pose so3_log took 81 % of evaluate() on 4541 poses (measured).
+    ape_rot = _angles_deg(np.einsum("nji,njk->nik", T_al[:, :3, :3], g_m.T_wc[:, :3, :3]))
+    rpe_t = rpe_r = None
+    if m > rpe_delta_frames:
+        rpe_t, rpe_r = _rpe_stats(g_ev, e_al, rpe_delta_frames, Unit.frames)
+    else:
+        notes.append(f"RPE over {rpe_delta_frames} frames needs more than {m} matched poses")
+    rpe_tm = rpe_rm = None
+    if rpe_delta_m is not None:
+        rpe_tm, rpe_rm = _rpe_stats(g_ev, e_al, float(rpe_delta_m), Unit.meters)
+        if rpe_tm is None:
+            notes.append(f"no pose pairs {rpe_delta_m} m apart for the RPE")
+    return np.asarray(ape_t.error, dtype=np.float64), ape_rot, (rpe_t, rpe_r, rpe_tm, rpe_rm)
