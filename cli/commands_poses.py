@@ -12,12 +12,16 @@ from .progress import RichProgress
 
 
 def _crash_as_user_error(exc: RuntimeError) -> None:
-    """Show an ORB-SLAM3 process crash (with its log tail) as a message, not a traceback."""
+    """Show an ORB-SLAM3 process crash (with its log tail) as a message, not a traceback.
+
+    Where the log went with a temporary folder, the message names this command's flag.
+    """
     from ecsv_recon.errors import UserError
-    from ecsv_recon.poses.orbslam3 import OrbSlam3Crash
+    from ecsv_recon.poses.orbslam3_process import LOG_REMOVED_HINT, OrbSlam3Crash
 
     if isinstance(exc, OrbSlam3Crash):
-        raise UserError(str(exc)) from None
+        ours = "removed with the temporary work folder; rerun with --keep-work to keep it"
+        raise UserError(str(exc).replace(LOG_REMOVED_HINT, ours)) from None
 
 
 @app.command()
@@ -38,6 +42,8 @@ def poses(
 
     if backend not in BACKENDS:  # before any progress bar is drawn
         raise ConfigError(f"unknown pose backend '{backend}' (choose from {', '.join(BACKENDS)})", "--backend")
+    if vocab is not None and backend != "orbslam3":
+        raise ConfigError(f"applies to --backend orbslam3, not {backend}", "--vocab")
     sequence = open_sequence(seq, layout)
     try:
         with RichProgress() as progress:

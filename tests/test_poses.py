@@ -113,6 +113,23 @@ def test_single_frame_is_a_clear_error(street30, tmp_path):
             estimate_poses(one, backend)
 
 
+def test_vocab_for_colmap_is_a_config_error(street30, tmp_path, capsys):
+    """The library names its option; the CLI names its flag (both before any backend runs)."""
+    from ecsv_recon.errors import ConfigError
+    from ecsv_recon_cli.main import main
+
+    seq = open_sequence(street30)
+    with pytest.raises(ConfigError) as info:
+        estimate_poses(seq, "colmap", vocab=tmp_path / "voc.txt")
+    assert str(info.value) == "the vocab option applies to the orbslam3 backend only, not colmap"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["poses", str(street30), "-o", str(tmp_path / "run"), "--backend", "colmap-rig",
+              "--vocab", str(tmp_path / "voc.txt")])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip() == ("ecsv-recon: error: --vocab: applies to --backend orbslam3, "
+                                               "not colmap-rig")
+
+
 def test_two_identical_frames_give_zero_motion(street30, tmp_path):
     seq = open_sequence(street30)
     f = seq.frame(0)
@@ -145,6 +162,9 @@ def test_crash_while_starting_is_a_clean_error(monkeypatch, street30):
         estimate_poses(open_sequence(street30))
     assert info.value.phase == "start"
     assert "ORB-SLAM3 process ended while loading" in str(info.value)
+    # the log went with the temporary folder: the library names its parameter, not a CLI flag
+    assert "its log (removed with the temporary work folder; pass work_dir to keep it)" in str(info.value)
+    assert "--keep-work" not in str(info.value)
     assert "config file" in str(info.value)  # ORB-SLAM3's own message, from the log tail
 
 
@@ -410,4 +430,5 @@ def test_cli_shows_a_crash_as_a_message(monkeypatch, street30, tmp_path, capsys)
         main(["poses", str(street30), "-o", str(tmp_path / "run")])
     assert info.value.code == 2
     err = capsys.readouterr().err
-    assert "ORB-SLAM3 process ended while loading" in err and "--keep-work" in err
+    assert "ORB-SLAM3 process ended while loading" in err
+    assert "its log (removed with the temporary work folder; rerun with --keep-work to keep it)" in err

@@ -64,7 +64,7 @@ def estimate_poses(
         from .colmap import run_colmap
 
         if vocab is not None:
-            raise ConfigError(f"--vocab applies to orbslam3, not {backend}")
+            raise ConfigError(f"the vocab option applies to the orbslam3 backend only, not {backend}")
         try:
             return run_colmap(seq, rig=backend == "colmap-rig", progress=progress, work_dir=work_dir,
                               **backend_options)

@@ -5,6 +5,9 @@ runs in a child process (:mod:`ecsv_recon.poses._orbslam3_worker`). Frames are r
 one at a time, converted to grey and streamed through a pipe by a writer thread (the
 next frame is read while the child tracks the current one); images are never all in
 memory. A crash becomes a :class:`RuntimeError` carrying the tail of the child's log.
+The child process and its pipes are :mod:`.orbslam3_process`; this module writes the
+settings, retries a crash during tracking and turns the per-frame answers into a
+:class:`PoseResult`.
 
 Frames: pyorbslam3 returns ``pose_cw`` (world-to-camera) and ``pose_wc`` (its inverse)
 of the left camera in the map frame; we use ``pose_wc`` and re-express each map
@@ -16,36 +19,30 @@ frame starts a new segment.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import queue
-import subprocess
 import sys
 import tempfile
-import threading
 import time
-from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from ..errors import InputError, UserError
+from ..errors import InputError
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from ..sequence import StereoSequence
-from ._orbslam3_worker import HEADER
+from .orbslam3_process import (
+    LOG_REMOVED_HINT,
+    OrbSlam3Crash,
+    TrackingRun,
+    track_in_child,
+)
 from .result import PoseResult, rebase_segments, segments_from_runs
 from .vocab import resolve_vocabulary
 
-class OrbSlam3Crash(RuntimeError):
-    """The ORB-SLAM3 child process died; ``phase`` is ``start``, ``tracking`` or ``shutdown``."""
-
-    def __init__(self, message: str, phase: str) -> None:
-        super().__init__(message)
-        self.phase = phase
-
+__all__ = ["MIN_LEVEL_SIZE", "NEW_MAP_STATES", "OrbSlam3Crash", "pyramid_levels", "run_orbslam3", "settings_yaml"]
 
 NEW_MAP_STATES = {"LOST", "NOT_INITIALIZED", "SYSTEM_NOT_READY", "NO_IMAGES_YET"}
 
@@ -108,26 +105,31 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def _grey(img: np.ndarray) -> np.ndarray:
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-    return np.ascontiguousarray(img, dtype=np.uint8)
-
-
-def _log_tail(path: Path, n: int = 15) -> str:
-    try:
-        lines = path.read_text(errors="replace").splitlines()
-    except OSError:
-        return ""
-    return "\n".join(lines[-n:])
-
-
-def _check_rig(seq: StereoSequence) -> None:
+def _check_input(seq: StereoSequence) -> None:
+    """At least 2 frames, a rectified row-aligned rig, images large enough for one ORB level."""
+    n = len(seq)
+    if n < 2:
+        raise InputError(f"pose estimation needs at least 2 frames (the sequence has {n})", seq.root)
     rig = seq.rig
     if not rig.rectified:
         raise InputError("orbslam3 needs a rectified rig (the readers rectify EuRoC-style input)", seq.root)
     if not rig.row_aligned:
         raise InputError("orbslam3 expects a rectified rig whose right camera is a pure x shift", seq.root)
+    if pyramid_levels(rig.width, rig.height) < 1:
+        raise InputError(f"images of {rig.width}x{rig.height} px are too small for ORB-SLAM3 "
+                         f"(needs at least {MIN_LEVEL_SIZE} px on the short side)", seq.root)
+
+
+@contextmanager
+def _work_folder(work_dir: Path | None) -> Iterator[tuple[Path, bool]]:
+    """``(folder, temporary)``: ``work_dir`` (created) or a temporary folder removed on exit."""
+    if work_dir is not None:
+        work_dir = Path(work_dir)
+        work_dir.mkdir(parents=True, exist_ok=True)
+        yield work_dir, False
+        return
+    with tempfile.TemporaryDirectory(prefix="ecsv-orbslam3-") as tmp:
+        yield Path(tmp), True
 
 
 def run_orbslam3(
@@ -162,34 +164,24 @@ def run_orbslam3(
             and rarely aborts mid-run); a crash while starting is never retried.
         python: interpreter for the child (default: this one).
     Returns:
-        :class:`PoseResult` with timings ``start`` (spawn + vocabulary load), ``track``,
+        :class:`PoseResult`: ``T_wc`` ``(N, 4, 4)`` left camera-to-world in metres, each
+        segment (map) relative to its own first tracked frame, NaN rows for untrusted
+        frames; timings ``start`` (spawn + vocabulary load), ``track``,
         ``shutdown``, ``total`` (wall seconds) and ``cpu`` (CPU seconds of both processes).
     Raises:
         UserError: no frames / not enough frames tracked to say anything.
         OrbSlam3Crash (a RuntimeError): the ORB-SLAM3 process crashed (message has its log tail).
     """
     progress = progress or NullProgress()
-    n = len(seq)
-    if n < 2:
-        raise InputError(f"pose estimation needs at least 2 frames (the sequence has {n})", seq.root)
-    _check_rig(seq)
-    if pyramid_levels(seq.rig.width, seq.rig.height) < 1:
-        raise InputError(f"images of {seq.rig.width}x{seq.rig.height} px are too small for ORB-SLAM3 "
-                         f"(needs at least {MIN_LEVEL_SIZE} px on the short side)", seq.root)
+    _check_input(seq)
     vocab_path = resolve_vocabulary(vocab)
     t_start = time.perf_counter()
-    tmp = None
-    if work_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="ecsv-orbslam3-")
-        work_dir = Path(tmp.name)
-    work_dir = Path(work_dir)
-    work_dir.mkdir(parents=True, exist_ok=True)
-    fps = 1.0 / float(np.median(np.diff(seq.timestamps))) if n > 1 else 10.0
-    settings = work_dir / "orbslam3_settings.yaml"
-    settings.write_text(settings_yaml(seq.rig, fps, n_features, th_depth))
-    log_path = work_dir / "orbslam3.log"
-    cpu0 = _cpu_seconds()
-    try:
+    with _work_folder(work_dir) as (work, temporary):
+        fps = 1.0 / float(np.median(np.diff(seq.timestamps)))
+        settings = work / "orbslam3_settings.yaml"
+        settings.write_text(settings_yaml(seq.rig, fps, n_features, th_depth))
+        log_path = work / "orbslam3.log"
+        cpu0 = _cpu_seconds()
         crashes: list[str] = []
         for attempt in range(retries + 1):
             try:
@@ -197,9 +189,9 @@ def run_orbslam3(
                            t_start if attempt == 0 else time.perf_counter(), refine, min_frame_s)
             except OrbSlam3Crash as exc:
                 if exc.phase != "tracking" or attempt == retries:
-                    if tmp is not None:  # the log goes with the temp dir: say how to keep it
-                        msg = str(exc).replace(f"its log {log_path}", "its log (pass work_dir / --keep-work to keep it)")
-                        raise OrbSlam3Crash(msg, exc.phase) from None
+                    if temporary:  # the log goes with the temp dir: say so, and how to keep it
+                        raise OrbSlam3Crash(str(exc).replace(f"its log {log_path}", f"its log ({LOG_REMOVED_HINT})"),
+                                            exc.phase) from None
                     raise
                 crashes.append(str(exc).splitlines()[0])
                 progress.warn(f"ORB-SLAM3 crashed ({crashes[-1]}); retrying")
@@ -210,9 +202,6 @@ def run_orbslam3(
                                  f"(timings are of the last run): {crashes[0]}")
             return res
         raise AssertionError("unreachable")
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
 
 
 def _read_final_trajectory(path: Path, rel_times: np.ndarray) -> dict[int, np.ndarray] | None:
@@ -221,7 +210,6 @@ def _read_final_trajectory(path: Path, rel_times: np.ndarray) -> dict[int, np.nd
     Its timestamps carry 6 significant digits, so frames are matched to the nearest
     relative timestamp; None if the file is missing or the match is ambiguous.
     """
-    from ..errors import InputError
     from ..traj.io import read_trajectory
 
     if not path.is_file():
@@ -245,178 +233,64 @@ def _read_final_trajectory(path: Path, rel_times: np.ndarray) -> dict[int, np.nd
 
 def _run(seq, vocab_path, settings, log_path, progress, timeout_s, python, t_start, refine=True,
          min_frame_s=0.0) -> PoseResult:
-    n = len(seq)
-    t0 = float(seq.timestamps[0])
-    final_path = log_path.parent / "orbslam3_final.tum"
-    if final_path.exists():
-        final_path.unlink()
-    env = dict(os.environ)
-    env.setdefault("OMP_NUM_THREADS", "2")
-    log = open(log_path, "wb")
-    proc = subprocess.Popen(
-        [python, "-m", "ecsv_recon.poses._orbslam3_worker", str(vocab_path), str(settings),
-         str(final_path) if refine else "", repr(float(min_frame_s))],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env,
-        cwd=str(Path(__file__).resolve().parents[2]),
-    )
-    try:
-        lines: queue.Queue = queue.Queue()
+    """One ORB-SLAM3 run (:func:`.orbslam3_process.track_in_child`) as a :class:`PoseResult`."""
+    run = track_in_child(seq, vocab_path, settings, log_path, progress, timeout_s, python, refine, min_frame_s)
+    return _pose_result(seq, run, t_start, refine)
 
-        def reader() -> None:
-            for raw in proc.stdout:
-                lines.put(raw)
-            lines.put(None)
 
-        write_error: list[BaseException] = []
+def map_segments(states: list[str], valid: np.ndarray) -> list[tuple[int, int]]:
+    """Segments (maps) of the valid frames: a new map starts at the first valid frame after
+    a LOST / NOT_INITIALIZED state (:data:`NEW_MAP_STATES`) that followed a valid frame."""
+    n = len(states)
+    breaks = np.zeros(n, dtype=bool)
+    pending = False
+    seen_ok = False
+    for i, s in enumerate(states):
+        if s in NEW_MAP_STATES and seen_ok:
+            pending = True
+        if valid[i]:
+            breaks[i] = pending or not seen_ok
+            pending = False
+            seen_ok = True
+    return segments_from_runs(valid, breaks)
 
-        def writer() -> None:
-            try:
-                for i in range(n):
-                    fr = seq.frame(i)
-                    left, right = _grey(fr.left), _grey(fr.right)
-                    h, w = left.shape
-                    proc.stdin.write(HEADER.pack(b"FRM1", i, 0, float(fr.timestamp) - t0, h, w))
-                    proc.stdin.write(left.tobytes())
-                    proc.stdin.write(right.tobytes())
-                proc.stdin.write(HEADER.pack(b"END0", 0, 0, 0.0, 0, 0))
-                proc.stdin.flush()
-            except (BrokenPipeError, OSError) as exc:
-                write_error.append(exc)
-            except BaseException as exc:  # e.g. InputError from a bad image: re-raised below
-                write_error.append(exc)
-            finally:
-                try:
-                    proc.stdin.close()
-                except OSError:
-                    pass
 
-        threading.Thread(target=reader, daemon=True).start()
+def _refine_with_final(seq: StereoSequence, run: TrackingRun) -> str:
+    """Replace ``run.T_wc`` of the valid frames by the final trajectory's when it covers them all; the note."""
+    rel_times = np.asarray(seq.timestamps, dtype=np.float64) - float(seq.timestamps[0])
+    final = _read_final_trajectory(run.final_path, rel_times) if run.done.get("saved") else None
+    idx = np.nonzero(run.valid)[0]
+    if final is not None and all(int(i) in final for i in idx):
+        for i in idx:
+            run.T_wc[i] = final[int(i)]
+        return "poses from ORB-SLAM3's final trajectory (after its last local bundle adjustment)"
+    return "ORB-SLAM3's final trajectory was not usable: tracking-time poses"
 
-        phase = ["start"]
 
-        def fail(why: str) -> OrbSlam3Crash:
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            log.close()
-            for exc in write_error:
-                if isinstance(exc, UserError):
-                    raise exc
-            rc = proc.returncode
-            sig = f" (signal {-rc})" if rc is not None and rc < 0 else f" (exit code {rc})"
-            return OrbSlam3Crash(f"ORB-SLAM3 process {why}{sig}; last lines of its log {log_path}:\n"
-                                 f"{_log_tail(log_path)}", phase[0])
-
-        def next_msg(what: str, wait_s: float = timeout_s) -> dict:
-            try:
-                raw = lines.get(timeout=wait_s)
-            except queue.Empty:
-                raise fail(f"sent nothing for {wait_s:.0f} s while {what}") from None
-            if raw is None:
-                raise fail(f"ended while {what}")
-            try:
-                return json.loads(raw)
-            except ValueError:
-                raise fail(f"sent a malformed line while {what}") from None
-
-        progress.start("orbslam3: loading vocabulary", None)
-        # the official 139 MB ORBvoc.txt takes tens of seconds to parse
-        ready = next_msg("loading the vocabulary and settings", max(timeout_s, 600.0))
-        progress.end()
-        t_ready = time.perf_counter()
-        phase[0] = "tracking"
-        wt = threading.Thread(target=writer, daemon=True)
-        wt.start()
-        T_wc = np.full((n, 4, 4), np.nan)
-        valid = np.zeros(n, dtype=bool)
-        states = ["NOT_PROCESSED"] * n
-        progress.start("orbslam3: tracking", n)
-        recent: deque = deque(maxlen=20)
-        slam_s = 0.0
-        for _ in range(n):
-            msg = next_msg("tracking")
-            i = int(msg["i"])
-            states[i] = msg["state"]
-            if msg["state"] == "OK" and msg.get("pose_valid") and "T_wc" in msg:
-                T = np.array(msg["T_wc"], dtype=np.float64).reshape(4, 4)
-                if np.all(np.isfinite(T)):
-                    T_wc[i] = T
-                    valid[i] = True
-            recent.append(msg["track_s"])
-            slam_s += float(msg["track_s"])
-            progress.advance(1, ms_per_frame=1000 * float(np.mean(recent)))
-        progress.end()
-        t_tracked = time.perf_counter()
-        phase[0] = "shutdown"
-        shutdown_note = None
-        try:
-            done = next_msg("shutting down")
-        except OrbSlam3Crash as exc:  # every frame's pose has arrived: keep them
-            done = {}
-            shutdown_note = f"ORB-SLAM3 crashed after tracking ({str(exc).splitlines()[0]}): tracking-time poses"
-        wt.join(timeout=5)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        if not log.closed:
-            log.close()
-        for exc in write_error:
-            if not isinstance(exc, (BrokenPipeError, OSError)):
-                raise exc
-        t_end = time.perf_counter()
-
-        # segments: a new map starts at the first OK frame after a LOST / NOT_INITIALIZED
-        breaks = np.zeros(n, dtype=bool)
-        pending = False
-        seen_ok = False
-        for i, s in enumerate(states):
-            if s in NEW_MAP_STATES and seen_ok:
-                pending = True
-            if valid[i]:
-                breaks[i] = pending or not seen_ok
-                pending = False
-                seen_ok = True
-        segments = segments_from_runs(valid, breaks)
-        notes = ["metric scale from the stereo baseline; poses relative to the first tracked frame"]
-        if shutdown_note:
-            notes.append(shutdown_note)
-        elif refine and len(segments) == 1:
-            final = _read_final_trajectory(final_path, np.asarray(seq.timestamps, dtype=np.float64) - t0) \
-                if done.get("saved") else None
-            if final is not None and all(int(i) in final for i in np.nonzero(valid)[0]):
-                for i in np.nonzero(valid)[0]:
-                    T_wc[i] = final[int(i)]
-                notes.append("poses from ORB-SLAM3's final trajectory (after its last local bundle adjustment)")
-            else:
-                notes.append("ORB-SLAM3's final trajectory was not usable: tracking-time poses")
-        T_out = rebase_segments(T_wc, valid, segments)
-        if len(segments) > 1:
-            notes.append(f"tracking was lost: {len(segments)} segments (maps) with unrelated frames; "
-                         "each is relative to its own first frame")
-        n_ok = int(valid.sum())
-        if n_ok == 0:
-            notes.append("no frame was tracked (state OK): 0 frames posed; ORB-SLAM3 initialises on a stereo "
-                         "pair with more than 500 matched ORB features (black or textureless frames?)")
-        n_rl = sum(s == "RECENTLY_LOST" for s in states)
-        if n_rl:
-            notes.append(f"{n_rl} frames RECENTLY_LOST (not trusted, marked invalid)")
-        timings = {
-            "start": t_ready - t_start,
-            "vocab_load": float(ready.get("load_s", 0.0)),
-            "track": t_tracked - t_ready,
-            "shutdown": t_end - t_tracked,
-            "slam_track_calls": slam_s,
-            "total": t_end - t_start,
-        }
-        return PoseResult("orbslam3", T_out, valid, states, segments, timings, notes)
-    except BaseException:  # Ctrl-C, a bad frame, a crash report: never leave the child running
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        if not log.closed:
-            log.close()
-        raise
+def _pose_result(seq: StereoSequence, run: TrackingRun, t_start: float, refine: bool) -> PoseResult:
+    """Segments, optional refinement, notes and timings (s) of one run; ``T_wc`` rebased per segment."""
+    segments = map_segments(run.states, run.valid)
+    notes = ["metric scale from the stereo baseline; poses relative to the first tracked frame"]
+    if run.shutdown_note:
+        notes.append(run.shutdown_note)
+    elif refine and len(segments) == 1:
+        notes.append(_refine_with_final(seq, run))
+    T_out = rebase_segments(run.T_wc, run.valid, segments)
+    if len(segments) > 1:
+        notes.append(f"tracking was lost: {len(segments)} segments (maps) with unrelated frames; "
+                     "each is relative to its own first frame")
+    if int(run.valid.sum()) == 0:
+        notes.append("no frame was tracked (state OK): 0 frames posed; ORB-SLAM3 initialises on a stereo "
+                     "pair with more than 500 matched ORB features (black or textureless frames?)")
+    n_rl = sum(s == "RECENTLY_LOST" for s in run.states)
+    if n_rl:
+        notes.append(f"{n_rl} frames RECENTLY_LOST (not trusted, marked invalid)")
+    timings = {
+        "start": run.t_ready - t_start,
+        "vocab_load": float(run.ready.get("load_s", 0.0)),
+        "track": run.t_tracked - run.t_ready,
+        "shutdown": run.t_end - run.t_tracked,
+        "slam_track_calls": run.slam_s,
+        "total": run.t_end - t_start,
+    }
+    return PoseResult("orbslam3", T_out, run.valid, run.states, segments, timings, notes)
