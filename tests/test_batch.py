@@ -30,8 +30,10 @@ NO_RAY = "Ray is not installed (pip install 'ecsv-recon[ray]'; the test extra ha
 o3d = pytest.importorskip("open3d")
 
 #: small and fast: GT poses, one TTT epoch (so the TTT stage runs), 160x120 (80x60 leaves
-#: the TSDF of the tiny preset empty)
-SMALL = ["--poses", "gt", "--set", "ingest.width=160", "--set", "ingest.height=120", "--set", "ttt.epochs=1"]
+#: the TSDF of the tiny preset empty), no report (batch computes its metrics then; that they
+#: equal the report's is test_metrics_without_report_are_the_reports)
+SMALL = ["--poses", "gt", "--set", "ingest.width=160", "--set", "ingest.height=120", "--set", "ttt.epochs=1",
+         "--set", "export.report=false"]
 #: torch threads of each clip's Ray task (--cpus-per-clip); the serial runs use the same
 #: count, since TTT amplifies the rounding of a different one
 THREADS = 1
@@ -127,6 +129,10 @@ def _same_outputs(run: Path, ref: Path) -> None:
 
 
 def test_ray_batch_equals_serial_fuse_runs(ray_batch, serial, clips):
+    from ecsv_recon.batch import clip_metrics
+    from ecsv_recon.config import load_config
+
+    cfg = load_config(None, [a for a in SMALL if "=" in a] + ["poses.backend=gt"])
     out, data = ray_batch
     assert data["engine"] == "ray" and data["total"] == data["done"] == data["ok"] == 2 and data["failed"] == 0
     assert data["resources_per_clip"] == {"cpus": THREADS, "gpus": 0.0}
@@ -141,9 +147,9 @@ def test_ray_batch_equals_serial_fuse_runs(ray_batch, serial, clips):
         fsum = json.loads((ref / "fusion" / "summary.json").read_text())
         assert (entry["mesh_vertices"], entry["mesh_triangles"]) == (fsum["vertices"], fsum["triangles"])
         assert entry["ate_rmse_m"] is None  # GT poses: no estimate to score
-        report = json.loads((ref / "report.json").read_text())
-        assert entry["depth"]["kind"] == "ttt"
-        assert entry["depth"]["abs_rel"] == pytest.approx(report["depth"]["ttt"]["abs_rel"], rel=1e-12)
+        assert entry["depth"]["kind"] == "ttt" and entry["depth"]["pixels"] > 1000
+        assert 0 < entry["depth"]["abs_rel"] < 0.5
+        assert entry["depth"] == clip_metrics(ref, cfg)[1]  # the serial run's depth scores the same
         assert set(entry["stages"].values()) == {"ran"}, entry["stages"]  # every stage ran, TTT included
         assert entry["seconds"] > 0
     # each clip ran in a Ray worker process of its own, not in this one
