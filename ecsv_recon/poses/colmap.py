@@ -74,7 +74,9 @@ def run_colmap(
         num_threads: -1 = all cores.
         seed: COLMAP's random seed (runs are repeatable for a given seed).
     Returns:
-        :class:`PoseResult` with timings ``export``, ``extract``, ``match``, ``map`` and
+        :class:`PoseResult`: ``T_wc`` ``(N, 4, 4)`` left camera-to-world relative to the
+        first registered frame (metres with ``rig``, arbitrary units without), NaN rows for
+        unregistered frames; timings ``export``, ``extract``, ``match``, ``map`` and
         ``total`` (wall seconds), and ``cpu`` (CPU seconds of this process, all threads).
     """
     import pycolmap
@@ -102,8 +104,10 @@ def run_colmap(
     finally:
         pycolmap.logging.minloglevel = old_level
     timings = {"export": t[1] - t[0], "extract": t[2] - t[1], "match": t[3] - t[2], "map": t[4] - t[3],
-               "total": t[4] - t[0], "cpu": _cpu_seconds() - cpu0}
-    return _pose_result(name, rig, n, models, timings)
+               "total": t[4] - t[0]}
+    res = _pose_result(name, rig, n, models, timings)
+    res.timings["cpu"] = _cpu_seconds() - cpu0  # as before the split: the pose extraction counted too
+    return res
 
 
 @contextmanager
