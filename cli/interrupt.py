@@ -28,6 +28,7 @@ RERUN = {
     "train-backbone": "rerun the same command to resume from the last checkpoint (OUT.pt.ckpt, every 100 steps)",
     "poses": "no pose file was written; rerun the same command to estimate the poses again",
     "compare-poses": "rerun the same command to run the comparison again",
+    "batch": "rerun the same command: finished clips and stages are reused",
 }
 
 

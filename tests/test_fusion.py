@@ -129,3 +129,14 @@ def test_sgbm_depth_reports_numbers(street):
     gt_pts = observed_gt_points((seq.gt_depth(i) for i in range(len(seq))), seq.gt_poses, K, 12.0, voxel)
     s = score_mesh(res.mesh, gt_mesh, gt_pts, 2 * voxel, n_samples=30_000)
     assert np.isfinite(s.chamfer) and s.precision > 0.5  # SGBM + consistency: accurate where it keeps
+
+
+def test_a_frame_with_almost_no_depth_in_range_integrates_nothing_without_error():
+    """Open3D raises "No block is touched" for such a frame; fusion skips it instead."""
+    K = np.array([[60.0, 0, 40], [0, 60.0, 30], [0, 0, 1]])
+    d = np.zeros((60, 80), np.float32)
+    d[30, 40] = 1.0  # one pixel
+    far = np.full((60, 80), 50.0, np.float32)  # all beyond depth_max
+    params = default_fusion_params(60.0, 0.1, voxel_size=0.05, depth_max=3.0)
+    res = fuse_frames([(d, None, np.eye(4)), (far, None, np.eye(4))], K, params)
+    assert res.frames == 2 and len(res.mesh.triangles) == 0

@@ -133,8 +133,10 @@ class TSDFFusion:
             T_wc: ``(4, 4)`` camera-to-world pose.
         """
         o3d, o3c, p = self._o3d, self._o3c, self.params
-        d = np.where(np.isfinite(depth) & (depth >= p.depth_min), depth, 0).astype(np.float32)
-        if not np.any(d > 0):
+        with np.errstate(invalid="ignore"):
+            d = np.where(np.isfinite(depth) & (depth >= p.depth_min) & (depth <= p.depth_max), depth, 0)
+        d = d.astype(np.float32)
+        if not np.any(d > 0):  # nothing in range: Open3D would raise "No block is touched"
             self.frames += 1
             return
         if colour is None:
@@ -148,8 +150,14 @@ class TSDFFusion:
         di = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d))).to(self.device)
         ci = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c))).to(self.device)
         dmax, trunc = float(p.depth_max), float(p.trunc_voxels)
-        blocks = self.grid.compute_unique_block_coordinates(di, intr, ext, 1.0, dmax, trunc)
-        self.grid.integrate(blocks, di, ci, intr, intr, ext, 1.0, dmax, trunc)
+        try:
+            blocks = self.grid.compute_unique_block_coordinates(di, intr, ext, 1.0, dmax, trunc)
+        except RuntimeError as exc:  # Open3D finds no block for the few pixels (sparse depth)
+            if "No block is touched" not in str(exc):
+                raise
+            blocks = None
+        if blocks is not None and blocks.shape[0] > 0:
+            self.grid.integrate(blocks, di, ci, intr, intr, ext, 1.0, dmax, trunc)
         self.frames += 1
 
     def extract_mesh(self):
