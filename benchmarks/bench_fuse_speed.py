@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -44,6 +45,12 @@ TODAY = ["ttt.freeze=none", "ttt.autocast=none", "ttt.step_budget=0", "ttt.epoch
 """The TTT settings before issue 14 (the slow configuration), as overrides."""
 
 
+def _cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (ORB-SLAM3 runs in one)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def fuse_once(source: Path, run_dir: Path, overrides: list[str], device: str | None = None) -> dict:
     """One ``fuse`` (``--config kitti`` + ``overrides``) into ``run_dir``: the stages' seconds
     and status, the frames, and the depth metrics before / after TTT. ``device``: as
@@ -53,15 +60,15 @@ def fuse_once(source: Path, run_dir: Path, overrides: list[str], device: str | N
     from ecsv_recon.ttt.evaluate import evaluate_depth_run
 
     cfg = load_config("kitti", overrides)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_seconds()
     summary = run_pipeline(source, run_dir, cfg, device=device)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
     stages = {}
     for s in summary.stages:
         rec_path = run_dir / "stages" / f"{s.name}.json"
         rec = json.loads(rec_path.read_text()) if rec_path.is_file() else {}
         stages[s.name] = {"status": s.status, "seconds": float(rec.get("seconds", 0.0)), "summary": rec.get("summary", {})}
-    out = {"overrides": overrides, "frames": summary.frames, "wall_s": wall, "stages": stages,
+    out = {"overrides": overrides, "frames": summary.frames, "wall_s": wall, "cpu_s": cpu, "stages": stages,
            "seconds": sum(v["seconds"] for v in stages.values())}
     out["seconds_per_frame"] = out["seconds"] / max(summary.frames, 1)
     if cfg.ttt.enabled:
@@ -100,6 +107,9 @@ def _print_table(runs: dict[str, dict]) -> None:
     if len(names) == 2:
         row += f"   {runs[names[1]]['seconds'] / runs[names[0]]['seconds']:7.3f}x"
     print(row + "   (target <= 2 s per frame)")
+    print(f"  {'CPU s (call)':14s}" + "".join(f"{runs[n]['cpu_s']:19.1f} " for n in names)
+          + "   (this call's CPU seconds, children included: on a loaded machine steadier than wall time;"
+          + " shared stages cost the candidate none)")
     if shared:
         print("  * shared: the baseline's stage reused (same key), its recorded seconds counted; - disabled")
     for n in names:

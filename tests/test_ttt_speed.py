@@ -88,7 +88,7 @@ def test_freeze_and_bf16_are_deterministic_and_differ_from_float32(short_street,
             for k in range(2)]
     for k in runs[0].state_dict:
         assert torch.equal(runs[0].state_dict[k], runs[1].state_dict[k])
-    fp32 = run_ttt(seq, seq.gt_poses, _net(), _cfg(freeze="features"), tmp_path / "fp32")
+    fp32 = run_ttt(seq, seq.gt_poses, _net(), _cfg(freeze="features", autocast="none"), tmp_path / "fp32")
     assert _changed(fp32.state_dict, runs[0].state_dict, "refine")
 
 

@@ -103,12 +103,14 @@ class TTTConfig:
     features of every frame, left and right view, are computed once and reused, so a step runs
     only the cost volume, aggregation and refinement) or ``coarse`` (encoder and aggregation
     frozen: the coarse disparity of every frame is cached and a step runs only the refinement)."""
-    autocast: str = "none"
-    """``none`` (float32), ``bf16``: the network's training passes (forward, backward, the
+    autocast: str = "auto"
+    """``none`` (float32; the default before issue 14), ``bf16``: the network's training passes (forward, backward, the
     right-view target) under ``torch.autocast`` with bfloat16 (fast on CPUs with AVX512-BF16 /
     AMX, emulated and slow on others); losses, weights and the inference after TTT stay
     float32. ``auto``: ``bf16`` where the device computes it natively (oneDNN bf16 on the CPU,
-    ``torch.cuda.is_bf16_supported()``), else ``none``."""
+    ``torch.cuda.is_bf16_supported()``), else ``none`` (the default: on the 2-core Xeon with
+    AMX-BF16 a step took 0.64x the time, KITTI photometric ratio 0.780 instead of 0.781,
+    synthetic AbsRel 0.689x as before; ``docs/depth_ttt.md``, Speed)."""
     step_budget: float = 0.0
     """0: ``epochs`` full epochs. > 0: at most ``step_budget * N`` optimiser steps on ``N``
     frames (the epochs' steps in order, the last epoch cut short), so the cost per frame is
