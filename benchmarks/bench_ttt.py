@@ -63,7 +63,7 @@ def _ttt_config(args, **run):
                      stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol, lr_sgbm=not args.no_lr_sgbm,
                      right_view_grad=args.right_view_grad, pairs_per_step=args.pairs_per_step, threads=args.threads,
                      w_a=args.anchor_weight, contrastive=args.contrastive, freeze=args.freeze, autocast=args.autocast,
-                     step_budget=args.step_budget, **run)
+                     step_budget=args.step_budget, channels_last=args.channels_last, **run)
 
 
 def kitti_part(args, work: Path) -> dict:
@@ -103,6 +103,7 @@ def kitti_part(args, work: Path) -> dict:
         "rigid_tol": args.rigid_tol, "lr_sgbm": not args.no_lr_sgbm,
         "right_view_grad": args.right_view_grad, "pairs_per_step": args.pairs_per_step,
         "freeze": args.freeze, "autocast": args.autocast, "step_budget": args.step_budget,
+        "channels_last": args.channels_last,
         "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
         "ttt_over_inference": ttt_s / infer_s, "skipped_steps": res.skipped_steps,
         "loss_first_epoch": res.epochs[0]["loss"] if res.epochs else None,
@@ -216,6 +217,8 @@ def main() -> None:
                     help="parts of the compact net kept at the start weights (their outputs cached per frame)")
     ap.add_argument("--autocast", choices=("none", "bf16", "auto"), default=TTTConfig.autocast,
                     help="bfloat16 autocast of the network's training passes")
+    ap.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=TTTConfig.channels_last,
+                    help="channels-last convolutions during TTT")
     ap.add_argument("--step-budget", type=float, default=TTTConfig.step_budget,
                     help="at most this many optimiser steps per frame in all (0 = epochs x steps per epoch)")
     ap.add_argument("--seed", type=int, default=0, help="TTT seed of the KITTI run (pair order)")
@@ -236,7 +239,8 @@ def main() -> None:
             k = kitti_part(args, work)
             report["kitti"] = k
             print(f"KITTI {k['frames']} frames, {k['epochs']} epochs, losses {k['losses']}, weights {k['weights']}, poses {k['poses']}, "
-                  f"lr {k['lr']:g}, freeze {k['freeze']}, autocast {k['autocast']}, step budget {k['step_budget']:g}/frame")
+                  f"lr {k['lr']:g}, freeze {k['freeze']}, autocast {k['autocast']}, channels-last {k['channels_last']}, "
+                  f"step budget {k['step_budget']:g}/frame")
             print(f"  TTT time {k['ttt_seconds']:.1f} s wall ({k['ttt_seconds'] / k['frames']:.2f} s per frame), "
                   f"{k['ttt_cpu_seconds']:.1f} s CPU (target <= 600 s); "
                   f"{k['ttt_over_inference']:.1f}x one inference pass over the clip; load average {os.getloadavg()[0]:.1f}")

@@ -9,16 +9,25 @@ with one torch thread:
 - L^MS and L^C evaluated densely over whole maps (the formula as written, what the
   project did before it gathered the edge pixels), to show what the gathering saves.
 
+With ``--kitti-steps N`` instead: real TTT steps (the first N steps of an epoch on the first
+20 frames of the shared KITTI clip, flows computed into ``--work``), timed per part
+(data, right-view target, forward + losses, backward, optimiser) for each ``--config``
+(JSON ``TTTConfig`` fields, default: float32 against bf16), in turn, twice, in one process.
+
 Run::
 
     .venv/bin/python benchmarks/bench_ttt_step.py [--size 384x112] [--batch 2] [--repeats 10]
+    .venv/bin/python benchmarks/bench_ttt_step.py --kitti-steps 8 [--config '{"autocast": "none"}' ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
 
 import torch
 
@@ -54,13 +63,82 @@ def _seconds(fn: Callable[[], None], repeats: int) -> float:
     return (time.perf_counter() - t0) / repeats
 
 
+def real_steps(n_steps: int, configs: list[dict], work: Path, frames: int = 20) -> None:
+    """Time ``n_steps`` real TTT steps per config (see the module docstring), each config twice."""
+    import numpy as np
+
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.progress import NullProgress
+    from ecsv_recon.ttt.config import TTTConfig
+    from ecsv_recon.ttt.edges import streaming_edge_thresholds
+    from ecsv_recon.ttt.flow import precompute_flows
+    from ecsv_recon.ttt.plan import plan_epoch
+    from ecsv_recon.ttt.step import (FrozenStore, RigTensors, StepLoader, frozen_parameters, resolve_autocast,
+                                     right_view_target, step_loss)
+    from ecsv_recon.ttt.trainer import _TTTRun
+
+    kitti = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_odom_06_f000-050"
+    seq = open_sequence(kitti)
+    seq.source.left_paths, seq.source.right_paths = seq.source.left_paths[:frames], seq.source.right_paths[:frames]
+    seq.timestamps, seq.gt_poses = seq.timestamps[:frames], seq.gt_poses[:frames]
+    print(f"KITTI, first {frames} frames, 384x112, the first {n_steps} steps of an epoch, 1 torch thread, ms per step")
+    for rep in range(2):
+        for kw in configs:
+            cfg = TTTConfig(size=(384, 112), threads=1, **kw).validate()
+            cfg = replace(cfg, autocast=resolve_autocast(cfg.autocast, torch.device("cpu")))
+            model = load_backbone("compact", None, "cpu")
+            run = _TTTRun(seq, seq.gt_poses, model, cfg, work, NullProgress(), None)
+            precompute_flows(run.cache, run.flow_frames.pair, run.n, run.plan.needs_lr, run.plan.temporal_pairs)
+            read_d0, _ = run._initial_depth(None, "bench")
+            thr = streaming_edge_thresholds(read_d0, run.n, cfg.scales, cfg.edge_share, cfg.ms_alpha_floor,
+                                            cfg.c_alpha_floor)
+            rig = RigTensors.of(run.rig, run.device)
+            for prm in frozen_parameters(model, cfg.freeze):
+                prm.requires_grad_(False)
+            store = (FrozenStore(model, cfg.freeze, run.frames, cfg.size, run.device,
+                                 work / "ttt" / f"bench-{cfg.freeze}.npy", "bench") if cfg.freeze != "none" else None)
+            loader = StepLoader(cfg, run.frames, run.flow_frames, run.cache, read_d0, thr, run.T_wc, rig, run.device,
+                                store)
+            plan = plan_epoch(run.n, run.plan.temporal_pairs, cfg, np.random.default_rng(0))[:n_steps]
+            optim = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=cfg.lr)
+            t = dict.fromkeys(("data", "right view", "forward+losses", "backward", "optimiser"), 0.0)
+            for frames_, group, own in plan:
+                t0 = time.perf_counter()
+                data = loader.load(frames_, group, own)
+                t1 = time.perf_counter()
+                oi = [frames_.index(f) for f in own]
+                target = right_view_target(model, data.left[oi], data.right[oi],
+                                           data.frozen.select(oi) if data.frozen is not None else None, cfg.autocast)
+                t2 = time.perf_counter()
+                loss, _ = step_loss(model, cfg, rig, thr, data, frames_, group, own, lambda: target)
+                t3 = time.perf_counter()
+                optim.zero_grad()
+                loss.backward()
+                t4 = time.perf_counter()
+                optim.step()
+                t5 = time.perf_counter()
+                for k, dt in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+                    t[k] += dt
+            k = len(plan)
+            main = (t["forward+losses"] + t["backward"] + t["optimiser"]) / k * 1000
+            print(f"  {json.dumps(kw):40s} " + "  ".join(f"{n} {v / k * 1000:5.0f}" for n, v in t.items())
+                  + f"  | main thread {main:5.0f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="384x112")
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--kitti-steps", type=int, default=0, help="time N real TTT steps on the KITTI clip instead")
+    ap.add_argument("--config", action="append", default=[], help="JSON TTTConfig fields of a --kitti-steps run")
+    ap.add_argument("--work", type=Path, default=Path("runs/bench_ttt_step"), help="flow cache of --kitti-steps")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.kitti_steps:
+        configs = [json.loads(c) for c in args.config] or [{"autocast": "none"}, {"autocast": "bf16"}]
+        real_steps(args.kitti_steps, configs, args.work)
+        return
     w, h = parse_size(args.size)
     b = args.batch
     g = torch.Generator().manual_seed(0)

@@ -137,3 +137,17 @@ def test_autocast_auto_resolves_to_a_mode_this_cpu_has():
     assert resolve_autocast("none", cpu) == "none" and resolve_autocast("bf16", cpu) == "bf16"
     native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     assert resolve_autocast("auto", cpu) == ("bf16" if native else "none")
+
+
+def test_channels_last_is_deterministic_and_restores_the_layout(short_street, tmp_path):
+    seq = _seq(short_street)
+    nets = [_net(), _net()]
+    runs = [run_ttt(seq, seq.gt_poses, m, _cfg(channels_last=True, autocast="none"), tmp_path / f"r{k}")
+            for k, m in enumerate(nets)]
+    for k in runs[0].state_dict:
+        assert torch.equal(runs[0].state_dict[k], runs[1].state_dict[k])
+    assert all(p.is_contiguous() for p in nets[0].parameters())
+    plain = run_ttt(seq, seq.gt_poses, _net(), _cfg(autocast="none"), tmp_path / "plain")
+    # another memory layout: other rounding (Adam amplifies it in the weights), the same training
+    assert runs[0].epochs[-1]["loss"] == pytest.approx(plain.epochs[-1]["loss"], rel=0.02)
+    assert runs[0].epochs[-1]["loss"] < runs[0].epochs[0]["loss"]

@@ -111,6 +111,11 @@ class TTTConfig:
     ``torch.cuda.is_bf16_supported()``), else ``none`` (the default: on the 2-core Xeon with
     AMX-BF16 a step took 0.64x the time, KITTI photometric ratio 0.780 instead of 0.781,
     synthetic AbsRel 0.689x as before; ``docs/depth_ttt.md``, Speed)."""
+    channels_last: bool = False
+    """Convolutions in the channels-last memory layout during TTT (the model is converted for
+    the run and back after it). Other rounding, and a larger difference between thread
+    counts (see point 8 above), but bit-identical runs for the same thread count; with bf16
+    on this CPU a forward + backward pass took 0.76x the time."""
     step_budget: float = 0.0
     """0: ``epochs`` full epochs. > 0: at most ``step_budget * N`` optimiser steps on ``N``
     frames (the epochs' steps in order, the last epoch cut short), so the cost per frame is
@@ -159,7 +164,7 @@ class TTTConfig:
         d = {f.name: getattr(self, f.name) for f in fields(TTTConfig)}
         d.pop("device")
         d.pop("threads")
-        for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0)):
+        for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0), ("channels_last", False)):
             if d[name] == off:  # settings added later: off, the key of the runs before them
                 d.pop(name)
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]

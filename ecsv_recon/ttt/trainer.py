@@ -212,6 +212,8 @@ class _TTTRun:
         frozen = frozen_parameters(model, cfg.freeze)
         was = [p.requires_grad for p in frozen]
         try:
+            if cfg.channels_last:
+                model.to(memory_format=torch.channels_last)
             for p in frozen:
                 p.requires_grad_(False)
             store = None
@@ -227,6 +229,8 @@ class _TTTRun:
         finally:
             for p, w in zip(frozen, was):
                 p.requires_grad_(w)
+            if cfg.channels_last:
+                model.to(memory_format=torch.contiguous_format)
         self.timings["read_frames_s"] = self.frames.seconds
         if skipped:
             self.progress.warn(f"{skipped} TTT step(s) skipped: non-finite loss or gradient")
