@@ -234,7 +234,7 @@ def test_missing_ray_is_one_line_exit_2(clips, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     assert _cli(["batch", str(clips[0]), "-o", str(tmp_path / "out"), *SMALL]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("ecsv-recon: error: --engine ray needs Ray"), err
+    assert len(err) == 1 and err[0].startswith("ecsv-recon: error: the ray engine needs Ray"), err
     assert "pip install 'ecsv-recon[ray]'" in err[0]
 
 
@@ -307,7 +307,7 @@ def test_interrupt_exits_with_one_line(sig, engine, code, clips, tmp_path):
     lines = [l for l in err.splitlines() if l.startswith("ecsv-recon:")]
     assert len(lines) == 1 and "Traceback" not in err, err
     assert lines[0].startswith(f"ecsv-recon: interrupted by {signal.Signals(sig).name} in stage 'batch' at 0/2"), lines
-    assert "rerun the same command to resume" in lines[0]
+    assert "rerun the same command: finished clips and stages are reused" in lines[0]
     # finished stages are kept for the rerun; the interrupted TTT left no record
     assert any((out / c.name / "stages" / "depth.json").is_file() for c in clips)
     assert not any((out / c.name / "stages" / "ttt.json").is_file() for c in clips)
