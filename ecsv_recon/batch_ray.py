@@ -10,12 +10,20 @@ import signal
 import threading
 from collections.abc import Callable
 
-from .batch import RAY_MISSING, ClipResult, RayMissingError, failed_stage, run_clip
+from .batch_clip import ClipResult, failed_stage, run_clip
 from .config import Config
 from .errors import ConfigError
 from .progress import Progress
 
 # -- Ray -----------------------------------------------------------------------------------
+
+
+RAY_MISSING = ("the ray engine needs Ray, which is not installed: pip install 'ecsv-recon[ray]' "
+               "(or run the clips one after another with the local engine)")
+
+
+class RayMissingError(ConfigError):
+    """``engine='ray'`` but the ``ray`` package cannot be imported."""
 
 
 def import_ray():
@@ -91,7 +99,7 @@ def _check_fits(ray, cpus: float, gpus: float, local: bool, progress: Progress) 
     progress.warn(msg + "; the tasks wait until such a node joins")
 
 
-def _run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Progress,
+def run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Progress,
                 finished: Callable[[ClipResult], None], cancelled) -> None:
     ray = import_ray()
     started = _start_ray(ray, address, num_cpus)
