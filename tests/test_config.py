@@ -114,3 +114,15 @@ def test_paper_preset_is_the_papers_ecsv():
     assert t.losses == ("lr", "t", "c") and t.contrastive == "squared"
     assert (t.lr, t.epochs, t.pairs, t.pairs_per_step, t.lam) == (4e-5, 20, "consecutive", 1, 0.1)
     assert (cfg.ingest.width, cfg.ingest.height) == (384, 112)
+
+
+def test_processing_size_keeps_the_aspect_within_the_pixel_budget():
+    from ecsv_recon.config import IngestConfig
+    from ecsv_recon.pipeline.stages import processing_size
+
+    assert processing_size((1241, 376), IngestConfig()) == (376, 114)  # 3.30:1 kept, 42864 <= 43008 pixels
+    assert processing_size((640, 480), IngestConfig()) == (239, 179)  # 4:3 stays 4:3
+    assert processing_size((320, 120), IngestConfig()) == (320, 120)  # small clips keep their size
+    assert processing_size((640, 480), IngestConfig(max_pixels=None)) == (640, 480)
+    assert processing_size((640, 480), IngestConfig(width=320)) == (320, 240)
+    assert processing_size((640, 480), IngestConfig(width=384, height=112)) == (384, 112)  # explicit: as given
