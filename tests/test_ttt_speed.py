@@ -118,16 +118,17 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
     for bad in (dict(freeze="all"), dict(autocast="fp16"), dict(step_budget=-1.0)):
         with pytest.raises(ConfigError):
             TTTConfig(**bad).validate()
-    c = TTTConfig(freeze="none", autocast="none", step_budget=0.0)
+    c = TTTConfig(freeze="none", autocast="none", step_budget=0.0, channels_last=False)
     # the key of a run with the levers off is the key of the same settings before they existed
     import hashlib
     from dataclasses import fields
 
     d = {f.name: getattr(c, f.name) for f in fields(TTTConfig)
-         if f.name not in ("device", "threads", "freeze", "autocast", "step_budget")}
+         if f.name not in ("device", "threads", "freeze", "autocast", "step_budget", "channels_last")}
     old = hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
     assert c.key() == old
-    assert TTTConfig(freeze="features").key() != old
+    assert TTTConfig(freeze="features", autocast="none").key() != old
+    assert TTTConfig(channels_last=True, autocast="none").key() != old
 
 
 def test_autocast_auto_resolves_to_a_mode_this_cpu_has():
