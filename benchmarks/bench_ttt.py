@@ -157,7 +157,7 @@ def synth_part(args, work: Path) -> dict:
     out["weights"] = wname
     for name, losses in runs.items():
         model = copy.deepcopy(model0)
-        cfg = _ttt_config(args, losses=losses, epochs=args.synth_epochs, seed=0, w_ms=args.edge_weight,
+        cfg = _ttt_config(args, losses=losses, epochs=args.synth_epochs, seed=args.synth_seed, w_ms=args.edge_weight,
                           w_c=args.edge_weight)
         t0 = time.perf_counter()
         res = run_ttt(seq, seq.gt_poses, model, cfg, work / f"synth_{len(losses)}")
@@ -195,6 +195,7 @@ def main() -> None:
     ap.add_argument("--poses", choices=("gt", "orbslam3"), default="gt")
     ap.add_argument("--synth-frames", type=int, default=20)
     ap.add_argument("--synth-epochs", type=int, default=10)
+    ap.add_argument("--synth-seed", type=int, default=0, help="TTT seed of the synthetic runs (pair order)")
     ap.add_argument("--synth-full-only", action="store_true", help="synthetic: only the run with all four losses")
     ap.add_argument("--weights", type=Path, default=None)
     ap.add_argument("--anchor-weight", type=float, default=TTTConfig.w_a, help="w_a, the weight of L^A")
