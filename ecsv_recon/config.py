@@ -47,7 +47,7 @@ class IngestConfig:
     """Processing height in pixels (None: from ``width`` and the source aspect, or from ``max_pixels``)."""
     max_pixels: int | None = 43008
     """Without width and height: the source size scaled down, aspect kept, to at most this many
-    pixels (43008 = 384 x 112, the paper's KITTI working area, where TTT takes ~10 s per frame
+    pixels (43008 = 384 x 112, the paper's KITTI working area, where TTT takes ~6 s per frame
     on 2 CPU cores); None keeps the source size."""
 
 
