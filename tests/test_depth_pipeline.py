@@ -201,3 +201,19 @@ def test_depth_on_a_clip_without_ground_truth_uses_slam(tmp_path):
     poses = np.load(tmp_path / "run" / "poses" / "poses.npz")
     assert poses["valid"].sum() >= 6 and json.loads((tmp_path / "run" / "poses" / "poses.json").read_text())["backend"] == "orbslam3"
     assert len(list((tmp_path / "run" / "export" / "depth").glob("*.exr"))) == 8
+
+
+def test_a_copied_run_folder_keeps_its_flow_cache(depth_run, tmp_path):
+    """The flow cache's source tag is the input's path inside the run folder, not an absolute one."""
+    import shutil
+
+    from ecsv_recon.pipeline.artifacts import load_input
+    from ecsv_recon.pipeline.rundir import RunDir
+    from ecsv_recon.ttt.plan import ttt_flow_cache
+
+    _, run = depth_run
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    cfg = load_config(None, SAME_CONFIG)
+    cache = ttt_flow_cache(copy, load_input(RunDir(copy)), cfg.ttt.trainer_config())
+    assert cache.load(cache.key_lr(0)) is not None and cache.load(cache.key_t(0, 1)) is not None

@@ -30,7 +30,7 @@ from .rundir import RunDir, hash_json, listing_digest
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
-STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 3, "depth": 2, "ttt": 5, "depth_export": 2,
+STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 4, "depth": 2, "ttt": 5, "depth_export": 2,
                       "consistency": 2, "fusion": 3, "export": 3}
 
 

@@ -325,10 +325,13 @@ def sequence_flow_cache(work_dir: str | Path, seq, size: tuple[int, int], preset
                         fb_threshold: float = 1.0, flow_scale: float = 2.0, stereo_tol: float = 1.0,
                         sgbm_matches: bool = True) -> FlowCache:
     """The :class:`FlowCache` of ``seq`` (a :class:`~ecsv_recon.sequence.StereoSequence`) in
-    ``work_dir``; its source tag is the sequence root and length. The stereo cross-check
+    ``work_dir``; its source tag is the sequence root (relative to ``work_dir`` when inside it,
+    so a copied or moved run folder keeps its flow) and length. The stereo cross-check
     (``stereo_tol``) applies only when the rig is row-aligned."""
     tol = stereo_tol if seq.rig.row_aligned else 0.0
-    return FlowCache(work_dir, size, preset, fb_threshold, f"{seq.root}|{len(seq)}", flow_scale, tol, sgbm_matches)
+    root, wd = Path(seq.root).resolve(), Path(work_dir).resolve()
+    tag = root.relative_to(wd).as_posix() if root.is_relative_to(wd) else str(root)
+    return FlowCache(work_dir, size, preset, fb_threshold, f"{tag}|{len(seq)}", flow_scale, tol, sgbm_matches)
 
 
 def precompute_flows(cache: FlowCache, read_pair: Callable[[int], tuple[np.ndarray, np.ndarray]], n: int,
