@@ -61,6 +61,7 @@ def depth(
     from ecsv_recon.config import load_config
     from ecsv_recon.errors import ConfigError
     from ecsv_recon.pipeline import run_pipeline
+    from ecsv_recon.pipeline.depth_stages import NON_LEARNED
     from ecsv_recon.ttt.flow import parse_size
 
     overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device)
@@ -78,7 +79,7 @@ def depth(
     if npy:
         overrides.append("export.depth_npy=true")
     cfg = load_config(config, overrides + ["export.depth=true"], "--set")
-    if cfg.ttt.enabled and cfg.depth.backend in ("sgbm", "gt"):
+    if cfg.ttt.enabled and cfg.depth.backend in NON_LEARNED:
         raise ConfigError(f"the {cfg.depth.backend} backbone has no weights to train; add --no-ttt", "--backbone")
     with RichProgress(Console(stderr=True)) as progress:
         summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until="depth_export")

@@ -152,14 +152,8 @@ class CompactStereoNet(nn.Module):
     def forward_with_coarse(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Like :meth:`forward`, plus the soft-argmin disparity before refinement, upsampled to
         the input resolution (pixels), both ``(B, 1, H, W)``: used for deep supervision."""
-        _check_pair(left, right)
         h, w = left.shape[-2:]
-        m = self.PAD_MULTIPLE
-        ph, pw = (-h) % m, (-w) % m
-        if ph or pw:
-            left = F.pad(left, (0, pw, 0, ph), mode="replicate")
-            right = F.pad(right, (0, pw, 0, ph), mode="replicate")
-        disp, up = self._forward_padded(left, right)
+        disp, up = self._forward_padded(*self.pad_pair(left, right))
         return disp[..., :h, :w], up[..., :h, :w]
 
     def coarse_disparity(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:

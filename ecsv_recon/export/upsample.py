@@ -55,12 +55,12 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
         for dx in range(-radius + 1, radius + 1):
             qx = np.clip(x0 + dx, 0, w - 1)
             wx = np.exp(-0.5 * ((xs - qx) / sigma_space) ** 2).astype(np.float32)
-            g_q = g_lo[qy][:, qx]
-            wgt = wy[:, None] * wx[None, :] * np.exp(-0.5 * ((gh - g_q) / sigma_range) ** 2) * ok[qy][:, qx]
-            num += wgt * inv[qy][:, qx]
+            q = np.ix_(qy, qx)  # the low-res neighbour of every high-res pixel
+            wgt = wy[:, None] * wx[None, :] * np.exp(-0.5 * ((gh - g_lo[q]) / sigma_range) ** 2) * ok[q]
+            num += wgt * inv[q]
             den += wgt
             if cnum is not None:
-                cnum += wgt * confidence[qy][:, qx]
+                cnum += wgt * confidence[q]
     with np.errstate(invalid="ignore", divide="ignore"):
         inv_hi = np.where(den > 1e-12, num / den, 0.0)
         out = np.where(inv_hi > 0, 1.0 / inv_hi, 0.0).astype(np.float32)

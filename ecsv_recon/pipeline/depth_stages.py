@@ -253,7 +253,8 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
         video = None
         for i in range(len(seq)):
             depth = load_depth(run, kind, i, cfg.depth.min_depth)
-            pf = cache.get(cache.key_lr(i), *flow_frames.pair(i))
+            key = cache.key_lr(i)  # the frames are read only when the flow is not cached
+            pf = cache.load(key, depth.shape) or cache.put(key, *flow_frames.pair(i))
             conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, seq.rig)
             if video is None:  # colours fixed by the first frame, for previews and video alike
                 pr = inverse_depth_range([depth])
