@@ -9,7 +9,7 @@ from typing import List, Optional
 import typer
 
 from .main import app
-from .pipeline_options import device_overrides, pose_overrides, print_summary
+from .pipeline_options import device_overrides, pose_overrides, print_summary, ttt_engine, window_overrides
 from .progress import RichProgress
 
 
@@ -53,6 +53,10 @@ def depth(
     threads: Optional[int] = typer.Option(None, help="torch CPU threads for TTT (default: half the cores)."),
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set ttt.w_c=2"),
     force: Optional[List[str]] = typer.Option(None, "--force", help="Rerun this stage (and those after it)."),
+    window: Optional[int] = typer.Option(None, "--window", help="TTT over windows of this many frames, each a task "
+                                         "(0: the whole clip in one run, the default); see docs/pipeline.md."),
+    engine: str = typer.Option("local", "--engine", help="Where TTT windows run: local (one after another) or ray."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
 ) -> None:
     """Metric depth for every frame, with the paper's test-time training: the stages of
     `fuse` up to the depth export, in the same run folder (`fuse` on it continues)."""
@@ -64,7 +68,7 @@ def depth(
     from ecsv_recon.pipeline.depth_stages import NON_LEARNED
     from ecsv_recon.ttt.flow import parse_size
 
-    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device)
+    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window)
     overrides += _ttt_overrides(losses=losses, epochs=epochs, lr=lr, pairs_per_step=pairs_per_step, lam=lam,
                                 pairs=pairs, seed=seed, edge_share=edge_share, threads=threads)
     if size is not None:
@@ -82,7 +86,8 @@ def depth(
     if cfg.ttt.enabled and cfg.depth.backend in NON_LEARNED:
         raise ConfigError(f"the {cfg.depth.backend} backbone has no weights to train; add --no-ttt", "--backbone")
     with RichProgress(Console(stderr=True)) as progress:
-        summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until="depth_export")
+        summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until="depth_export",
+                               engine=ttt_engine(engine, address))
     print_summary(f"ecsv-recon depth: {seq}", summary)
     ttt = summary.stage("ttt").summary
     e = ttt.get("losses") or []

@@ -8,7 +8,7 @@ from typing import List, Optional
 import typer
 
 from .main import app
-from .pipeline_options import device_overrides, pose_overrides, print_summary
+from .pipeline_options import device_overrides, pose_overrides, print_summary, ttt_engine, window_overrides
 from .progress import RichProgress
 
 
@@ -26,6 +26,10 @@ def fuse(
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set fusion.voxel_size=0.05"),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (networks and voxel grid)."),
     until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage."),
+    window: Optional[int] = typer.Option(None, "--window", help="TTT over windows of this many frames, each a task "
+                                         "(0: the whole clip in one run, the default); see docs/pipeline.md."),
+    engine: str = typer.Option("local", "--engine", help="Where TTT windows run: local (one after another) or ray."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
 ) -> None:
     """Stereo video to poses, consistent depth, a fused mesh, exports and a report, in one call.
 
@@ -38,10 +42,11 @@ def fuse(
     from ecsv_recon.config import load_config
     from ecsv_recon.pipeline import run_pipeline
 
-    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device)
+    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window)
     if no_ttt:
         overrides.append("ttt.enabled=false")
     cfg = load_config(config, overrides, "--set")
     with RichProgress(Console(stderr=True)) as progress:
-        summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until=until)
+        summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until=until,
+                               engine=ttt_engine(engine, address))
     print_summary(f"ecsv-recon fuse: {seq}", summary)

@@ -34,6 +34,25 @@ def device_overrides(device: str | None) -> list[str]:
     return [f"ttt.device={device}", f"fusion.device={device}"]
 
 
+def window_overrides(window: int | None) -> list[str]:
+    """``--window``: TTT window length in frames (0 = the whole clip in one run)."""
+    return [] if window is None else [f"ttt.window={window}"]
+
+
+def ttt_engine(engine: str, address: str | None):
+    """``--engine`` / ``--address``: where the TTT windows run (Ray checked before any stage)."""
+    from ecsv_recon.errors import ConfigError
+    from ecsv_recon.pipeline import TTTEngine
+
+    if address and engine != "ray":
+        raise ConfigError("--address needs --engine ray", "--address")
+    if engine == "ray":
+        from ecsv_recon.batch_ray import import_ray
+
+        import_ray()
+    return TTTEngine(engine, address)
+
+
 def _note(name: str, s: dict) -> str:
     if not s:
         return ""
@@ -47,7 +66,8 @@ def _note(name: str, s: dict) -> str:
         "fusion": lambda: f"{s.get('vertices')} vertices, {s.get('triangles')} triangles, "
                           f"voxel {s.get('params', {}).get('voxel_size', 0):.3f} m",
         "flow": lambda: f"{s.get('pairs')} pairs",
-        "ttt": lambda: f"{s.get('epochs')} epoch(s), final loss {s.get('final_loss') or float('nan'):.3g}, "
+        "ttt": lambda: (f"{len(s['windows'])} windows, " if s.get("windows") else "")
+                       + f"{s.get('epochs')} epoch(s), final loss {s.get('final_loss') or float('nan'):.3g}, "
                        f"{s.get('skipped_steps', 0)} step(s) skipped",
         "export": lambda: f"{len(s.get('files', []))} files",
     }

@@ -50,7 +50,7 @@ def _local_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def _start_ray(ray, address: str | None, num_cpus: int | None) -> bool:
+def start_ray(ray, address: str | None, num_cpus: int | None) -> bool:
     """Connect to ``address`` or start a local instance; True when this call started it.
 
     ``ray.init`` replaces the SIGTERM handler with one that exits with status 15; the
@@ -102,7 +102,7 @@ def _check_fits(ray, cpus: float, gpus: float, local: bool, progress: Progress) 
 def run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Progress,
                 finished: Callable[[ClipResult], None], cancelled) -> None:
     ray = import_ray()
-    started = _start_ray(ray, address, num_cpus)
+    started = start_ray(ray, address, num_cpus)
     pending: dict = {}
     try:
         _check_fits(ray, cpus, gpus, not address, progress)

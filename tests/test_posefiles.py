@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from ecsv_recon.export.poses import write_pose_exports
 from ecsv_recon.geometry import rotation_error
 from ecsv_recon.poses.result import PoseResult, load_pose_result, write_pose_result
-from ecsv_recon.traj.io import (Trajectory, format_trajectory, read_kitti_poses, read_timestamps, read_trajectory,
+from ecsv_recon.traj.io import (Trajectory, format_trajectory, read_kitti_poses, read_trajectory,
                                 write_kitti_poses, write_trajectory)
 
 

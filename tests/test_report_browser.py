@@ -9,7 +9,6 @@ Chromium; a user's setup does not need it)."""
 from __future__ import annotations
 
 import base64
-import io
 import json
 import os
 import re

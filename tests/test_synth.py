@@ -71,7 +71,6 @@ def test_orbit_preset_looks_at_the_room(tmp_path):
 
 
 def test_degenerate_paths_and_blackout(tmp_path):
-    import cv2
 
     static = open_sequence(render_sequence(tmp_path / "s", get_preset("tiny", path="static", blackout=(1, 2)), seed=0))
     np.testing.assert_allclose(static.gt_poses, np.tile(np.eye(4), (4, 1, 1)))

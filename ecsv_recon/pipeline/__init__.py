@@ -4,5 +4,6 @@
 from .artifacts import STAGES
 from .rundir import RunDir
 from .runner import RunSummary, StageReport, run_pipeline
+from .ttt_stage import TTTEngine
 
-__all__ = ["RunDir", "RunSummary", "StageReport", "run_pipeline", "STAGES"]
+__all__ = ["RunDir", "RunSummary", "StageReport", "TTTEngine", "run_pipeline", "STAGES"]

@@ -1,13 +1,13 @@
-"""The depth stages of the pipeline: initial depth D^0, optical flow, test-time training and
-the export of per-frame depth. ``ecsv-recon depth`` runs these (after ingest and poses) and
-stops; ``ecsv-recon fuse`` goes on from them in the same run folder.
+"""The depth stages of the pipeline: initial depth D^0, optical flow and the export of
+per-frame depth (test-time training: :mod:`ecsv_recon.pipeline.ttt_stage`). ``ecsv-recon
+depth`` runs these (after ingest and poses) and stops; ``ecsv-recon fuse`` goes on from
+them in the same run folder.
 
 Files (``NNNNNN`` = frame index of the ingested sequence, ``SSSSSS`` = source frame index)::
 
     RUN/depth/initial/NNNNNN.npy   D^0, float32 metres at the processing size (f B / max(d, d_min))
-    RUN/depth/ttt/NNNNNN.npy       depth after TTT (0 below depth.min_depth)
+    RUN/depth/ttt/NNNNNN.npy       depth after TTT (:mod:`ecsv_recon.pipeline.ttt_stage`)
     RUN/flow/                      the flow cache TTT reads (:func:`ecsv_recon.ttt.plan.ttt_flow_cache`)
-    RUN/ttt/                       epoch checkpoint (resume) and weights_final.pt
     RUN/export/depth/SSSSSS.exr|png|pfm, preview/SSSSSS.png, preview.mp4
 
 Depth export confidence (``[0, 1]``): 0 where the left-right flow is not forward-backward
@@ -28,7 +28,7 @@ import numpy as np
 from ..config import Config
 from ..errors import ConfigError, InputError
 from ..geometry import backproject, depth_to_disparity, disparity_to_depth, project, transform_points
-from ..io.atomic import atomic_path, atomic_write_text
+from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from .artifacts import (
@@ -48,7 +48,7 @@ NON_LEARNED = ("gt", "sgbm")
 """Depth backends without a network (no TTT)."""
 
 
-def _load_model(cfg: Config, device: str):
+def load_model(cfg: Config, device: str):
     from ..depth import load_backbone
 
     return load_backbone(cfg.depth.backend, Path(cfg.depth.weights) if cfg.depth.weights else None, device)
@@ -96,7 +96,7 @@ def initial_depth(run: RunDir, cfg: Config, device: str = "cpu", progress: Progr
             put(i, np.where(d >= dc.min_depth, d, 0))
     else:
         rig = seq.rig.scaled(seq.rig.width, seq.rig.height)  # as TTT scales it (pixel-centre exact)
-        batches = initial_depth_batches(_load_model(cfg, device), FrameReader(seq, None, capacity=4), rig, device,
+        batches = initial_depth_batches(load_model(cfg, device), FrameReader(seq, None, capacity=4), rig, device,
                                         cfg.ttt.min_disparity)
         for batch in batches:
             for d in batch:
@@ -106,7 +106,7 @@ def initial_depth(run: RunDir, cfg: Config, device: str = "cpu", progress: Progr
     return StageOutput(files, {"backend": dc.backend, "frames": n, "fps": n / max(secs, 1e-9)})
 
 
-def _ttt_inputs(run: RunDir, cfg: Config, device: str):
+def ttt_inputs(run: RunDir, cfg: Config, device: str):
     """(validated TTTConfig at the processing size on ``device``, input sequence, poses for L^T
     (NaN outside the fused segment), the sequence TTT's flow is computed on)."""
     seq = load_input(run)
@@ -125,7 +125,7 @@ def compute_flow(run: RunDir, cfg: Config, device: str = "cpu", progress: Progre
     from ..ttt.plan import ttt_flow_cache, ttt_plan
 
     progress = progress or NullProgress()
-    tcfg, seq, T, flow_seq = _ttt_inputs(run, cfg, device)
+    tcfg, seq, T, flow_seq = ttt_inputs(run, cfg, device)
     plan = ttt_plan(len(seq), T, tcfg)
     cache = ttt_flow_cache(run.root, seq, tcfg)
     progress.start("flow", len(plan.lr_frames) + len(plan.temporal_pairs))
@@ -141,48 +141,6 @@ def compute_flow(run: RunDir, cfg: Config, device: str = "cpu", progress: Progre
     progress.end()
     return StageOutput(files, {"pairs": len(plan.temporal_pairs), "lr_pairs": len(plan.lr_frames),
                                "cache": run.rel(cache.root)})
-
-
-def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None,
-                       resume_tag: str = "") -> StageOutput:
-    """Fine-tune the backbone on this sequence (:func:`ecsv_recon.ttt.run_ttt`, starting from
-    the depth stage's D^0), then write the adapted depth ``RUN/depth/ttt/NNNNNN.npy`` and
-    ``RUN/ttt/weights_final.pt``. The last epoch checkpoint in ``RUN/ttt/`` is resumed when
-    it was written with the same ``resume_tag`` (the runner passes the stage key, so changed
-    poses, flow or D^0 train afresh)."""
-    import torch
-
-    from ..ttt.infer import infer_depth
-    from ..ttt.trainer import run_ttt
-
-    progress = progress or NullProgress()
-    if cfg.depth.backend in NON_LEARNED:
-        raise ConfigError(f"test-time training needs a learned backbone, not depth.backend={cfg.depth.backend}; "
-                          "set ttt.enabled=false")
-    tcfg, seq, T, flow_seq = _ttt_inputs(run, cfg, device)
-    model = _load_model(cfg, device)
-    d0 = lambda frames: np.stack([np.load(depth_path(run, "initial", i)) for i in frames])  # noqa: E731
-    result = run_ttt(seq, T, model, tcfg, run.root, progress, flow_seq=flow_seq if flow_seq is not seq else None, d0=d0,
-                     resume_tag=resume_tag)
-    wpath = run.path("ttt", "weights_final.pt")
-    with atomic_path(wpath) as tmp:
-        torch.save(result.state_dict, tmp)
-    files: list[Path] = [wpath]
-    progress.start("depth (after TTT)", len(seq))
-    for i, (d, _disp) in enumerate(infer_depth(model, seq, tcfg.size, seq.rig, device, tcfg.min_disparity)):
-        p = depth_path(run, "ttt", i)
-        save_npy(p, np.where(np.isfinite(d) & (d >= cfg.depth.min_depth), d, 0).astype(np.float32))
-        files.append(p)
-        progress.advance(1)
-    progress.end()
-    last = result.epochs[-1] if result.epochs else {}
-    summary = {"epochs": len(result.epochs), "skipped_steps": int(result.skipped_steps),
-               "final_loss": float(last.get("loss", float("nan"))) if last else None,
-               "losses": [{k: v for k, v in e.items() if v is not None} for e in result.epochs],
-               "resumed_from": result.resumed_from, "temporal_pairs": len(result.temporal_pairs),
-               "edge_share": {str(k): list(v) for k, v in result.edge_share.items()},
-               "seconds": {k: float(v) for k, v in result.timings.items()}, "notes": list(result.notes)}
-    return StageOutput(files, summary)
 
 
 def lr_confidence(depth: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, rig: StereoRig) -> np.ndarray:
@@ -239,7 +197,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     from ..ttt.plan import ttt_flow_cache
 
     progress = progress or NullProgress()
-    tcfg, seq, _, flow_seq = _ttt_inputs(run, cfg, device)
+    tcfg, seq, _, flow_seq = ttt_inputs(run, cfg, device)
     cache = ttt_flow_cache(run.root, seq, tcfg)
     flow_frames = FrameReader(flow_seq, None, capacity=2)
     kind = final_depth_kind(run, cfg.ttt.enabled)

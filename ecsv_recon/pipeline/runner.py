@@ -11,6 +11,7 @@ named stages and every stage downstream of them.
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,6 +28,7 @@ from . import fusion_stages as FS
 from . import stages as S
 from .artifacts import STAGES
 from .rundir import RunDir, hash_json, listing_digest
+from .ttt_stage import TTTEngine, test_time_training
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
@@ -143,6 +145,7 @@ def run_pipeline(
     force: list[str] | None = None,
     device: str | None = None,
     until: str | None = None,
+    engine: TTTEngine | None = None,
 ) -> RunSummary:
     """Run (or resume) the pipeline on ``source`` into ``run_dir``.
 
@@ -152,6 +155,7 @@ def run_pipeline(
         device: ``cpu`` or ``cuda`` for the networks and the voxel grid (None: ``ttt.device``
             for the networks, ``fusion.device`` for the grid).
         until: stop after this stage.
+        engine: where the TTT windows run (``ttt.window > 0``; default one after another here).
     Raises:
         ConfigError: unknown stage name in ``force`` / ``until``; OutputError: bad run dir;
         InputError: bad sequence.
@@ -168,15 +172,16 @@ def run_pipeline(
     en, deps = _enabled(cfg), _deps(cfg)
     for s in downstream(cfg, force) if force else []:
         run.invalidate(s)
-    if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint
+    if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint or windows
         run.path("ttt", "checkpoint.pt").unlink(missing_ok=True)
+        shutil.rmtree(run.path("ttt", "windows"), ignore_errors=True)
     key_of: dict[str, str] = {}
     fns: dict[str, Callable[[], S.StageOutput]] = {
         "ingest": lambda: S.ingest(source, run, cfg.ingest, progress),
         "poses": lambda: S.estimate_poses_stage(run, cfg.poses, progress),
         "flow": lambda: DS.compute_flow(run, cfg, torch_device, progress),
         "depth": lambda: DS.initial_depth(run, cfg, torch_device, progress),
-        "ttt": lambda: DS.test_time_training(run, cfg, torch_device, progress, resume_tag=key_of["ttt"]),
+        "ttt": lambda: test_time_training(run, cfg, torch_device, progress, key_of["ttt"], engine),
         "depth_export": lambda: DS.export_depth_stage(run, cfg, torch_device, progress),
         "consistency": lambda: FS.consistency_stage(run, cfg, progress),
         "fusion": lambda: FS.fusion_stage(run, cfg, grid_device, progress),

@@ -120,6 +120,12 @@ class TTTConfig:
     """0: ``epochs`` full epochs. > 0: at most ``step_budget * N`` optimiser steps on ``N``
     frames (the epochs' steps in order, the last epoch cut short), so the cost per frame is
     fixed whatever ``epochs`` says; ``epochs`` still bounds it."""
+    window: int = 0
+    """0: one TTT run over the whole clip. > 0: windows of this many frames, each trained
+    by itself from the start weights (a task per window, so a long clip can spread over
+    workers) and blended across their overlaps (:mod:`ecsv_recon.ttt.windows`)."""
+    window_overlap: int = 8
+    """Frames that neighbouring windows share at least (at most ``window / 2``)."""
 
     def validate(self) -> "TTTConfig":
         bad = [x for x in self.losses if x not in LOSS_NAMES]
@@ -149,6 +155,11 @@ class TTTConfig:
             raise ConfigError(f"autocast must be one of {', '.join(AUTOCAST_MODES)}, not {self.autocast!r}")
         if self.step_budget < 0 or not np.isfinite(self.step_budget):
             raise ConfigError(f"step_budget must be >= 0 (0 = epochs x steps per epoch), not {self.step_budget}")
+        if self.window < 0 or (self.window and self.window < 4):
+            raise ConfigError(f"window must be 0 (whole clip) or at least 4 frames, not {self.window}")
+        if self.window and not 0 <= 2 * self.window_overlap <= self.window:
+            raise ConfigError(f"window_overlap must be in [0, window / 2] = [0, {self.window // 2}], "
+                              f"not {self.window_overlap}")
         if self.pairs not in ("consecutive", "hierarchical"):
             raise ConfigError(f"pairs must be 'consecutive' or 'hierarchical', not {self.pairs!r}")
         return self
@@ -167,4 +178,7 @@ class TTTConfig:
         for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0), ("channels_last", False)):
             if d[name] == off:  # settings added later: off, the key of the runs before them
                 d.pop(name)
+        if not d["window"]:
+            d.pop("window")
+            d.pop("window_overlap")
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]

@@ -29,9 +29,9 @@ from __future__ import annotations
 import json
 import math
 import zipfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -335,16 +335,18 @@ def sequence_flow_cache(work_dir: str | Path, seq, size: tuple[int, int], preset
 
 
 def precompute_flows(cache: FlowCache, read_pair: Callable[[int], tuple[np.ndarray, np.ndarray]], n: int,
-                     lr: bool, pairs: list[tuple[int, int]], on_entry: Callable[[Path], None] | None = None) -> None:
-    """Fill ``cache`` with the left-right flow of frames ``0..n-1`` (when ``lr``) and the
-    temporal (left-left) flow of every pair in ``pairs``; entries already there are kept.
+                     lr: bool, pairs: list[tuple[int, int]], on_entry: Callable[[Path], None] | None = None,
+                     lr_frames: Sequence[int] | None = None) -> None:
+    """Fill ``cache`` with the left-right flow of frames ``lr_frames`` (default ``0..n-1``;
+    when ``lr``) and the temporal (left-left) flow of every pair in ``pairs``; entries
+    already there are kept.
 
     Args:
         read_pair: ``read_pair(i) -> (left, right)`` uint8 images of frame ``i``, best at
             the input resolution so that :attr:`FlowCache.flow_scale` can use it.
         on_entry: called with each entry's file once it is present (progress, file lists).
     """
-    jobs = [(cache.key_lr(i), i, None) for i in range(n)] if lr else []
+    jobs = [(cache.key_lr(i), i, None) for i in (range(n) if lr_frames is None else lr_frames)] if lr else []
     jobs += [(cache.key_t(i, j), i, j) for i, j in pairs]
     for key, i, j in jobs:
         if cache.has(key):

@@ -8,6 +8,7 @@ the poses; the pipeline's flow stage and the trainer both call it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +37,14 @@ class TTTPlan:
     @property
     def needs_lr(self) -> bool:
         return bool(self.lr_frames)
+
+    def within(self, start: int, stop: int) -> "TTTPlan":
+        """The part of this plan inside frames ``[start, stop)`` (a TTT window)."""
+        if (start, stop) == (0, self.n):
+            return self
+        inside = range(start, stop)
+        return TTTPlan(self.n, [f for f in self.lr_frames if f in inside],
+                       [(i, j) for i, j in self.temporal_pairs if i in inside and j in inside], list(self.notes))
 
 
 def uses_lr_flow(cfg: TTTConfig) -> bool:
@@ -66,8 +75,9 @@ def step_lr(cfg: TTTConfig, step: int, total_steps: int) -> float:
     return cfg.lr
 
 
-def plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.random.Generator) -> list[tuple[list[int], list[tuple[int, int]], list[int]]]:
-    """Steps of one epoch: ``(frames, temporal pairs, frames scored for LR/MS/C)``.
+def plan_epoch(frames: int | Sequence[int], tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.random.Generator) -> list[tuple[list[int], list[tuple[int, int]], list[int]]]:
+    """Steps of one epoch over ``frames`` (a count ``n``: frames ``0..n-1``; or the frames of
+    a window): ``(frames, temporal pairs, frames scored for LR/MS/C)``.
 
     The pairs (sorted by frame) are rotated by a random offset and cut into groups of
     ``pairs_per_step`` neighbouring pairs, so a group of 4 consecutive pairs touches 5
@@ -88,7 +98,7 @@ def plan_epoch(n: int, tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.ra
             seen.update(frames)
             steps.append((frames, group, own))
     if frame_losses:
-        rest = sorted(int(f) for f in range(n) if f not in seen)
+        rest = sorted(int(f) for f in (range(frames) if isinstance(frames, int) else frames) if f not in seen)
         per = cfg.pairs_per_step + 1
         chunks = [rest[k : k + per] for k in range(0, len(rest), per)]
         for c in rng.permutation(len(chunks)) if chunks else []:
@@ -102,3 +112,8 @@ def ttt_flow_cache(work_dir: str | Path, seq: StereoSequence, cfg: TTTConfig) ->
     cfg = cfg.at_size_of(seq)
     return sequence_flow_cache(work_dir, seq, cfg.size, cfg.flow_preset, cfg.fb_threshold, cfg.flow_scale,
                                cfg.stereo_tol, cfg.lr_sgbm)
+
+
+def window_dir(work_dir: str | Path, start: int, stop: int) -> Path:
+    """``work_dir/ttt/windows/SSSSSS-EEEEEE``: checkpoint and results of the TTT window ``[start, stop)``."""
+    return Path(work_dir) / "ttt" / "windows" / f"{start:06d}-{stop:06d}"

@@ -45,7 +45,7 @@ from .data import DepthStore, FrameReader, MapSequence, check_poses
 from .edges import streaming_edge_share, streaming_edge_thresholds
 from .flow import precompute_flows
 from .infer import initial_depth_batches, weights_fingerprint
-from .plan import plan_epoch, step_lr, ttt_flow_cache, ttt_plan
+from .plan import plan_epoch, step_lr, ttt_flow_cache, ttt_plan, window_dir
 from .step import (FrozenStore, RigTensors, StepLoader, frozen_parameters, resolve_autocast, right_view_target, step_loss,
                    supports_freeze)
 
@@ -89,6 +89,7 @@ def run_ttt(
     flow_seq: StereoSequence | None = None,
     d0: D0Reader | None = None,
     resume_tag: str = "",
+    window: tuple[int, int] | None = None,
 ) -> TTTResult:
     """Fine-tune ``model`` in place on ``seq`` with the losses of ``config``.
 
@@ -107,6 +108,9 @@ def run_ttt(
         resume_tag: part of the checkpoint's key besides the settings, start weights and
             sequence (e.g. a digest of the poses and flows): a checkpoint with another tag is
             not resumed.
+        window: train on frames ``[start, stop)`` only (:mod:`ecsv_recon.ttt.windows`):
+            their frame losses and the temporal pairs inside, edge thresholds from their
+            D^0, the checkpoint in ``work_dir/ttt/windows/SSSSSS-EEEEEE/``; None: all frames.
 
     Returns:
         :class:`TTTResult`. An existing checkpoint for the same settings and sequence is
@@ -119,7 +123,8 @@ def run_ttt(
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads or max(1, _cpu_count() // 2))
     try:
-        return _TTTRun(seq, T_wc, model, cfg, Path(work_dir), progress or NullProgress(), flow_seq).run(d0, resume_tag)
+        return _TTTRun(seq, T_wc, model, cfg, Path(work_dir), progress or NullProgress(), flow_seq,
+                       window).run(d0, resume_tag)
     finally:
         torch.set_num_threads(previous_threads)
 
@@ -168,10 +173,14 @@ class _TTTRun:
     """One call of :func:`run_ttt` (``cfg`` validated, its size resolved)."""
 
     def __init__(self, seq: StereoSequence, T_wc: np.ndarray | None, model: torch.nn.Module, cfg: TTTConfig,
-                 work_dir: Path, progress: Progress, flow_seq: StereoSequence | None) -> None:
+                 work_dir: Path, progress: Progress, flow_seq: StereoSequence | None,
+                 window: tuple[int, int] | None = None) -> None:
         n = len(seq)
         if n == 0:
             raise InputError("sequence has no frames", seq.root)
+        start, stop = window if window is not None else (0, n)
+        if not 0 <= start < stop <= n:
+            raise ValueError(f"window {window} is not inside the sequence's {n} frames")
         if "t" in cfg.losses:
             if T_wc is None:
                 raise InputError("the temporal loss needs poses (give poses or drop 't' from the losses)", seq.root)
@@ -188,25 +197,32 @@ class _TTTRun:
         if len(self.flow_frames.seq) != n:
             raise ValueError(f"flow_seq has {len(self.flow_frames.seq)} frames, the sequence {n}")
         self.timings: dict[str, float] = {}
-        self.plan = ttt_plan(n, T_wc, cfg)
+        self.window = range(start, stop)
+        self.plan = ttt_plan(n, T_wc, cfg).within(start, stop)
         self.cache = ttt_flow_cache(work_dir, seq, cfg)
+        self.ckpt_dir = work_dir / "ttt" if window is None else window_dir(work_dir, start, stop)
 
     def run(self, d0: D0Reader | None, resume_tag: str = "") -> TTTResult:
         cfg, model = self.cfg, self.model
         torch.manual_seed(cfg.seed)
         t0 = time.perf_counter()
-        precompute_flows(self.cache, self.flow_frames.pair, self.n, self.plan.needs_lr, self.plan.temporal_pairs)
+        precompute_flows(self.cache, self.flow_frames.pair, self.n, self.plan.needs_lr, self.plan.temporal_pairs,
+                         lr_frames=self.plan.lr_frames)
         self.timings["flow_s"] = time.perf_counter() - t0
         self.timings["flow_cache_hits"] = float(self.cache.hits)
         model.eval()
         run_key = f"{cfg.key()}|{weights_fingerprint(model)}|{self.seq.root}|{self.n}" + (f"|{resume_tag}" if resume_tag else "")
+        if len(self.window) < self.n:
+            run_key += f"|window {self.window.start}-{self.window.stop}"
         t0 = time.perf_counter()
         read_d0, d0_maps = self._initial_depth(d0, run_key)
         self.timings["d0_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        thr = streaming_edge_thresholds(read_d0, self.n, cfg.scales, cfg.edge_share, cfg.ms_alpha_floor,
-                                        cfg.c_alpha_floor)
-        edge_share = streaming_edge_share(read_d0, self.n, thr)
+        s0 = self.window.start
+        read_window = lambda frames: read_d0([s0 + f for f in frames])  # noqa: E731 - the window's maps, 0-based
+        thr = streaming_edge_thresholds(read_window, len(self.window), cfg.scales, cfg.edge_share,
+                                        cfg.ms_alpha_floor, cfg.c_alpha_floor)
+        edge_share = streaming_edge_share(read_window, len(self.window), thr)
         self.timings["edges_s"] = time.perf_counter() - t0
         rig_t = RigTensors.of(self.rig, self.device)
         frozen = frozen_parameters(model, cfg.freeze)
@@ -225,7 +241,7 @@ class _TTTRun:
             loader = StepLoader(cfg, self.frames, self.flow_frames, self.cache, read_d0, thr, self.T_wc, rig_t,
                                 self.device, store)
             history, skipped, resumed_from = self._train(loader, rig_t, thr,
-                                                         _Checkpoint(self.work_dir / "ttt" / "checkpoint.pt", run_key))
+                                                         _Checkpoint(self.ckpt_dir / "checkpoint.pt", run_key))
         finally:
             for p, w in zip(frozen, was):
                 p.requires_grad_(w)
@@ -255,10 +271,10 @@ class _TTTRun:
         optim = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         resumed = ckpt.resume(model, optim, self.device)
         start_epoch, history, skipped_total = resumed if resumed else (0, [], 0)
-        plans = [plan_epoch(self.n, self.plan.temporal_pairs, cfg, np.random.default_rng([cfg.seed, e]))
+        plans = [plan_epoch(self.window, self.plan.temporal_pairs, cfg, np.random.default_rng([cfg.seed, e]))
                  for e in range(cfg.epochs)]
         if cfg.step_budget > 0:
-            plans = budget_plans(plans, max(1, round(cfg.step_budget * self.n)))
+            plans = budget_plans(plans, max(1, round(cfg.step_budget * len(self.window))))
         all_steps = sum(len(p) for p in plans)
         global_step = sum(len(p) for p in plans[:start_epoch])
         self.progress.start("ttt", total=sum(len(p) for p in plans[start_epoch:]))
