@@ -57,6 +57,9 @@ def depth(
                                          "(0: the whole clip in one run, the default); see docs/pipeline.md."),
     engine: str = typer.Option("local", "--engine", help="Where TTT windows run: local (one after another) or ray."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
+    cpus_per_window: float = typer.Option(1.0, "--cpus-per-window", help="CPUs each Ray window task declares (and "
+                                          "its torch threads)."),
+    gpus_per_window: float = typer.Option(0.0, "--gpus-per-window", help="GPUs each Ray window task declares."),
 ) -> None:
     """Metric depth for every frame, with the paper's test-time training: the stages of
     `fuse` up to the depth export, in the same run folder (`fuse` on it continues)."""
@@ -87,7 +90,7 @@ def depth(
         raise ConfigError(f"the {cfg.depth.backend} backbone has no weights to train; add --no-ttt", "--backbone")
     with RichProgress(Console(stderr=True)) as progress:
         summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until="depth_export",
-                               engine=ttt_engine(engine, address))
+                               engine=ttt_engine(engine, address, cpus_per_window, gpus_per_window))
     print_summary(f"ecsv-recon depth: {seq}", summary)
     ttt = summary.stage("ttt").summary
     e = ttt.get("losses") or []

@@ -30,6 +30,9 @@ def fuse(
                                          "(0: the whole clip in one run, the default); see docs/pipeline.md."),
     engine: str = typer.Option("local", "--engine", help="Where TTT windows run: local (one after another) or ray."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
+    cpus_per_window: float = typer.Option(1.0, "--cpus-per-window", help="CPUs each Ray window task declares (and "
+                                          "its torch threads)."),
+    gpus_per_window: float = typer.Option(0.0, "--gpus-per-window", help="GPUs each Ray window task declares."),
 ) -> None:
     """Stereo video to poses, consistent depth, a fused mesh, exports and a report, in one call.
 
@@ -48,5 +51,5 @@ def fuse(
     cfg = load_config(config, overrides, "--set")
     with RichProgress(Console(stderr=True)) as progress:
         summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until=until,
-                               engine=ttt_engine(engine, address))
+                               engine=ttt_engine(engine, address, cpus_per_window, gpus_per_window))
     print_summary(f"ecsv-recon fuse: {seq}", summary)

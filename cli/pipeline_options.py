@@ -39,18 +39,19 @@ def window_overrides(window: int | None) -> list[str]:
     return [] if window is None else [f"ttt.window={window}"]
 
 
-def ttt_engine(engine: str, address: str | None):
-    """``--engine`` / ``--address``: where the TTT windows run (Ray checked before any stage)."""
+def ttt_engine(engine: str, address: str | None, cpus: float = 1.0, gpus: float = 0.0):
+    """``--engine`` / ``--address`` / ``--cpus-per-window`` / ``--gpus-per-window``: where the
+    TTT windows run (Ray's presence checked before any stage)."""
     from ecsv_recon.errors import ConfigError
     from ecsv_recon.pipeline import TTTEngine
 
-    if address and engine != "ray":
-        raise ConfigError("--address needs --engine ray", "--address")
+    if engine != "ray" and (address or cpus != 1.0 or gpus):
+        raise ConfigError("--address and the per-window resources need --engine ray", "--engine")
     if engine == "ray":
         from ecsv_recon.batch_ray import import_ray
 
         import_ray()
-    return TTTEngine(engine, address)
+    return TTTEngine(engine, address, cpus, gpus)
 
 
 def _note(name: str, s: dict) -> str:

@@ -160,3 +160,16 @@ def test_ray_engine_equals_the_local_one(windowed_run, tmp_path):
     for i in range(12):
         np.testing.assert_array_equal(np.load(out / "depth" / "ttt" / f"{i:06d}.npy"),
                                       np.load(run / "depth" / "ttt" / f"{i:06d}.npy"))
+
+
+@pytest.mark.parametrize("args, says", [(["--address", "auto"], "need --engine ray"),
+                                         (["--engine", "spark"], "unknown engine 'spark'"),
+                                         (["--window", "2"], "at least 4 frames")])
+def test_bad_window_flags_are_one_line_errors(short_street, tmp_path, capsys, args, says):
+    from ecsv_recon_cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["fuse", str(short_street), "-o", str(tmp_path / "run"), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and says in err[0], err
+    assert not (tmp_path / "run" / "stages").exists()  # refused before any stage ran

@@ -306,7 +306,8 @@ def _mesh_vs_gt_section(r: _Report, mesh) -> None:
         for i in ids:
             d = r.seq.gt_depth(i)
             if aligned:
-                in_range.append(d[(d > 0) & (d <= depth_max)])
+                vals = d[(d > 0) & (d <= depth_max)]  # at most ~4096 per frame: memory flat in the length
+                in_range.append(vals[:: max(1, vals.size // 4096)])
             yield d
 
     gt_pts = observed_gt_points(gt_depths(), gt[ids], r.seq.rig.K_left, depth_max, voxel)
