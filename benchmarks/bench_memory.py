@@ -15,7 +15,7 @@ with the number of frames; ``street`` drives further the longer the clip, so its
 grows too.
 
 Usage: python benchmarks/bench_memory.py [--frames 50 500 2000] [--preset room|street]
-       [--size 384x112] [--window 50] [--overlap 10] [--epochs 1] [--work DIR] [--json OUT]
+       [--size 384x112] [--window 50] [--overlap 10] [--epochs 1] [--set KEY=VALUE ...] [--work DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -62,6 +62,7 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=50)
     ap.add_argument("--overlap", type=int, default=10)
     ap.add_argument("--epochs", type=int, default=1)
+    ap.add_argument("--set", dest="set_", action="append", default=[], help="extra config override for fuse")
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -69,7 +70,7 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_memory_"))
     exe = [sys.executable, "-m", "ecsv_recon_cli", "fuse"]
     flags = ["--poses", "gt", "--set", f"ttt.epochs={args.epochs}", "--set", f"ttt.window={args.window}",
-             "--set", f"ttt.window_overlap={args.overlap}", "--set", "export.report=false"]
+             "--set", f"ttt.window_overlap={args.overlap}"] + [x for kv in args.set_ for x in ("--set", kv)]
     rows = []
     for n in args.frames:
         seq = work / f"{args.preset}_{n}_{w}x{h}"

@@ -86,15 +86,23 @@ def kitti_part(args, work: Path) -> dict:
         T_wc, pose_src = pr.T_wc, f"orbslam3 ({time.perf_counter() - t0:.0f} s)"
     model, wname = _model(args)
     cfg = _ttt_config(args, losses=tuple(args.losses.split(",")), epochs=args.epochs, seed=args.seed)
+    train_cfg = cfg
+    if args.train_size:  # TTT at another size, the adapted net then run at 384x112
+        from dataclasses import replace
+
+        from ecsv_recon.ttt.flow import parse_size
+
+        train_cfg = replace(cfg, size=parse_size(args.train_size))
+        d0_eval = _after_depths(model, seq, cfg)
     t0, c0 = time.perf_counter(), time.process_time()
-    res = run_ttt(seq, T_wc, model, cfg, work / "kitti")
+    res = run_ttt(seq, T_wc, model, train_cfg, work / "kitti")
     ttt_s, ttt_cpu = time.perf_counter() - t0, time.process_time() - c0
     t0 = time.perf_counter()
     after = _after_depths(model, seq, cfg)
     infer_s = time.perf_counter() - t0
     cache = ttt_flow_cache(work / "kitti", seq, cfg)
     gt_T = seq.gt_poses  # temporal inconsistency always measured with GT poses
-    mb = _series_metrics(seq, list(res.d0), cfg.size, gt_T, cache)
+    mb = _series_metrics(seq, d0_eval if args.train_size else list(res.d0), cfg.size, gt_T, cache)
     ma = _series_metrics(seq, after, cfg.size, gt_T, cache)
     out = {
         "frames": len(seq), "epochs": args.epochs, "seed": args.seed, "losses": args.losses, "weights": wname, "poses": pose_src,
@@ -223,6 +231,7 @@ def main() -> None:
     ap.add_argument("--step-budget", type=float, default=TTTConfig.step_budget,
                     help="at most this many optimiser steps per frame in all (0 = epochs x steps per epoch)")
     ap.add_argument("--seed", type=int, default=0, help="TTT seed of the KITTI run (pair order)")
+    ap.add_argument("--train-size", default=None, help="KITTI: TTT at this WxH, metrics of the adapted net at 384x112")
     ap.add_argument("--skip-kitti", action="store_true")
     ap.add_argument("--skip-synth", action="store_true")
     ap.add_argument("--work", type=Path, default=None, help="keep caches here (default: a temp folder)")

@@ -9,7 +9,14 @@ from typing import List, Optional
 import typer
 
 from .main import app
-from .pipeline_options import device_overrides, pose_overrides, print_summary, ttt_engine, window_overrides
+from .pipeline_options import (
+    WINDOW_OPTIONS,
+    device_overrides,
+    pose_overrides,
+    print_summary,
+    ttt_engine,
+    window_overrides,
+)
 from .progress import RichProgress
 
 
@@ -53,13 +60,11 @@ def depth(
     threads: Optional[int] = typer.Option(None, help="torch CPU threads for TTT (default: half the cores)."),
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set ttt.w_c=2"),
     force: Optional[List[str]] = typer.Option(None, "--force", help="Rerun this stage (and those after it)."),
-    window: Optional[int] = typer.Option(None, "--window", help="TTT over windows of this many frames, each a task "
-                                         "(0: the whole clip in one run, the default); see docs/pipeline.md."),
-    engine: str = typer.Option("local", "--engine", help="Where TTT windows run: local (one after another) or ray."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
-    cpus_per_window: float = typer.Option(1.0, "--cpus-per-window", help="CPUs each Ray window task declares (and "
-                                          "its torch threads)."),
-    gpus_per_window: float = typer.Option(0.0, "--gpus-per-window", help="GPUs each Ray window task declares."),
+    window: Optional[int] = WINDOW_OPTIONS["window"],
+    engine: str = WINDOW_OPTIONS["engine"],
+    address: Optional[str] = WINDOW_OPTIONS["address"],
+    cpus_per_window: float = WINDOW_OPTIONS["cpus_per_window"],
+    gpus_per_window: float = WINDOW_OPTIONS["gpus_per_window"],
 ) -> None:
     """Metric depth for every frame, with the paper's test-time training: the stages of
     `fuse` up to the depth export, in the same run folder (`fuse` on it continues)."""

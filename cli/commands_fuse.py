@@ -8,7 +8,14 @@ from typing import List, Optional
 import typer
 
 from .main import app
-from .pipeline_options import device_overrides, pose_overrides, print_summary, ttt_engine, window_overrides
+from .pipeline_options import (
+    WINDOW_OPTIONS,
+    device_overrides,
+    pose_overrides,
+    print_summary,
+    ttt_engine,
+    window_overrides,
+)
 from .progress import RichProgress
 
 
@@ -26,13 +33,11 @@ def fuse(
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set fusion.voxel_size=0.05"),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (networks and voxel grid)."),
     until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage."),
-    window: Optional[int] = typer.Option(None, "--window", help="TTT over windows of this many frames, each a task "
-                                         "(0: the whole clip in one run, the default); see docs/pipeline.md."),
-    engine: str = typer.Option("local", "--engine", help="Where TTT windows run: local (one after another) or ray."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
-    cpus_per_window: float = typer.Option(1.0, "--cpus-per-window", help="CPUs each Ray window task declares (and "
-                                          "its torch threads)."),
-    gpus_per_window: float = typer.Option(0.0, "--gpus-per-window", help="GPUs each Ray window task declares."),
+    window: Optional[int] = WINDOW_OPTIONS["window"],
+    engine: str = WINDOW_OPTIONS["engine"],
+    address: Optional[str] = WINDOW_OPTIONS["address"],
+    cpus_per_window: float = WINDOW_OPTIONS["cpus_per_window"],
+    gpus_per_window: float = WINDOW_OPTIONS["gpus_per_window"],
 ) -> None:
     """Stereo video to poses, consistent depth, a fused mesh, exports and a report, in one call.
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import typer
 from rich.console import Console
 from rich.table import Table
 
@@ -32,6 +33,18 @@ def device_overrides(device: str | None) -> list[str]:
     if device not in ("cpu", "cuda"):
         raise ConfigError(f"unknown --device '{device}' (cpu, cuda)", "--device")
     return [f"ttt.device={device}", f"fusion.device={device}"]
+
+
+WINDOW_OPTIONS = {
+    "window": typer.Option(None, "--window", help="TTT over windows of this many frames, each a task (0: the whole "
+                           "clip in one run, the default); see docs/batch.md."),
+    "engine": typer.Option("local", "--engine", help="Where TTT windows run: local (one after another) or ray."),
+    "address": typer.Option(None, "--address", help="Ray cluster address (default: a local instance)."),
+    "cpus_per_window": typer.Option(1.0, "--cpus-per-window", help="CPUs each Ray window task declares (and its "
+                                    "torch threads)."),
+    "gpus_per_window": typer.Option(0.0, "--gpus-per-window", help="GPUs each Ray window task declares."),
+}
+"""The options of ``fuse`` and ``depth`` for TTT windows (:func:`window_overrides`, :func:`ttt_engine`)."""
 
 
 def window_overrides(window: int | None) -> list[str]:
