@@ -173,3 +173,12 @@ def test_bad_window_flags_are_one_line_errors(short_street, tmp_path, capsys, ar
     err = capsys.readouterr().err.strip().splitlines()
     assert exc.value.code == 2 and len(err) == 1 and says in err[0], err
     assert not (tmp_path / "run" / "stages").exists()  # refused before any stage ran
+
+
+def test_fuse_continues_a_windowed_run_and_reports_the_windows(windowed_run):
+    seq, run, _ = windowed_run
+    summary = run_pipeline(seq, run, load_config(None, WINDOWED))
+    st = {s.name: s.status for s in summary.stages}
+    assert st["ttt"] == "cached" and st["fusion"] == "ran"  # (104x32 is too small for a mesh; the report is the point)
+    report = (run / "report.md").read_text()
+    assert "TTT windows" in report and "3 windows of 6 frames" in report

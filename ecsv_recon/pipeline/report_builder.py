@@ -342,6 +342,11 @@ def _summary_rows(r: _Report) -> list[tuple[str, str]]:
         ("fusion", f"voxel {voxel:.3f} m, truncation {fsum['params']['truncation']:.3f} m, "
                    f"depth {fsum['params']['depth_min']:.2f}-{r.depth_max:.1f} m, {fsum['integrate_fps']:.0f} frames/s"),
     ]
+    ttt = r.run.read_record("ttt").summary if r.kind == "ttt" else {}
+    if ttt.get("windows"):
+        bc = ttt.get("border_consistency", {}).get("ttt", {})
+        summary.insert(4, ("TTT windows", f"{len(ttt['windows'])} windows of {r.cfg.ttt.window} frames; temporal "
+                                          f"inconsistency at their borders / inside {bc.get('ratio', float('nan')):.2f}"))
     if "median_m" in mvc:
         summary.append(("mesh vs cloud", f"median {mvc['median_m']:.3f} m, {mvc['within_2_voxels'] * 100:.1f} % of "
                                          "vertices within 2 voxels of a consistent point"))

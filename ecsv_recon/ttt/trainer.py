@@ -211,11 +211,10 @@ class _TTTRun:
         self.timings["flow_s"] = time.perf_counter() - t0
         self.timings["flow_cache_hits"] = float(self.cache.hits)
         model.eval()
-        run_key = f"{cfg.key()}|{weights_fingerprint(model)}|{self.seq.root}|{self.n}" + (f"|{resume_tag}" if resume_tag else "")
-        if len(self.window) < self.n:
-            run_key += f"|window {self.window.start}-{self.window.stop}"
+        clip_key = f"{cfg.key()}|{weights_fingerprint(model)}|{self.seq.root}|{self.n}" + (f"|{resume_tag}" if resume_tag else "")
+        run_key = clip_key if len(self.window) == self.n else f"{clip_key}|window {self.window.start}-{self.window.stop}"
         t0 = time.perf_counter()
-        read_d0, d0_maps = self._initial_depth(d0, run_key)
+        read_d0, d0_maps = self._initial_depth(d0, clip_key)  # one D^0 store for every window of the clip
         self.timings["d0_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         s0 = self.window.start
