@@ -95,7 +95,7 @@ def depth(
         raise ConfigError(f"the {cfg.depth.backend} backbone has no weights to train; add --no-ttt", "--backbone")
     with RichProgress(Console(stderr=True)) as progress:
         summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until="depth_export",
-                               engine=ttt_engine(engine, address, cpus_per_window, gpus_per_window))
+                               engine=ttt_engine(cfg, engine, address, cpus_per_window, gpus_per_window))
     print_summary(f"ecsv-recon depth: {seq}", summary)
     ttt = summary.stage("ttt").summary
     e = ttt.get("losses") or []

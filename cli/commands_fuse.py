@@ -56,5 +56,5 @@ def fuse(
     cfg = load_config(config, overrides, "--set")
     with RichProgress(Console(stderr=True)) as progress:
         summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until=until,
-                               engine=ttt_engine(engine, address, cpus_per_window, gpus_per_window))
+                               engine=ttt_engine(cfg, engine, address, cpus_per_window, gpus_per_window))
     print_summary(f"ecsv-recon fuse: {seq}", summary)

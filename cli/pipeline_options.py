@@ -52,14 +52,17 @@ def window_overrides(window: int | None) -> list[str]:
     return [] if window is None else [f"ttt.window={window}"]
 
 
-def ttt_engine(engine: str, address: str | None, cpus: float = 1.0, gpus: float = 0.0):
+def ttt_engine(cfg, engine: str, address: str | None, cpus: float = 1.0, gpus: float = 0.0):
     """``--engine`` / ``--address`` / ``--cpus-per-window`` / ``--gpus-per-window``: where the
-    TTT windows run (Ray's presence checked before any stage)."""
+    TTT windows of ``cfg`` run (Ray's presence checked before any stage)."""
     from ecsv_recon.errors import ConfigError
     from ecsv_recon.pipeline import TTTEngine
 
     if engine != "ray" and (address or cpus != 1.0 or gpus):
         raise ConfigError("--address and the per-window resources need --engine ray", "--engine")
+    if engine == "ray" and not (cfg.ttt.enabled and cfg.ttt.window):
+        raise ConfigError("--engine ray runs TTT windows as tasks: add --window N (or use `ecsv-recon batch` for "
+                          "many clips)", "--engine")
     if engine == "ray":
         from ecsv_recon.batch_ray import import_ray
 

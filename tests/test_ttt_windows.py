@@ -164,7 +164,8 @@ def test_ray_engine_equals_the_local_one(windowed_run, tmp_path):
 
 @pytest.mark.parametrize("args, says", [(["--address", "auto"], "need --engine ray"),
                                          (["--engine", "spark"], "unknown engine 'spark'"),
-                                         (["--window", "2"], "at least 4 frames")])
+                                         (["--window", "2"], "at least 4 frames"),
+                                         (["--engine", "ray"], "add --window N")])
 def test_bad_window_flags_are_one_line_errors(short_street, tmp_path, capsys, args, says):
     from ecsv_recon_cli.main import main
 
