@@ -43,7 +43,8 @@ def depth(
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Export the backbone's depth without test-time training."),
     losses: Optional[str] = typer.Option(None, help="TTT losses, comma separated: lr (left-right), t (temporal), "
                                          "ms (multi-scale gradient), c (contrastive edge), a (hold D^0 where no "
-                                         "left-right match supervises; not in the paper). Default: lr,t,ms,c,a."),
+                                         "left-right match supervises; not in the paper), s (edge-aware "
+                                         "smoothness; not in the paper). Default: lr,t,ms,c,a."),
     epochs: Optional[int] = typer.Option(None, help="TTT epochs (default 20)."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (see docs/depth_ttt.md)."),
     pairs_per_step: Optional[int] = typer.Option(None, "--pairs-per-step", help="Temporal pairs per Adam step "

@@ -217,3 +217,21 @@ def test_anchor_loss_counts_only_free_pixels_in_disparity_units():
     assert a.shape == (2,)
     assert float(a[0]) == pytest.approx(5.0 / 20) and float(a[1]) == 0.0
     assert float(L.anchor_loss(d0, d0, ~free, 100.0).sum()) == 0.0
+
+
+def test_smoothness_is_zero_on_flat_depth_and_cheaper_at_image_edges():
+    import torch
+
+    from ecsv_recon.ttt.losses import smoothness_loss
+
+    img = torch.zeros(1, 3, 8, 16)
+    img[..., 8:] = 1.0  # an image edge between columns 7 and 8
+    flat = torch.full((1, 1, 8, 16), 5.0)
+    assert smoothness_loss(flat, img).item() == 0.0
+    at_edge, off_edge = flat.clone(), flat.clone()
+    at_edge[..., 8:] = 10.0
+    off_edge[..., 4:] = 10.0
+    # jumps of 5 px in mean-normalised disparity: 5 / 7.5 on the image edge (weighed exp(-10)),
+    # 5 / 8.75 where the image is flat (weighed 1); 8 rows of 15 column steps each
+    assert smoothness_loss(at_edge, img).item() == pytest.approx(8 * (5 / 7.5) * np.exp(-10.0) / 120, rel=1e-5)
+    assert smoothness_loss(off_edge, img).item() == pytest.approx(8 * (5 / 8.75) / 120, rel=1e-5)

@@ -124,11 +124,14 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
     from dataclasses import fields
 
     d = {f.name: getattr(c, f.name) for f in fields(TTTConfig)
-         if f.name not in ("device", "threads", "freeze", "autocast", "step_budget", "channels_last")}
+         if f.name not in ("device", "threads", "freeze", "autocast", "step_budget", "channels_last", "window",
+                           "window_overlap", "w_s", "s_edge_gain")}
     old = hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
     assert c.key() == old
     assert TTTConfig(freeze="features", autocast="none").key() != old
     assert TTTConfig(channels_last=True, autocast="none").key() != old
+    assert TTTConfig(window=16, autocast="none").key() != old
+    assert TTTConfig(losses=(*TTTConfig.losses, "s"), autocast="none").key() != old
 
 
 def test_autocast_auto_resolves_to_a_mode_this_cpu_has():

@@ -56,7 +56,8 @@ class TTTEngine:
 
 
 def _train(run: RunDir, cfg: Config, device: str, progress: Progress, resume_tag: str, window: Window | None):
-    """Train on the clip (``window`` None) or on one window: ``(TTTResult, adapted model)``."""
+    """Train on the clip (``window`` None) or on one window: ``(TTTResult, the adapted model,
+    the trainer's settings at the processing size, the input sequence)``."""
     from ..ttt.trainer import run_ttt
 
     tcfg, seq, T, flow_seq = ttt_inputs(run, cfg, device)

@@ -15,8 +15,8 @@ import numpy as np
 
 from ..errors import ConfigError
 
-LOSS_NAMES = ("lr", "t", "ms", "c", "a")
-FRAME_LOSSES = ("lr", "ms", "c", "a")  # scored per frame (the others per temporal pair)
+LOSS_NAMES = ("lr", "t", "ms", "c", "a", "s")
+FRAME_LOSSES = ("lr", "ms", "c", "a", "s")  # scored per frame (the others per temporal pair)
 FLOW_KEYS = ("losses", "joint_mask", "pairs", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol", "lr_sgbm")
 """The settings that decide which flows TTT reads and how they are computed (the flow cache's key)."""
 FREEZE_MODES = ("none", "features", "coarse")
@@ -30,14 +30,20 @@ class TTTConfig:
     """Settings of one test-time-training run (paper defaults; see ``docs/depth_ttt.md``)."""
 
     losses: tuple[str, ...] = ("lr", "t", "ms", "c", "a")
-    """Enabled losses, a subset of ``lr`` (L^LR), ``t`` (L^T), ``ms`` (L^MS), ``c`` (L^C)
-    and ``a`` (L^A, the D^0 anchor where no left-right match supervises; not in the paper)."""
+    """Enabled losses, a subset of ``lr`` (L^LR), ``t`` (L^T), ``ms`` (L^MS), ``c`` (L^C),
+    ``a`` (L^A, the D^0 anchor where no left-right match supervises; not in the paper) and
+    ``s`` (L^S, edge-aware smoothness; not in the paper, off by default)."""
     w_lr: float = 1.0
     w_t: float = 1.0
     w_ms: float = 1.0
     w_c: float = 1.0
     w_a: float = 0.1
     """Weight of L^A (see :func:`ecsv_recon.ttt.losses.anchor_loss`)."""
+    w_s: float = 0.1
+    """Weight of L^S, the edge-aware smoothness (:func:`ecsv_recon.ttt.losses.smoothness_loss`;
+    only with ``s`` among the losses)."""
+    s_edge_gain: float = 10.0
+    """How sharply image edges release L^S's smoothing (``g``)."""
     lam: float = 0.1
     """lambda: weight of the disparity term inside L^LR and L^T."""
     epochs: int = 20
@@ -181,4 +187,7 @@ class TTTConfig:
         if not d["window"]:
             d.pop("window")
             d.pop("window_overlap")
+        if "s" not in d["losses"]:
+            d.pop("w_s")
+            d.pop("s_edge_gain")
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]

@@ -366,6 +366,25 @@ def anchor_loss(d: torch.Tensor, d0: torch.Tensor, free: torch.Tensor, focal: fl
     return focal * torch.where(free, gap, torch.zeros_like(gap)).sum(dim=(1, 2)) / (H * W)
 
 
+def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, edge_gain: float = 10.0) -> torch.Tensor:
+    """L^S (not in the paper): edge-aware smoothness of the mean-normalised disparity
+    (Godard et al. 2017), ``mean(|d_x*| exp(-g |I_x|) + |d_y*| exp(-g |I_y|))`` with
+    ``d* = d / mean(d)`` and ``I_x``, ``I_y`` the colour gradients (mean over channels):
+    depth may change where the image does, and is held flat where it does not.
+
+    Args:
+        disp: ``(B, 1, H, W)`` disparity (pixels); image: ``(B, 3, H, W)`` left image in [0, 1];
+        edge_gain: ``g``, how sharply image edges release the smoothing.
+    Returns:
+        ``(B,)``.
+    """
+    d = disp / disp.mean(dim=(2, 3), keepdim=True).clamp_min(1e-6)
+    dx, dy = (d[..., :, 1:] - d[..., :, :-1]).abs(), (d[..., 1:, :] - d[..., :-1, :]).abs()
+    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
+    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
+    return (dx * torch.exp(-edge_gain * ix)).mean(dim=(1, 2, 3)) + (dy * torch.exp(-edge_gain * iy)).mean(dim=(1, 2, 3))
+
+
 def as_batch(mat: np.ndarray, b: int, device, dtype=torch.float32) -> torch.Tensor:
     """A numpy ``(3,3)``/``(4,4)`` matrix or ``(B, n, n)`` stack as a ``(B, n, n)`` tensor."""
     t = torch.as_tensor(np.asarray(mat), dtype=dtype, device=device)

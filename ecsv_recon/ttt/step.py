@@ -23,7 +23,7 @@ import torch
 from ..depth import right_view_disparity
 from ..rig import StereoRig
 from . import losses as L
-from .config import TTTConfig
+from .config import LOSS_NAMES, TTTConfig
 from .data import DepthStore, FrameReader
 from .flow import FlowCache, PairFlow
 from .infer import D0_BATCH, disparity_to_depth_t
@@ -330,10 +330,12 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.Ed
             terms["c"] = [L.contrastive_loss(d_own, data.edges, thr, cfg.contrastive)]
         if "a" in cfg.losses:
             terms["a"] = [L.anchor_loss(d_own, data.d0, ~data.lr_mask, rig.f_l)]
-    weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a}
+    if own and "s" in cfg.losses:
+        terms["s"] = [L.smoothness_loss(disp[own_idx], data.left[own_idx], cfg.s_edge_gain)]
+    weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a, "s": cfg.w_s}
     loss = depth.new_zeros(())
     parts: dict[str, torch.Tensor] = {}
-    for k in ("lr", "t", "ms", "c", "a"):  # the order of the original sum (float addition order)
+    for k in LOSS_NAMES:  # the order of the original sum (float addition order), L^S last
         if k in terms:
             m = torch.cat(terms[k]).mean()
             parts[k] = m
