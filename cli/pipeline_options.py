@@ -83,7 +83,9 @@ def _note(name: str, s: dict) -> str:
         "fusion": lambda: f"{s.get('vertices')} vertices, {s.get('triangles')} triangles, "
                           f"voxel {s.get('params', {}).get('voxel_size', 0):.3f} m",
         "flow": lambda: f"{s.get('pairs')} pairs",
-        "ttt": lambda: (f"{len(s['windows'])} windows, " if s.get("windows") else "")
+        "ttt": lambda: (f"{len(s['windows'])} windows (border/inside "
+                        f"{s.get('border_consistency', {}).get('ttt', {}).get('ratio', float('nan')):.2f}), "
+                        if s.get("windows") else "")
                        + f"{s.get('epochs')} epoch(s), final loss {s.get('final_loss') or float('nan'):.3g}, "
                        f"{s.get('skipped_steps', 0)} step(s) skipped",
         "export": lambda: f"{len(s.get('files', []))} files",
