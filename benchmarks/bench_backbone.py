@@ -1,7 +1,7 @@
-"""Backbone speed: compact net forward+backward+Adam step (what one TTT step costs) and
+"""Backbone speed: learned nets' forward+backward+Adam step (what one TTT step costs) and
 forward only, against OpenCV SGBM forward, at 384x112 and 640x192, batch 1, same process.
 
-    .venv/bin/python benchmarks/bench_backbone.py [--threads 1] [--repeats 5]
+    .venv/bin/python benchmarks/bench_backbone.py [--threads 1] [--repeats 5] [--backbone compact --backbone compact-sgbm]
 
 Prints median wall times, CPU times and ratios against SGBM at the same size. Timings on
 a shared machine are noisy: compare the ratios, and the CPU-time column, which is less
@@ -16,8 +16,7 @@ import time
 
 import torch
 
-from ecsv_recon.depth import build_backbone, load_backbone
-from ecsv_recon.depth import SHIPPED_COMPACT
+from ecsv_recon.depth import BACKBONES, build_backbone, load_backbone
 
 
 def _time(fn, repeats: int) -> tuple[float, float]:
@@ -35,33 +34,40 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--backbone", action="append", choices=["compact", "compact-sgbm"],
+                    help="learned backbone(s) to time (repeatable; default compact)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    net = load_backbone("compact") if SHIPPED_COMPACT.is_file() else build_backbone("compact")
-    net.train()
-    opt = torch.optim.Adam(net.parameters(), lr=4e-5)
+    nets = {}
+    for name in args.backbone or ["compact"]:
+        shipped = BACKBONES[name].shipped_weights
+        net = load_backbone(name) if shipped is not None and shipped.is_file() else build_backbone(name)
+        net.train()
+        nets[name] = (net, torch.optim.Adam(net.parameters(), lr=4e-5))
+        print(f"{name}: {sum(p.numel() for p in net.parameters())} parameters")
     sgbm = load_backbone("sgbm")
-    n_par = sum(p.numel() for p in net.parameters())
-    print(f"compact: {n_par} parameters; torch threads {args.threads}; median of {args.repeats}")
-    print(f"{'size':>8s} {'what':28s} {'wall ms':>9s} {'cpu ms':>9s} {'x SGBM wall':>12s}")
+    print(f"torch threads {args.threads}; median of {args.repeats}")
+    print(f"{'size':>8s} {'what':34s} {'wall ms':>9s} {'cpu ms':>9s} {'x SGBM wall':>12s}")
     for w, h in ((384, 112), (640, 192)):
         g = torch.Generator().manual_seed(0)
         left, right = torch.rand(1, 3, h, w, generator=g), torch.rand(1, 3, h, w, generator=g)
+        rows = [("SGBM forward", _time(lambda left=left, right=right: sgbm(left, right), args.repeats))]
+        for name, (net, opt) in nets.items():
 
-        def step():
-            opt.zero_grad(set_to_none=True)
-            net(left, right).mean().backward()
-            opt.step()
+            def step(net=net, opt=opt, left=left, right=right):
+                opt.zero_grad(set_to_none=True)
+                net(left, right).mean().backward()
+                opt.step()
 
-        def fwd():
-            with torch.no_grad():
-                net(left, right)
+            def fwd(net=net, left=left, right=right):
+                with torch.no_grad():
+                    net(left, right)
 
-        base = _time(lambda: sgbm(left, right), args.repeats)
-        rows = [("SGBM forward", base), ("compact forward", _time(fwd, args.repeats)),
-                ("compact fwd+bwd+Adam step", _time(step, args.repeats))]
-        for name, (wall, cpu) in rows:
-            print(f"{w}x{h:<4d} {name:28s} {1e3 * wall:9.1f} {1e3 * cpu:9.1f} {wall / base[0]:12.2f}")
+            rows += [(f"{name} forward", _time(fwd, args.repeats)),
+                     (f"{name} fwd+bwd+Adam step", _time(step, args.repeats))]
+        base = rows[0][1]
+        for what, (wall, cpu) in rows:
+            print(f"{w}x{h:<4d} {what:34s} {1e3 * wall:9.1f} {1e3 * cpu:9.1f} {wall / base[0]:12.2f}")
 
 
 if __name__ == "__main__":

@@ -56,6 +56,11 @@ def train_backbone_cmd(
     photo_weight: float = typer.Option(0.0, help="Weight of the self-supervised SSIM+L1 warping term (0 = off)."),
     threads: int = typer.Option(1, help="torch CPU threads (1 is fastest on a shared, oversubscribed machine)."),
     backbone: str = typer.Option("compact", "--backbone", help="Learned backbone to train: compact or compact-sgbm."),
+    real: Path | None = typer.Option(None, "--real", help="Folder of real UNLABELLED rectified pairs (image_l/, image_r/, e.g. KITTI odometry frames) for a self-supervised photometric term; never pairs with GT."),
+    real_weight: float = typer.Option(1.0, help="Weight of the photometric term on --real pairs."),
+    real_smooth_weight: float = typer.Option(0.0, help="compact-sgbm only: weight of the edge-aware smoothness of the correction on --real pairs."),
+    corr_weight: float = typer.Option(0.0, help="compact-sgbm only: weight of the mean |correction| (px) penalty, a prior to stay at SGBM."),
+    gate: str | None = typer.Option(None, "--gate", help="compact-sgbm only: where the correction acts, 'none' (everywhere) or 'valid' (only where SGBM matched). Default: the architecture's default."),
 ) -> None:
     """Pretrain the compact (or compact-sgbm) stereo backbone on synthetic street/room pairs (reproduces the shipped weights).
 
@@ -67,15 +72,18 @@ def train_backbone_cmd(
     if steps < 1 or batch < 1 or pairs < 1:
         raise UserError("--steps, --batch and --pairs must be at least 1")
     cmd = "ecsv-recon " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    refine = {"gate": gate} if gate is not None else {}
     cfg = TrainConfig(steps=steps, seed=seed, batch=batch, pairs=pairs, photo_weight=photo_weight,
-                      num_threads=threads, arch=backbone, command=cmd)
+                      num_threads=threads, arch=backbone, refine=refine, command=cmd,
+                      real_dir=str(real) if real is not None else None, real_weight=real_weight if real is not None else 0.0,
+                      corr_weight=corr_weight, real_smooth_weight=real_smooth_weight)
     rec = train_backbone(out, cfg, data, progress=_LogProgress())
     typer.echo(f"wrote {out} (best val EPE {rec['val_epe_px']:.3f} px at step {rec['best_step']})")
 
 
 @app.command("eval-backbone")
 def eval_backbone_cmd(
-    backbone: list[str] = typer.Option(["compact", "sgbm"], "--backbone", help="Backbones to compare (repeatable): compact, psmnet, sgbm."),
+    backbone: list[str] = typer.Option(["compact", "sgbm"], "--backbone", help="Backbones to compare (repeatable): compact, compact-sgbm, psmnet, sgbm."),
     weights: Optional[Path] = typer.Option(None, help="Weights for a learned backbone (default: the shipped ones)."),
     pairs_dir: Optional[Path] = typer.Option(None, "--pairs", help="Folder with the GT pairs (default: ../shared/data/stereo_pairs_gt_disparity)."),
     synthetic: int = typer.Option(24, help="Held-out synthetic pairs to add (0 = none)."),

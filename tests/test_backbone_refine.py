@@ -50,7 +50,7 @@ def test_any_size_positive(net, hw):
 
 def test_local_offsets_bounded(net):
     torch.manual_seed(4)
-    m = SGBMRefineNet()
+    m = SGBMRefineNet(RefineConfig(gate="none"))
     with torch.no_grad():
         m.head.bias.copy_(torch.tensor([9.0] + [0.0] * 8))  # all weight on the most negative offset
         left, right = _shifted_pair(64, 128, 9)
@@ -120,3 +120,119 @@ def test_training_hook_writes_compact_sgbm_weights(tmp_path):
     assert json.loads((tmp_path / "w.json").read_text())["arch"] == "compact-sgbm"
     m = load_backbone("compact-sgbm", weights=tmp_path / "w.pt")
     assert isinstance(m, SGBMRefineNet)
+
+
+def test_gate_valid_keeps_sgbm_fill_in_holes():
+    torch.manual_seed(4)
+    m = SGBMRefineNet(RefineConfig(gate="valid"))
+    with torch.no_grad():
+        m.head.bias.copy_(torch.tensor([9.0] + [0.0] * 8))  # all weight on the most negative offset
+        left, right = _shifted_pair(64, 128, 9)
+        left[..., 20:40, 40:70] = 0.5  # a textureless patch: SGBM leaves holes there
+        right[..., 20:40, 31:61] = 0.5
+        d, d0 = m.forward_with_init(left, right)
+        _, valid = m.sgbm_init(left, right)
+    hole = valid == 0
+    assert hole.any() and (~hole).any()
+    big = d0 >= 3.0
+    assert torch.allclose(d[hole & big], d0[hole & big], atol=1e-2)  # holes: SGBM's fill, untouched
+    corr = (d - d0)[~hole & big]
+    assert float(corr.mean()) < -1.5  # matched pixels: the correction acts
+
+
+@pytest.mark.parametrize("gate", ["none", "valid"])
+def test_untrained_is_sgbm_for_every_gate(gate):
+    torch.manual_seed(0)
+    m = SGBMRefineNet(RefineConfig(gate=gate))
+    left, right = _shifted_pair(64, 128, 9, seed=5)
+    with torch.no_grad():
+        d = m(left, right)
+        s = SGBMStereo()(left, right)
+    big = s >= 1.0
+    assert torch.allclose(d[big], s[big], atol=1e-2)
+
+
+def test_weights_without_gate_load_as_ungated(tmp_path):
+    m = SGBMRefineNet(RefineConfig(channels=(8, 8, 16, 16), gate="none"))
+    path = tmp_path / "old.pt"
+    save_weights(m, path)
+    ck = torch.load(path, weights_only=True)
+    del ck["config"]["gate"]  # a file written before the option existed
+    torch.save(ck, path)
+    assert load_backbone("compact-sgbm", weights=path).config.gate == "none"
+    assert SGBMRefineNet().config.gate == "valid"  # the default for new nets
+
+
+def test_bad_gate_rejected():
+    with pytest.raises(ValueError):
+        RefineConfig(gate="sometimes")
+
+
+def test_training_with_real_unlabelled_pairs_and_correction_prior(tmp_path):
+    import cv2
+    import numpy as np
+
+    from ecsv_recon.depth.train import load_real_pairs
+    from ecsv_recon.errors import InputError
+
+    real = tmp_path / "real"
+    for side in ("image_l", "image_r"):
+        (real / side).mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        big = cv2.resize(rng.integers(0, 255, (40, 90), dtype=np.uint8), (180, 80), interpolation=cv2.INTER_LINEAR)
+        cv2.imwrite(str(real / "image_l" / f"{i:06d}.png"), big[:, 6:166])
+        cv2.imwrite(str(real / "image_r" / f"{i:06d}.png"), big[:, :160])
+    assert len(load_real_pairs(real)) == 2
+    with pytest.raises(InputError):
+        load_real_pairs(tmp_path / "nothing")
+    cfg = TrainConfig(steps=2, seed=3, batch=1, crop=(96, 64), pairs=2, initial_pairs=2, val_pairs=1,
+                      val_every=2, ckpt_every=1, num_threads=None, arch="compact-sgbm", refine={"gate": "valid"},
+                      real_dir=str(real), real_weight=1.0, real_batch=1, corr_weight=0.1)
+    rec = train_backbone(tmp_path / "w.pt", cfg, tmp_path / "data")
+    assert rec["steps_done"] == 2 and rec["config"]["real_weight"] == 1.0
+    m = load_backbone("compact-sgbm", weights=tmp_path / "w.pt")
+    assert m.config.gate == "valid"
+
+
+@pytest.fixture(scope="module")
+def gt_pairs():
+    from ecsv_recon.depth.evaluate import default_pairs_dir, load_gt_pairs
+
+    if not default_pairs_dir().is_dir():
+        pytest.skip("GT pairs (../shared/data/stereo_pairs_gt_disparity) not present")
+    return {p["name"]: p for p in load_gt_pairs(default_pairs_dir())}
+
+
+@pytest.fixture(scope="module")
+def shipped_and_sgbm():
+    torch.set_num_threads(1)
+    return load_backbone("compact-sgbm"), load_backbone("sgbm")  # shipped weights (fails if missing)
+
+
+@pytest.mark.parametrize("width", [384, 640])
+def test_shipped_weights_not_worse_than_sgbm_on_kitti2015(gt_pairs, shipped_and_sgbm, width):
+    """Regression guard for ecsv_recon/data/backbone_compact_sgbm.pt (measured: 1.237 vs SGBM
+    1.268 px at 384 wide, 0.932 vs 0.940 at 640; docs/backbone.md)."""
+    from ecsv_recon.depth.evaluate import evaluate_pair
+
+    net, sgbm = shipped_and_sgbm
+    p = gt_pairs["kitti2015_000046"]
+    ours = evaluate_pair(net, p["left"], p["right"], p["gt"], p["masks"], width)[0]["all"]
+    ref = evaluate_pair(sgbm, p["left"], p["right"], p["gt"], p["masks"], width)[0]["all"]
+    margin = 0.01 if width == 384 else 0.0  # at 384 the untrained net (= SGBM) must not pass
+    assert ours["epe"] <= ref["epe"] - margin, (ours, ref)
+    assert ours["d1"] <= ref["d1"] + 0.002, (ours, ref)  # measured 4.85 vs 4.89 % / 3.16 vs 3.19 %
+
+
+def test_shipped_weights_not_worse_than_sgbm_on_middlebury_all(gt_pairs, shipped_and_sgbm):
+    """Middlebury-Q Motorcycle, all pixels with GT, native size (measured 1.519 vs SGBM 1.524 px)."""
+    from ecsv_recon.depth.evaluate import evaluate_pair
+
+    net, sgbm = shipped_and_sgbm
+    p = gt_pairs["middlebury2014Q_motorcycle"]
+    ours = evaluate_pair(net, p["left"], p["right"], p["gt"], p["masks"])[0]
+    ref = evaluate_pair(sgbm, p["left"], p["right"], p["gt"], p["masks"])[0]
+    assert ours["all"]["epe"] <= ref["all"]["epe"], (ours, ref)
+    assert ours["nonocc"]["epe"] <= ref["nonocc"]["epe"], (ours, ref)
+    assert net.config.gate == "valid"

@@ -15,9 +15,10 @@ Registry :data:`BACKBONES`:
   net (~0.4M parameters), with weights shipped in ``ecsv_recon/data/backbone_compact.pt``
   (reproduced by ``ecsv-recon train-backbone``).
 - ``compact-sgbm``: :class:`~ecsv_recon.depth.refine.SGBMRefineNet`, OpenCV SGBM refined
-  by a small learned U-Net (differentiable w.r.t. its parameters); weights would ship in
-  ``ecsv_recon/data/backbone_compact_sgbm.pt`` but do not (trained on synthetic pairs it did
-  not beat SGBM on the real GT pairs, docs/backbone.md); bring ``weights=``.
+  by a small learned U-Net (differentiable w.r.t. its parameters, correction only where SGBM
+  matched), with weights shipped in ``ecsv_recon/data/backbone_compact_sgbm.pt`` (synthetic
+  pairs + self-supervised on the KITTI clip's frames, so not zero-shot on that clip; on the
+  two real GT pairs at SGBM's level, by margins of 0.0001-0.03 px, docs/backbone.md).
 - ``psmnet``: :class:`~ecsv_recon.depth.psmnet.PSMNet` (stacked hourglass, 5.2M
   parameters, for GPUs); no weights ship, bring them with ``weights=`` (the official
   PSMNet checkpoints load as they are).
@@ -52,7 +53,7 @@ class BackboneSpec:
 
 BACKBONES: dict[str, BackboneSpec] = {
     "compact": BackboneSpec("compact", "2D-correlation net, ~0.4M params, CPU test-time training", True, SHIPPED_COMPACT),
-    "compact-sgbm": BackboneSpec("compact-sgbm", "SGBM + learned U-Net refinement, ~0.14M params (no weights ship)", True,
+    "compact-sgbm": BackboneSpec("compact-sgbm", "SGBM + gated learned U-Net refinement, ~0.14M params", True,
                                  SHIPPED_COMPACT_SGBM),
     "psmnet": BackboneSpec("psmnet", "PSMNet stacked hourglass, 5.2M params, bring weights (GPU)", True, None),
     "sgbm": BackboneSpec("sgbm", "OpenCV StereoSGBM, non-learned baseline", False, None),
@@ -88,7 +89,8 @@ def load_backbone(name: str = "compact", weights: Path | None = None, device: st
 
     Args:
         name: a key of :data:`BACKBONES`.
-        weights: a weights file; ``None`` loads the shipped weights (``compact``), is
+        weights: a weights file; ``None`` loads the shipped weights (``compact``,
+            ``compact-sgbm``), is
             required for ``psmnet`` and must be ``None`` for ``sgbm``.
         device: ``"cpu"`` or a torch device string such as ``"cuda"``.
     Raises:
@@ -128,7 +130,10 @@ def _load_weights_file(name: str, path: Path) -> torch.nn.Module:
     if ckpt.get("format") == WEIGHTS_FORMAT:
         if ckpt.get("arch") != name:
             raise InputError(f"weights are for backbone '{ckpt.get('arch')}', not '{name}'", path)
-        model = build_backbone(name, **({"config": ckpt["config"]} if ckpt.get("config") else {}))
+        config = ckpt.get("config")
+        if name == "compact-sgbm" and config and "gate" not in config:
+            config = {**config, "gate": "none"}  # written before the gate option: correction everywhere
+        model = build_backbone(name, **({"config": config} if config else {}))
         state = ckpt["state_dict"]
     else:  # a foreign checkpoint: {'state_dict': ...} or a bare state dict
         model = build_backbone(name)

@@ -13,9 +13,13 @@ modes (:class:`RefineConfig` ``local_offsets``):
 - ``residual`` (``K = 0``): the U-Net sees ``[left, right warped to left by d0, |warp
   error|, d0 / 64, validity]`` and regresses an unbounded residual ``r``; ``d = d0 + r``.
 
+Gate (:class:`RefineConfig` ``gate``): ``"valid"`` (default) multiplies the correction by
+SGBM's validity and the in-image mask, so SGBM's filled holes keep SGBM's background fill
+exactly; ``"none"`` lets the correction act everywhere.
+
 The output is ``softplus_4(d) + 1e-3`` (softplus with beta 4: the identity within 0.5 %
 for ``d >= 1 px``). The last layer (and ``gain``) start at zero, so an untrained net
-returns SGBM's disparity.
+returns SGBM's disparity (for either gate).
 
 Convention (the backbone interface of :mod:`ecsv_recon.depth`)
 --------------------------------------------------------------
@@ -42,6 +46,7 @@ from .compact import DISP_EPS, _check_pair, _conv, warp_right_to_left
 from .sgbm import SGBMStereo, _to_grey_u8, fill_invalid
 
 DISP_SCALE = 64.0  # d0 is fed to the net as d0 / DISP_SCALE
+GATES = ("none", "valid")
 
 
 @dataclass(frozen=True)
@@ -57,9 +62,16 @@ class RefineConfig:
     # unbounded residual from the images.
     local_offsets: int = 4
     offset_step: float = 0.5
+    # Where the learned correction may act: "valid" (default) only where SGBM found a match
+    # (the correction is multiplied by SGBM's validity and the in-image mask, so SGBM's
+    # filled holes stay SGBM's background fill exactly); "none" everywhere. Weights files
+    # written before this option existed carry no "gate" and load as "none".
+    gate: str = "valid"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        if self.gate not in GATES:
+            raise ValueError(f"gate must be one of {GATES}, got {self.gate!r}")
 
 
 class SGBMRefineNet(nn.Module):
@@ -131,6 +143,8 @@ class SGBMRefineNet(nn.Module):
         err = (warped - left).abs().mean(1, keepdim=True) * inside
         x = torch.cat([left - 0.45, warped - 0.45, err, d0 / DISP_SCALE, valid * inside], 1)
         res = self.head(self._unet(x))
+        if self.config.gate == "valid":
+            res = res * (valid * inside)
         return F.softplus(d0 + res, beta=4.0) + DISP_EPS
 
     def _unet(self, x: torch.Tensor) -> torch.Tensor:
@@ -168,6 +182,8 @@ class SGBMRefineNet(nn.Module):
         x = torch.cat([cost - 1.0, d0 / DISP_SCALE, valid * inside, inside], 1)
         logits = self.head(self._unet(x)) - self.cost_gain * cost
         offset = (torch.softmax(logits, 1) * self._offsets).sum(1, keepdim=True)
+        if self.config.gate == "valid":
+            offset = offset * (valid * inside)
         return F.softplus(d0 + offset, beta=4.0) + DISP_EPS
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:

@@ -2,14 +2,20 @@
 
 :func:`train_backbone` is what ``ecsv-recon train-backbone`` runs. The data are pairs from
 :class:`~ecsv_recon.depth.synthdata.SynthStereoSource` (split ``train``; the held-out
-``val`` split is disjoint by construction). No real image is used, in particular none of
-the frames used for reported evaluation (the KITTI clip, the two GT pairs).
+``val`` split is disjoint by construction). No real image is used unless ``real_dir`` is
+given, and never the two GT pairs; ``real_dir`` (compact-sgbm's shipped weights: the KITTI
+clip's frames) adds a self-supervised photometric term on real unlabelled pairs, so such
+weights are not zero-shot on those frames.
 
 Per step: a batch of random crops with random scale, photometric augmentation and grey
 conversion (KITTI odometry is grey), loss = smooth-L1 of the final disparity + 0.5 *
 smooth-L1 of the soft-argmin disparity before refinement, over pixels with GT (sky and
 disparities beyond ``max_disparity`` are ignored); optionally plus ``photo_weight`` times a
-self-supervised SSIM + L1 right-to-left warping term. Adam with warm-up and cosine decay.
+self-supervised SSIM + L1 right-to-left warping term. compact-sgbm: smooth-L1 of the
+final disparity only, plus optionally ``corr_weight`` * mean |d - d0| and, with
+``real_dir``, ``real_weight`` * the warping term on ``real_batch`` real crops plus
+``real_smooth_weight`` * the edge-aware smoothness of their correction ``d - d0``. Adam with
+warm-up and cosine decay.
 
 Deterministic for a seed; a checkpoint (``OUT.ckpt``) every ``ckpt_every`` steps lets an
 interrupted run resume; the weights with the best validation EPE are written to ``OUT``
@@ -57,6 +63,20 @@ class TrainConfig:
     grey_prob: float = 0.5
     num_threads: int | None = 1
     arch: str = "compact"  # "compact" or "compact-sgbm" (SGBM + learned refinement)
+    refine: dict = field(default_factory=dict)  # compact-sgbm: RefineConfig overrides, e.g. {"gate": "valid"}
+    # Self-supervised term on real unlabelled rectified pairs (folder with image_l/ and image_r/,
+    # e.g. KITTI odometry frames; never pairs with GT): real_weight * photometric loss of
+    # real_batch random crops per step, at a random scale real_scale of the full frame.
+    real_dir: str | None = None
+    real_weight: float = 0.0
+    real_batch: int = 2
+    real_scale: tuple[float, float] = (0.3, 1.0)
+    # compact-sgbm: corr_weight * mean |d - d0| (px) on every batch, a prior to stay at SGBM
+    # unless the evidence is strong.
+    corr_weight: float = 0.0
+    # compact-sgbm: real_smooth_weight * edge-aware smoothness of the correction d - d0 (px per
+    # pixel) on the real batch, against the photometric term fitting image noise.
+    real_smooth_weight: float = 0.0
     command: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -131,6 +151,17 @@ def photometric_loss(left: torch.Tensor, right: torch.Tensor, disparity: torch.T
     return (e * inside).sum() / inside.sum().clamp_min(1.0)
 
 
+def edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Mean of ``|d field / dx| exp(-|d I / dx|) + |d field / dy| exp(-|d I / dy|)`` for a
+    ``(B, 1, H, W)`` field (px) and its ``(B, 3, H, W)`` image in [0, 1] (first differences,
+    image gradient = mean over channels, scaled by 10)."""
+    gx = (field[..., :, 1:] - field[..., :, :-1]).abs()
+    gy = (field[..., 1:, :] - field[..., :-1, :]).abs()
+    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
+    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
+    return (gx * torch.exp(-10.0 * ix)).mean() + (gy * torch.exp(-10.0 * iy)).mean()
+
+
 def supervised_loss(pred: torch.Tensor, gt: torch.Tensor, max_disparity: float) -> torch.Tensor:
     """Smooth-L1 (beta 1 px) over pixels with ``0 < gt < max_disparity``."""
     valid = (gt > 0) & (gt < max_disparity)
@@ -197,11 +228,12 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    model = _new_model(cfg.arch)
+    model = _new_model(cfg.arch, cfg.refine)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng([cfg.seed, 12345])
     start, best, history = _resume(ckpt_path, cfg, model, opt, rng, progress)
     train_src, val_src = _data_sources(cfg, data_dir, start)
+    real = load_real_pairs(Path(cfg.real_dir)) if cfg.real_dir and cfg.real_weight > 0 else None
     val_idx = list(range(cfg.val_pairs))
     progress.start("train-backbone", total=cfg.steps)
     if start:
@@ -213,7 +245,16 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
         left, right, gt = _sample_batch(train_src, cfg, step, rng)
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg)
-        lv = _optimiser_step(model, opt, _batch_loss(model, cfg, left, right, gt), step, progress)
+        loss = _batch_loss(model, cfg, left, right, gt)
+        if real is not None:
+            rl, rr = _sample_real_batch(real, cfg, rng)
+            rpred, rd0 = _forward_sgbm_init(model, rl, rr)
+            loss = loss + cfg.real_weight * photometric_loss(rl, rr, rpred)
+            if cfg.corr_weight > 0 and rd0 is not None:
+                loss = loss + cfg.corr_weight * (rpred - rd0).abs().mean()
+            if cfg.real_smooth_weight > 0 and rd0 is not None:
+                loss = loss + cfg.real_smooth_weight * edge_aware_smoothness(rpred - rd0, rl)
+        lv = _optimiser_step(model, opt, loss, step, progress)
         if lv is not None:
             run_loss = lv if run_loss is None else 0.98 * run_loss + 0.02 * lv
         done = step + 1
@@ -236,16 +277,23 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
     return record
 
 
-def _new_model(arch: str) -> torch.nn.Module:
-    """A freshly initialised network of ``arch`` (``compact`` or ``compact-sgbm``; anything else is a
+def _new_model(arch: str, refine: dict | None = None) -> torch.nn.Module:
+    """A freshly initialised network of ``arch`` (``compact`` or ``compact-sgbm``, the latter with
+    :class:`~ecsv_recon.depth.refine.RefineConfig` overrides ``refine``; anything else is a
     :class:`~ecsv_recon.errors.UserError`); initialisation draws from torch's global RNG."""
+    from ..errors import UserError
+
     if arch == "compact":
+        if refine:
+            raise UserError("refinement options (--gate) apply to compact-sgbm only")
         return CompactStereoNet()
     if arch == "compact-sgbm":
-        from .refine import SGBMRefineNet
+        from .refine import RefineConfig, SGBMRefineNet
 
-        return SGBMRefineNet()
-    from ..errors import UserError
+        try:
+            return SGBMRefineNet(RefineConfig(**(refine or {})))
+        except (TypeError, ValueError) as exc:
+            raise UserError(f"bad compact-sgbm option: {exc}") from exc
 
     raise UserError(f"train-backbone trains 'compact' or 'compact-sgbm', not '{arch}'")
 
@@ -262,9 +310,9 @@ def _resume(ckpt_path: Path, cfg: TrainConfig, model: torch.nn.Module, opt: torc
         return 0, float("inf"), []
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     c = ck["config"]
-    if not (c.get("arch", "compact") == cfg.arch and c["seed"] == cfg.seed
+    if not (c.get("arch", "compact") == cfg.arch and c["seed"] == cfg.seed and c.get("refine", {}) == cfg.refine
             and (ck["step"] < cfg.steps or c["steps"] == cfg.steps)):
-        progress.warn(f"{ckpt_path}: checkpoint is for another seed or a longer run; starting afresh")
+        progress.warn(f"{ckpt_path}: checkpoint is for another seed, architecture or a longer run; starting afresh")
         return 0, float("inf"), []
     if c["steps"] != cfg.steps:
         progress.warn(f"{ckpt_path}: resuming a {c['steps']}-step run as a {cfg.steps}-step run "
@@ -299,6 +347,58 @@ def _sample_batch(train_src: SynthStereoSource, cfg: TrainConfig, step: int,
     return tuple(torch.from_numpy(np.stack(a)) for a in (ls, rs, ds))
 
 
+def load_real_pairs(folder: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Rectified unlabelled pairs ``folder/image_l/*.png`` + ``folder/image_r/`` (same names),
+    as uint8 ``(H, W)`` grey or ``(H, W, 3)`` RGB arrays; :class:`~ecsv_recon.errors.InputError`
+    when there are none or one cannot be read."""
+    from ..errors import InputError
+
+    names = sorted(p.name for p in (folder / "image_l").glob("*.png"))
+    if not names:
+        raise InputError("no image_l/*.png pairs for the self-supervised term", folder)
+    out = []
+    for n in names:
+        pair = []
+        for side in ("image_l", "image_r"):
+            img = cv2.imread(str(folder / side / n), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise InputError("cannot read image", folder / side / n)
+            pair.append(img[..., ::-1].copy() if img.ndim == 3 else img)
+        out.append((pair[0], pair[1]))
+    return out
+
+
+def _sample_real_batch(real: list[tuple[np.ndarray, np.ndarray]], cfg: TrainConfig,
+                       rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """``cfg.real_batch`` random crops (size ``cfg.crop``) of real pairs resized to a random
+    share ``cfg.real_scale`` of their width, mild shared photometric change; ``(B, 3, h, w)``
+    float32 in [0, 1] each."""
+    cw, ch = cfg.crop
+    ls, rs = [], []
+    for _ in range(cfg.real_batch):
+        lft, rgt = real[int(rng.integers(0, len(real)))]
+        h0, w0 = lft.shape[:2]
+        s = rng.uniform(max(cfg.real_scale[0], cw / w0 * 1.001, ch / h0 * 1.001), max(cfg.real_scale[1], cw / w0 * 1.001))
+        w1, h1 = max(round(w0 * s), cw), max(round(h0 * s), ch)
+        interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+        x0, y0 = int(rng.integers(0, w1 - cw + 1)), int(rng.integers(0, h1 - ch + 1))
+        gamma, contrast = rng.uniform(0.8, 1.25), rng.uniform(0.8, 1.2)
+        for img, acc in ((lft, ls), (rgt, rs)):
+            a = cv2.resize(img, (w1, h1), interpolation=interp)[y0:y0 + ch, x0:x0 + cw].astype(np.float32) / 255.0
+            a = np.repeat(a[..., None], 3, axis=2) if a.ndim == 2 else a
+            a = np.clip((a ** gamma - 0.5) * contrast + 0.5, 0, 1)
+            acc.append(a.transpose(2, 0, 1).astype(np.float32))
+    return torch.from_numpy(np.stack(ls)), torch.from_numpy(np.stack(rs))
+
+
+def _forward_sgbm_init(model: torch.nn.Module, left: torch.Tensor,
+                       right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Prediction ``(B, 1, h, w)`` px and, for compact-sgbm, SGBM's ``d0`` (else None)."""
+    if hasattr(model, "forward_with_init"):
+        return model.forward_with_init(left, right)
+    return model(left, right), None
+
+
 def _batch_loss(model: torch.nn.Module, cfg: TrainConfig, left: torch.Tensor, right: torch.Tensor,
                 gt: torch.Tensor) -> torch.Tensor:
     """Scalar training loss of one batch (``(B, C, h, w)`` tensors, see :func:`_sample_batch`):
@@ -307,8 +407,10 @@ def _batch_loss(model: torch.nn.Module, cfg: TrainConfig, left: torch.Tensor, ri
         pred, coarse = model.forward_with_coarse(left, right)
         loss = supervised_loss(pred, gt, model.max_disparity) + cfg.coarse_weight * supervised_loss(coarse, gt, model.max_disparity)
     else:  # compact-sgbm: the SGBM initialisation has no parameters, only the final output is supervised
-        pred = model(left, right)
+        pred, d0 = model.forward_with_init(left, right)
         loss = supervised_loss(pred, gt, model.max_disparity)
+        if cfg.corr_weight > 0:
+            loss = loss + cfg.corr_weight * (pred - d0).abs().mean()
     if cfg.photo_weight > 0:
         loss = loss + cfg.photo_weight * photometric_loss(left, right, pred)
     return loss
