@@ -140,3 +140,28 @@ def test_a_frame_with_almost_no_depth_in_range_integrates_nothing_without_error(
     params = default_fusion_params(60.0, 0.1, voxel_size=0.05, depth_max=3.0)
     res = fuse_frames([(d, None, np.eye(4)), (far, None, np.eye(4))], K, params)
     assert res.frames == 2 and len(res.mesh.triangles) == 0
+
+
+def test_observed_gt_points_streams_to_the_batch_answer():
+    """One point per voxel cell, the first in frame order: the same points, in the same order,
+    as de-duplicating all frames' points at once (what it did before it streamed)."""
+    from ecsv_recon.geometry import backproject
+
+    rng = np.random.default_rng(0)
+    K = np.array([[100.0, 0, 40], [0, 100, 30], [0, 0, 1]])
+    depths = [rng.uniform(0.5, 6, (60, 80)) for _ in range(8)]
+    depths[3][:] = np.nan  # a frame without GT
+    poses = np.repeat(np.eye(4)[None], 8, 0)
+    for i in range(8):
+        c, s = np.cos(0.1 * i), np.sin(0.1 * i)
+        poses[i, :2, :2] = [[c, -s], [s, c]]
+        poses[i, :3, 3] = [0.1 * i, -0.05 * i, 0.02 * i]
+    pts = []
+    for d, T in zip(depths, poses):
+        ok = np.isfinite(d) & (d > 0) & (d <= 5.0)
+        ok[1::2, :] = False
+        ok[:, 1::2] = False
+        pts.append(backproject(np.where(ok, d, 0), K)[ok] @ T[:3, :3].T + T[:3, 3])
+    allp = np.concatenate(pts)
+    _, first = np.unique(np.floor(allp / 0.05).astype(np.int64), axis=0, return_index=True)
+    np.testing.assert_array_equal(observed_gt_points(depths, poses, K, 5.0, 0.05), allp[np.sort(first)])

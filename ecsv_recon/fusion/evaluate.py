@@ -124,24 +124,39 @@ def sample_mesh(mesh, n: int, seed: int = 0) -> np.ndarray:
 def observed_gt_points(depths, poses: np.ndarray, K: np.ndarray, depth_max: float, voxel: float,
                        stride: int = 2) -> np.ndarray:
     """World points of GT depth maps (iterable of ``(H, W)``), depth in ``(0, depth_max]``,
-    one point per ``voxel`` cell."""
+    one point per ``voxel`` cell: the first one in frame order (pixels every ``stride``).
+
+    Streams: memory follows the number of occupied cells, not of frames.
+    """
     from ..geometry import backproject
 
-    chunks = []
+    kept: list[np.ndarray] = []
+    seen = np.zeros(0, np.int64)  # sorted keys of the cells that have their point
     for d, T in zip(depths, poses):
-        d = np.asarray(d, np.float64)[::1, ::1]
+        d = np.asarray(d, np.float64)
         ok = np.isfinite(d) & (d > 0) & (d <= depth_max)
         sub = np.zeros_like(ok)
         sub[::stride, ::stride] = True
         ok &= sub
-        p = backproject(np.where(ok, d, 0), K)[ok]
-        chunks.append(p @ T[:3, :3].T + T[:3, 3])
-    pts = np.concatenate(chunks) if chunks else np.zeros((0, 3))
-    if len(pts) == 0:
-        return pts
-    cells = np.floor(pts / voxel).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True)
-    return pts[np.sort(first)]
+        p = backproject(np.where(ok, d, 0), K)[ok] @ T[:3, :3].T + T[:3, 3]
+        if not len(p):
+            continue
+        keys = _cell_keys(np.floor(p / voxel).astype(np.int64))
+        _, first = np.unique(keys, return_index=True)
+        first = np.sort(first)
+        pos = np.searchsorted(seen, keys[first])
+        new = first[(pos >= len(seen)) | (seen[np.minimum(pos, len(seen) - 1)] != keys[first])] if len(seen) else first
+        kept.append(p[new])
+        seen = np.union1d(seen, keys[new])
+    return np.concatenate(kept) if kept else np.zeros((0, 3))
+
+
+def _cell_keys(cells: np.ndarray) -> np.ndarray:
+    """One int64 per ``(N, 3)`` integer cell (21 bits per axis, offset to be positive)."""
+    c = cells + (1 << 20)
+    if c.min(initial=0) < 0 or c.max(initial=0) >= (1 << 21):
+        raise ValueError("GT points span more than 2^21 voxels along an axis")
+    return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
 
 
 def score_mesh(mesh, gt_mesh, gt_points: np.ndarray, tau: float, n_samples: int = 100_000,
