@@ -63,7 +63,8 @@ def _ttt_config(args, **run):
                      stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol, lr_sgbm=not args.no_lr_sgbm,
                      right_view_grad=args.right_view_grad, pairs_per_step=args.pairs_per_step, threads=args.threads,
                      w_a=args.anchor_weight, contrastive=args.contrastive, freeze=args.freeze, autocast=args.autocast,
-                     step_budget=args.step_budget, channels_last=args.channels_last, **run)
+                     step_budget=args.step_budget, channels_last=args.channels_last,
+                     keyframe_stride=args.keyframe_stride, **run)
 
 
 def kitti_part(args, work: Path) -> dict:
@@ -111,7 +112,7 @@ def kitti_part(args, work: Path) -> dict:
         "rigid_tol": args.rigid_tol, "lr_sgbm": not args.no_lr_sgbm,
         "right_view_grad": args.right_view_grad, "pairs_per_step": args.pairs_per_step,
         "freeze": args.freeze, "autocast": args.autocast, "step_budget": args.step_budget,
-        "channels_last": args.channels_last,
+        "channels_last": args.channels_last, "keyframe_stride": args.keyframe_stride,
         "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
         "ttt_over_inference": ttt_s / infer_s, "skipped_steps": res.skipped_steps,
         "loss_first_epoch": res.epochs[0]["loss"] if res.epochs else None,
@@ -231,6 +232,8 @@ def main() -> None:
     ap.add_argument("--step-budget", type=float, default=TTTConfig.step_budget,
                     help="at most this many optimiser steps per frame in all (0 = epochs x steps per epoch)")
     ap.add_argument("--seed", type=int, default=0, help="TTT seed of the KITTI run (pair order)")
+    ap.add_argument("--keyframe-stride", type=int, default=TTTConfig.keyframe_stride,
+                    help="TTT on every k-th frame, the adapted net then on all")
     ap.add_argument("--train-size", default=None, help="KITTI: TTT at this WxH, metrics of the adapted net at 384x112")
     ap.add_argument("--skip-kitti", action="store_true")
     ap.add_argument("--skip-synth", action="store_true")

@@ -125,7 +125,7 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
 
     d = {f.name: getattr(c, f.name) for f in fields(TTTConfig)
          if f.name not in ("device", "threads", "freeze", "autocast", "step_budget", "channels_last", "window",
-                           "window_overlap", "w_s", "s_edge_gain")}
+                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride")}
     old = hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
     assert c.key() == old
     assert TTTConfig(freeze="features", autocast="none").key() != old

@@ -313,3 +313,28 @@ def test_epoch_plan_covers_every_pair_and_frame(every, per_step):
         assert all(own == frames for frames, _, own in plan)
     else:  # each frame once per epoch
         assert sorted(scored) == list(range(n))
+
+
+@pytest.mark.parametrize("scheme", ["consecutive", "hierarchical"])
+def test_key_frames_train_every_kth_frame_and_pair_them(scheme):
+    from ecsv_recon.ttt.plan import plan_epoch as _plan_epoch
+    from ecsv_recon.ttt.plan import ttt_plan
+
+    T = np.repeat(np.eye(4)[None], 11, 0)
+    plan = ttt_plan(11, T, TTTConfig(keyframe_stride=3, pairs=scheme))
+    assert plan.frames == plan.lr_frames == [0, 3, 6, 9]
+    if scheme == "consecutive":
+        assert plan.temporal_pairs == [(0, 3), (3, 6), (6, 9)]
+    assert all(i in plan.frames and j in plan.frames for i, j in plan.temporal_pairs)
+    steps = _plan_epoch(plan.frames, plan.temporal_pairs, TTTConfig(), np.random.default_rng(0))
+    assert {f for frames, _, own in steps for f in frames + own} == {0, 3, 6, 9}
+    assert ttt_plan(11, T, TTTConfig()).frames == list(range(11))  # stride 1: every frame, as before
+    with pytest.raises(ConfigError, match="keyframe_stride"):
+        TTTConfig(keyframe_stride=0).validate()
+
+
+def test_key_frame_run_trains_only_key_frames(short_street, tmp_path):
+    seq = open_sequence(short_street)
+    res = run_ttt(seq, seq.gt_poses, StandIn(), cfg(keyframe_stride=2, epochs=1), tmp_path)
+    assert res.temporal_pairs == [(i, i + 2) for i in range(0, 10, 2)]
+    assert res.epochs[0]["steps"] == 2  # 5 pairs, 3 per step

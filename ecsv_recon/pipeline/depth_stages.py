@@ -136,7 +136,7 @@ def compute_flow(run: RunDir, cfg: Config, device: str = "cpu", progress: Progre
         progress.advance(1)
 
     precompute_flows(cache, FrameReader(flow_seq, None, capacity=4).pair, len(seq), plan.needs_lr,
-                     plan.temporal_pairs, done)
+                     plan.temporal_pairs, done, lr_frames=plan.lr_frames)
     files.append(cache.root / "source.json")
     progress.end()
     return StageOutput(files, {"pairs": len(plan.temporal_pairs), "lr_pairs": len(plan.lr_frames),

@@ -17,7 +17,8 @@ from ..errors import ConfigError
 
 LOSS_NAMES = ("lr", "t", "ms", "c", "a", "s")
 FRAME_LOSSES = ("lr", "ms", "c", "a", "s")  # scored per frame (the others per temporal pair)
-FLOW_KEYS = ("losses", "joint_mask", "pairs", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol", "lr_sgbm")
+FLOW_KEYS = ("losses", "joint_mask", "pairs", "keyframe_stride", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol",
+             "lr_sgbm")
 """The settings that decide which flows TTT reads and how they are computed (the flow cache's key)."""
 FREEZE_MODES = ("none", "features", "coarse")
 AUTOCAST_MODES = ("none", "bf16", "auto")
@@ -58,6 +59,10 @@ class TTTConfig:
     already at the processing size)."""
     pairs: str = "consecutive"
     """Temporal pair scheme: ``consecutive`` or ``hierarchical``."""
+    keyframe_stride: int = 1
+    """TTT trains on every ``k``-th frame only (frames ``0, k, 2k, ...``; temporal pairs between
+    consecutive key frames) and the adapted network then gives the depth of every frame; 1:
+    every frame (the paper)."""
     pairs_per_step: int = 1
     """Temporal pairs per Adam step: 1 is the paper's step per pair. 2 neighbouring pairs
     cost 3 network passes instead of 4 and take ~0.8x the time, but fitted less well
@@ -145,6 +150,8 @@ class TTTConfig:
             raise ConfigError("rigid_tol and stereo_tol must be >= 0 (0 = check off)")
         if self.threads < 0:
             raise ConfigError(f"threads must be >= 0 (0 = half the cores), not {self.threads}")
+        if self.keyframe_stride < 1:
+            raise ConfigError(f"keyframe_stride must be >= 1, not {self.keyframe_stride}")
         if self.pairs_per_step < 1:
             raise ConfigError("pairs_per_step must be >= 1")
         if not 0 < self.edge_share < 0.5:
@@ -184,6 +191,8 @@ class TTTConfig:
         for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0), ("channels_last", False)):
             if d[name] == off:  # settings added later: off, the key of the runs before them
                 d.pop(name)
+        if d["keyframe_stride"] == 1:
+            d.pop("keyframe_stride")
         if not d["window"]:
             d.pop("window")
             d.pop("window_overlap")

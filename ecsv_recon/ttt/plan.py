@@ -24,12 +24,14 @@ from .flow import FlowCache, make_pairs, sequence_flow_cache
 class TTTPlan:
     """Flow inputs of a TTT run on ``n`` frames.
 
-    ``lr_frames``: frames whose left->right flow and masks are read (L^LR and L^A use them,
-    and L^T with ``joint_mask``); ``temporal_pairs``: ``(i, j)`` frame pairs of L^T, both
-    with a finite pose; ``notes``: what was dropped and why.
+    ``frames``: the frames TTT trains on (every ``keyframe_stride``-th); ``lr_frames``: those
+    whose left->right flow and masks are read (L^LR and L^A use them, and L^T with
+    ``joint_mask``); ``temporal_pairs``: ``(i, j)`` frame pairs of L^T, both with a finite
+    pose; ``notes``: what was dropped and why.
     """
 
     n: int
+    frames: list[int]
     lr_frames: list[int]
     temporal_pairs: list[tuple[int, int]]
     notes: list[str] = field(default_factory=list)
@@ -43,7 +45,7 @@ class TTTPlan:
         if (start, stop) == (0, self.n):
             return self
         inside = range(start, stop)
-        return TTTPlan(self.n, [f for f in self.lr_frames if f in inside],
+        return TTTPlan(self.n, [f for f in self.frames if f in inside], [f for f in self.lr_frames if f in inside],
                        [(i, j) for i, j in self.temporal_pairs if i in inside and j in inside], list(self.notes))
 
 
@@ -55,16 +57,17 @@ def uses_lr_flow(cfg: TTTConfig) -> bool:
 def ttt_plan(n: int, T_wc: np.ndarray | None, cfg: TTTConfig) -> TTTPlan:
     """The flows a TTT run with ``cfg`` needs on ``n`` frames with poses ``T_wc (n, 4, 4)``
     (camera-to-world, NaN rows = no pose; may be None when L^T is off)."""
-    lr_frames = list(range(n)) if uses_lr_flow(cfg) else []
+    keys = list(range(0, n, cfg.keyframe_stride))
+    lr_frames = list(keys) if uses_lr_flow(cfg) else []
     pairs: list[tuple[int, int]] = []
     notes: list[str] = []
     if "t" in cfg.losses and T_wc is not None:
         ok = valid_pose_mask(T_wc)
-        all_pairs = make_pairs(n, cfg.pairs)
+        all_pairs = [(keys[i], keys[j]) for i, j in make_pairs(len(keys), cfg.pairs)]
         pairs = [(i, j) for i, j in all_pairs if ok[i] and ok[j]]
         if len(pairs) < len(all_pairs):
             notes.append(f"{len(all_pairs) - len(pairs)} temporal pair(s) dropped: a frame has no pose")
-    return TTTPlan(n, lr_frames, pairs, notes)
+    return TTTPlan(n, keys, lr_frames, pairs, notes)
 
 
 def step_lr(cfg: TTTConfig, step: int, total_steps: int) -> float:
