@@ -5,9 +5,11 @@ default 384x112, GT poses) and runs ``fuse`` on each in a fresh process, reading
 process's peak RSS from the kernel (``wait4``) and each stage's seconds from its record.
 TTT runs over windows (``--window``, ``--overlap``; ``--window 0``: one run over the clip)
 for ``--epochs`` (default 1: the cost per frame of TTT scales with the epochs, the shape of
-the curve does not). Prints per length the peak RSS, seconds per frame per stage, the
-temporal inconsistency at the window borders against inside the windows, and the ratios
-of the last length to the first.
+the curve does not). Prints per length the peak RSS of the per-frame stages (ingest to
+consistency, one process) and of fusion and export (a second process on the same run
+folder: their memory follows the surface seen, the TSDF grid and the mesh), seconds per
+frame per stage, the temporal inconsistency at the window borders against inside the
+windows, and the ratios of the last length to the first.
 
 ``--preset room`` (the default: a hand-held orbit in a closed room) keeps the scene's
 extent, hence the voxel grid, the same for every length, so the ratio isolates the growth
@@ -77,19 +79,29 @@ def main() -> None:
         if not (seq / "rig.yaml").exists():
             render_sequence(seq, get_preset(args.preset, frames=n, width=w, height=h, supersample=1), seed=0)
         run = work / f"run_{args.preset}_{n}_{w}x{h}_w{args.window}"
-        rss, secs = peak_rss_mib(exe + [str(seq), "-o", str(run)] + flags)
+        # two processes: the per-frame stages, then fusion and export (whose memory follows the
+        # surface the clip has seen, the TSDF grid and the mesh, not the number of frames)
+        rss_frames, secs_frames = peak_rss_mib(exe + [str(seq), "-o", str(run), "--until", "consistency"] + flags)
+        rss_fusion, secs_fusion = peak_rss_mib(exe + [str(seq), "-o", str(run)] + flags)
+        rss, secs = max(rss_frames, rss_fusion), secs_frames + secs_fusion
         stages = stage_seconds(run)
+        mesh = json.loads((run / "stages" / "fusion.json").read_text())["summary"]
         ttt = json.loads((run / "stages" / "ttt.json").read_text())["summary"]
         border = (ttt.get("border_consistency") or {}).get("ttt")
-        rows.append({"frames": n, "peak_rss_mib": rss, "wall_s": secs, "s_per_frame": secs / n,
+        rows.append({"frames": n, "peak_rss_mib": rss, "peak_rss_frame_stages_mib": rss_frames,
+                     "peak_rss_fusion_export_mib": rss_fusion, "mesh_vertices": mesh["vertices"],
+                     "wall_s": secs, "s_per_frame": secs / n,
                      "stage_s_per_frame": {k: v / n for k, v in stages.items()}, "border": border,
                      "windows": len(ttt.get("windows") or [[0, n]])})
         per = " ".join(f"{k} {v / n:.3f}" for k, v in stages.items())
         bc = f"; border/inside {border['border']:.4f}/{border['inside']:.4f} = {border['ratio']:.3f}" if border else ""
-        print(f"{n:5d} frames: peak RSS {rss:8.1f} MiB, {secs:7.1f} s ({secs / n:.3f} s/frame; {per}){bc}", flush=True)
+        print(f"{n:5d} frames: peak RSS {rss_frames:7.1f} MiB per-frame stages, {rss_fusion:7.1f} MiB fusion + export "
+              f"({mesh['vertices']} mesh vertices), {secs:7.1f} s ({secs / n:.3f} s/frame; {per}){bc}", flush=True)
     a, b = rows[0], rows[-1]
-    print(f"frames x{b['frames'] / a['frames']:.1f} -> peak RSS x{b['peak_rss_mib'] / a['peak_rss_mib']:.2f}, "
-          f"s/frame x{b['s_per_frame'] / a['s_per_frame']:.2f}")
+    print(f"frames x{b['frames'] / a['frames']:.1f} -> peak RSS of the per-frame stages "
+          f"x{b['peak_rss_frame_stages_mib'] / a['peak_rss_frame_stages_mib']:.2f}, of fusion + export "
+          f"x{b['peak_rss_fusion_export_mib'] / a['peak_rss_fusion_export_mib']:.2f} (mesh vertices "
+          f"x{b['mesh_vertices'] / max(a['mesh_vertices'], 1):.1f}), s/frame x{b['s_per_frame'] / a['s_per_frame']:.2f}")
     if args.json:
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=1))
 

@@ -227,10 +227,10 @@ def track_in_child(seq: StereoSequence, vocab_path: Path, settings: Path, log_pa
     final_path = log_path.parent / "orbslam3_final.tum"
     if final_path.exists():
         final_path.unlink()
+    progress.start("orbslam3: loading vocabulary", None)  # before the child exists: an interrupt names this stage
     child = _Child([python, "-m", "ecsv_recon.poses._orbslam3_worker", str(vocab_path), str(settings),
                     str(final_path) if refine else "", repr(float(min_frame_s))], log_path, timeout_s)
     try:
-        progress.start("orbslam3: loading vocabulary", None)
         # the official 139 MB ORBvoc.txt takes tens of seconds to parse
         ready = child.next_msg("loading the vocabulary and settings", max(timeout_s, 600.0))
         progress.end()
