@@ -154,6 +154,13 @@ def test_ray_engine_equals_the_local_one(windowed_run, tmp_path):
     try:
         out = tmp_path / "ray"
         s = run_pipeline(seq, out, load_config(None, WINDOWED), until="ttt", engine=TTTEngine("ray", cpus=1))
+        # a window that fails in its worker raises its own error in the driver, not Ray's wrapper
+        bad = tmp_path / "bad"
+        run_pipeline(seq, bad, load_config(None, WINDOWED), until="depth")
+        d0 = bad / "depth" / "initial" / "000007.npy"
+        d0.write_bytes(b"\0" * d0.stat().st_size)  # same size: the stage record still holds, the file does not
+        with pytest.raises(ValueError):  # np.load's error, raised in the worker
+            run_pipeline(seq, bad, load_config(None, WINDOWED), until="ttt", engine=TTTEngine("ray", cpus=1))
     finally:
         ray.shutdown()
     assert s.stage("ttt").summary["windows"] == [[0, 6], [3, 9], [6, 12]]

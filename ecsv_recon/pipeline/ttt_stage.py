@@ -161,9 +161,9 @@ def _run_on_ray(run: RunDir, cfg: Config, device: str, windows: list[Window], ta
         out: list[dict | None] = [None] * len(windows)
         progress.start("ttt windows (ray)", len(windows))
         pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
+        while pending:  # short waits: a Ctrl-C is seen between them
+            done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+            for ref in done:  # a task's error comes back as an instance of its own type (Ray's wrapper)
                 out[refs[ref]] = ray.get(ref)
                 progress.advance(1)
         progress.end()
