@@ -19,7 +19,7 @@ Convention
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -229,16 +229,29 @@ def sequence_temporal_inconsistency(
     ``masks``: optional ``(H, W)`` bool mask of frame ``i-1`` for its pair with ``i``, as
     ``masks[i-1]`` or ``masks(i-1)``. Pairs with a non-finite pose are skipped.
     """
-    mask_of = masks if callable(masks) else (lambda k: None if masks is None else masks.get(k))
     total, count = 0.0, 0
+    for _, m, n in consecutive_temporal_inconsistency(depths, T_wc, K, masks):
+        total += m * n
+        count += n
+    return total / count if count else float("nan")
+
+
+def consecutive_temporal_inconsistency(
+    depths: Sequence[np.ndarray],
+    T_wc: np.ndarray,
+    K: np.ndarray,
+    masks: Mapping[int, np.ndarray] | Callable[[int], np.ndarray | None] | None = None,
+) -> Iterator[tuple[int, float, int]]:
+    """``(i, mean, n_pixels)`` of :func:`temporal_inconsistency` for each consecutive pair
+    ``(i-1, i)`` with finite poses and scored pixels (arguments as
+    :func:`sequence_temporal_inconsistency`)."""
+    mask_of = masks if callable(masks) else (lambda k: None if masks is None else masks.get(k))
     for i in range(1, len(depths)):
         if not (np.all(np.isfinite(T_wc[i - 1])) and np.all(np.isfinite(T_wc[i]))):
             continue
         m, n = temporal_inconsistency(depths[i - 1], depths[i], T_wc[i - 1], T_wc[i], K, mask_of(i - 1))
         if n:
-            total += m * n
-            count += n
-    return total / count if count else float("nan")
+            yield i, m, n
 
 
 def edge_survival_map(pred: np.ndarray, gt: np.ndarray, ratio: float = 1.1, keep: float = 0.5

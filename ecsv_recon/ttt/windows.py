@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from ..errors import ConfigError
-from ..metrics.depth import temporal_inconsistency
+from ..metrics.depth import consecutive_temporal_inconsistency
 
 Window = tuple[int, int]
 
@@ -78,7 +78,7 @@ def border_pairs(windows: Sequence[Window]) -> set[int]:
 
 def border_consistency(depths: Sequence[np.ndarray], T_wc: np.ndarray, K: np.ndarray, windows: Sequence[Window],
                        masks: Callable[[int], np.ndarray | None] | None = None) -> dict[str, float]:
-    """Temporal inconsistency (:func:`ecsv_recon.metrics.depth.temporal_inconsistency`,
+    """Temporal inconsistency (:func:`ecsv_recon.metrics.depth.consecutive_temporal_inconsistency`,
     pixel-weighted over consecutive pairs) at the window borders (pairs touching an overlap)
     and inside the windows (the others), and their ratio ``border / inside``.
 
@@ -87,15 +87,10 @@ def border_consistency(depths: Sequence[np.ndarray], T_wc: np.ndarray, K: np.nda
     """
     border = border_pairs(windows)
     sums = {"border": [0.0, 0], "inside": [0.0, 0]}
-    for i in range(1, len(depths)):
-        if not (np.all(np.isfinite(T_wc[i - 1])) and np.all(np.isfinite(T_wc[i]))):
-            continue
-        m, c = temporal_inconsistency(depths[i - 1], depths[i], T_wc[i - 1], T_wc[i], K,
-                                      masks(i - 1) if masks else None)
-        if c:
-            s = sums["border" if i in border else "inside"]
-            s[0] += m * c
-            s[1] += c
+    for i, m, c in consecutive_temporal_inconsistency(depths, T_wc, K, masks):
+        s = sums["border" if i in border else "inside"]
+        s[0] += m * c
+        s[1] += c
     out = {k: (v[0] / v[1] if v[1] else float("nan")) for k, v in sums.items()}
     out["ratio"] = out["border"] / out["inside"] if out["inside"] > 0 else float("nan")
     return out
