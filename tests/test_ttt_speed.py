@@ -115,7 +115,8 @@ def test_step_budget_cuts_the_steps(short_street, tmp_path):
 
 
 def test_new_settings_validated_and_off_by_default_keep_the_key():
-    for bad in (dict(freeze="all"), dict(autocast="fp16"), dict(step_budget=-1.0)):
+    for bad in (dict(freeze="all"), dict(autocast="fp16"), dict(step_budget=-1.0), dict(row_crop=0.0),
+                dict(row_crop=1.5), dict(row_crop=0.5, freeze="features")):
         with pytest.raises(ConfigError):
             TTTConfig(**bad).validate()
     c = TTTConfig(freeze="none", autocast="none", step_budget=0.0, channels_last=False)
@@ -125,12 +126,13 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
 
     d = {f.name: getattr(c, f.name) for f in fields(TTTConfig)
          if f.name not in ("device", "threads", "freeze", "autocast", "step_budget", "channels_last", "window",
-                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride")}
+                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride", "row_crop")}
     old = hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
     assert c.key() == old
     assert TTTConfig(freeze="features", autocast="none").key() != old
     assert TTTConfig(channels_last=True, autocast="none").key() != old
     assert TTTConfig(window=16, autocast="none").key() != old
+    assert TTTConfig(row_crop=0.5, autocast="none").key() != old
     assert TTTConfig(losses=(*TTTConfig.losses, "s"), autocast="none").key() != old
 
 
@@ -155,3 +157,79 @@ def test_channels_last_is_deterministic_and_restores_the_layout(short_street, tm
     # another memory layout: other rounding (Adam amplifies it in the weights), the same training
     assert runs[0].epochs[-1]["loss"] == pytest.approx(plain.epochs[-1]["loss"], rel=0.02)
     assert runs[0].epochs[-1]["loss"] < runs[0].epochs[0]["loss"]
+
+
+def test_a_row_band_scores_its_pixels_as_the_whole_frame_does():
+    """pair_loss on rows [y0, y1) with the intrinsics moved up by y0 equals pair_loss on the whole
+    frame over the pixels of those rows whose flow target stays inside them."""
+    from ecsv_recon.ttt import losses as L
+    from ecsv_recon.ttt.step import RigTensors, StepData
+
+    g = torch.Generator().manual_seed(3)
+    H, W, y0, y1 = 40, 64, 9, 29
+    K = torch.tensor([[[50.0, 0, 31.5], [0, 50.0, 19.5], [0, 0, 1]]])
+    rig = RigTensors(K, K.clone(), torch.eye(4)[None], 50.0, 50.0, 0.5)
+    src, tgt = 4 + 4 * torch.rand(1, 1, H, W, generator=g), 4 + 4 * torch.rand(1, 1, H, W, generator=g)
+    Q = torch.eye(4)[None]
+    Q[0, :3, 3] = torch.tensor([0.05, 0.08, -0.2])  # a move with a vertical part
+    flow = 3 * torch.randn(1, H, W, 2, generator=g)
+    mask = torch.rand(1, H, W, generator=g) > 0.2
+    data = StepData(torch.zeros(1, 3, H, W), torch.zeros(1, 3, H, W), t_flow=flow, t_mask=mask, t_Q=Q, d0=src)
+    band = data.crop_rows(y0, y1)
+    assert band.row0 == y0 and band.left.shape[-2] == y1 - y0 and band.t_mask.shape == (1, y1 - y0, W)
+    Kb = rig.from_row(band.row0).K_l
+    assert torch.equal(Kb[0, 1, 2], K[0, 1, 2] - y0) and torch.equal(Kb[0, :2, :2], K[0, :2, :2])
+    cropped = L.pair_loss(band.d0, tgt[..., y0:y1, :], band.t_flow, band.t_mask, Kb, Kb, Q)
+    rows = torch.arange(H)[None, :, None]
+    target_v = rows + flow[..., 1]
+    keep = mask & (rows >= y0) & (rows < y1) & (target_v >= y0) & (target_v <= y1 - 1)
+    whole = L.pair_loss(src, tgt, flow, keep, K, K, Q)
+    assert int(cropped.n_valid) == int(whole.n_valid) > 100
+    assert torch.allclose(cropped.loss, whole.loss, rtol=1e-5)
+
+
+def test_row_crop_trains_on_bands_deterministically(short_street, tmp_path):
+    from ecsv_recon.ttt.trainer import row_bands
+
+    cfg = _cfg(row_crop=0.5, autocast="none")
+    bands = row_bands(cfg, 0, 200)
+    assert {y1 - y0 for y0, y1 in bands} == {SIZE[1] // 2}
+    assert min(y0 for y0, _ in bands) == 0 and max(y1 for _, y1 in bands) == SIZE[1]  # every row is drawn
+    assert row_bands(cfg, 0, 5) == bands[:5] and row_bands(cfg, 1, 5) != bands[:5]
+    assert row_bands(_cfg(), 0, 3) == [None] * 3
+    seq = _seq(short_street)
+    runs = [run_ttt(seq, seq.gt_poses, _net(), cfg, tmp_path / f"r{k}") for k in range(2)]
+    for k in runs[0].state_dict:
+        assert torch.equal(runs[0].state_dict[k], runs[1].state_dict[k])
+    whole = run_ttt(seq, seq.gt_poses, _net(), _cfg(autocast="none"), tmp_path / "whole")
+    assert _changed(whole.state_dict, runs[0].state_dict, "refine")
+    assert runs[0].skipped_steps == 0 and runs[0].epochs[-1]["loss"] < runs[0].epochs[0]["loss"]
+
+
+def test_parallel_halves_give_the_batched_gradient_and_are_deterministic(short_street, tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ecsv_recon.ttt.step import StepData, split_disparity, split_gradients
+
+    m = _net()
+    left, right = _pair(b=3)
+    params = list(m.parameters())
+    cfg = _cfg(autocast="none")
+    target = torch.linspace(2, 9, 3)[:, None, None, None]
+    with ThreadPoolExecutor(1) as twin:
+        halves = split_disparity(m, cfg, StepData(left, right), twin)
+        assert [h.shape[0] for h in halves] == [2, 1]
+        loss = ((torch.cat(halves) - target) ** 2).mean()
+        grads = split_gradients(loss, halves, params, twin)
+    ((m(left, right) - target) ** 2).mean().backward()
+    for p, g in zip(params, grads):  # the same sums in another order: equal to rounding
+        assert float((g - p.grad).norm()) <= 1e-5 * float(p.grad.norm()) + 1e-9
+    seq = _seq(short_street)
+    runs = [run_ttt(seq, seq.gt_poses, _net(), _cfg(parallel_halves=True, autocast="none"), tmp_path / f"r{k}")
+            for k in range(2)]
+    for k in runs[0].state_dict:
+        assert torch.equal(runs[0].state_dict[k], runs[1].state_dict[k])
+    plain = run_ttt(seq, seq.gt_poses, _net(), _cfg(autocast="none"), tmp_path / "plain")
+    assert runs[0].epochs[-1]["loss"] == pytest.approx(plain.epochs[-1]["loss"], rel=0.02)
+    with pytest.raises(ConfigError, match="parallel_halves"):
+        TTTConfig(parallel_halves=True, right_view_grad=True).validate()

@@ -131,6 +131,16 @@ class TTTConfig:
     """0: ``epochs`` full epochs. > 0: at most ``step_budget * N`` optimiser steps on ``N``
     frames (the epochs' steps in order, the last epoch cut short), so the cost per frame is
     fixed whatever ``epochs`` says; ``epochs`` still bounds it."""
+    parallel_halves: bool = False
+    """Run the step's frames through the network as two halves on two threads, forward and
+    backward (their gradients summed in a fixed order, so runs stay bit-identical for the same
+    settings): uses the second core that the background thread (data, right-view pass) leaves
+    idle. Other rounding than the one batched pass."""
+    row_crop: float = 1.0
+    """Share of the rows each step trains on: a random horizontal band of ``round(row_crop * H)``
+    full-width rows, the same band in every frame of the step (1: whole frames, the paper).
+    Rows keep the epipolar lines whole, so the stereo matching and the scale are those of the
+    whole frame, at ``row_crop`` of the cost of a step (see ``docs/depth_ttt.md``, Speed)."""
     window: int = 0
     """0: one TTT run over the whole clip. > 0: windows of this many frames, each trained
     by itself from the start weights (a task per window, so a long clip can spread over
@@ -168,6 +178,12 @@ class TTTConfig:
             raise ConfigError(f"autocast must be one of {', '.join(AUTOCAST_MODES)}, not {self.autocast!r}")
         if self.step_budget < 0 or not np.isfinite(self.step_budget):
             raise ConfigError(f"step_budget must be >= 0 (0 = epochs x steps per epoch), not {self.step_budget}")
+        if self.parallel_halves and self.right_view_grad:
+            raise ConfigError("parallel_halves needs right_view_grad=false (the right view is then a target)")
+        if not 0 < self.row_crop <= 1 or not np.isfinite(self.row_crop):
+            raise ConfigError(f"row_crop must be in (0, 1] (1 = whole frames), not {self.row_crop}")
+        if self.row_crop < 1 and self.freeze != "none":
+            raise ConfigError("row_crop < 1 needs freeze=none (the frozen parts are cached for whole frames)")
         if self.window < 0 or (self.window and self.window < 4):
             raise ConfigError(f"window must be 0 (whole clip) or at least 4 frames, not {self.window}")
         if self.window and not 0 <= 2 * self.window_overlap <= self.window:
@@ -188,7 +204,8 @@ class TTTConfig:
         d = {f.name: getattr(self, f.name) for f in fields(TTTConfig)}
         d.pop("device")
         d.pop("threads")
-        for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0), ("channels_last", False)):
+        for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0), ("channels_last", False),
+                          ("row_crop", 1.0), ("parallel_halves", False)):
             if d[name] == off:  # settings added later: off, the key of the runs before them
                 d.pop(name)
         if d["keyframe_stride"] == 1:

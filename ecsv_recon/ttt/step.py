@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -169,6 +170,17 @@ class StepData:
     d0: torch.Tensor | None = None  # (b, 1, H, W) D^0 of the own frames, metres
     edges: L.EdgeMasks | None = None
     frozen: FrozenInputs | None = None  # the frozen part's outputs of the B frames (TTTConfig.freeze)
+    row0: int = 0  # first image row of these tensors (TTTConfig.row_crop: a band of rows; H is its height)
+
+    def crop_rows(self, y0: int, y1: int) -> "StepData":
+        """The rows ``[y0, y1)`` of every map (flows and masks too; their values are unchanged:
+        pixels, with ``row0`` shifted so the intrinsics can follow, :meth:`RigTensors.from_row`)."""
+        if self.frozen is not None:
+            raise ValueError("the frozen parts' outputs are cached for whole frames: no row band")
+        band = lambda t, axis: None if t is None else t.narrow(axis, y0, y1 - y0)  # noqa: E731
+        return StepData(band(self.left, 2), band(self.right, 2), band(self.lr_flow, 1), band(self.lr_mask, 1),
+                        band(self.t_flow, 1), band(self.t_mask, 1), self.t_Q, band(self.d0, 2), None, None,
+                        self.row0 + y0)
 
 
 @dataclass
@@ -188,6 +200,14 @@ class RigTensors:
         t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)[None]  # noqa: E731
         return cls(t(rig.K_left), t(rig.K_right), t(rig.T_rl), float(rig.K_left[0, 0]), float(rig.K_right[0, 0]),
                    rig.baseline)
+
+    def from_row(self, row0: int) -> "RigTensors":
+        """The rig of the image rows from ``row0`` on (a band: the principal points move up by ``row0``)."""
+        if row0 == 0:
+            return self
+        shift = torch.eye(3, dtype=self.K_l.dtype, device=self.K_l.device)
+        shift[1, 2] = -float(row0)
+        return RigTensors(shift @ self.K_l, shift @ self.K_r, self.T_rl, self.f_l, self.f_r, self.baseline)
 
 
 def rigid_flow_agreement(d0: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, Q: torch.Tensor, rel_tol: float,
@@ -239,8 +259,11 @@ class StepLoader:
         """``Q_ji = inv(T_wc[j]) @ T_wc[i]``: camera ``i`` -> camera ``j``."""
         return torch.as_tensor(np.linalg.inv(self.T_wc[j]) @ self.T_wc[i], dtype=torch.float32, device=self.device)
 
-    def load(self, frames: list[int], group: list[tuple[int, int]], own: list[int]) -> StepData:
-        """The data of a step over ``frames`` with temporal pairs ``group`` and frame-loss frames ``own``."""
+    def load(self, frames: list[int], group: list[tuple[int, int]], own: list[int],
+             rows: tuple[int, int] | None = None) -> StepData:
+        """The data of a step over ``frames`` with temporal pairs ``group`` and frame-loss frames
+        ``own``; ``rows``: only the image rows ``[y0, y1)`` of every map (:attr:`TTTConfig.row_crop`;
+        the masks are checked on the whole frames first)."""
         cfg, dev = self.cfg, self.device
         left, right = self.frames.tensors(frames, dev)
         lr_pf: dict[int, PairFlow] = {}
@@ -276,6 +299,9 @@ class StepLoader:
                 data.t_mask &= rigid_flow_agreement(d0_src, data.t_flow, self.rig.K_l, data.t_Q, cfg.rigid_tol)
         if own and self.d0_losses:
             data.d0 = d0_step[[at[f] for f in own]]
+        if rows is not None:
+            data = data.crop_rows(*rows)
+        if data.d0 is not None:
             data.edges = L.edge_masks(data.d0, self.thr)
         return data
 
@@ -288,9 +314,53 @@ def right_view_target(model: torch.nn.Module, left: torch.Tensor, right: torch.T
         return right_disparity(model, left, right, frozen).float()
 
 
+def frame_halves(n: int) -> list[slice]:
+    """The step's ``n`` frames cut into (at most) two runs of the network, first half first."""
+    return [slice(0, n)] if n < 2 else [slice(0, (n + 1) // 2), slice((n + 1) // 2, n)]
+
+
+def split_disparity(model: torch.nn.Module, cfg: TTTConfig, data: StepData,
+                    twin: Executor) -> list[torch.Tensor]:
+    """The left disparities of the step's frames as two network runs, the second half's on
+    ``twin`` (another thread, beside this one): ``[(b1, 1, H, W), (b2, 1, H, W)]``, each with its
+    own graph, so their backward passes can run side by side too (:func:`split_gradients`)."""
+
+    def run(part: slice) -> torch.Tensor:
+        frozen = data.frozen.select(list(range(len(data.left)))[part]) if data.frozen is not None else None
+        with net_context(cfg.autocast, data.left.device):
+            return left_disparity(model, data.left[part], data.right[part], frozen).float()
+
+    halves = frame_halves(len(data.left))
+    second = twin.submit(run, halves[1]) if len(halves) > 1 else None
+    return [run(halves[0])] + ([second.result()] if second is not None else [])
+
+
+def split_gradients(loss: torch.Tensor, parts: list[torch.Tensor], params: list[torch.nn.Parameter],
+                    twin: Executor) -> list[torch.Tensor | None]:
+    """``d loss / d params`` through the network runs ``parts`` (:func:`split_disparity`): the
+    loss's gradient at each run's output, then each run's backward pass on its own thread, summed
+    in a fixed order (so the result does not depend on which thread finished first); None for a
+    parameter no run reaches."""
+    outer = torch.autograd.grad(loss, parts, allow_unused=True)
+
+    def back(k: int) -> tuple[torch.Tensor | None, ...]:
+        if outer[k] is None:
+            return (None,) * len(params)
+        return torch.autograd.grad(parts[k], params, outer[k], allow_unused=True)
+
+    second = twin.submit(back, 1) if len(parts) > 1 else None
+    grads = [back(0)] + ([second.result()] if second is not None else [])
+    out: list[torch.Tensor | None] = []
+    for per_run in zip(*grads):
+        got = [g for g in per_run if g is not None]
+        out.append(None if not got else got[0] if len(got) == 1 else got[0] + got[1])
+    return out
+
+
 def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.EdgeThresholds, data: StepData,
               frames: list[int], group: list[tuple[int, int]], own: list[int],
-              right_target: Callable[[], torch.Tensor] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+              right_target: Callable[[], torch.Tensor] | None = None,
+              disparity: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The weighted loss of one step and its parts (each the mean over the step's items).
 
     Args:
@@ -298,11 +368,17 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.Ed
         right_target: returns the right-view disparity ``(b, 1, H, W)`` of the own frames
             (a target without gradient, e.g. a background job's result), called after the
             forward pass; None: computed here, with gradient.
+        disparity: the network's left disparity ``(B, 1, H, W)`` of the step's frames, already
+            computed (e.g. :func:`split_disparity`); None: computed here.
     """
     idx = {f: k for k, f in enumerate(frames)}
     own_idx = [idx[f] for f in own]
-    with net_context(cfg.autocast, data.left.device):
-        disp = left_disparity(model, data.left, data.right, data.frozen).float()
+    rig = rig.from_row(data.row0)
+    if disparity is not None:
+        disp = disparity
+    else:
+        with net_context(cfg.autocast, data.left.device):
+            disp = left_disparity(model, data.left, data.right, data.frozen).float()
     depth = disparity_to_depth_t(disp, rig.f_l, rig.baseline, cfg.min_disparity)
     terms: dict[str, list[torch.Tensor]] = {}
     if "lr" in cfg.losses and own:

@@ -46,8 +46,8 @@ from .edges import streaming_edge_share, streaming_edge_thresholds
 from .flow import precompute_flows
 from .infer import initial_depth_batches, weights_fingerprint
 from .plan import plan_epoch, step_lr, ttt_flow_cache, ttt_plan, window_dir
-from .step import (FrozenStore, RigTensors, StepLoader, frozen_parameters, resolve_autocast, right_view_target, step_loss,
-                   supports_freeze)
+from .step import (FrozenStore, RigTensors, StepLoader, frozen_parameters, resolve_autocast, right_view_target,
+                   split_disparity, split_gradients, step_loss, supports_freeze)
 
 D0Reader = Callable[[list[int]], np.ndarray]
 """``read(frames) -> (len(frames), H, W)`` float32 D^0 maps (metres, working size)."""
@@ -127,6 +127,18 @@ def run_ttt(
                        window).run(d0, resume_tag)
     finally:
         torch.set_num_threads(previous_threads)
+
+
+def row_bands(cfg: TTTConfig, epoch: int, steps: int) -> list[tuple[int, int] | None]:
+    """The image rows ``[y0, y1)`` each of an epoch's ``steps`` trains on (:attr:`TTTConfig.row_crop`;
+    None: whole frames): bands of ``round(row_crop * H)`` rows (at least 8) starting at a
+    uniformly random row, a pure function of the seed and the epoch (so a resumed run draws the same)."""
+    H = cfg.size[1]
+    h = min(H, max(8, round(cfg.row_crop * H)))
+    if h >= H:
+        return [None] * steps
+    starts = np.random.default_rng([cfg.seed, epoch, 1]).integers(0, H - h + 1, size=steps)
+    return [(int(y0), int(y0) + h) for y0 in starts]
 
 
 def budget_plans(plans: list[list], budget: int) -> list[list]:
@@ -281,30 +293,37 @@ class _TTTRun:
         # One background thread reads the next step's data and computes the right-view targets
         # while this step's forward and backward pass run (the weights only change after both).
         prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ttt-prefetch")
+        # parallel_halves: the second half of each step's frames runs through the net on this thread
+        twin = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ttt-twin")
         try:
             for epoch in range(start_epoch, len(plans)):
-                rec = self._epoch(epoch, plans[epoch], loader, rig_t, thr, optim, prefetch, global_step, all_steps)
+                rec = self._epoch(epoch, plans[epoch], loader, rig_t, thr, optim, (prefetch, twin), global_step,
+                                  all_steps)
                 global_step += len(plans[epoch])
                 history.append(rec)
                 skipped_total += rec["skipped"]
                 ckpt.save(epoch, model, optim, history, skipped_total)
         finally:
             prefetch.shutdown(wait=True, cancel_futures=True)
+            twin.shutdown(wait=True, cancel_futures=True)
         self.progress.end()
         self.timings["train_s"] = time.perf_counter() - t_train
         return history, skipped_total, (start_epoch if resumed else None)
 
     def _epoch(self, epoch: int, plan: list, loader: StepLoader, rig_t: RigTensors, thr, optim: torch.optim.Optimizer,
-               prefetch: ThreadPoolExecutor, global_step: int, all_steps: int) -> dict:
-        """One epoch of steps ``plan`` (from :func:`plan_epoch`); returns its history record."""
+               pools: tuple[ThreadPoolExecutor, ThreadPoolExecutor], global_step: int, all_steps: int) -> dict:
+        """One epoch of steps ``plan`` (from :func:`plan_epoch`); returns its history record.
+        ``pools``: the background thread (data, right-view targets) and the twin (``parallel_halves``)."""
         cfg, model = self.cfg, self.model
+        prefetch, twin = pools
         params = [p for p in model.parameters() if p.requires_grad]
         torch.manual_seed(cfg.seed * 1000 + epoch)
         te = time.perf_counter()
         sums = {k: 0.0 for k in ("loss", *LOSS_NAMES)}
         counts = {k: 0 for k in sums}
         skipped = 0
-        nxt = prefetch.submit(loader.load, *plan[0]) if plan else None
+        bands = row_bands(cfg, epoch, len(plan))
+        nxt = prefetch.submit(loader.load, *plan[0], bands[0]) if plan else None
         for k_step, (frames, group, own) in enumerate(plan):
             data = nxt.result()
             right_job = None
@@ -314,13 +333,19 @@ class _TTTRun:
                 right_job = prefetch.submit(right_view_target, model, data.left[own_idx], data.right[own_idx],
                                             data.frozen.select(own_idx) if data.frozen is not None else None,
                                             cfg.autocast)
-            nxt = prefetch.submit(loader.load, *plan[k_step + 1]) if k_step + 1 < len(plan) else None
+            nxt = prefetch.submit(loader.load, *plan[k_step + 1], bands[k_step + 1]) if k_step + 1 < len(plan) else None
+            halves = split_disparity(model, cfg, data, twin) if cfg.parallel_halves else None
             loss, parts = step_loss(model, cfg, rig_t, thr, data, frames, group, own,
-                                    right_job.result if right_job is not None else None)
+                                    right_job.result if right_job is not None else None,
+                                    torch.cat(halves) if halves is not None else None)
             optim.zero_grad(set_to_none=True)
             ok = bool(torch.isfinite(loss)) and loss.requires_grad
-            if ok:
+            if ok and halves is not None:
+                for p, g in zip(params, split_gradients(loss, halves, params, twin)):
+                    p.grad = g
+            elif ok:
                 loss.backward()
+            if ok:
                 ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
             if ok:
                 for group_ in optim.param_groups:
