@@ -35,6 +35,8 @@ PSMNET_L1_384 = 0.0463
 def _model(args):
     from ecsv_recon.depth import SHIPPED_COMPACT, build_backbone, load_backbone
 
+    if args.backbone != "compact":  # its shipped weights, or --weights
+        return load_backbone(args.backbone, args.weights, args.device), f"{args.backbone} {args.weights or 'shipped'}"
     if args.weights or SHIPPED_COMPACT.is_file():
         return load_backbone("compact", args.weights, args.device), str(args.weights or SHIPPED_COMPACT)
     print("WARNING: no trained compact weights found; using an UNTRAINED compact net", file=sys.stderr)
@@ -209,6 +211,7 @@ def main() -> None:
     ap.add_argument("--synth-seed", type=int, default=0, help="TTT seed of the synthetic runs (pair order)")
     ap.add_argument("--synth-full-only", action="store_true", help="synthetic: only the run with all four losses")
     ap.add_argument("--weights", type=Path, default=None)
+    ap.add_argument("--backbone", default="compact", help="the network TTT fine-tunes (compact, compact-sgbm, ...)")
     ap.add_argument("--anchor-weight", type=float, default=TTTConfig.w_a, help="w_a, the weight of L^A")
     ap.add_argument("--edge-weight", type=float, default=1.0, help="w_ms = w_c for the synthetic runs")
     ap.add_argument("--device", default="cpu")

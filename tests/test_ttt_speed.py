@@ -231,5 +231,3 @@ def test_parallel_halves_give_the_batched_gradient_and_are_deterministic(short_s
         assert torch.equal(runs[0].state_dict[k], runs[1].state_dict[k])
     plain = run_ttt(seq, seq.gt_poses, _net(), _cfg(autocast="none"), tmp_path / "plain")
     assert runs[0].epochs[-1]["loss"] == pytest.approx(plain.epochs[-1]["loss"], rel=0.02)
-    with pytest.raises(ConfigError, match="parallel_halves"):
-        TTTConfig(parallel_halves=True, right_view_grad=True).validate()

@@ -70,7 +70,8 @@ class TTTConfig:
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
-    """torch CPU threads during TTT; 0: half the cores this process may use, at least 1. The
+    """torch CPU threads during TTT; 0: half the cores this process may use (a third with
+    ``parallel_halves``), at least 1. The
     loop runs a background thread (data, right-view pass) beside the main one, and at these
     image sizes a thread per core is faster than more (2-core machine: 1 thread per loop
     thread took 0.65-0.9x the time of torch's default 2). Results are bit-identical for the
@@ -122,20 +123,23 @@ class TTTConfig:
     ``torch.cuda.is_bf16_supported()``), else ``none`` (the default: on the 2-core Xeon with
     AMX-BF16 a step took 0.64x the time, KITTI photometric ratio 0.780 instead of 0.781,
     synthetic AbsRel 0.689x as before; ``docs/depth_ttt.md``, Speed)."""
-    channels_last: bool = False
+    channels_last: bool = True
     """Convolutions in the channels-last memory layout during TTT (the model is converted for
     the run and back after it). Other rounding, and a larger difference between thread
     counts (see point 8 above), but bit-identical runs for the same thread count; with bf16
-    on this CPU a forward + backward pass took 0.76x the time."""
+    on this CPU a forward + backward pass took 0.76x the time. Default since issue 14 (with
+    ``parallel_halves``; quality as before: ``docs/depth_ttt.md``, Speed)."""
     step_budget: float = 0.0
     """0: ``epochs`` full epochs. > 0: at most ``step_budget * N`` optimiser steps on ``N``
     frames (the epochs' steps in order, the last epoch cut short), so the cost per frame is
     fixed whatever ``epochs`` says; ``epochs`` still bounds it."""
-    parallel_halves: bool = False
+    parallel_halves: bool = True
     """Run the step's frames through the network as two halves on two threads, forward and
     backward (their gradients summed in a fixed order, so runs stay bit-identical for the same
     settings): uses the second core that the background thread (data, right-view pass) leaves
-    idle. Other rounding than the one batched pass."""
+    idle. Other rounding than the one batched pass. CPU only (on a GPU the batch runs as one),
+    and not with ``right_view_grad`` (the right-view pass is then part of the graph);
+    with ``threads`` 0 each of the three loop threads gets a third of the cores."""
     row_crop: float = 1.0
     """Share of the rows each step trains on: a random horizontal band of ``round(row_crop * H)``
     full-width rows, the same band in every frame of the step (1: whole frames, the paper).
@@ -178,8 +182,6 @@ class TTTConfig:
             raise ConfigError(f"autocast must be one of {', '.join(AUTOCAST_MODES)}, not {self.autocast!r}")
         if self.step_budget < 0 or not np.isfinite(self.step_budget):
             raise ConfigError(f"step_budget must be >= 0 (0 = epochs x steps per epoch), not {self.step_budget}")
-        if self.parallel_halves and self.right_view_grad:
-            raise ConfigError("parallel_halves needs right_view_grad=false (the right view is then a target)")
         if not 0 < self.row_crop <= 1 or not np.isfinite(self.row_crop):
             raise ConfigError(f"row_crop must be in (0, 1] (1 = whole frames), not {self.row_crop}")
         if self.row_crop < 1 and self.freeze != "none":

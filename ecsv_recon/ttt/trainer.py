@@ -121,7 +121,8 @@ def run_ttt(
     if cfg.autocast == "auto":  # the mode this device computes natively (the run key follows it)
         cfg = replace(cfg, autocast=resolve_autocast(cfg.autocast, torch.device(cfg.device)))
     previous_threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads or max(1, _cpu_count() // 2))
+    loop_threads = 3 if cfg.parallel_halves else 2  # this one, the background one (and the twin)
+    torch.set_num_threads(cfg.threads or max(1, _cpu_count() // loop_threads))
     try:
         return _TTTRun(seq, T_wc, model, cfg, Path(work_dir), progress or NullProgress(), flow_seq,
                        window).run(d0, resume_tag)
@@ -213,6 +214,8 @@ class _TTTRun:
         self.plan = ttt_plan(n, T_wc, cfg).within(start, stop)
         self.cache = ttt_flow_cache(work_dir, seq, cfg)
         self.ckpt_dir = work_dir / "ttt" if window is None else window_dir(work_dir, start, stop)
+        # a GPU runs one batch faster; with right_view_grad the right-view pass is in the graph too
+        self.halves = cfg.parallel_halves and self.device.type == "cpu" and not cfg.right_view_grad
 
     def run(self, d0: D0Reader | None, resume_tag: str = "") -> TTTResult:
         cfg, model = self.cfg, self.model
@@ -334,7 +337,7 @@ class _TTTRun:
                                             data.frozen.select(own_idx) if data.frozen is not None else None,
                                             cfg.autocast)
             nxt = prefetch.submit(loader.load, *plan[k_step + 1], bands[k_step + 1]) if k_step + 1 < len(plan) else None
-            halves = split_disparity(model, cfg, data, twin) if cfg.parallel_halves else None
+            halves = split_disparity(model, cfg, data, twin) if self.halves else None
             loss, parts = step_loss(model, cfg, rig_t, thr, data, frames, group, own,
                                     right_job.result if right_job is not None else None,
                                     torch.cat(halves) if halves is not None else None)
