@@ -236,3 +236,21 @@ def test_shipped_weights_not_worse_than_sgbm_on_middlebury_all(gt_pairs, shipped
     assert ours["all"]["epe"] <= ref["all"]["epe"], (ours, ref)
     assert ours["nonocc"]["epe"] <= ref["nonocc"]["epe"], (ours, ref)
     assert net.config.gate == "valid"
+
+
+@pytest.mark.parametrize("name", ["sgbm", "compact-sgbm"])
+def test_sgbm_backbones_copy_and_pickle(name):
+    """The OpenCV matcher inside is rebuilt on copy (TTT benchmarks deepcopy the start weights;
+    worker processes pickle them)."""
+    import copy
+    import pickle
+
+    from ecsv_recon.depth import load_backbone
+
+    m = load_backbone(name)
+    g = torch.Generator().manual_seed(0)
+    left = torch.rand(1, 3, 40, 96, generator=g)
+    right = torch.roll(left, -3, dims=-1)
+    want = m(left, right)
+    for other in (copy.deepcopy(m), pickle.loads(pickle.dumps(m))):
+        assert torch.equal(other(left, right), want)

@@ -32,8 +32,11 @@ class SGBMStereo(nn.Module):
         self.num_disparities = int(16 * int(np.ceil(max_disparity / 16)))
         self.max_disparity = float(self.num_disparities)
         self.block_size = int(block_size)
+        self._matcher = self._make_matcher()
+
+    def _make_matcher(self):
         b = self.block_size
-        self._matcher = cv2.StereoSGBM_create(
+        return cv2.StereoSGBM_create(
             minDisparity=0,
             numDisparities=self.num_disparities,
             blockSize=b,
@@ -46,6 +49,17 @@ class SGBMStereo(nn.Module):
             preFilterCap=63,
             mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
         )
+
+    def __getstate__(self) -> dict:
+        """Picklable (``copy.deepcopy``, worker processes): the OpenCV matcher is rebuilt, not copied."""
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
+        state = dict(state)
+        state.pop("_matcher", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        self._matcher = self._make_matcher()
 
     @torch.no_grad()
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
