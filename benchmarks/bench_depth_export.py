@@ -4,6 +4,9 @@ of two kinds (a 4:3 hand-held room, a wide street), scored at the source resolut
 and the iBims-1-style depth-boundary completeness / accuracy (px).
 
     .venv/bin/python benchmarks/bench_depth_export.py [--frames 10] [--seed 4] [--ttt-epochs 0]
+
+With ``--ttt-epochs N`` the depth before and after N epochs of TTT (default settings otherwise,
+GT poses) is scored, with the ratios that issue 13 sets targets for.
 """
 
 from __future__ import annotations
@@ -48,25 +51,38 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--seed", type=int, default=4)
     ap.add_argument("--ttt-epochs", type=int, default=0, help="0: the backbone's depth; N: after N TTT epochs")
+    ap.add_argument("--clip", choices=[v[0] for v in CLIPS.values()], action="append", default=None,
+                    help="only these clips (default: both)")
+    ap.add_argument("--work", type=Path, default=None, help="keep the clips and run folders here (default: a temp folder)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="config override key=value")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = str(args.work) if args.work else scratch
         for label, (preset, w, h) in CLIPS.items():
+            if args.clip and preset not in args.clip:
+                continue
             path = render_sequence(Path(tmp) / preset, get_preset(preset, frames=args.frames, width=w, height=h,
                                                                     supersample=1), seed=args.seed)
             run = Path(tmp) / f"{preset}_run"
             ttt = [f"ttt.epochs={args.ttt_epochs}"] if args.ttt_epochs else ["ttt.enabled=false"]
-            run_pipeline(path, run, load_config(None, ["poses.backend=gt", "export.depth=false", *ttt]), until="ttt")
+            run_pipeline(path, run, load_config(None, ["poses.backend=gt", "export.depth=false", *ttt, *args.sets]), until="ttt")
             seq = open_sequence(path)
             lo = open_sequence(run / "input").rig
-            print(f"{label}, processed at {lo.width}x{lo.height}, depth {'after TTT' if args.ttt_epochs else 'D^0'}")
-            rows = score(seq, run, "ttt" if args.ttt_epochs else "initial")
-            for name, (ar, comp, acc, secs) in rows.items():
-                print(f"  {name:16s} AbsRel {ar:.4f}  boundary completeness {comp:.2f} px  accuracy {acc:.2f} px"
-                      f"  {secs:.3f} s/frame")
-            j, b = rows["joint bilateral"], rows["bilinear"]
-            print(f"  joint bilateral / bilinear: AbsRel {j[0] / b[0]:.3f}x, completeness {j[1] / b[1]:.2f}x, "
-                  f"accuracy {j[2] / b[2]:.2f}x")
-
+            print(f"{label}, processed at {lo.width}x{lo.height}, scored at {seq.rig.width}x{seq.rig.height}")
+            kinds = {"D^0": "initial", "after TTT": "ttt"} if args.ttt_epochs else {"D^0": "initial"}
+            rows = {name: score(seq, run, kind) for name, kind in kinds.items()}
+            for name, by_method in rows.items():
+                for method, (ar, comp, acc, secs) in by_method.items():
+                    print(f"  {name:9s} {method:16s} AbsRel {ar:.4f}  boundary completeness {comp:.2f} px  "
+                          f"accuracy {acc:.2f} px  {secs:.3f} s/frame")
+                j, b = by_method["joint bilateral"], by_method["bilinear"]
+                print(f"  {name:9s} joint bilateral / bilinear: AbsRel {j[0] / b[0]:.3f}x, completeness "
+                      f"{j[1] / b[1]:.2f}x, accuracy {j[2] / b[2]:.2f}x")
+            if args.ttt_epochs:
+                a, b = rows["after TTT"]["joint bilateral"], rows["D^0"]["joint bilateral"]
+                print(f"  exported (joint bilateral), after / before TTT: AbsRel {a[0] / b[0]:.3f}x "
+                      f"(target <= 0.7x and <= 0.05), completeness {a[1] / b[1]:.3f}x (target <= 0.8x), "
+                      f"accuracy {a[2] / b[2]:.3f}x (target <= 1)")
 
 if __name__ == "__main__":
     main()
