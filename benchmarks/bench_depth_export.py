@@ -6,7 +6,8 @@ and the iBims-1-style depth-boundary completeness / accuracy (px).
     .venv/bin/python benchmarks/bench_depth_export.py [--frames 10] [--seed 4] [--ttt-epochs 0]
 
 With ``--ttt-epochs N`` the depth before and after N epochs of TTT (default settings otherwise,
-GT poses) is scored, with the ratios that issue 13 sets targets for.
+GT poses) is scored, with the ratios that issue 13 sets targets for; ``--kitti`` adds the
+shared KITTI clip (no GT depth: photometric L1 and temporal inconsistency on the source grid).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from ecsv_recon.metrics.depth import BoundaryErrorSums, DepthErrorSums
 from ecsv_recon.pipeline import run_pipeline
 from ecsv_recon.synth import get_preset, render_sequence
 
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_odom_06_f000-050"
 CLIPS = {"room 640x480 (4:3 hand-held)": ("room", 640, 480), "street 832x256 (driving)": ("street", 832, 256)}
 
 
@@ -46,6 +48,34 @@ def score(seq, run: Path, kind: str) -> dict[str, tuple[float, float, float, flo
     return out
 
 
+def kitti_part(args, tmp: Path) -> None:
+    """The shared KITTI clip (GT poses, no GT depth): photometric L1 and temporal inconsistency
+    of the depth on the source grid (joint bilateral, as the export) before and after TTT."""
+    from ecsv_recon.ttt.config import TTTConfig
+    from ecsv_recon.ttt.data import MapSequence
+    from ecsv_recon.ttt.evaluate import evaluate_depth_series
+    from ecsv_recon.ttt.plan import ttt_flow_cache
+
+    run = tmp / "kitti_run"
+    cfg = load_config(None, ["poses.backend=gt", "export.depth=false", f"ttt.epochs={args.ttt_epochs}", *args.sets])
+    run_pipeline(KITTI, run, cfg, until="ttt")
+    src = open_sequence(KITTI)
+    n, size = len(src), (src.rig.width, src.rig.height)
+    lo = open_sequence(run / "input").rig
+    cache = ttt_flow_cache(tmp / "kitti_source_flow", src, TTTConfig(size=size, flow_scale=1.0))  # L^T-style masks
+    print(f"KITTI 06, {n} frames, processed at {lo.width}x{lo.height}, scored at {size[0]}x{size[1]}, GT poses")
+    res = {}
+    for name, kind in (("D^0", "initial"), ("after TTT", "ttt")):
+        up = MapSequence(n, lambda i, k=kind: joint_bilateral_upsample(np.load(run / "depth" / k / f"{i:06d}.npy"),
+                                                                     src.frame(i).left)[0])
+        res[name] = evaluate_depth_series(src, up, size, src.gt_poses, cache)
+        print(f"  {name:9s} photometric L1 {res[name]['photometric_l1']:.4f}  "
+              f"temporal inconsistency {res[name]['temporal_inconsistency']:.4f}")
+    a, b = res["after TTT"], res["D^0"]
+    print(f"  after / before TTT: photometric L1 {a['photometric_l1'] / b['photometric_l1']:.3f}x (target <= 0.8x), "
+          f"temporal {a['temporal_inconsistency'] / b['temporal_inconsistency']:.3f}x (target < 1)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=10)
@@ -53,6 +83,7 @@ def main() -> None:
     ap.add_argument("--ttt-epochs", type=int, default=0, help="0: the backbone's depth; N: after N TTT epochs")
     ap.add_argument("--clip", choices=[v[0] for v in CLIPS.values()], action="append", default=None,
                     help="only these clips (default: both)")
+    ap.add_argument("--kitti", action="store_true", help="also the shared KITTI clip (needs --ttt-epochs)")
     ap.add_argument("--work", type=Path, default=None, help="keep the clips and run folders here (default: a temp folder)")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="config override key=value")
     args = ap.parse_args()
@@ -83,6 +114,8 @@ def main() -> None:
                 print(f"  exported (joint bilateral), after / before TTT: AbsRel {a[0] / b[0]:.3f}x "
                       f"(target <= 0.7x and <= 0.05), completeness {a[1] / b[1]:.3f}x (target <= 0.8x), "
                       f"accuracy {a[2] / b[2]:.3f}x (target <= 1)")
+        if args.kitti and args.ttt_epochs:
+            kitti_part(args, Path(tmp))
 
 if __name__ == "__main__":
     main()

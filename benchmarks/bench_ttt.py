@@ -89,7 +89,8 @@ def kitti_part(args, work: Path) -> dict:
         pr = estimate_poses(seq, "orbslam3", work_dir=work / "orbslam3")
         T_wc, pose_src = pr.T_wc, f"orbslam3 ({time.perf_counter() - t0:.0f} s)"
     model, wname = _model(args)
-    cfg = _ttt_config(args, losses=tuple(args.losses.split(",")), epochs=args.epochs, seed=args.seed)
+    cfg = _ttt_config(args, losses=tuple(args.losses.split(",")), epochs=args.epochs, seed=args.seed,
+                      w_ms=args.edge_weight, w_c=args.edge_weight)
     train_cfg = cfg
     if args.train_size:  # TTT at another size, the adapted net then run at 384x112
         from dataclasses import replace
@@ -213,7 +214,7 @@ def main() -> None:
     ap.add_argument("--weights", type=Path, default=None)
     ap.add_argument("--backbone", default="compact", help="the network TTT fine-tunes (compact, compact-sgbm, ...)")
     ap.add_argument("--anchor-weight", type=float, default=TTTConfig.w_a, help="w_a, the weight of L^A")
-    ap.add_argument("--edge-weight", type=float, default=1.0, help="w_ms = w_c for the synthetic runs")
+    ap.add_argument("--edge-weight", type=float, default=TTTConfig.w_ms, help="w_ms = w_c (both parts)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--flow-scale", type=float, default=TTTConfig.flow_scale, help="flow at this x the working size")
     ap.add_argument("--stereo-tol", type=float, default=TTTConfig.stereo_tol, help="SGBM cross-check of the LR flow (0 = off)")
