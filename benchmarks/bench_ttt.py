@@ -67,7 +67,7 @@ def _ttt_config(args, **run):
                      w_a=args.anchor_weight, contrastive=args.contrastive, freeze=args.freeze, autocast=args.autocast,
                      step_budget=args.step_budget, channels_last=args.channels_last,
                      keyframe_stride=args.keyframe_stride, row_crop=args.row_crop,
-                     parallel_halves=args.parallel_halves, **run)
+                     parallel_halves=args.parallel_halves, edge_source=args.edge_source, **run)
 
 
 def kitti_part(args, work: Path) -> dict:
@@ -117,7 +117,7 @@ def kitti_part(args, work: Path) -> dict:
         "right_view_grad": args.right_view_grad, "pairs_per_step": args.pairs_per_step,
         "freeze": args.freeze, "autocast": args.autocast, "step_budget": args.step_budget,
         "channels_last": args.channels_last, "keyframe_stride": args.keyframe_stride,
-        "row_crop": args.row_crop, "parallel_halves": args.parallel_halves,
+        "row_crop": args.row_crop, "parallel_halves": args.parallel_halves, "edge_source": args.edge_source,
         "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
         "ttt_over_inference": ttt_s / infer_s, "skipped_steps": res.skipped_steps,
         "loss_first_epoch": res.epochs[0]["loss"] if res.epochs else None,
@@ -240,6 +240,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="TTT seed of the KITTI run (pair order)")
     ap.add_argument("--parallel-halves", action=argparse.BooleanOptionalAction, default=TTTConfig.parallel_halves,
                     help="each step's frames as two network runs on two threads")
+    ap.add_argument("--edge-source", choices=("d0", "stereo"), default=TTTConfig.edge_source,
+                    help="the depth whose edges L^MS and L^C keep")
     ap.add_argument("--row-crop", type=float, default=TTTConfig.row_crop,
                     help="share of the rows each TTT step trains on (a random band; 1 = whole frames)")
     ap.add_argument("--keyframe-stride", type=int, default=TTTConfig.keyframe_stride,

@@ -119,14 +119,14 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
                 dict(row_crop=1.5), dict(row_crop=0.5, freeze="features")):
         with pytest.raises(ConfigError):
             TTTConfig(**bad).validate()
-    c = TTTConfig(freeze="none", autocast="none", step_budget=0.0, channels_last=False)
+    c = TTTConfig(freeze="none", autocast="none", step_budget=0.0, channels_last=False, parallel_halves=False)
     # the key of a run with the levers off is the key of the same settings before they existed
     import hashlib
     from dataclasses import fields
 
     d = {f.name: getattr(c, f.name) for f in fields(TTTConfig)
          if f.name not in ("device", "threads", "freeze", "autocast", "step_budget", "channels_last", "window",
-                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride", "row_crop")}
+                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride", "row_crop", "parallel_halves", "edge_source")}
     old = hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
     assert c.key() == old
     assert TTTConfig(freeze="features", autocast="none").key() != old

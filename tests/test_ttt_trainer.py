@@ -338,3 +338,33 @@ def test_key_frame_run_trains_only_key_frames(short_street, tmp_path):
     res = run_ttt(seq, seq.gt_poses, StandIn(), cfg(keyframe_stride=2, epochs=1), tmp_path)
     assert res.temporal_pairs == [(i, i + 2) for i in range(0, 10, 2)]
     assert res.epochs[0]["steps"] == 2  # 5 pairs, 3 per step
+
+
+def test_stereo_edge_depth_takes_the_matches_and_d0_elsewhere():
+    from ecsv_recon.ttt.step import stereo_edge_depth
+
+    d0 = np.full((4, 6), 7.0, np.float32)
+    flow = np.zeros((4, 6, 2), np.float32)
+    flow[..., 0] = -np.arange(1, 7, dtype=np.float32)  # disparity 1..6 px per column
+    mask = np.ones((4, 6), bool)
+    mask[0] = False
+    flow[1, 0, 0] = 0.0  # no disparity: not a usable match
+    d = stereo_edge_depth(d0, flow, mask, focal=100.0, baseline=0.3, min_disparity=0.05)
+    assert np.allclose(d[2], 30.0 / np.arange(1, 7)) and np.all(d[0] == 7.0) and d[1, 0] == 7.0
+    assert d.dtype == np.float32
+
+
+def test_stereo_edge_source_reads_the_lr_flow_and_trains(short_street, tmp_path):
+    from ecsv_recon.ttt.plan import ttt_plan
+
+    seq = open_sequence(short_street)
+    edges_only = cfg(losses=("ms", "c"), edge_source="stereo")
+    assert ttt_plan(len(seq), None, edges_only).lr_frames == list(range(len(seq)))
+    assert not ttt_plan(len(seq), None, cfg(losses=("ms", "c"))).lr_frames
+    with pytest.raises(ConfigError, match="edge_source"):
+        cfg(edge_source="image").validate()
+    runs = {src: run_ttt(seq, seq.gt_poses, StandIn(), cfg(edge_source=src), tmp_path / src) for src in ("d0", "stereo")}
+    assert runs["stereo"].skipped_steps == 0
+    # other edges: other thresholds and another result
+    assert runs["stereo"].edge_share != runs["d0"].edge_share
+    assert not torch.equal(runs["stereo"].state_dict["conv.weight"], runs["d0"].state_dict["conv.weight"])

@@ -101,6 +101,8 @@ def _stage_config(cfg: Config, name: str, grid_device: str, torch_device: str) -
         out["min_disparity"] = d["ttt"]["min_disparity"]
     if name in ("flow", "depth_export"):  # only the settings of the flow it reads
         out["ttt"] = {k: d["ttt"][k] for k in ("enabled", *FLOW_KEYS)}
+        if out["ttt"]["edge_source"] == "d0":  # added later: the key of the runs before it
+            del out["ttt"]["edge_source"]
     if name == "depth_export":
         out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy", "depth_resolution")}
     if name == "consistency":

@@ -17,11 +17,12 @@ from ..errors import ConfigError
 
 LOSS_NAMES = ("lr", "t", "ms", "c", "a", "s")
 FRAME_LOSSES = ("lr", "ms", "c", "a", "s")  # scored per frame (the others per temporal pair)
-FLOW_KEYS = ("losses", "joint_mask", "pairs", "keyframe_stride", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol",
+FLOW_KEYS = ("losses", "joint_mask", "edge_source", "pairs", "keyframe_stride", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol",
              "lr_sgbm")
 """The settings that decide which flows TTT reads and how they are computed (the flow cache's key)."""
 FREEZE_MODES = ("none", "features", "coarse")
 AUTOCAST_MODES = ("none", "bf16", "auto")
+EDGE_SOURCES = ("d0", "stereo")
 DEFAULT_SCALES: tuple[int, ...] = (1, 2, 4, 6, 8)
 """Gradient spacings ``h`` (pixels) of L^MS and L^C."""
 
@@ -96,6 +97,11 @@ class TTTConfig:
     scales: tuple[int, ...] = DEFAULT_SCALES
     edge_share: float = 0.05
     """alpha: share of pixels per scale taken as edges (global quantile of D^0's gradients)."""
+    edge_source: str = "d0"
+    """The depth whose edges L^MS and L^C keep: ``d0`` (the paper: the network's D^0) or
+    ``stereo``: the left-right flow's depth ``f B / d`` (SGBM's matches, DIS elsewhere) where
+    the flow is consistent, D^0 elsewhere; its edges are where the matches put them
+    (:func:`ecsv_recon.ttt.step.stereo_edge_depth`). L^A still holds D^0."""
     ms_alpha_floor: float = 0.02
     c_alpha_floor: float = 1.05
     contrastive: str = "hinge"
@@ -170,6 +176,8 @@ class TTTConfig:
             raise ConfigError("pairs_per_step must be >= 1")
         if not 0 < self.edge_share < 0.5:
             raise ConfigError(f"edge_share must be in (0, 0.5), not {self.edge_share}")
+        if self.edge_source not in EDGE_SOURCES:
+            raise ConfigError(f"edge_source must be one of {', '.join(EDGE_SOURCES)}, not {self.edge_source!r}")
         if self.contrastive not in ("hinge", "squared"):
             raise ConfigError(f"contrastive must be 'hinge' or 'squared', not {self.contrastive!r}")
         if self.lr_schedule not in ("constant", "cosine"):
@@ -207,7 +215,7 @@ class TTTConfig:
         d.pop("device")
         d.pop("threads")
         for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0), ("channels_last", False),
-                          ("row_crop", 1.0), ("parallel_halves", False)):
+                          ("row_crop", 1.0), ("parallel_halves", False), ("edge_source", "d0")):
             if d[name] == off:  # settings added later: off, the key of the runs before them
                 d.pop(name)
         if d["keyframe_stride"] == 1:

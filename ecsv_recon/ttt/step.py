@@ -169,6 +169,7 @@ class StepData:
     t_Q: torch.Tensor | None = None  # (2P, 4, 4) source camera -> target camera
     d0: torch.Tensor | None = None  # (b, 1, H, W) D^0 of the own frames, metres
     edges: L.EdgeMasks | None = None
+    d_edge: torch.Tensor | None = None  # (b, 1, H, W) the depth whose edges L^MS keeps; None: d0
     frozen: FrozenInputs | None = None  # the frozen part's outputs of the B frames (TTTConfig.freeze)
     row0: int = 0  # first image row of these tensors (TTTConfig.row_crop: a band of rows; H is its height)
 
@@ -179,8 +180,8 @@ class StepData:
             raise ValueError("the frozen parts' outputs are cached for whole frames: no row band")
         band = lambda t, axis: None if t is None else t.narrow(axis, y0, y1 - y0)  # noqa: E731
         return StepData(band(self.left, 2), band(self.right, 2), band(self.lr_flow, 1), band(self.lr_mask, 1),
-                        band(self.t_flow, 1), band(self.t_mask, 1), self.t_Q, band(self.d0, 2), None, None,
-                        self.row0 + y0)
+                        band(self.t_flow, 1), band(self.t_mask, 1), self.t_Q, band(self.d0, 2), None,
+                        band(self.d_edge, 2), None, self.row0 + y0)
 
 
 @dataclass
@@ -232,6 +233,16 @@ def rigid_flow_agreement(d0: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, 
     return (z > 0) & (err <= tol) & (d0[:, 0] > 0)
 
 
+def stereo_edge_depth(d0: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, focal: float, baseline: float,
+                      min_disparity: float) -> np.ndarray:
+    """The edge source of ``edge_source="stereo"``: ``(H, W)`` float32 metres, ``f B / d`` of the
+    left-right flow's disparity ``d = -flow_x`` (rectified rig, pixels) where its mask holds and
+    ``d > min_disparity``, ``d0`` elsewhere (occlusions, failed matches)."""
+    disp = -flow_lr[..., 0]
+    ok = mask_lr & (disp > min_disparity)
+    return np.where(ok, focal * baseline / np.maximum(disp, min_disparity), d0).astype(np.float32)
+
+
 class StepLoader:
     """Reads everything one step needs: its frames, the flows and masks of its pairs, D^0 of
     its frames and their edge masks (:meth:`load`). Safe to run on a background thread
@@ -244,7 +255,9 @@ class StepLoader:
         self.cfg, self.frames, self.flow_frames, self.cache = cfg, frames, flow_frames, cache
         self.read_d0, self.thr, self.T_wc, self.rig, self.device = read_d0, thresholds, T_wc, rig, device
         self.size = (cfg.size[1], cfg.size[0])  # (H, W); cfg.size resolved by the trainer
-        self.lr_masks = "lr" in cfg.losses or "a" in cfg.losses  # L^A acts where the left-right flow has no match
+        self.stereo_edges = cfg.edge_source == "stereo" and ("ms" in cfg.losses or "c" in cfg.losses)
+        # L^A acts where the left-right flow has no match; stereo edges come from that flow
+        self.lr_masks = "lr" in cfg.losses or "a" in cfg.losses or self.stereo_edges
         self.d0_losses = any(x in cfg.losses for x in ("ms", "c", "a"))  # the frame losses that read D^0
 
     def flow(self, key: str, a: int, b: int, side: str) -> PairFlow:
@@ -299,10 +312,15 @@ class StepLoader:
                 data.t_mask &= rigid_flow_agreement(d0_src, data.t_flow, self.rig.K_l, data.t_Q, cfg.rigid_tol)
         if own and self.d0_losses:
             data.d0 = d0_step[[at[f] for f in own]]
+            if self.stereo_edges:
+                rig = self.rig
+                data.d_edge = torch.from_numpy(np.stack([
+                    stereo_edge_depth(data.d0[k, 0].cpu().numpy(), lr_of(f).flow_ab, lr_of(f).mask_ab, rig.f_l,
+                                      rig.baseline, cfg.min_disparity) for k, f in enumerate(own)]))[:, None].to(dev)
         if rows is not None:
             data = data.crop_rows(*rows)
         if data.d0 is not None:
-            data.edges = L.edge_masks(data.d0, self.thr)
+            data.edges = L.edge_masks(data.d_edge if data.d_edge is not None else data.d0, self.thr)
         return data
 
 
@@ -401,7 +419,8 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.Ed
     if own and data.d0 is not None:
         d_own = depth[own_idx]
         if "ms" in cfg.losses:
-            terms["ms"] = [L.ms_gradient_loss(d_own, data.d0, data.edges)]
+            target = data.d_edge if data.d_edge is not None else data.d0
+            terms["ms"] = [L.ms_gradient_loss(d_own, target, data.edges)]
         if "c" in cfg.losses:
             terms["c"] = [L.contrastive_loss(d_own, data.edges, thr, cfg.contrastive)]
         if "a" in cfg.losses:

@@ -47,7 +47,7 @@ from .flow import precompute_flows
 from .infer import initial_depth_batches, weights_fingerprint
 from .plan import plan_epoch, step_lr, ttt_flow_cache, ttt_plan, window_dir
 from .step import (FrozenStore, RigTensors, StepLoader, frozen_parameters, resolve_autocast, right_view_target,
-                   split_disparity, split_gradients, step_loss, supports_freeze)
+                   split_disparity, split_gradients, step_loss, stereo_edge_depth, supports_freeze)
 
 D0Reader = Callable[[list[int]], np.ndarray]
 """``read(frames) -> (len(frames), H, W)`` float32 D^0 maps (metres, working size)."""
@@ -234,9 +234,10 @@ class _TTTRun:
         t0 = time.perf_counter()
         s0 = self.window.start
         read_window = lambda frames: read_d0([s0 + f for f in frames])  # noqa: E731 - the window's maps, 0-based
-        thr = streaming_edge_thresholds(read_window, len(self.window), cfg.scales, cfg.edge_share,
+        read_edges = self._stereo_edge_reader(read_window) if cfg.edge_source == "stereo" else read_window
+        thr = streaming_edge_thresholds(read_edges, len(self.window), cfg.scales, cfg.edge_share,
                                         cfg.ms_alpha_floor, cfg.c_alpha_floor)
-        edge_share = streaming_edge_share(read_window, len(self.window), thr)
+        edge_share = streaming_edge_share(read_edges, len(self.window), thr)
         self.timings["edges_s"] = time.perf_counter() - t0
         rig_t = RigTensors.of(self.rig, self.device)
         frozen = frozen_parameters(model, cfg.freeze)
@@ -267,6 +268,22 @@ class _TTTRun:
         state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         return TTTResult(history, skipped, self.timings, state, d0_maps, self.plan.temporal_pairs, edge_share,
                          resumed_from, list(self.plan.notes))
+
+    def _stereo_edge_reader(self, read_window: D0Reader) -> D0Reader:
+        """``read(frames)`` of the window's :func:`ecsv_recon.ttt.step.stereo_edge_depth` maps (the
+        edge source of ``edge_source="stereo"``), from D^0 and the cached left-right flows."""
+        W, H = self.cfg.size
+        f, b, s0 = float(self.rig.K_left[0, 0]), self.rig.baseline, self.window.start
+
+        def read(frames: list[int]) -> np.ndarray:
+            out = read_window(frames).copy()
+            for k, i in enumerate(frames):
+                pf = self.cache.load(self.cache.key_lr(s0 + i), (H, W))
+                if pf is not None:
+                    out[k] = stereo_edge_depth(out[k], pf.flow_ab, pf.mask_ab, f, b, self.cfg.min_disparity)
+            return out
+
+        return read
 
     def _initial_depth(self, d0: D0Reader | None, run_key: str) -> tuple[D0Reader, Sequence[np.ndarray]]:
         """(reader, maps) of D^0: the caller's, or the store ``work_dir/ttt/d0.npy`` (filled if stale)."""
