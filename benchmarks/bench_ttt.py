@@ -240,7 +240,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="TTT seed of the KITTI run (pair order)")
     ap.add_argument("--parallel-halves", action=argparse.BooleanOptionalAction, default=TTTConfig.parallel_halves,
                     help="each step's frames as two network runs on two threads")
-    ap.add_argument("--edge-source", choices=("d0", "stereo"), default=TTTConfig.edge_source,
+    ap.add_argument("--edge-source", choices=("d0", "stereo", "d0+stereo"), default=TTTConfig.edge_source,
                     help="the depth whose edges L^MS and L^C keep")
     ap.add_argument("--row-crop", type=float, default=TTTConfig.row_crop,
                     help="share of the rows each TTT step trains on (a random band; 1 = whole frames)")

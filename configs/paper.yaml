@@ -13,6 +13,7 @@ ttt:
   enabled: true
   losses: [lr, t, c]
   contrastive: squared
+  edge_source: d0
   lr: 4.0e-5
   epochs: 20
   pairs: consecutive

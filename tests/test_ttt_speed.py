@@ -119,7 +119,8 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
                 dict(row_crop=1.5), dict(row_crop=0.5, freeze="features")):
         with pytest.raises(ConfigError):
             TTTConfig(**bad).validate()
-    c = TTTConfig(freeze="none", autocast="none", step_budget=0.0, channels_last=False, parallel_halves=False)
+    c = TTTConfig(freeze="none", autocast="none", step_budget=0.0, channels_last=False, parallel_halves=False,
+                  edge_source="d0")
     # the key of a run with the levers off is the key of the same settings before they existed
     import hashlib
     from dataclasses import fields

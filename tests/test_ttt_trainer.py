@@ -360,11 +360,13 @@ def test_stereo_edge_source_reads_the_lr_flow_and_trains(short_street, tmp_path)
     seq = open_sequence(short_street)
     edges_only = cfg(losses=("ms", "c"), edge_source="stereo")
     assert ttt_plan(len(seq), None, edges_only).lr_frames == list(range(len(seq)))
-    assert not ttt_plan(len(seq), None, cfg(losses=("ms", "c"))).lr_frames
+    assert not ttt_plan(len(seq), None, cfg(losses=("ms", "c"), edge_source="d0")).lr_frames
     with pytest.raises(ConfigError, match="edge_source"):
         cfg(edge_source="image").validate()
-    runs = {src: run_ttt(seq, seq.gt_poses, StandIn(), cfg(edge_source=src), tmp_path / src) for src in ("d0", "stereo")}
-    assert runs["stereo"].skipped_steps == 0
-    # other edges: other thresholds and another result
-    assert runs["stereo"].edge_share != runs["d0"].edge_share
-    assert not torch.equal(runs["stereo"].state_dict["conv.weight"], runs["d0"].state_dict["conv.weight"])
+    runs = {src: run_ttt(seq, seq.gt_poses, StandIn(), cfg(edge_source=src), tmp_path / src)
+            for src in ("d0", "stereo", "d0+stereo")}
+    assert all(r.skipped_steps == 0 for r in runs.values())
+    # stereo: other edges, so other thresholds; d0+stereo: D^0's edges, another L^MS target
+    assert runs["stereo"].edge_share != runs["d0"].edge_share == runs["d0+stereo"].edge_share
+    for src in ("stereo", "d0+stereo"):
+        assert not torch.equal(runs[src].state_dict["conv.weight"], runs["d0"].state_dict["conv.weight"])

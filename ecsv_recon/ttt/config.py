@@ -17,12 +17,12 @@ from ..errors import ConfigError
 
 LOSS_NAMES = ("lr", "t", "ms", "c", "a", "s")
 FRAME_LOSSES = ("lr", "ms", "c", "a", "s")  # scored per frame (the others per temporal pair)
-FLOW_KEYS = ("losses", "joint_mask", "edge_source", "pairs", "keyframe_stride", "flow_preset", "fb_threshold", "flow_scale", "stereo_tol",
-             "lr_sgbm")
+FLOW_KEYS = ("losses", "joint_mask", "edge_source", "pairs", "keyframe_stride", "flow_preset", "fb_threshold",
+             "flow_scale", "stereo_tol", "lr_sgbm")
 """The settings that decide which flows TTT reads and how they are computed (the flow cache's key)."""
 FREEZE_MODES = ("none", "features", "coarse")
 AUTOCAST_MODES = ("none", "bf16", "auto")
-EDGE_SOURCES = ("d0", "stereo")
+EDGE_SOURCES = ("d0", "stereo", "d0+stereo")
 DEFAULT_SCALES: tuple[int, ...] = (1, 2, 4, 6, 8)
 """Gradient spacings ``h`` (pixels) of L^MS and L^C."""
 
@@ -97,11 +97,14 @@ class TTTConfig:
     scales: tuple[int, ...] = DEFAULT_SCALES
     edge_share: float = 0.05
     """alpha: share of pixels per scale taken as edges (global quantile of D^0's gradients)."""
-    edge_source: str = "d0"
-    """The depth whose edges L^MS and L^C keep: ``d0`` (the paper: the network's D^0) or
+    edge_source: str = "d0+stereo"
+    """The depth whose edges L^MS and L^C keep: ``d0`` (the paper: the network's D^0),
     ``stereo``: the left-right flow's depth ``f B / d`` (SGBM's matches, DIS elsewhere) where
     the flow is consistent, D^0 elsewhere; its edges are where the matches put them
-    (:func:`ecsv_recon.ttt.step.stereo_edge_depth`). L^A still holds D^0."""
+    (:func:`ecsv_recon.ttt.step.stereo_edge_depth`); ``d0+stereo``: D^0's edge masks (so no
+    edge is added where D^0 has none) with the stereo depth's gradients as L^MS's target (the
+    default since session 7: sharper boundaries on the synthetic clips, KITTI as before;
+    ``docs/depth_ttt.md``, Edges). L^A still holds D^0."""
     ms_alpha_floor: float = 0.02
     c_alpha_floor: float = 1.05
     contrastive: str = "hinge"

@@ -51,9 +51,9 @@ class TTTPlan:
 
 def uses_lr_flow(cfg: TTTConfig) -> bool:
     """Whether the losses of ``cfg`` read the left-right flow (L^LR, L^A, L^T's joint mask, or
-    the edge losses with ``edge_source="stereo"``)."""
+    the edge losses with stereo edges, ``edge_source`` other than ``d0``)."""
     return ("lr" in cfg.losses or "a" in cfg.losses or ("t" in cfg.losses and cfg.joint_mask)
-            or (cfg.edge_source == "stereo" and ("ms" in cfg.losses or "c" in cfg.losses)))
+            or (cfg.edge_source != "d0" and ("ms" in cfg.losses or "c" in cfg.losses)))
 
 
 def ttt_plan(n: int, T_wc: np.ndarray | None, cfg: TTTConfig) -> TTTPlan:

@@ -255,7 +255,7 @@ class StepLoader:
         self.cfg, self.frames, self.flow_frames, self.cache = cfg, frames, flow_frames, cache
         self.read_d0, self.thr, self.T_wc, self.rig, self.device = read_d0, thresholds, T_wc, rig, device
         self.size = (cfg.size[1], cfg.size[0])  # (H, W); cfg.size resolved by the trainer
-        self.stereo_edges = cfg.edge_source == "stereo" and ("ms" in cfg.losses or "c" in cfg.losses)
+        self.stereo_edges = cfg.edge_source != "d0" and ("ms" in cfg.losses or "c" in cfg.losses)
         # L^A acts where the left-right flow has no match; stereo edges come from that flow
         self.lr_masks = "lr" in cfg.losses or "a" in cfg.losses or self.stereo_edges
         self.d0_losses = any(x in cfg.losses for x in ("ms", "c", "a"))  # the frame losses that read D^0
@@ -320,7 +320,8 @@ class StepLoader:
         if rows is not None:
             data = data.crop_rows(*rows)
         if data.d0 is not None:
-            data.edges = L.edge_masks(data.d_edge if data.d_edge is not None else data.d0, self.thr)
+            masks_of = data.d_edge if data.d_edge is not None and cfg.edge_source == "stereo" else data.d0
+            data.edges = L.edge_masks(masks_of, self.thr)
         return data
 
 
