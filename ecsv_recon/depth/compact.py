@@ -95,6 +95,19 @@ def correlation_volume(fl: torch.Tensor, fr: torch.Tensor, disparities: int) -> 
     return torch.stack(vols, 1)
 
 
+def edge_weighted_gradients(field: torch.Tensor, image: torch.Tensor,
+                            gain: float = 10.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The gradients of a ``(B, 1, H, W)`` field, held down where its ``(B, 3, H, W)`` image is flat:
+    ``|d field / dx| exp(-gain |dI / dx|)`` ``(B, 1, H, W-1)`` and the same along y ``(B, 1, H-1, W)``
+    (first differences; the image gradient is the mean over its channels). The edge-aware
+    smoothness terms of TTT (L^S) and of backbone training reduce these."""
+    dx = (field[..., :, 1:] - field[..., :, :-1]).abs()
+    dy = (field[..., 1:, :] - field[..., :-1, :]).abs()
+    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
+    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
+    return dx * torch.exp(-gain * ix), dy * torch.exp(-gain * iy)
+
+
 def warp_right_to_left(right: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample ``right`` at ``x - d`` (bilinear, border padding): the right image in the left view.
 

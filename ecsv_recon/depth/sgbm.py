@@ -52,9 +52,8 @@ class SGBMStereo(nn.Module):
 
     def __getstate__(self) -> dict:
         """Picklable (``copy.deepcopy``, worker processes): the OpenCV matcher is rebuilt, not copied."""
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
-        state = dict(state)
-        state.pop("_matcher", None)
+        state = dict(self.__dict__)
+        del state["_matcher"]
         return state
 
     def __setstate__(self, state: dict) -> None:

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
 from . import save_weights
-from .compact import CompactStereoNet, warp_right_to_left
+from .compact import CompactStereoNet, edge_weighted_gradients, warp_right_to_left
 from .synthdata import StereoSample, SynthStereoSource
 
 
@@ -155,11 +155,8 @@ def edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Ten
     """Mean of ``|d field / dx| exp(-|d I / dx|) + |d field / dy| exp(-|d I / dy|)`` for a
     ``(B, 1, H, W)`` field (px) and its ``(B, 3, H, W)`` image in [0, 1] (first differences,
     image gradient = mean over channels, scaled by 10)."""
-    gx = (field[..., :, 1:] - field[..., :, :-1]).abs()
-    gy = (field[..., 1:, :] - field[..., :-1, :]).abs()
-    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
-    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
-    return (gx * torch.exp(-10.0 * ix)).mean() + (gy * torch.exp(-10.0 * iy)).mean()
+    wx, wy = edge_weighted_gradients(field, image, 10.0)
+    return wx.mean() + wy.mean()
 
 
 def supervised_loss(pred: torch.Tensor, gt: torch.Tensor, max_disparity: float) -> torch.Tensor:

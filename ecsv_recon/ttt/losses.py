@@ -35,6 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..depth.compact import edge_weighted_gradients
 from .config import DEFAULT_SCALES
 
 
@@ -379,10 +380,8 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor, edge_gain: float = 
         ``(B,)``.
     """
     d = disp / disp.mean(dim=(2, 3), keepdim=True).clamp_min(1e-6)
-    dx, dy = (d[..., :, 1:] - d[..., :, :-1]).abs(), (d[..., 1:, :] - d[..., :-1, :]).abs()
-    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
-    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
-    return (dx * torch.exp(-edge_gain * ix)).mean(dim=(1, 2, 3)) + (dy * torch.exp(-edge_gain * iy)).mean(dim=(1, 2, 3))
+    wx, wy = edge_weighted_gradients(d, image, edge_gain)
+    return wx.mean(dim=(1, 2, 3)) + wy.mean(dim=(1, 2, 3))
 
 
 def as_batch(mat: np.ndarray, b: int, device, dtype=torch.float32) -> torch.Tensor:
