@@ -22,7 +22,7 @@ from ..config import Config, dump_yaml
 from ..errors import ConfigError
 from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress
-from ..ttt.config import FLOW_KEYS
+from ..ttt.config import FLOW_KEYS, without_later_settings_off
 from . import depth_stages as DS
 from . import fusion_stages as FS
 from . import stages as S
@@ -100,9 +100,7 @@ def _stage_config(cfg: Config, name: str, grid_device: str, torch_device: str) -
     if name == "depth":  # D^0 of a learned net is f B / max(d, ttt.min_disparity)
         out["min_disparity"] = d["ttt"]["min_disparity"]
     if name in ("flow", "depth_export"):  # only the settings of the flow it reads
-        out["ttt"] = {k: d["ttt"][k] for k in ("enabled", *FLOW_KEYS)}
-        if out["ttt"]["edge_source"] == "d0":  # added later: the key of the runs before it
-            del out["ttt"]["edge_source"]
+        out["ttt"] = without_later_settings_off({k: d["ttt"][k] for k in ("enabled", *FLOW_KEYS)})
     if name == "depth_export":
         out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy", "depth_resolution")}
     if name == "consistency":

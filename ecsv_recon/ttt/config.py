@@ -23,6 +23,12 @@ FLOW_KEYS = ("losses", "joint_mask", "edge_source", "pairs", "keyframe_stride", 
 FREEZE_MODES = ("none", "features", "coarse")
 AUTOCAST_MODES = ("none", "bf16", "auto")
 EDGE_SOURCES = ("d0", "stereo", "d0+stereo")
+LATER_SETTINGS_OFF: dict[str, object] = {"freeze": "none", "autocast": "none", "step_budget": 0.0,
+                                         "channels_last": False, "row_crop": 1.0, "parallel_halves": False,
+                                         "edge_source": "d0"}
+"""Settings added after runs were first cached, each with the value that behaves as before it:
+at that value a setting is left out of the run key and the flow stage's key, so the runs
+before it keep their keys (:func:`without_later_settings_off`)."""
 DEFAULT_SCALES: tuple[int, ...] = (1, 2, 4, 6, 8)
 """Gradient spacings ``h`` (pixels) of L^MS and L^C."""
 
@@ -217,10 +223,7 @@ class TTTConfig:
         d = {f.name: getattr(self, f.name) for f in fields(TTTConfig)}
         d.pop("device")
         d.pop("threads")
-        for name, off in (("freeze", "none"), ("autocast", "none"), ("step_budget", 0.0), ("channels_last", False),
-                          ("row_crop", 1.0), ("parallel_halves", False), ("edge_source", "d0")):
-            if d[name] == off:  # settings added later: off, the key of the runs before them
-                d.pop(name)
+        d = without_later_settings_off(d)
         if d["keyframe_stride"] == 1:
             d.pop("keyframe_stride")
         if not d["window"]:
@@ -230,3 +233,8 @@ class TTTConfig:
             d.pop("w_s")
             d.pop("s_edge_gain")
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
+
+
+def without_later_settings_off(settings: dict) -> dict:
+    """``settings`` (name -> value) without the :data:`LATER_SETTINGS_OFF` that have their off value."""
+    return {k: v for k, v in settings.items() if not (k in LATER_SETTINGS_OFF and v == LATER_SETTINGS_OFF[k])}
