@@ -288,7 +288,8 @@ class StepLoader:
 
         data = StepData(left, right, frozen=self.frozen.read(frames) if self.frozen is not None else None)
         need_d0 = (bool(group) and cfg.rigid_tol > 0) or (bool(own) and self.d0_losses)
-        d0_step = torch.from_numpy(self.read_d0(frames))[:, None].to(dev) if need_d0 else None
+        d0_maps = self.read_d0(frames) if need_d0 else None  # (B, H, W) numpy
+        d0_step = torch.from_numpy(d0_maps)[:, None].to(dev) if need_d0 else None
         at = {f: k for k, f in enumerate(frames)}
         if self.lr_masks and own:
             data.lr_flow = torch.from_numpy(np.stack([lr_of(f).flow_ab for f in own])).to(dev)
@@ -315,8 +316,8 @@ class StepLoader:
             if self.stereo_edges:
                 rig = self.rig
                 data.d_edge = torch.from_numpy(np.stack([
-                    stereo_edge_depth(data.d0[k, 0].cpu().numpy(), lr_of(f).flow_ab, lr_of(f).mask_ab, rig.f_l,
-                                      rig.baseline, cfg.min_disparity) for k, f in enumerate(own)]))[:, None].to(dev)
+                    stereo_edge_depth(d0_maps[at[f]], lr_of(f).flow_ab, lr_of(f).mask_ab, rig.f_l, rig.baseline,
+                                      cfg.min_disparity) for f in own]))[:, None].to(dev)
         if rows is not None:
             data = data.crop_rows(*rows)
         if data.d0 is not None:
