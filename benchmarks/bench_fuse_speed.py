@@ -42,7 +42,7 @@ KITTI = REPO.parent / "shared" / "data" / "kitti_odom_06_f000-050"
 
 TODAY = ["ttt.freeze=none", "ttt.autocast=none", "ttt.step_budget=0", "ttt.epochs=20", "ttt.lr=1.28e-3",
          "ttt.lr_schedule=constant", "ttt.channels_last=false", "ttt.parallel_halves=false", "ttt.row_crop=1",
-         "ttt.edge_source=d0"]
+         "ttt.edge_source=d0", "ttt.memory_cache_mb=0"]
 """The TTT settings before issue 14 (the slow configuration), as overrides."""
 
 

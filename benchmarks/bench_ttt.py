@@ -67,7 +67,8 @@ def _ttt_config(args, **run):
                      w_a=args.anchor_weight, contrastive=args.contrastive, freeze=args.freeze, autocast=args.autocast,
                      step_budget=args.step_budget, channels_last=args.channels_last,
                      keyframe_stride=args.keyframe_stride, row_crop=args.row_crop,
-                     parallel_halves=args.parallel_halves, edge_source=args.edge_source, **run)
+                     parallel_halves=args.parallel_halves, edge_source=args.edge_source,
+                     memory_cache_mb=args.memory_cache_mb, **run)
 
 
 def kitti_part(args, work: Path) -> dict:
@@ -118,6 +119,7 @@ def kitti_part(args, work: Path) -> dict:
         "freeze": args.freeze, "autocast": args.autocast, "step_budget": args.step_budget,
         "channels_last": args.channels_last, "keyframe_stride": args.keyframe_stride,
         "row_crop": args.row_crop, "parallel_halves": args.parallel_halves, "edge_source": args.edge_source,
+        "memory_cache_mb": args.memory_cache_mb,
         "ttt_timings": res.timings, "inference_seconds_all_frames": infer_s,
         "ttt_over_inference": ttt_s / infer_s, "skipped_steps": res.skipped_steps,
         "loss_first_epoch": res.epochs[0]["loss"] if res.epochs else None,
@@ -244,6 +246,8 @@ def main() -> None:
                     help="the depth whose edges L^MS and L^C keep")
     ap.add_argument("--row-crop", type=float, default=TTTConfig.row_crop,
                     help="share of the rows each TTT step trains on (a random band; 1 = whole frames)")
+    ap.add_argument("--memory-cache-mb", type=int, default=TTTConfig.memory_cache_mb,
+                    help="step inputs kept in memory (MiB; 0 = read every step)")
     ap.add_argument("--keyframe-stride", type=int, default=TTTConfig.keyframe_stride,
                     help="TTT on every k-th frame, the adapted net then on all")
     ap.add_argument("--train-size", default=None, help="KITTI: TTT at this WxH, metrics of the adapted net at 384x112")

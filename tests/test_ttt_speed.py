@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 import torch
@@ -127,7 +128,7 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
 
     d = {f.name: getattr(c, f.name) for f in fields(TTTConfig)
          if f.name not in ("device", "threads", "freeze", "autocast", "step_budget", "channels_last", "window",
-                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride", "row_crop", "parallel_halves", "edge_source")}
+                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride", "row_crop", "parallel_halves", "edge_source", "memory_cache_mb")}
     old = hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
     assert c.key() == old
     assert TTTConfig(freeze="features", autocast="none").key() != old
@@ -135,6 +136,9 @@ def test_new_settings_validated_and_off_by_default_keep_the_key():
     assert TTTConfig(window=16, autocast="none").key() != old
     assert TTTConfig(row_crop=0.5, autocast="none").key() != old
     assert TTTConfig(losses=(*TTTConfig.losses, "s"), autocast="none").key() != old
+    assert replace(c, memory_cache_mb=0).key() == c.key()  # the same results: the same run
+    with pytest.raises(ConfigError, match="memory_cache_mb"):
+        TTTConfig(memory_cache_mb=-1).validate()
 
 
 def test_autocast_auto_resolves_to_a_mode_this_cpu_has():
@@ -232,3 +236,41 @@ def test_parallel_halves_give_the_batched_gradient_and_are_deterministic(short_s
         assert torch.equal(runs[0].state_dict[k], runs[1].state_dict[k])
     plain = run_ttt(seq, seq.gt_poses, _net(), _cfg(autocast="none"), tmp_path / "plain")
     assert runs[0].epochs[-1]["loss"] == pytest.approx(plain.epochs[-1]["loss"], rel=0.02)
+
+
+def test_memory_cache_keeps_what_fits_and_drops_the_least_recently_used():
+    import numpy as np
+
+    from ecsv_recon.ttt.data import MemoryCache
+
+    made = []
+
+    def make(k, n=100):
+        made.append(k)
+        return (np.zeros(n, np.uint8), np.ones(n, np.uint8))  # 2n bytes
+
+    mem = MemoryCache(500)
+    for k in ("a", "b", "a"):
+        mem.get(k, lambda k=k: make(k))
+    assert made == ["a", "b"] and mem.bytes == 400 and (mem.hits, mem.misses) == (1, 2)
+    mem.get("c", lambda: make("c"))  # 600 bytes: "b" is the least recently used
+    assert mem.bytes == 400
+    mem.get("a", lambda: make("a"))
+    mem.get("b", lambda: make("b"))
+    assert made == ["a", "b", "c", "b"]
+    mem.get("big", lambda: make("big", 300))  # larger than the budget: returned, not kept
+    assert mem.bytes <= 500 and "big" not in [k for k in mem._items]
+    nothing = MemoryCache(0)
+    nothing.get("a", lambda: make("z"))
+    nothing.get("a", lambda: make("z"))
+    assert made.count("z") == 2 and nothing.bytes == 0
+
+
+def test_step_inputs_in_memory_give_the_same_run(short_street, tmp_path):
+    seq = _seq(short_street)
+    cfgs = {"off": _cfg(memory_cache_mb=0, epochs=3), "tight": _cfg(memory_cache_mb=1, epochs=3),
+            "default": _cfg(epochs=3)}
+    runs = {k: run_ttt(seq, seq.gt_poses, _net(), c, tmp_path / k) for k, c in cfgs.items()}
+    for name in ("tight", "default"):
+        for k in runs["off"].state_dict:
+            assert torch.equal(runs["off"].state_dict[k], runs[name].state_dict[k]), (name, k)

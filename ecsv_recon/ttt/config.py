@@ -83,6 +83,11 @@ class TTTConfig:
     image sizes a thread per core is faster than more (2-core machine: 1 thread per loop
     thread took 0.65-0.9x the time of torch's default 2). Results are bit-identical for the
     same count only; the previous count is restored afterwards."""
+    memory_cache_mb: int = 1024
+    """Step inputs kept in memory once read (working-size frames, decoded flows, the temporal
+    masks after the joint and rigid checks, the stereo edge depth), so later epochs do not
+    read, decode and check them again; the oldest are dropped beyond this many MiB (0: read
+    every step). The same values either way: not part of the run key."""
     flow_preset: str = "medium"
     fb_threshold: float = 1.0
     flow_scale: float = 2.0
@@ -179,6 +184,8 @@ class TTTConfig:
             raise ConfigError("rigid_tol and stereo_tol must be >= 0 (0 = check off)")
         if self.threads < 0:
             raise ConfigError(f"threads must be >= 0 (0 = half the cores), not {self.threads}")
+        if self.memory_cache_mb < 0:
+            raise ConfigError(f"memory_cache_mb must be >= 0 (0 = off), not {self.memory_cache_mb}")
         if self.keyframe_stride < 1:
             raise ConfigError(f"keyframe_stride must be >= 1, not {self.keyframe_stride}")
         if self.pairs_per_step < 1:
@@ -221,8 +228,8 @@ class TTTConfig:
     def key(self) -> str:
         """Hash of the settings that change the result (not the device or the thread count)."""
         d = {f.name: getattr(self, f.name) for f in fields(TTTConfig)}
-        d.pop("device")
-        d.pop("threads")
+        for same_result in ("device", "threads", "memory_cache_mb"):
+            d.pop(same_result)
         d = without_later_settings_off(d)
         if d["keyframe_stride"] == 1:
             d.pop("keyframe_stride")

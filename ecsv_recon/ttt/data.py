@@ -85,8 +85,52 @@ class FrameReader:
 
     def tensors(self, frames: list[int], device) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, 3, H, W)`` float tensors in [0, 1] (left, right) of ``frames``."""
-        ps = [self.pair(i) for i in frames]
-        return images_to_tensor(np.stack([p[0] for p in ps]), device), images_to_tensor(np.stack([p[1] for p in ps]), device)
+        return pairs_to_tensors([self.pair(i) for i in frames], device)
+
+
+def pairs_to_tensors(pairs: list[tuple[np.ndarray, np.ndarray]], device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(left, right)`` ``(B, 3, H, W)`` float tensors in [0, 1] of ``B`` uint8 RGB image pairs."""
+    return (images_to_tensor(np.stack([p[0] for p in pairs]), device),
+            images_to_tensor(np.stack([p[1] for p in pairs]), device))
+
+
+def _nbytes(value: object) -> int:
+    """Bytes of the numpy arrays in ``value`` (an array, a tuple or list of them, or an object
+    whose attributes hold them)."""
+    if isinstance(value, np.ndarray):
+        return value.nbytes
+    if isinstance(value, (tuple, list)):
+        return sum(_nbytes(v) for v in value)
+    return sum(v.nbytes for v in vars(value).values() if isinstance(v, np.ndarray)) if hasattr(value, "__dict__") else 0
+
+
+class MemoryCache:
+    """Values made once and kept by key, the least recently used dropped beyond ``budget_bytes``
+    (counted by the bytes of their numpy arrays; 0: nothing is kept). One thread at a time."""
+
+    def __init__(self, budget_bytes: int) -> None:
+        self.budget = max(0, int(budget_bytes))
+        self._items: OrderedDict[object, tuple[object, int]] = OrderedDict()
+        self.bytes = 0
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: object, make: Callable[[], object]) -> object:
+        """The value of ``key``, made by ``make()`` (and kept, if it fits) when not held."""
+        if key in self._items:
+            self._items.move_to_end(key)
+            self.hits += 1
+            return self._items[key][0]
+        self.misses += 1
+        value = make()
+        size = _nbytes(value)
+        if 0 < size <= self.budget:
+            self._items[key] = (value, size)
+            self.bytes += size
+            while self.bytes > self.budget:
+                _, (_, dropped) = self._items.popitem(last=False)
+                self.bytes -= dropped
+        return value
 
 
 class DepthStore:

@@ -25,7 +25,7 @@ from ..depth import right_view_disparity
 from ..rig import StereoRig
 from . import losses as L
 from .config import LOSS_NAMES, TTTConfig
-from .data import DepthStore, FrameReader
+from .data import DepthStore, FrameReader, MemoryCache, pairs_to_tensors
 from .flow import FlowCache, PairFlow
 from .infer import D0_BATCH, disparity_to_depth_t
 
@@ -246,7 +246,9 @@ def stereo_edge_depth(d0: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, 
 class StepLoader:
     """Reads everything one step needs: its frames, the flows and masks of its pairs, D^0 of
     its frames and their edge masks (:meth:`load`). Safe to run on a background thread
-    (it only reads files and the frozen D^0)."""
+    (it only reads files and the frozen D^0), one load at a time. What does not change during
+    TTT (the working-size frames, the decoded flows, the temporal masks after the joint and
+    rigid checks, the stereo edge depth) is kept in :attr:`memory` (``cfg.memory_cache_mb``)."""
 
     def __init__(self, cfg: TTTConfig, frames: FrameReader, flow_frames: FrameReader, cache: FlowCache,
                  read_d0: Callable[[list[int]], np.ndarray], thresholds: L.EdgeThresholds, T_wc: np.ndarray | None,
@@ -259,38 +261,54 @@ class StepLoader:
         # L^A acts where the left-right flow has no match; stereo edges come from that flow
         self.lr_masks = "lr" in cfg.losses or "a" in cfg.losses or self.stereo_edges
         self.d0_losses = any(x in cfg.losses for x in ("ms", "c", "a"))  # the frame losses that read D^0
+        self.memory = MemoryCache(cfg.memory_cache_mb << 20)
 
     def flow(self, key: str, a: int, b: int, side: str) -> PairFlow:
         """One cached pair (recomputed if its file turned out unreadable)."""
-        pf = self.cache.load(key, self.size)
-        if pf is None:
-            fa, fb = self.flow_frames.pair(a), self.flow_frames.pair(b)
-            pf = self.cache.put(key, fa[0], fb[1] if side == "lr" else fb[0])
-        return pf
+
+        def read() -> PairFlow:
+            pf = self.cache.load(key, self.size)
+            if pf is None:
+                fa, fb = self.flow_frames.pair(a), self.flow_frames.pair(b)
+                pf = self.cache.put(key, fa[0], fb[1] if side == "lr" else fb[0])
+            return pf
+
+        return self.memory.get(("flow", key), read)
 
     def q_tensor(self, i: int, j: int) -> torch.Tensor:
         """``Q_ji = inv(T_wc[j]) @ T_wc[i]``: camera ``i`` -> camera ``j``."""
         return torch.as_tensor(np.linalg.inv(self.T_wc[j]) @ self.T_wc[i], dtype=torch.float32, device=self.device)
+
+    def temporal_masks(self, i: int, j: int, pf: PairFlow) -> np.ndarray:
+        """``(2, H, W)`` bool: where L^T scores the pair ``(i, j)`` in each direction, ``i -> j``
+        then ``j -> i``: the flow's forward-backward check, joint with the left-right masks
+        (``joint_mask``) and the rigid-flow check against D^0 (``rigid_tol``)."""
+        cfg = self.cfg
+        m_ij, m_ji = pf.mask_ab, pf.mask_ba
+        if cfg.joint_mask:
+            m_ij = m_ij & self.flow(self.cache.key_lr(i), i, i, "lr").mask_ab
+            m_ji = m_ji & self.flow(self.cache.key_lr(j), j, j, "lr").mask_ab
+        masks = np.stack([m_ij, m_ji])
+        if cfg.rigid_tol > 0:
+            d0 = torch.from_numpy(self.read_d0([i, j]))[:, None].to(self.device)
+            flows = torch.from_numpy(np.stack([pf.flow_ab, pf.flow_ba])).to(self.device)
+            Q = torch.stack([self.q_tensor(i, j), self.q_tensor(j, i)])
+            masks &= rigid_flow_agreement(d0, flows, self.rig.K_l, Q, cfg.rigid_tol).cpu().numpy()
+        return masks
 
     def load(self, frames: list[int], group: list[tuple[int, int]], own: list[int],
              rows: tuple[int, int] | None = None) -> StepData:
         """The data of a step over ``frames`` with temporal pairs ``group`` and frame-loss frames
         ``own``; ``rows``: only the image rows ``[y0, y1)`` of every map (:attr:`TTTConfig.row_crop`;
         the masks are checked on the whole frames first)."""
-        cfg, dev = self.cfg, self.device
-        left, right = self.frames.tensors(frames, dev)
-        lr_pf: dict[int, PairFlow] = {}
+        cfg, dev, memory = self.cfg, self.device, self.memory
+        left, right = pairs_to_tensors([memory.get(("frame", i), lambda i=i: self.frames.pair(i)) for i in frames],
+                                       dev)
 
         def lr_of(f: int) -> PairFlow:
-            if f not in lr_pf:
-                lr_pf[f] = self.flow(self.cache.key_lr(f), f, f, "lr")
-            return lr_pf[f]
+            return self.flow(self.cache.key_lr(f), f, f, "lr")
 
         data = StepData(left, right, frozen=self.frozen.read(frames) if self.frozen is not None else None)
-        need_d0 = (bool(group) and cfg.rigid_tol > 0) or (bool(own) and self.d0_losses)
-        d0_maps = self.read_d0(frames) if need_d0 else None  # (B, H, W) numpy
-        d0_step = torch.from_numpy(d0_maps)[:, None].to(dev) if need_d0 else None
-        at = {f: k for k, f in enumerate(frames)}
         if self.lr_masks and own:
             data.lr_flow = torch.from_numpy(np.stack([lr_of(f).flow_ab for f in own])).to(dev)
             data.lr_mask = torch.from_numpy(np.stack([lr_of(f).mask_ab for f in own])).to(dev)
@@ -298,26 +316,20 @@ class StepLoader:
             fls, mks, Qs = [], [], []
             for i, j in group:
                 pf = self.flow(self.cache.key_t(i, j), i, j, "t")
-                m_ij, m_ji = pf.mask_ab, pf.mask_ba
-                if cfg.joint_mask:
-                    m_ij = m_ij & lr_of(i).mask_ab
-                    m_ji = m_ji & lr_of(j).mask_ab
                 fls += [pf.flow_ab, pf.flow_ba]
-                mks += [m_ij, m_ji]
+                mks.append(memory.get(("t-masks", i, j), lambda i=i, j=j, pf=pf: self.temporal_masks(i, j, pf)))
                 Qs += [self.q_tensor(i, j), self.q_tensor(j, i)]
             data.t_flow = torch.from_numpy(np.stack(fls)).to(dev)
-            data.t_mask = torch.from_numpy(np.stack(mks)).to(dev)
+            data.t_mask = torch.from_numpy(np.concatenate(mks)).to(dev)
             data.t_Q = torch.stack(Qs)
-            if cfg.rigid_tol > 0:
-                d0_src = d0_step[[at[a] for i, j in group for a in (i, j)]]
-                data.t_mask &= rigid_flow_agreement(d0_src, data.t_flow, self.rig.K_l, data.t_Q, cfg.rigid_tol)
         if own and self.d0_losses:
-            data.d0 = d0_step[[at[f] for f in own]]
+            d0_maps = self.read_d0(own)  # (b, H, W) numpy
+            data.d0 = torch.from_numpy(d0_maps)[:, None].to(dev)
             if self.stereo_edges:
                 rig = self.rig
-                data.d_edge = torch.from_numpy(np.stack([
-                    stereo_edge_depth(d0_maps[at[f]], lr_of(f).flow_ab, lr_of(f).mask_ab, rig.f_l, rig.baseline,
-                                      cfg.min_disparity) for f in own]))[:, None].to(dev)
+                data.d_edge = torch.from_numpy(np.stack([memory.get(("edge-depth", f), lambda k=k, f=f: stereo_edge_depth(
+                    d0_maps[k], lr_of(f).flow_ab, lr_of(f).mask_ab, rig.f_l, rig.baseline, cfg.min_disparity))
+                    for k, f in enumerate(own)]))[:, None].to(dev)
         if rows is not None:
             data = data.crop_rows(*rows)
         if data.d0 is not None:
