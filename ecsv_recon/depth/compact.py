@@ -40,7 +40,7 @@ def _conv(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1, a
     pad = dilation * (k - 1) // 2
     layers: list[nn.Module] = [nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation)]
     if act:
-        layers.append(nn.LeakyReLU(0.1, inplace=False))
+        layers.append(nn.LeakyReLU(0.1, inplace=True))
     return nn.Sequential(*layers)
 
 
@@ -71,28 +71,35 @@ class FeatureNet(nn.Module):
         return self.net(x)
 
 
-def correlation_volume(fl: torch.Tensor, fr: torch.Tensor, disparities: int) -> torch.Tensor:
+def correlation_volume(fl: torch.Tensor, fr: torch.Tensor, disparities: int, block: int = 128) -> torch.Tensor:
     """Cosine correlation ``C[b, d, y, x] = <fl[:, :, y, x], fr[:, :, y, x - d]>``.
+
+    Each image row is one batched matrix product of the left features of ``block`` columns
+    against the right features they can match (``block + disparities - 1`` columns), and the
+    ``disparities`` diagonals are gathered from it: a few large operations instead of one small
+    product per candidate (the same values to rounding; memory ``B h block (block + disparities)``).
 
     Args:
         fl, fr: ``(B, C, h, w)`` left / right features.
         disparities: number of candidates ``d = 0 .. disparities - 1``.
     Returns:
-        ``(B, disparities, h, w)``; 0 where ``x - d < 0``.
+        ``(B, disparities, h, w)`` (in the channels-last memory layout); 0 where ``x - d < 0``.
     """
     fl = F.normalize(fl, dim=1)
     fr = F.normalize(fr, dim=1)
-    w = fl.shape[-1]
-    vols = []
-    for d in range(disparities):
-        if d == 0:
-            vols.append((fl * fr).sum(1))
-        elif d < w:
-            c = (fl[..., d:] * fr[..., : w - d]).sum(1)
-            vols.append(F.pad(c, (d, 0)))
-        else:
-            vols.append(fl.new_zeros(fl.shape[0], *fl.shape[2:]))
-    return torch.stack(vols, 1)
+    b, c, h, w = fl.shape
+    rows_l = fl.permute(0, 2, 3, 1).reshape(b * h, w, c)  # (B h, w, C)
+    rows_r = fr.permute(0, 2, 1, 3).reshape(b * h, c, w)  # (B h, C, w)
+    cand = torch.arange(disparities, device=fl.device)
+    parts = []
+    for x0 in range(0, w, block):
+        x1 = min(x0 + block, w)
+        r0 = max(0, x0 - disparities + 1)  # the first right column a left column of the block can match
+        dots = torch.bmm(rows_l[:, x0:x1], rows_r[:, :, r0:x1])  # (B h, x1 - x0, x1 - r0)
+        xr = torch.arange(x0, x1, device=fl.device)[:, None] - cand[None, :]  # (x1 - x0, D): x - d
+        vals = dots.gather(2, (xr - r0).clamp(min=0)[None].expand(b * h, -1, -1))
+        parts.append(vals * (xr >= 0).to(vals.dtype))
+    return torch.cat(parts, 1).view(b, h, w, disparities).permute(0, 3, 1, 2)
 
 
 def edge_weighted_gradients(field: torch.Tensor, image: torch.Tensor,
