@@ -274,3 +274,52 @@ def test_step_inputs_in_memory_give_the_same_run(short_street, tmp_path):
     for name in ("tight", "default"):
         for k in runs["off"].state_dict:
             assert torch.equal(runs["off"].state_dict[k], runs[name].state_dict[k]), (name, k)
+
+
+def test_the_split_loss_gives_the_loss_and_gradient_of_one_pass():
+    """split_step_loss (temporal terms here, frame terms on the twin) against step_loss and one
+    backward pass: the same loss and parts, the gradient at each network run to rounding."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ecsv_recon.ttt import losses as L
+    from ecsv_recon.ttt.step import RigTensors, StepData, split_step_loss, step_loss
+
+    g = torch.Generator().manual_seed(5)
+    H, W = 32, 48
+    K = torch.tensor([[[40.0, 0, 23.5], [0, 40.0, 15.5], [0, 0, 1]]])
+    T_rl = torch.eye(4)[None]
+    T_rl[0, 0, 3] = -0.5
+    rig = RigTensors(K, K.clone(), T_rl, 40.0, 40.0, 0.5)
+    d0 = 4 + 4 * torch.rand(2, 1, H, W, generator=g)
+    Q = torch.eye(4).repeat(2, 1, 1)
+    Q[0, :3, 3], Q[1, :3, 3] = torch.tensor([0.05, 0.0, -0.2]), torch.tensor([-0.05, 0.0, 0.2])
+    thr = L.edge_thresholds(d0)
+    data = StepData(torch.rand(2, 3, H, W, generator=g), torch.rand(2, 3, H, W, generator=g),
+                    lr_flow=-5 * torch.rand(2, H, W, 2, generator=g), lr_mask=torch.rand(2, H, W, generator=g) > 0.2,
+                    t_flow=2 * torch.randn(2, H, W, 2, generator=g), t_mask=torch.rand(2, H, W, generator=g) > 0.2,
+                    t_Q=Q, d0=d0, edges=L.edge_masks(d0, thr))
+    target = 4 + 4 * torch.rand(2, 1, H, W, generator=g)
+    cfg = TTTConfig(size=(W, H))
+    halves = [(8 + torch.rand(1, 1, H, W, generator=g)).requires_grad_() for _ in range(2)]
+    args = (None, cfg, rig, thr, data, [3, 4], [(3, 4)], [3, 4], lambda: target)
+    loss, parts = step_loss(*args, torch.cat(halves))
+    outer = torch.autograd.grad(loss, halves)
+    with ThreadPoolExecutor(1) as twin:
+        s_loss, s_parts, s_outer = split_step_loss(*args, halves, twin)
+    assert set(parts) == set(s_parts) == set(cfg.losses)
+    assert s_loss.item() == pytest.approx(loss.item(), rel=1e-6)
+    for k in parts:
+        assert s_parts[k].item() == pytest.approx(parts[k].item(), rel=1e-6)
+    for a, b in zip(outer, s_outer):
+        assert float(a.abs().sum()) > 0 and torch.allclose(a, b, rtol=1e-5, atol=1e-9)
+
+
+def test_torch_threads_sets_and_restores_the_count():
+    from ecsv_recon.ttt.infer import torch_threads
+
+    before = torch.get_num_threads()
+    with torch_threads(1):
+        assert torch.get_num_threads() == 1
+    with torch_threads(0):
+        assert torch.get_num_threads() == before
+    assert torch.get_num_threads() == before

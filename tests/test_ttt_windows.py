@@ -126,7 +126,7 @@ def test_frames_of_one_window_equal_that_window_trained_alone(windowed_run, tmp_
     from ecsv_recon.pipeline.artifacts import depth_path
     from ecsv_recon.pipeline.depth_stages import load_model, ttt_inputs
     from ecsv_recon.pipeline.rundir import RunDir
-    from ecsv_recon.ttt.infer import infer_depth
+    from ecsv_recon.ttt.infer import infer_depth, torch_threads
     from ecsv_recon.ttt.trainer import run_ttt
 
     _, run, _ = windowed_run
@@ -140,7 +140,8 @@ def test_frames_of_one_window_equal_that_window_trained_alone(windowed_run, tmp_
     res = run_ttt(seq, T, model, tcfg, copy, flow_seq=flow_seq, d0=d0, window=(0, 6))
     assert len(res.epochs) == 1 and res.temporal_pairs == [(i, i + 1) for i in range(5)]
     assert res.timings["flow_cache_hits"] == 6 + 5  # the flow stage's cache, read, not recomputed
-    alone = [d for d, _ in infer_depth(model, seq, tcfg.size, seq.rig, "cpu", tcfg.min_disparity)]
+    with torch_threads(tcfg.threads):  # the stage's thread count (the net's last bits depend on it)
+        alone = [d for d, _ in infer_depth(model, seq, tcfg.size, seq.rig, "cpu", tcfg.min_disparity)]
     for i in range(3):
         np.testing.assert_array_equal(np.load(run / "depth" / "ttt" / f"{i:06d}.npy"), alone[i])
 

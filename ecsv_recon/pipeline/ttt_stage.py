@@ -69,12 +69,14 @@ def _train(run: RunDir, cfg: Config, device: str, progress: Progress, resume_tag
 
 
 def _infer(model, seq, tcfg, device: str, frames: range) -> Iterator[tuple[int, np.ndarray]]:
-    """``(frame, depth)`` of ``frames`` with the adapted ``model`` (metres, working size)."""
-    from ..ttt.infer import infer_depth
+    """``(frame, depth)`` of ``frames`` with the adapted ``model`` (metres, working size), on
+    ``tcfg.threads`` torch threads where set (so every engine gives the same bits)."""
+    from ..ttt.infer import infer_depth, torch_threads
 
     sub = seq if len(frames) == len(seq) else subset_sequence(seq, list(frames))
-    for i, (d, _disp) in zip(frames, infer_depth(model, sub, tcfg.size, seq.rig, device, tcfg.min_disparity)):
-        yield i, d
+    with torch_threads(tcfg.threads):
+        for i, (d, _disp) in zip(frames, infer_depth(model, sub, tcfg.size, seq.rig, device, tcfg.min_disparity)):
+            yield i, d
 
 
 def _save_weights(path: Path, state: dict) -> Path:

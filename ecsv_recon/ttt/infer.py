@@ -8,6 +8,7 @@ focal length, ``B`` the baseline.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from collections.abc import Iterator
 
@@ -22,6 +23,20 @@ from .flow import resize_image
 
 D0_BATCH = 4
 """Frames per forward pass of :func:`initial_depth_batches` (results depend on it in the last bits)."""
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's CPU threads set to ``n`` inside the block (0: left as they are), restored after.
+    The compact net's results depend on the thread count in the last bits (its correlation
+    volume is a matrix product), so a run that fixes the count gives the same bits anywhere."""
+    previous = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def disparity_to_depth_t(disp: torch.Tensor, focal: float, baseline: float, min_disp: float) -> torch.Tensor:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -367,13 +367,14 @@ def split_disparity(model: torch.nn.Module, cfg: TTTConfig, data: StepData,
     return [run(halves[0])] + ([second.result()] if second is not None else [])
 
 
-def split_gradients(loss: torch.Tensor, parts: list[torch.Tensor], params: list[torch.nn.Parameter],
-                    twin: Executor) -> list[torch.Tensor | None]:
+def split_gradients(loss: torch.Tensor | None, parts: list[torch.Tensor], params: list[torch.nn.Parameter],
+                    twin: Executor, outer: list[torch.Tensor | None] | None = None) -> list[torch.Tensor | None]:
     """``d loss / d params`` through the network runs ``parts`` (:func:`split_disparity`): the
-    loss's gradient at each run's output, then each run's backward pass on its own thread, summed
-    in a fixed order (so the result does not depend on which thread finished first); None for a
-    parameter no run reaches."""
-    outer = torch.autograd.grad(loss, parts, allow_unused=True)
+    loss's gradient at each run's output (or ``outer``, already computed: :func:`split_step_loss`),
+    then each run's backward pass on its own thread, summed in a fixed order (so the result does
+    not depend on which thread finished first); None for a parameter no run reaches."""
+    if outer is None:
+        outer = torch.autograd.grad(loss, parts, allow_unused=True)
 
     def back(k: int) -> tuple[torch.Tensor | None, ...]:
         if outer[k] is None:
@@ -389,10 +390,51 @@ def split_gradients(loss: torch.Tensor, parts: list[torch.Tensor], params: list[
     return out
 
 
+TEMPORAL_TERMS = frozenset({"t"})
+"""The loss terms of a step's temporal pairs; the others are its frames' (:func:`split_step_loss`)."""
+
+
+def split_step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.EdgeThresholds, data: StepData,
+                    frames: list[int], group: list[tuple[int, int]], own: list[int],
+                    right_target: Callable[[], torch.Tensor] | None, parts: list[torch.Tensor],
+                    twin: Executor) -> tuple[torch.Tensor, dict[str, torch.Tensor], list[torch.Tensor | None]]:
+    """:func:`step_loss` of the network runs ``parts`` (:func:`split_disparity`) and its gradient
+    at each run's output, the temporal terms on this thread and the frame terms on ``twin``,
+    side by side (each thread its own graph from ``parts`` on); their gradients are summed in a
+    fixed order, the loss and its parts are those of :func:`step_loss`. Returns ``(loss, loss
+    parts, [d loss / d part])`` for :func:`split_gradients`."""
+
+    def terms(only: frozenset[str]) -> tuple[dict[str, torch.Tensor], tuple[torch.Tensor | None, ...]]:
+        loss, got = step_loss(model, cfg, rig, thr, data, frames, group, own, right_target, torch.cat(parts), only)
+        grads = (torch.autograd.grad(loss, parts, allow_unused=True) if loss.requires_grad
+                 else (None,) * len(parts))
+        return got, grads
+
+    frame_terms = frozenset(cfg.losses) - TEMPORAL_TERMS
+    second = twin.submit(terms, frame_terms)
+    got_t, grad_t = terms(TEMPORAL_TERMS) if group else ({}, (None,) * len(parts))
+    got_f, grad_f = second.result()
+    got = {**got_t, **got_f}
+    weights = loss_weights(cfg)
+    loss = parts[0].new_zeros(())
+    for k in LOSS_NAMES:  # the sum of step_loss, in its order
+        if k in got:
+            loss = loss + weights[k] * got[k].detach()
+    outer = [None if a is None and b is None else a if b is None else b if a is None else a + b
+             for a, b in zip(grad_t, grad_f)]
+    return loss, {k: got[k] for k in LOSS_NAMES if k in got}, outer
+
+
+def loss_weights(cfg: TTTConfig) -> dict[str, float]:
+    """The weight of each loss term in a step's sum."""
+    return {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a, "s": cfg.w_s}
+
+
 def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.EdgeThresholds, data: StepData,
               frames: list[int], group: list[tuple[int, int]], own: list[int],
               right_target: Callable[[], torch.Tensor] | None = None,
-              disparity: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+              disparity: torch.Tensor | None = None,
+              only: frozenset[str] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The weighted loss of one step and its parts (each the mean over the step's items).
 
     Args:
@@ -402,7 +444,10 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.Ed
             forward pass; None: computed here, with gradient.
         disparity: the network's left disparity ``(B, 1, H, W)`` of the step's frames, already
             computed (e.g. :func:`split_disparity`); None: computed here.
+        only: just these of ``cfg.losses`` (the others are left out of the sum and the parts).
     """
+    if only is not None:
+        cfg = replace(cfg, losses=tuple(x for x in cfg.losses if x in only))
     idx = {f: k for k, f in enumerate(frames)}
     own_idx = [idx[f] for f in own]
     rig = rig.from_row(data.row0)
@@ -424,7 +469,7 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.Ed
         b = len(own)
         terms["lr"] = [L.pair_loss(depth[own_idx], depth_r, data.lr_flow, data.lr_mask, rig.K_l.expand(b, 3, 3),
                                    rig.K_r.expand(b, 3, 3), rig.T_rl.expand(b, 4, 4), cfg.lam).loss]
-    if group:
+    if group and "t" in cfg.losses:
         src = [idx[a] for i, j in group for a in (i, j)]
         tgt = [idx[c] for i, j in group for c in (j, i)]
         b = len(src)
@@ -441,7 +486,7 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.Ed
             terms["a"] = [L.anchor_loss(d_own, data.d0, ~data.lr_mask, rig.f_l)]
     if own and "s" in cfg.losses:
         terms["s"] = [L.smoothness_loss(disp[own_idx], data.left[own_idx], cfg.s_edge_gain)]
-    weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a, "s": cfg.w_s}
+    weights = loss_weights(cfg)
     loss = depth.new_zeros(())
     parts: dict[str, torch.Tensor] = {}
     for k in LOSS_NAMES:  # the order of the original sum (float addition order), L^S last

@@ -44,10 +44,10 @@ from .config import LOSS_NAMES, TTTConfig
 from .data import DepthStore, FrameReader, MapSequence, check_poses
 from .edges import streaming_edge_share, streaming_edge_thresholds
 from .flow import precompute_flows
-from .infer import initial_depth_batches, weights_fingerprint
+from .infer import initial_depth_batches, torch_threads, weights_fingerprint
 from .plan import plan_epoch, step_lr, ttt_flow_cache, ttt_plan, window_dir
 from .step import (FrozenStore, RigTensors, StepLoader, frozen_parameters, resolve_autocast, right_view_target,
-                   split_disparity, split_gradients, step_loss, stereo_edge_depth, supports_freeze)
+                   split_disparity, split_gradients, split_step_loss, step_loss, stereo_edge_depth, supports_freeze)
 
 D0Reader = Callable[[list[int]], np.ndarray]
 """``read(frames) -> (len(frames), H, W)`` float32 D^0 maps (metres, working size)."""
@@ -120,14 +120,10 @@ def run_ttt(
     cfg = config.at_size_of(seq).validate()
     if cfg.autocast == "auto":  # the mode this device computes natively (the run key follows it)
         cfg = replace(cfg, autocast=resolve_autocast(cfg.autocast, torch.device(cfg.device)))
-    previous_threads = torch.get_num_threads()
     loop_threads = 3 if cfg.parallel_halves else 2  # this one, the background one (and the twin)
-    torch.set_num_threads(cfg.threads or max(1, _cpu_count() // loop_threads))
-    try:
+    with torch_threads(cfg.threads or max(1, _cpu_count() // loop_threads)):
         return _TTTRun(seq, T_wc, model, cfg, Path(work_dir), progress or NullProgress(), flow_seq,
                        window).run(d0, resume_tag)
-    finally:
-        torch.set_num_threads(previous_threads)
 
 
 def row_bands(cfg: TTTConfig, epoch: int, steps: int) -> list[tuple[int, int] | None]:
@@ -354,17 +350,21 @@ class _TTTRun:
                                             data.frozen.select(own_idx) if data.frozen is not None else None,
                                             cfg.autocast)
             nxt = prefetch.submit(loader.load, *plan[k_step + 1], bands[k_step + 1]) if k_step + 1 < len(plan) else None
-            halves = split_disparity(model, cfg, data, twin) if self.halves else None
-            loss, parts = step_loss(model, cfg, rig_t, thr, data, frames, group, own,
-                                    right_job.result if right_job is not None else None,
-                                    torch.cat(halves) if halves is not None else None)
+            right = right_job.result if right_job is not None else None
             optim.zero_grad(set_to_none=True)
-            ok = bool(torch.isfinite(loss)) and loss.requires_grad
-            if ok and halves is not None:
-                for p, g in zip(params, split_gradients(loss, halves, params, twin)):
-                    p.grad = g
-            elif ok:
-                loss.backward()
+            if self.halves:  # forward, loss and backward each on two threads
+                halves = split_disparity(model, cfg, data, twin)
+                loss, parts, outer = split_step_loss(model, cfg, rig_t, thr, data, frames, group, own, right,
+                                                     halves, twin)
+                ok = bool(torch.isfinite(loss)) and any(g is not None for g in outer)
+                if ok:
+                    for p, g in zip(params, split_gradients(None, halves, params, twin, outer)):
+                        p.grad = g
+            else:
+                loss, parts = step_loss(model, cfg, rig_t, thr, data, frames, group, own, right)
+                ok = bool(torch.isfinite(loss)) and loss.requires_grad
+                if ok:
+                    loss.backward()
             if ok:
                 ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
             if ok:
