@@ -109,6 +109,26 @@ def test_correlation_peaks_at_true_shift():
     assert (c[0, 5, :, :5] == 0).all()
 
 
+@pytest.mark.parametrize("shape, disparities, block", [((2, 8, 3, 40), 12, 128), ((1, 4, 2, 50), 12, 16),
+                                                     ((1, 4, 2, 9), 16, 4)])
+def test_correlation_equals_its_formula_in_blocks_and_past_the_width(shape, disparities, block):
+    """The batched product per block of columns against the formula, candidate by candidate
+    (float64), values and gradients: one block, several, and more candidates than columns."""
+    g = torch.Generator().manual_seed(4)
+    fl, fr = (torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True) for _ in range(2))
+    nl, nr = torch.nn.functional.normalize(fl, dim=1), torch.nn.functional.normalize(fr, dim=1)
+    w = shape[-1]
+    ref = torch.zeros(shape[0], disparities, *shape[2:], dtype=torch.float64)
+    for d in range(min(disparities, w)):
+        ref[:, d, :, d:] = (nl[..., d:] * nr[..., : w - d]).sum(1)
+    got = correlation_volume(fl, fr, disparities, block)
+    assert got.shape == ref.shape and torch.allclose(got, ref, atol=1e-12)
+    weights = torch.randn(ref.shape, generator=g, dtype=torch.float64)
+    g_ref = torch.autograd.grad((ref * weights).sum(), (fl, fr))
+    g_got = torch.autograd.grad((got * weights).sum(), (fl, fr))
+    assert all(torch.allclose(a, b, atol=1e-12) for a, b in zip(g_ref, g_got))
+
+
 def test_warp_with_constant_disparity_recovers_left():
     g = torch.Generator().manual_seed(3)
     right = torch.rand(1, 3, 6, 30, generator=g)
