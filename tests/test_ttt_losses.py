@@ -235,3 +235,54 @@ def test_smoothness_is_zero_on_flat_depth_and_cheaper_at_image_edges():
     # 5 / 8.75 where the image is flat (weighed 1); 8 rows of 15 column steps each
     assert smoothness_loss(at_edge, img).item() == pytest.approx(8 * (5 / 7.5) * np.exp(-10.0) / 120, rel=1e-5)
     assert smoothness_loss(off_edge, img).item() == pytest.approx(8 * (5 / 8.75) / 120, rel=1e-5)
+
+
+def _pair_loss_by_autograd(depth_s, depth_t, flow, mask, K_s, K_t, T_ts):
+    """The formula of :func:`pair_loss` in plain autograd operations (the reference of its
+    written-out gradient)."""
+    b, _, h, w = depth_s.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=depth_s.dtype), torch.arange(w, dtype=depth_s.dtype), indexing="ij")
+    x = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, h * w, 3)
+    pts = (x @ torch.linalg.inv(K_s).transpose(1, 2)) * depth_s.reshape(b, h * w, 1)
+    pts_t = pts @ T_ts[:, :3, :3].transpose(1, 2) + T_ts[:, None, :3, 3]
+    z = pts_t[..., 2].reshape(b, h, w)
+    p = ((pts_t @ K_t.transpose(1, 2))[..., :2] / pts_t[..., 2:]).reshape(b, h, w, 2)
+    f = torch.stack([u, v], -1)[None] + flow
+    grid = torch.stack([2 * f[..., 0] / (w - 1) - 1, 2 * f[..., 1] / (h - 1) - 1], -1)
+    zt = torch.nn.functional.grid_sample(depth_t, grid, align_corners=True, padding_mode="border")[:, 0]
+    inside = (f[..., 0] >= 0) & (f[..., 0] <= w - 1) & (f[..., 1] >= 0) & (f[..., 1] <= h - 1)
+    valid = (mask & inside & (z > 1e-6) & (zt > 1e-6)).to(depth_s.dtype)
+    n = valid.sum((1, 2)).clamp(min=1)
+    spatial = torch.sqrt(((p - f) ** 2).sum(-1) + 1e-30)
+    disp = K_s[:, 0, 0, None, None] * (1 / z - 1 / zt).abs()
+    return (spatial * valid).sum((1, 2)) / n, (disp * valid).sum((1, 2)) / n
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_pair_loss_gradient_equals_autograd_of_its_formula(dtype):
+    """The written-out gradient of the spatial and disparity terms, on a rotated rig with
+    different intrinsics, two samples weighed differently: autograd's of the same formula
+    (float64: to 1e-10; float32: to its rounding)."""
+    g = torch.Generator().manual_seed(3)
+    b, h, w = 2, 20, 36
+    K_s = torch.tensor([[60.0, 0, 17.5], [0, 61.0, 9.5], [0, 0, 1]], dtype=dtype).expand(b, 3, 3)
+    K_t = torch.tensor([[63.0, 0, 19.0], [0, 62.0, 9.0], [0, 0, 1]], dtype=dtype).expand(b, 3, 3)
+    R, _ = cv2.Rodrigues(np.array([0.01, 0.03, -0.02]))
+    T_ts = torch.as_tensor(make_pose(R, [-0.3, 0.02, 0.05]), dtype=dtype).expand(b, 4, 4)
+    d_s = (2 + 8 * torch.rand(b, 1, h, w, generator=g, dtype=dtype)).requires_grad_()
+    d_t = (2 + 8 * torch.rand(b, 1, h, w, generator=g, dtype=dtype)).requires_grad_()
+    flow = torch.stack([-6 + 2 * torch.randn(b, h, w, generator=g, dtype=dtype),
+                        torch.randn(b, h, w, generator=g, dtype=dtype)], -1)
+    mask = torch.rand(b, h, w, generator=g) < 0.8
+    weights_sp, weights_dp = torch.tensor([1.0, 0.3], dtype=dtype), torch.tensor([0.1, 2.0], dtype=dtype)
+
+    got = L.pair_loss(d_s, d_t, flow, mask, K_s, K_t, T_ts)
+    ref_sp, ref_dp = _pair_loss_by_autograd(d_s, d_t, flow, mask, K_s, K_t, T_ts)
+    tol = 1e-10 if dtype == torch.float64 else 2e-5
+    assert torch.allclose(got.spatial, ref_sp, rtol=tol) and torch.allclose(got.disparity, ref_dp, rtol=tol)
+    grads = torch.autograd.grad((weights_sp * got.spatial + weights_dp * got.disparity).sum(), [d_s, d_t])
+    refs = torch.autograd.grad((weights_sp * ref_sp + weights_dp * ref_dp).sum(), [d_s, d_t])
+    for a, r in zip(grads, refs):
+        assert a.abs().sum() > 0
+        err = (a - r).abs().max() / r.abs().max()
+        assert err < (1e-10 if dtype == torch.float64 else 2e-3), float(err)

@@ -54,6 +54,39 @@ def pixel_grid(h: int, w: int, device=None, dtype=torch.float32) -> torch.Tensor
     return torch.stack([u, v], dim=-1)
 
 
+def ray_maps(K_s: torch.Tensor, K_t: torch.Tensor, T_ts: torch.Tensor, h: int, w: int,
+             dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    """What a source depth map's reprojection is linear in, per source pixel ``x = [u, v, 1]``.
+
+    With ``R, t = T_ts`` and ``r(x) = R K_s^-1 x``, the target camera sees the point of depth
+    ``D`` at ``(U, V, Z) = D * a(x) + c``, ``a(x) = [(K_t r(x))_0, (K_t r(x))_1, r(x)_2]``,
+    ``c = [(K_t t)_0, (K_t t)_1, t_2]``, and its pixel is ``(U / Z, V / Z)``.
+
+    Args:
+        K_s, K_t: ``(B, 3, 3)``; ``T_ts``: ``(B, 4, 4)`` target-from-source.
+
+    Returns:
+        ``a`` ``(B, 3, H, W)`` and ``c`` ``(B, 3)``, in ``dtype``.
+    """
+    R, t = T_ts[:, :3, :3].to(dtype), T_ts[:, :3, 3].to(dtype)
+    r = R @ torch.linalg.inv(K_s.to(dtype))
+    Kt = K_t.to(dtype)
+    M = torch.cat([Kt[:, :2] @ r, r[:, 2:3]], dim=1)  # (B, 3, 3): rows of a(x) against x
+    c = torch.cat([(Kt[:, :2] @ t[..., None])[..., 0], t[:, 2:3]], dim=1)
+    u = torch.arange(w, dtype=dtype, device=K_s.device).reshape(1, 1, 1, w)
+    v = torch.arange(h, dtype=dtype, device=K_s.device).reshape(1, 1, h, 1)
+    a = M[..., 0, None, None] * u + M[..., 1, None, None] * v + M[..., 2, None, None]
+    return a, c
+
+
+def _project(depth: torch.Tensor, a: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(u, v, Z)`` of :func:`ray_maps` for a depth map ``(B, H, W)``, each ``(B, H, W)``; ``u = U / Z``
+    with ``|Z| < 1e-6`` replaced by 1e-6."""
+    U, V, Z = (torch.addcmul(c[:, k, None, None], depth, a[:, k]) for k in range(3))
+    z_safe = torch.where(Z.abs() > 1e-6, Z, torch.full_like(Z, 1e-6))
+    return U / z_safe, V / z_safe, Z
+
+
 def reproject(depth: torch.Tensor, K_s: torch.Tensor, K_t: torch.Tensor, T_ts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth-reprojected pixels of a source depth map in a target camera.
 
@@ -67,18 +100,9 @@ def reproject(depth: torch.Tensor, K_s: torch.Tensor, K_t: torch.Tensor, T_ts: t
         z-depth. Where ``z <= 0`` the pixel is meaningless (callers mask it).
     """
     _check(depth, "depth", 4, 1)
-    b, _, h, w = depth.shape
-    grid = pixel_grid(h, w, depth.device, depth.dtype)
-    ones = torch.ones_like(grid[..., :1])
-    x = torch.cat([grid, ones], dim=-1).reshape(1, h * w, 3)  # (1, HW, 3)
-    rays = x @ torch.linalg.inv(K_s).transpose(1, 2)  # (B, HW, 3)
-    pts = rays * depth.reshape(b, h * w, 1)
-    pts_t = pts @ T_ts[:, :3, :3].transpose(1, 2) + T_ts[:, None, :3, 3]
-    z = pts_t[..., 2]
-    uvw = pts_t @ K_t.transpose(1, 2)
-    z_safe = torch.where(z.abs() > 1e-6, z, torch.full_like(z, 1e-6))
-    p = uvw[..., :2] / z_safe[..., None]
-    return p.reshape(b, h, w, 2), z.reshape(b, h, w)
+    a, c = ray_maps(K_s, K_t, T_ts, *depth.shape[-2:], depth.dtype)
+    u, v, z = _project(depth[:, 0], a, c)
+    return torch.stack([u, v], dim=-1), z
 
 
 def sample_bilinear(img: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -109,6 +133,50 @@ class PairTerms:
     n_valid: torch.Tensor
 
 
+class _PairCore(torch.autograd.Function):
+    """The spatial and disparity terms of :func:`pair_loss` with their gradient written out
+    (about half the time of autograd's many small steps; the same values, the gradient to
+    float32 rounding of autograd's: ``tests/test_ttt_losses.py``).
+
+    Inputs: ``depth_s`` ``(B, H, W)``, ``zt`` ``(B, H, W)`` the target depth at the flow-displaced
+    pixels, ``a``, ``c`` of :func:`ray_maps`, the flow-displaced pixels ``fu``, ``fv`` ``(B, H, W)``,
+    ``mask`` ``(B, H, W)`` bool, ``focal`` ``(B,)``. Returns per sample the mean spatial term, the
+    mean disparity term and the count of valid pixels (each ``(B,)``).
+    """
+
+    @staticmethod
+    def forward(ctx, depth_s, zt, a, c, fu, fv, mask, focal):
+        pu, pv, Z = _project(depth_s, a, c)
+        valid = mask & (Z > 1e-6) & (zt > 1e-6) & torch.isfinite(pu) & torch.isfinite(pv)
+        validf = valid.to(depth_s.dtype)
+        n = validf.sum(dim=(1, 2))
+        eu = torch.where(valid, pu - fu, 0.0)
+        ev = torch.where(valid, pv - fv, 0.0)
+        spatial = torch.sqrt(eu * eu + ev * ev)
+        inv_z = torch.where(valid, Z, 1.0).reciprocal()
+        inv_zt = torch.where(valid, zt, 1.0).reciprocal()
+        diff = inv_z - inv_zt
+        denom = n.clamp(min=1.0)
+        sp = (spatial * validf).sum(dim=(1, 2)) / denom
+        dp = (focal[:, None, None] * diff.abs() * validf).sum(dim=(1, 2)) / denom
+        ctx.save_for_backward(a, pu, pv, eu, ev, spatial, inv_z, inv_zt, diff, validf, denom, focal)
+        ctx.mark_non_differentiable(n)
+        return sp, dp, n
+
+    @staticmethod
+    def backward(ctx, g_sp, g_dp, _g_n):
+        a, pu, pv, eu, ev, spatial, inv_z, inv_zt, diff, validf, denom, focal = ctx.saved_tensors
+        au, av, az = a.unbind(1)
+        w_sp = (g_sp / denom)[:, None, None] * validf
+        w_dp = (g_dp * focal / denom)[:, None, None] * validf * diff.sign()
+        # d(u, v)/dD = (a_uv - (u, v) a_z) / Z; the norm's gradient is 0 where it is 0 (as autograd's)
+        moving = spatial > 0
+        d_spatial = (eu * (au - pu * az) + ev * (av - pv * az)) * inv_z / torch.where(moving, spatial, 1.0)
+        g_depth = w_sp * torch.where(moving, d_spatial, 0.0) - w_dp * az * inv_z * inv_z
+        g_zt = w_dp * inv_zt * inv_zt
+        return g_depth, g_zt, None, None, None, None, None, None
+
+
 def pair_loss(
     depth_s: torch.Tensor,
     depth_t: torch.Tensor,
@@ -132,24 +200,16 @@ def pair_loss(
         :class:`PairTerms`; ``loss = mean_valid(spatial + lam * disparity)`` (0 where no
         pixel is valid).
     """
+    _check(depth_s, "depth_s", 4, 1)
     _check(flow, "flow", 4)
     _check(mask, "mask", 3)
-    b, _, h, w = depth_s.shape
-    p, z = reproject(depth_s, K_s, K_t, T_ts)
-    f = pixel_grid(h, w, depth_s.device, depth_s.dtype)[None] + flow
+    h, w = depth_s.shape[-2:]
+    with torch.no_grad():
+        a, c = ray_maps(K_s, K_t, T_ts, h, w, depth_s.dtype)
+        f = pixel_grid(h, w, depth_s.device, depth_s.dtype)[None] + flow
     zt, inside = sample_bilinear(depth_t, f)
-    zt = zt[:, 0]
-    valid = mask & inside & (z > 1e-6) & (zt > 1e-6) & torch.isfinite(p).all(-1)
-    validf = valid.to(depth_s.dtype)
-    n = validf.sum(dim=(1, 2))
-    spatial = torch.linalg.norm(torch.where(valid[..., None], p - f, torch.zeros_like(p)), dim=-1)
-    z_safe = torch.where(valid, z, torch.ones_like(z))
-    zt_safe = torch.where(valid, zt, torch.ones_like(zt))
-    focal = K_s[:, 0, 0].reshape(b, 1, 1)
-    disp = focal * (1.0 / z_safe - 1.0 / zt_safe).abs()
-    denom = n.clamp(min=1.0)
-    sp = (spatial * validf).sum(dim=(1, 2)) / denom
-    dp = (disp * validf).sum(dim=(1, 2)) / denom
+    focal = K_s[:, 0, 0].to(depth_s.dtype)
+    sp, dp, n = _PairCore.apply(depth_s[:, 0], zt[:, 0], a, c, f[..., 0], f[..., 1], mask & inside, focal)
     return PairTerms(sp + lam * dp, sp, dp, n)
 
 
@@ -241,28 +301,21 @@ def _quantile(x: torch.Tensor, q: float, g: torch.Generator) -> torch.Tensor:
 
 @dataclass
 class EdgeMasks:
-    """Edge masks of one or more frames from ``D^0`` (bool, per scale).
+    """Edge masks of one or more frames from ``D^0`` (bool, per scale), and where their pixels
+    are in the flattened ``(B, 1, H, W)`` map (:func:`edge_masks`).
 
     ``ms[h]``: ``(B, 1, H-h, W-h)``; ``cx[h]``, ``cy[h]``: same shape, per component.
+    ``ms_pixels``: ``(batch, index)`` of every L^MS pixel of every scale, ``(n,)`` and ``(3, n)``
+    (the pixel, its neighbour ``h`` to the right, ``h`` below). ``c_pixels``: ``(batch, index,
+    alpha)`` of every L^C pixel of every scale and direction, ``(m,)``, ``(2, m)`` (the pixel and
+    its neighbour) and ``(m,)`` (its scale's threshold).
     """
 
     ms: dict[int, torch.Tensor]
     cx: dict[int, torch.Tensor]
     cy: dict[int, torch.Tensor]
-
-    def select(self, idx: list[int]) -> "EdgeMasks":
-        return EdgeMasks(
-            {h: m[idx] for h, m in self.ms.items()},
-            {h: m[idx] for h, m in self.cx.items()},
-            {h: m[idx] for h, m in self.cy.items()},
-        )
-
-    def to(self, device) -> "EdgeMasks":
-        return EdgeMasks(
-            {h: m.to(device) for h, m in self.ms.items()},
-            {h: m.to(device) for h, m in self.cx.items()},
-            {h: m.to(device) for h, m in self.cy.items()},
-        )
+    ms_pixels: tuple[torch.Tensor, torch.Tensor]
+    c_pixels: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
     def share(self) -> dict[int, tuple[float, float]]:
         """Selected share of pixels per scale: ``(L^MS mask, L^C mask x-or-y)``."""
@@ -272,9 +325,21 @@ class EdgeMasks:
         }
 
 
+def _flat_pixels(m: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(batch, index)`` of the set pixels of ``m`` ``(B, 1, H-h, W-h)`` in a flattened ``(B, 1, H, W)`` map."""
+    b, _, y, x = m.nonzero(as_tuple=True)
+    return b, (b * H + y) * W + x
+
+
 def edge_masks(d0: torch.Tensor, thr: EdgeThresholds) -> EdgeMasks:
-    """Edge masks of ``d0`` ``(B, 1, H, W)`` with thresholds ``thr`` (paper Eq. edgemask on D^0)."""
+    """Edge masks of ``d0`` ``(B, 1, H, W)`` with thresholds ``thr`` (paper Eq. edgemask on D^0).
+
+    The edge losses gather only these pixels (a few percent), all scales at once, which keeps
+    their forward and backward passes small; the gathering plan is made here, beside the step
+    (:class:`StepLoader` runs on a background thread)."""
     ms, cx, cy = {}, {}, {}
+    H, W = d0.shape[-2:]
+    ms_b, ms_i, c_b, c_i, c_alpha = [], [], [], [], []
     with torch.no_grad():
         for h in thr.scales:
             gx, gy = si_gradient(d0, h)
@@ -282,19 +347,16 @@ def edge_masks(d0: torch.Tensor, thr: EdgeThresholds) -> EdgeMasks:
             rx, ry = ratio_gradient(d0, h)
             cx[h] = rx >= thr.c[h]
             cy[h] = ry >= thr.c[h]
-    return EdgeMasks(ms, cx, cy)
-
-
-def _masked_neighbours(d: torch.Tensor, m: torch.Tensor, h: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The pixels of ``d`` ``(B, 1, H, W)`` where ``m`` ``(B, 1, H-h, W-h)`` is set, with their
-    neighbours ``h`` to the right and ``h`` below: ``(batch index, centre, right, below)``, each
-    ``(n,)``. Gathering only the edge pixels (a few percent) keeps the forward and backward
-    pass of the edge losses small."""
-    _, _, H, W = d.shape
-    b, _, y, x = m.nonzero(as_tuple=True)
-    centre = (b * H + y) * W + x
-    flat = d.reshape(-1)
-    return b, flat[centre], flat[centre + h], flat[centre + h * W]
+            b, i = _flat_pixels(ms[h], H, W)
+            ms_b.append(b)
+            ms_i.append(torch.stack([i, i + h, i + h * W]))
+            for m, step in ((cx[h], h), (cy[h], h * W)):
+                b, i = _flat_pixels(m, H, W)
+                c_b.append(b)
+                c_i.append(torch.stack([i, i + step]))
+                c_alpha.append(torch.full(b.shape, thr.c[h], dtype=d0.dtype, device=d0.device))
+    return EdgeMasks(ms, cx, cy, (torch.cat(ms_b), torch.cat(ms_i, 1)),
+                     (torch.cat(c_b), torch.cat(c_i, 1), torch.cat(c_alpha)))
 
 
 def _per_sample_sum(values: torch.Tensor, batch: torch.Tensor, b: int) -> torch.Tensor:
@@ -311,16 +373,13 @@ def ms_gradient_loss(d: torch.Tensor, d0: torch.Tensor, masks: EdgeMasks) -> tor
         the resolution; it is a constant factor.
     """
     b, _, H, W = d.shape
-    total = d.new_zeros(b)
-    for h, m in masks.ms.items():
-        bi, c, rx, dy = _masked_neighbours(d, m, h)
-        with torch.no_grad():
-            _, c0, rx0, dy0 = _masked_neighbours(d0, m, h)
-            g0x, g0y = _si_step(rx0, c0), _si_step(dy0, c0)
-        gx, gy = _si_step(rx, c), _si_step(dy, c)
-        diff = torch.sqrt((gx - g0x) ** 2 + (gy - g0y) ** 2 + 1e-12)
-        total = total + _per_sample_sum(diff, bi, b) / (H * W)
-    return total
+    batch, index = masks.ms_pixels
+    with torch.no_grad():
+        c0, rx0, dy0 = d0.reshape(-1)[index]
+        g0x, g0y = _si_step(rx0, c0), _si_step(dy0, c0)
+    c, rx, dy = d.reshape(-1)[index]
+    diff = torch.sqrt((_si_step(rx, c) - g0x) ** 2 + (_si_step(dy, c) - g0y) ** 2 + 1e-12)
+    return _per_sample_sum(diff, batch, b) / (H * W)
 
 
 def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, thr: EdgeThresholds, mode: str = "hinge") -> torch.Tensor:
@@ -331,21 +390,19 @@ def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, thr: EdgeThresholds, mod
     ``max(0, alpha_h - g^r_h[D])^2``, the paper's stated intent ("we only need to ensure
     that an edge remains present"). Mean over the ``H*W`` pixels, summed over scales;
     the ratio gradient as :func:`ratio_gradient` (depth clamped to ``>= 1e-3`` m).
+    ``masks`` must come from :func:`edge_masks` with these thresholds ``thr``.
 
     Returns ``(B,)``.
     """
     if mode not in ("hinge", "squared"):
         raise ValueError(f"contrastive mode must be 'hinge' or 'squared', not {mode!r}")
     b, _, H, W = d.shape
-    total = d.new_zeros(b)
-    for h in thr.scales:
-        for m, along_x in ((masks.cx[h], True), (masks.cy[h], False)):
-            bi, c, rx, dy = _masked_neighbours(d, m, h)
-            e = thr.c[h] - _ratio_step(rx if along_x else dy, c)
-            if mode == "hinge":
-                e = e.clamp(min=0)
-            total = total + _per_sample_sum(e**2, bi, b) / (H * W)
-    return total
+    batch, index, alpha = masks.c_pixels
+    centre, neighbour = d.reshape(-1)[index]
+    e = alpha - _ratio_step(neighbour, centre)
+    if mode == "hinge":
+        e = e.clamp(min=0)
+    return _per_sample_sum(e**2, batch, b) / (H * W)
 
 
 def anchor_loss(d: torch.Tensor, d0: torch.Tensor, free: torch.Tensor, focal: float) -> torch.Tensor:
