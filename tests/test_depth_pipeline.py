@@ -203,6 +203,26 @@ def test_depth_on_a_clip_without_ground_truth_uses_slam(tmp_path):
     assert len(list((tmp_path / "run" / "export" / "depth").glob("*.exr"))) == 8
 
 
+def test_a_single_stereo_pair_without_ground_truth_is_fused(short_street, tmp_path):
+    """One frame, no poses.txt: its camera is the world frame (no SLAM needed), TTT trains on its
+    left-right pair, and the depth and mesh are written."""
+    import shutil
+
+    clip = tmp_path / "pair"
+    for side in ("left", "right"):
+        (clip / side).mkdir(parents=True)
+        shutil.copy(sorted((short_street / side).iterdir())[0], clip / side)
+    shutil.copy(short_street / "rig.yaml", clip / "rig.yaml")
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["fuse", str(clip), "-o", str(run), "--set", "ingest.width=104", "--set", "ingest.height=32",
+                                 "--set", "ttt.epochs=1"])
+    assert r.exit_code == 0, r.output
+    poses = np.load(run / "poses" / "poses.npz")
+    assert poses["valid"].tolist() == [True] and np.array_equal(poses["T_wc"][0], np.eye(4))
+    assert read_depth_exr(run / "export" / "depth" / "000000.exr")["Z"].shape == (64, 208)
+    assert (run / "mesh.ply").stat().st_size > 1000
+
+
 def test_a_copied_run_folder_keeps_its_flow_cache(depth_run, tmp_path):
     """The flow cache's source tag is the input's path inside the run folder, not an absolute one."""
     import shutil

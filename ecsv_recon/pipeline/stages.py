@@ -145,6 +145,10 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
         ok = np.all(np.isfinite(T.reshape(n, -1)), axis=1)
         return PoseResult(cfg.backend, T, ok, ["OK" if v else "NO_POSE" for v in ok],
                           [(a, b) for a, b in _true_ranges(ok)], {"total": 0.0}, [note])
+    if n == 1:  # a single stereo pair: nothing moves, so no backend is needed
+        progress.advance(1)
+        return PoseResult(cfg.backend, np.eye(4)[None], np.ones(1, bool), ["OK"], [(0, 0)], {"total": 0.0},
+                          ["one frame: its camera is the world frame (identity pose)"])
     from ..poses import estimate_poses
 
     pseq = source_sequence(run) if cfg.source_resolution else seq
