@@ -95,7 +95,7 @@ def main() -> None:
             path = render_sequence(Path(tmp) / preset, get_preset(preset, frames=args.frames, width=w, height=h,
                                                                     supersample=1), seed=args.seed)
             run = Path(tmp) / f"{preset}_run"
-            ttt = [f"ttt.epochs={args.ttt_epochs}"] if args.ttt_epochs else ["ttt.enabled=false"]
+            ttt = [f"ttt.epochs={args.ttt_epochs}"] if args.ttt_epochs else ["ttt.enabled=false", "depth.backend=compact"]
             run_pipeline(path, run, load_config(None, ["poses.backend=gt", "export.depth=false", *ttt, *args.sets]), until="ttt")
             seq = open_sequence(path)
             lo = open_sequence(run / "input").rig

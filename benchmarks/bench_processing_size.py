@@ -32,7 +32,7 @@ def main() -> None:
             rows = {}
             for name, mp in (("default", "43008"), ("source", "null")):
                 run = Path(tmp) / f"{preset}_{name}"
-                cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", f"ingest.max_pixels={mp}",
+                cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "depth.backend=compact", f"ingest.max_pixels={mp}",
                                          "export.depth=false"])
                 t0 = time.perf_counter()
                 run_pipeline(seq, run, cfg, until="depth_export")

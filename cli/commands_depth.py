@@ -40,7 +40,7 @@ def depth(
     config: Optional[str] = typer.Option(None, "--config", "-c", help="Preset name (kitti, handheld) or a YAML file."),
     poses: Optional[str] = typer.Option(None, help="Poses for L^T: gt, orbslam3 (the default), colmap-rig, colmap, "
                                         "or a TUM/KITTI/EuRoC trajectory file."),
-    no_ttt: bool = typer.Option(False, "--no-ttt", help="Export the backbone's depth without test-time training."),
+    no_ttt: bool = typer.Option(False, "--no-ttt", help="Export the backbone's depth without test-time training (default backbone then: compact-sgbm)."),
     losses: Optional[str] = typer.Option(None, help="TTT losses, comma separated: lr (left-right), t (temporal), "
                                          "ms (multi-scale gradient), c (contrastive edge), a (hold D^0 where no "
                                          "left-right match supervises; not in the paper), s (edge-aware "
@@ -52,7 +52,7 @@ def depth(
     lam: Optional[float] = typer.Option(None, "--lambda", help="Weight of the disparity term in L^LR and L^T (0.1)."),
     size: Optional[str] = typer.Option(None, help="Processing size WxH (default: the config's, the source size)."),
     pairs: Optional[str] = typer.Option(None, help="Temporal pairs: consecutive or hierarchical (slow video)."),
-    backbone: Optional[str] = typer.Option(None, help="Stereo backbone: compact, psmnet or sgbm (sgbm: --no-ttt only)."),
+    backbone: Optional[str] = typer.Option(None, help="Stereo backbone: compact, compact-sgbm, psmnet or sgbm (sgbm: --no-ttt only); default: compact with TTT, compact-sgbm without."),
     weights: Optional[Path] = typer.Option(None, help="Backbone weights file (default: the shipped ones)."),
     device: Optional[str] = typer.Option(None, help="cpu or cuda."),
     seed: Optional[int] = typer.Option(None, help="Random seed (same seed, same result)."),

@@ -27,7 +27,7 @@ def fuse(
                                          help="Preset name (kitti, handheld) or a YAML file. Default: built-in defaults."),
     poses: Optional[str] = typer.Option(None, "--poses", help="Pose source: gt, orbslam3, colmap-rig, colmap, or a "
                                         "TUM/KITTI/EuRoC trajectory file."),
-    no_ttt: bool = typer.Option(False, "--no-ttt", help="Skip test-time training (fuse the initial depth)."),
+    no_ttt: bool = typer.Option(False, "--no-ttt", help="Skip test-time training (fuse the initial depth; default backbone then: compact-sgbm)."),
     force: Optional[List[str]] = typer.Option(None, "--force",
                                               help="Rerun this stage (and those after it); repeatable; 'all'."),
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set fusion.voxel_size=0.05"),

@@ -4,7 +4,7 @@ ingest:
 poses:
   backend: orbslam3
 depth:
-  backend: compact
+  backend: auto     # compact with TTT, compact-sgbm without (--no-ttt)
   num_disparities: 96
 ttt:
   enabled: true

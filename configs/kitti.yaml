@@ -5,7 +5,7 @@ poses:
   backend: orbslam3   # --poses gt uses the sequence's ground truth
   source_resolution: true
 depth:
-  backend: compact
+  backend: auto     # compact with TTT, compact-sgbm without (--no-ttt)
   num_disparities: 64
   block_size: 5
 ttt:

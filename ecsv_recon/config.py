@@ -76,9 +76,11 @@ class FlowConfig:
 class DepthConfig:
     """Initial stereo depth."""
 
-    backend: str = "compact"
-    """compact (the shipped net, needed for TTT), psmnet (bring weights) or sgbm (OpenCV
-    semi-global matching, no TTT) or gt (the sequence's GT depth, for evaluation)."""
+    backend: str = "auto"
+    """auto (compact when TTT runs, compact-sgbm without it: :func:`resolve_backend`), compact (the
+    shipped net TTT adapts), compact-sgbm (SGBM with a learned correction, shipped; the better
+    depth without TTT), psmnet (bring weights), sgbm (OpenCV semi-global matching, no TTT) or gt
+    (the sequence's GT depth, for evaluation)."""
     weights: str | None = None
     """Network weights file (None = the backbone's default)."""
     num_disparities: int = 64
@@ -244,6 +246,20 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
     for item in overrides or []:
         cfg = apply_override(cfg, item, overrides_source)
     cfg.ttt.trainer_config()  # a bad TTT setting fails here, before any stage runs
+    return resolve_backend(cfg)
+
+
+BACKBONE_WITH_TTT, BACKBONE_WITHOUT_TTT = "compact", "compact-sgbm"
+
+
+def resolve_backend(cfg: Config) -> Config:
+    """``depth.backend: auto`` made concrete (in place; returns ``cfg``): the compact net when TTT
+    runs (the network it adapts), ``compact-sgbm`` without TTT, whose zero-shot depth is better
+    (docs/backbone.md: on real pairs 0.89 against 2.47 px EPE; on a synthetic 640x480 room AbsRel
+    0.034 against 0.107) but which TTT can hardly move. Stage keys and ``config.yaml`` see the
+    concrete name."""
+    if cfg.depth.backend == "auto":
+        cfg.depth.backend = BACKBONE_WITH_TTT if cfg.ttt.enabled else BACKBONE_WITHOUT_TTT
     return cfg
 
 

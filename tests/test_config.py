@@ -126,3 +126,11 @@ def test_processing_size_keeps_the_aspect_within_the_pixel_budget():
     assert processing_size((640, 480), IngestConfig(max_pixels=None)) == (640, 480)
     assert processing_size((640, 480), IngestConfig(width=320)) == (320, 240)
     assert processing_size((640, 480), IngestConfig(width=384, height=112)) == (384, 112)  # explicit: as given
+
+
+@pytest.mark.parametrize("preset", [None, "kitti", "handheld"])
+def test_the_default_backbone_is_the_ttt_net_with_ttt_and_sgbm_refined_without(preset):
+    assert load_config(preset).depth.backend == "compact"
+    assert load_config(preset, ["ttt.enabled=false"]).depth.backend == "compact-sgbm"
+    assert load_config(preset, ["ttt.enabled=false", "depth.backend=compact"]).depth.backend == "compact"
+    assert Config().depth.backend == "auto"  # made concrete by load_config and run_pipeline

@@ -237,3 +237,13 @@ def test_a_copied_run_folder_keeps_its_flow_cache(depth_run, tmp_path):
     cfg = load_config(None, SAME_CONFIG)
     cache = ttt_flow_cache(copy, load_input(RunDir(copy)), cfg.ttt.trainer_config())
     assert cache.load(cache.key_lr(0)) is not None and cache.load(cache.key_t(0, 1)) is not None
+
+
+def test_no_ttt_uses_the_sgbm_refined_backbone_by_default(short_street, tmp_path):
+    """Without TTT the default backbone is compact-sgbm (the better zero-shot depth): the
+    depth stage and the saved config name it."""
+    r = CliRunner().invoke(app, ["depth", str(short_street), "-o", str(tmp_path), "--no-ttt", "--size", "104x32",
+                                 "--poses", "gt"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "stages" / "depth.json").read_text())["summary"]["backend"] == "compact-sgbm"
+    assert yaml.safe_load((tmp_path / "config.yaml").read_text())["depth"]["backend"] == "compact-sgbm"

@@ -10,6 +10,7 @@ named stages and every stage downstream of them.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import shutil
 import time
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .. import __version__
-from ..config import Config, dump_yaml
+from ..config import Config, dump_yaml, resolve_backend
 from ..errors import ConfigError
 from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress
@@ -162,6 +163,7 @@ def run_pipeline(
     """
     progress = progress or NullProgress()
     t_start = time.perf_counter()
+    cfg = resolve_backend(copy.deepcopy(cfg))
     source = Path(source)
     force = _check_request(source, list(force or []), until)
     run = RunDir(run_dir, str(source.resolve()))
