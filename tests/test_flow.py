@@ -144,3 +144,27 @@ def test_stereo_check_rejects_and_completes_left_right_flow(tmp_path):
 
     seq.rig = dataclasses.replace(seq.rig, T_rl=make_pose(np.diag([1.0, -1.0, -1.0]) @ np.diag([1.0, -1.0, -1.0]), [-0.3, 0.01, 0]))
     assert not seq.rig.row_aligned and sequence_flow_cache(tmp_path, seq, size).stereo_tol == 0.0
+
+
+def test_flows_on_threads_equal_one_at_a_time_in_order(tmp_path, tiny_seq, monkeypatch):
+    """precompute_flows computes on FLOW_WORKERS threads: the same files, bit for bit, and the
+    entries reported in job order, as with one thread (a cached entry among them too)."""
+    import ecsv_recon.ttt.flow as flow_mod
+
+    seq = open_sequence(tiny_seq)
+    read = lambda i: (seq.frame(i).left, seq.frame(i).right)  # noqa: E731
+    pairs = [(0, 1), (1, 2), (2, 3), (0, 2)]
+    results = {}
+    for workers in (1, 2):
+        monkeypatch.setattr(flow_mod, "FLOW_WORKERS", workers)
+        c = FlowCache(tmp_path / str(workers), (80, 60), "medium", 1.0, "s")
+        c.put(c.key_t(1, 2), read(1)[0], read(2)[0])  # one entry already there
+        seen = []
+        precompute_flows(c, read, len(seq), True, pairs, seen.append)
+        results[workers] = ([p.name for p in seen], {p.name: np.load(p) for p in seen})
+        assert c.misses == 1 + len(seq) + len(pairs) - 1 and c.hits == 1
+    assert results[1][0] == results[2][0] == [f"lr_{i:06d}.npz" for i in range(len(seq))] + [
+        f"t_{i:06d}_{j:06d}.npz" for i, j in pairs]
+    for name, a in results[1][1].items():
+        b = results[2][1][name]
+        assert all(np.array_equal(a[k], b[k]) for k in a.files), name

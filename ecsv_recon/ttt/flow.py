@@ -28,8 +28,11 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import zipfile
+from collections import deque
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -252,6 +255,7 @@ class FlowCache:
         self.flow_scale = flow_scale
         self.hits = 0
         self.misses = 0
+        self._count_lock = threading.Lock()
         meta = {"source": source, "size": [w, h], "preset": preset, "fb_threshold": fb_threshold,
                 "flow_scale": flow_scale, "stereo_tol": stereo_tol, "sgbm_matches": sgbm_matches}
         meta_path = self.root / "source.json"
@@ -309,7 +313,8 @@ class FlowCache:
                               self.sgbm_matches)
         with atomic_path(self.path(key)) as tmp:
             np.savez_compressed(tmp, flow_ab=pf.flow_ab, flow_ba=pf.flow_ba, mask_ab=pf.mask_ab, mask_ba=pf.mask_ba)
-        self.misses += 1
+        with self._count_lock:  # put may run on several threads (precompute_flows)
+            self.misses += 1
         return pf
 
     def get(self, key: str, a: np.ndarray, b: np.ndarray) -> PairFlow:
@@ -334,6 +339,11 @@ def sequence_flow_cache(work_dir: str | Path, seq, size: tuple[int, int], preset
     return FlowCache(work_dir, size, preset, fb_threshold, f"{tag}|{len(seq)}", flow_scale, tol, sgbm_matches)
 
 
+FLOW_WORKERS = 2
+"""Threads that compute and write flows side by side (:func:`precompute_flows`): on the 2-core
+machine the flow stage took 0.7x the wall time of one thread (docs/depth_ttt.md, Speed)."""
+
+
 def precompute_flows(cache: FlowCache, read_pair: Callable[[int], tuple[np.ndarray, np.ndarray]], n: int,
                      lr: bool, pairs: list[tuple[int, int]], on_entry: Callable[[Path], None] | None = None,
                      lr_frames: Sequence[int] | None = None) -> None:
@@ -348,15 +358,29 @@ def precompute_flows(cache: FlowCache, read_pair: Callable[[int], tuple[np.ndarr
     """
     jobs = [(cache.key_lr(i), i, None) for i in (range(n) if lr_frames is None else lr_frames)] if lr else []
     jobs += [(cache.key_t(i, j), i, j) for i, j in pairs]
-    for key, i, j in jobs:
-        if cache.has(key):
-            cache.hits += 1
-        elif j is None:
-            cache.put(key, *read_pair(i))
-        else:
-            cache.put(key, read_pair(i)[0], read_pair(j)[0])
+    # the images are read here, in order; the flows are computed and written on FLOW_WORKERS
+    # threads (OpenCV and zlib release the GIL), at most 2 * FLOW_WORKERS pairs in flight
+    pending: deque[tuple[str, Future | None]] = deque()
+
+    def finish_oldest() -> None:
+        key, job = pending.popleft()
+        if job is not None:
+            job.result()
         if on_entry:
             on_entry(cache.path(key))
+
+    with ThreadPoolExecutor(FLOW_WORKERS) as pool:
+        for key, i, j in jobs:
+            if cache.has(key):
+                cache.hits += 1
+                pending.append((key, None))
+            else:
+                images = read_pair(i) if j is None else (read_pair(i)[0], read_pair(j)[0])
+                pending.append((key, pool.submit(cache.put, key, *images)))
+            while len(pending) > 2 * FLOW_WORKERS or (pending and pending[0][1] is None):
+                finish_oldest()
+        while pending:
+            finish_oldest()
 
 
 def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
