@@ -139,3 +139,15 @@ def test_edge_map_agrees_with_the_edge_score():
     assert edge[:, 14].all() and edge.sum() == 20
     assert kept[10:, 14].all() and not kept[:10, 14].any()
     assert edge_survival(pred, gt) == pytest.approx(kept.sum() / edge.sum())
+
+
+def test_a_ttt_that_raised_the_temporal_inconsistency_is_flagged():
+    from ecsv_recon.pipeline.report_builder import ttt_regression_note
+
+    worse = {"temporal_inconsistency": {"poses": "orbslam3", "initial": 0.10, "ttt": 0.14}}
+    note = ttt_regression_note(worse)
+    assert note and "0.1 -> 0.14" in note and "orbslam3" in note and "--no-ttt" in note
+    assert ttt_regression_note({"temporal_inconsistency": {"poses": "gt", "initial": 0.10, "ttt": 0.06}}) is None
+    assert ttt_regression_note({"temporal_inconsistency": {"poses": "gt", "initial": 0.10, "ttt": 0.104}}) is None
+    assert ttt_regression_note({"temporal_inconsistency": {"poses": "gt", "initial": 0.10}}) is None  # no TTT
+    assert ttt_regression_note({}) is None

@@ -161,9 +161,12 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     progress.advance(1)
     summary: dict = {}
     if cfg.export.report:
-        from .report_builder import build_report
+        from .report_builder import build_report, ttt_regression_note
 
         rep_files, metrics = build_report(run, cfg)
+        note = ttt_regression_note(metrics)
+        if note:
+            progress.warn(note)
         files += rep_files
         summary["metrics"] = metrics
     progress.advance(1)

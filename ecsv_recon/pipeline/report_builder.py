@@ -101,6 +101,17 @@ class _Report:
 _LABELS = {"initial": "D0", "ttt": "after TTT"}
 
 
+def ttt_regression_note(metrics: dict, tolerance: float = 1.05) -> str | None:
+    """A warning when the depth after TTT is less consistent over time than D^0 (the report's
+    ``metrics["temporal_inconsistency"]``, more than ``tolerance`` times D^0's), else None."""
+    t = metrics.get("temporal_inconsistency") or {}
+    before, after = t.get("initial"), t.get("ttt")
+    if before is None or after is None or not np.isfinite(before) or not np.isfinite(after) or after <= tolerance * before:
+        return None
+    return (f"TTT made the depth less consistent over time than the backbone's (temporal inconsistency {before:.3g} "
+            f"-> {after:.3g} with {t.get('poses')} poses): check the poses, or compare with --no-ttt")
+
+
 def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     """Write the report files of ``run``; returns them and the metrics dict."""
     seq = load_input(run)
@@ -120,6 +131,9 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     per_frame = _depth_vs_gt_section(r) if r.seq.gt_depth_paths is not None else None
     _depth_preview_section(r)
     _temporal_section(r, per_frame)
+    note = ttt_regression_note(r.metrics)
+    if note:
+        r.notes.append(note)
     mesh, viewer = _mesh_section(r)
     if (r.info.gt_mesh and Path(r.info.gt_mesh).is_file() and r.seq.gt_depth_paths is not None
             and r.seq.gt_poses is not None):
