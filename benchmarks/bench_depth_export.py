@@ -1,7 +1,8 @@
 """Depth exported on the source grid: the joint bilateral upsampling the export uses against a
-plain bilinear upsampling of the same processing-size depth, on synthetic clips with exact GT
-of two kinds (a 4:3 hand-held room, a wide street), scored at the source resolution: AbsRel
-and the iBims-1-style depth-boundary completeness / accuracy (px).
+plain bilinear upsampling of the same processing-size depth, and against running the same
+network (start or adapted weights) on the source frames at the source size, on synthetic clips
+with exact GT of two kinds (a 4:3 hand-held room, a wide street), scored at the source
+resolution: AbsRel and the iBims-1-style depth-boundary completeness / accuracy (px).
 
     .venv/bin/python benchmarks/bench_depth_export.py [--frames 10] [--seed 4] [--ttt-epochs 0]
 
@@ -30,16 +31,43 @@ KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_odom_06
 CLIPS = {"room 640x480 (4:3 hand-held)": ("room", 640, 480), "street 832x256 (driving)": ("street", 832, 256)}
 
 
+def source_size_net(run: Path, kind: str):
+    """The run's network (start weights for ``initial``, the adapted ones for ``ttt``) and a
+    function of frame images -> its depth computed at the source size itself."""
+    import torch
+
+    from ecsv_recon.depth import load_backbone, predict_disparity
+
+    model = load_backbone("compact")
+    if kind == "ttt":
+        model.load_state_dict(torch.load(run / "ttt" / "weights_final.pt"))
+    cfg = load_config(run / "config.yaml")
+
+    def depth(frame, rig) -> np.ndarray:
+        with torch.no_grad():
+            d = predict_disparity(model, frame.left, frame.right)
+        return (rig.focal * rig.baseline / np.maximum(d, cfg.ttt.min_disparity)).astype(np.float32)
+
+    return depth
+
+
 def score(seq, run: Path, kind: str) -> dict[str, tuple[float, float, float, float]]:
     """Per method: (AbsRel, boundary completeness, boundary accuracy, seconds per frame)."""
     out = {}
-    for name in ("joint bilateral", "bilinear"):
+    net = source_size_net(run, kind)
+    for name in ("joint bilateral", "bilinear", "net at the source size"):
         e, b, secs = DepthErrorSums(), BoundaryErrorSums(), 0.0
         for i in range(len(seq)):
             d = np.load(run / "depth" / kind / f"{i:06d}.npy")
-            g, img = seq.gt_depth(i), seq.frame(i).left
+            g, frame = seq.gt_depth(i), seq.frame(i)
+            img = frame.left
             t0 = time.perf_counter()
-            up = joint_bilateral_upsample(d, img)[0] if name == "joint bilateral" else bilinear_upsample(d, img.shape[1::-1])
+            if name == "joint bilateral":
+                up = joint_bilateral_upsample(d, img)[0]
+            elif name == "bilinear":
+                up = bilinear_upsample(d, img.shape[1::-1])
+            else:
+                up = net(frame, seq.rig)
             secs += time.perf_counter() - t0
             e.add(up, g)
             b.add(up, g)

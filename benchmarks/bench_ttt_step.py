@@ -5,7 +5,8 @@ with one torch thread:
 
 - the compact net's forward + backward pass (the baseline every row is divided by);
 - its forward pass without gradient (the right-view target);
-- L^LR / L^T (:func:`pair_loss`), L^MS and L^C, forward + backward;
+- L^LR / L^T (:func:`pair_loss`, its gradient written out) and the same terms in plain autograd
+  operations (:func:`pair_terms_autograd`), L^MS and L^C, forward + backward;
 - L^MS and L^C evaluated densely over whole maps (the formula as written, what the
   project did before it gathered the edge pixels), to show what the gathering saves.
 
@@ -167,6 +168,7 @@ def main() -> None:
         ("network forward + backward", net),
         ("network forward, no gradient", net_no_grad),
         ("pair loss (L^LR or L^T)", lambda: L.pair_loss(d, d_t, flow, mask, K, K, T_ts).loss.sum().backward()),
+        ("pair loss, plain autograd", lambda: sum(L.pair_terms_autograd(d, d_t, flow, mask, K, K, T_ts)).sum().backward()),
         ("L^MS, edge pixels", lambda: L.ms_gradient_loss(d, d0, masks).sum().backward()),
         ("L^C, edge pixels", lambda: L.contrastive_loss(d, masks, thr).sum().backward()),
         ("L^MS, dense maps", lambda: _dense_ms(d, d0, masks).sum().backward()),
@@ -180,6 +182,8 @@ def main() -> None:
     edge_gathered = times["L^MS, edge pixels"] + times["L^C, edge pixels"]
     edge_dense = times["L^MS, dense maps"] + times["L^C, dense maps"]
     print(f"  edge losses gathered / dense: {edge_gathered / edge_dense:.3f}x")
+    print(f"  pair loss written out / plain autograd: "
+          f"{times['pair loss (L^LR or L^T)'] / times['pair loss, plain autograd']:.3f}x")
 
 
 if __name__ == "__main__":

@@ -237,27 +237,6 @@ def test_smoothness_is_zero_on_flat_depth_and_cheaper_at_image_edges():
     assert smoothness_loss(off_edge, img).item() == pytest.approx(8 * (5 / 8.75) / 120, rel=1e-5)
 
 
-def _pair_loss_by_autograd(depth_s, depth_t, flow, mask, K_s, K_t, T_ts):
-    """The formula of :func:`pair_loss` in plain autograd operations (the reference of its
-    written-out gradient)."""
-    b, _, h, w = depth_s.shape
-    v, u = torch.meshgrid(torch.arange(h, dtype=depth_s.dtype), torch.arange(w, dtype=depth_s.dtype), indexing="ij")
-    x = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, h * w, 3)
-    pts = (x @ torch.linalg.inv(K_s).transpose(1, 2)) * depth_s.reshape(b, h * w, 1)
-    pts_t = pts @ T_ts[:, :3, :3].transpose(1, 2) + T_ts[:, None, :3, 3]
-    z = pts_t[..., 2].reshape(b, h, w)
-    p = ((pts_t @ K_t.transpose(1, 2))[..., :2] / pts_t[..., 2:]).reshape(b, h, w, 2)
-    f = torch.stack([u, v], -1)[None] + flow
-    grid = torch.stack([2 * f[..., 0] / (w - 1) - 1, 2 * f[..., 1] / (h - 1) - 1], -1)
-    zt = torch.nn.functional.grid_sample(depth_t, grid, align_corners=True, padding_mode="border")[:, 0]
-    inside = (f[..., 0] >= 0) & (f[..., 0] <= w - 1) & (f[..., 1] >= 0) & (f[..., 1] <= h - 1)
-    valid = (mask & inside & (z > 1e-6) & (zt > 1e-6)).to(depth_s.dtype)
-    n = valid.sum((1, 2)).clamp(min=1)
-    spatial = torch.sqrt(((p - f) ** 2).sum(-1) + 1e-30)
-    disp = K_s[:, 0, 0, None, None] * (1 / z - 1 / zt).abs()
-    return (spatial * valid).sum((1, 2)) / n, (disp * valid).sum((1, 2)) / n
-
-
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_pair_loss_gradient_equals_autograd_of_its_formula(dtype):
     """The written-out gradient of the spatial and disparity terms, on a rotated rig with
@@ -277,7 +256,7 @@ def test_pair_loss_gradient_equals_autograd_of_its_formula(dtype):
     weights_sp, weights_dp = torch.tensor([1.0, 0.3], dtype=dtype), torch.tensor([0.1, 2.0], dtype=dtype)
 
     got = L.pair_loss(d_s, d_t, flow, mask, K_s, K_t, T_ts)
-    ref_sp, ref_dp = _pair_loss_by_autograd(d_s, d_t, flow, mask, K_s, K_t, T_ts)
+    ref_sp, ref_dp = L.pair_terms_autograd(d_s, d_t, flow, mask, K_s, K_t, T_ts)
     tol = 1e-10 if dtype == torch.float64 else 2e-5
     assert torch.allclose(got.spatial, ref_sp, rtol=tol) and torch.allclose(got.disparity, ref_dp, rtol=tol)
     grads = torch.autograd.grad((weights_sp * got.spatial + weights_dp * got.disparity).sum(), [d_s, d_t])

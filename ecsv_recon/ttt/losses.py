@@ -213,6 +213,33 @@ def pair_loss(
     return PairTerms(sp + lam * dp, sp, dp, n)
 
 
+def pair_terms_autograd(depth_s: torch.Tensor, depth_t: torch.Tensor, flow: torch.Tensor, mask: torch.Tensor,
+                        K_s: torch.Tensor, K_t: torch.Tensor, T_ts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The spatial and disparity terms of :func:`pair_loss` (each ``(B,)``) in plain autograd
+    operations, the formula as written: the reference its written-out gradient is tested and
+    benchmarked against (``benchmarks/bench_ttt_step.py``). Same arguments as :func:`pair_loss`."""
+    b, _, h, w = depth_s.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=depth_s.dtype), torch.arange(w, dtype=depth_s.dtype), indexing="ij")
+    grid = torch.stack([u, v], dim=-1)
+    x = torch.cat([grid, torch.ones_like(grid[..., :1])], dim=-1).reshape(1, h * w, 3)
+    pts = (x @ torch.linalg.inv(K_s).transpose(1, 2)) * depth_s.reshape(b, h * w, 1)
+    pts_t = pts @ T_ts[:, :3, :3].transpose(1, 2) + T_ts[:, None, :3, 3]
+    z = pts_t[..., 2]
+    z_safe = torch.where(z.abs() > 1e-6, z, torch.full_like(z, 1e-6))
+    p = ((pts_t @ K_t.transpose(1, 2))[..., :2] / z_safe[..., None]).reshape(b, h, w, 2)
+    z = z.reshape(b, h, w)
+    f = grid[None] + flow
+    zt, inside = sample_bilinear(depth_t, f)
+    zt = zt[:, 0]
+    valid = mask & inside & (z > 1e-6) & (zt > 1e-6) & torch.isfinite(p).all(-1)
+    validf = valid.to(depth_s.dtype)
+    n = validf.sum(dim=(1, 2)).clamp(min=1.0)
+    spatial = torch.linalg.norm(torch.where(valid[..., None], p - f, torch.zeros_like(p)), dim=-1)
+    inv = 1.0 / torch.where(valid, z, torch.ones_like(z)) - 1.0 / torch.where(valid, zt, torch.ones_like(zt))
+    disp = K_s[:, 0, 0, None, None] * inv.abs()
+    return (spatial * validf).sum(dim=(1, 2)) / n, (disp * validf).sum(dim=(1, 2)) / n
+
+
 # ----------------------------------------------------------------------------- edges
 def si_gradient(d: torch.Tensor, h: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Scale-invariant gradient ``g_h`` (paper Eq. graddef) of ``(B, 1, H, W)`` maps.
