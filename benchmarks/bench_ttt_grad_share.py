@@ -63,7 +63,7 @@ def shares(seq, T_wc, cfg: TTTConfig, work: Path, epochs: int) -> dict[str, tupl
     for epoch in range(epochs):
         for frames_, group, own in plan_epoch(len(seq), plan.temporal_pairs, cfg, np.random.default_rng([cfg.seed, epoch])):
             data = loader.load(frames_, group, own)
-            loss, parts = step_loss(model, cfg, rig_t, thr, data, frames_, group, own)
+            loss, parts = step_loss(model, cfg, rig_t, data, frames_, group, own)
             if epoch == epochs - 1:
                 for k, v in parts.items():
                     w = getattr(cfg, WEIGHT[k])

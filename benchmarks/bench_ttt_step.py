@@ -111,7 +111,7 @@ def real_steps(n_steps: int, configs: list[dict], work: Path, frames: int = 20) 
                 target = right_view_target(model, data.left[oi], data.right[oi],
                                            data.frozen.select(oi) if data.frozen is not None else None, cfg.autocast)
                 t2 = time.perf_counter()
-                loss, _ = step_loss(model, cfg, rig, thr, data, frames_, group, own, lambda: target)
+                loss, _ = step_loss(model, cfg, rig, data, frames_, group, own, lambda: target)
                 t3 = time.perf_counter()
                 optim.zero_grad()
                 loss.backward()
@@ -170,7 +170,7 @@ def main() -> None:
         ("pair loss (L^LR or L^T)", lambda: L.pair_loss(d, d_t, flow, mask, K, K, T_ts).loss.sum().backward()),
         ("pair loss, plain autograd", lambda: sum(L.pair_terms_autograd(d, d_t, flow, mask, K, K, T_ts)).sum().backward()),
         ("L^MS, edge pixels", lambda: L.ms_gradient_loss(d, d0, masks).sum().backward()),
-        ("L^C, edge pixels", lambda: L.contrastive_loss(d, masks, thr).sum().backward()),
+        ("L^C, edge pixels", lambda: L.contrastive_loss(d, masks).sum().backward()),
         ("L^MS, dense maps", lambda: _dense_ms(d, d0, masks).sum().backward()),
         ("L^C, dense maps", lambda: _dense_contrastive(d, masks, thr).sum().backward()),
     ]

@@ -156,11 +156,11 @@ def test_edge_losses_zero_at_d0_and_grow_when_blurred():
     thr = L.edge_thresholds(d0, scales=(1, 2, 4), share=0.05)
     masks = L.edge_masks(d0, thr)
     assert float(L.ms_gradient_loss(d0, d0, masks)) == pytest.approx(0.0, abs=1e-6)
-    assert float(L.contrastive_loss(d0, masks, thr)) == 0.0  # hinge: a strong edge costs nothing
-    assert float(L.contrastive_loss(d0, masks, thr, mode="squared")) > 0.0  # literal form pulls it to alpha
+    assert float(L.contrastive_loss(d0, masks)) == 0.0  # hinge: a strong edge costs nothing
+    assert float(L.contrastive_loss(d0, masks, mode="squared")) > 0.0  # literal form pulls it to alpha
     blurred = torch.nn.functional.avg_pool2d(torch.nn.functional.pad(d0, (4, 4, 0, 0), mode="replicate"), (1, 9), 1)
     assert float(L.ms_gradient_loss(blurred, d0, masks)) > 1e-3
-    assert float(L.contrastive_loss(blurred, masks, thr)) > 1e-3
+    assert float(L.contrastive_loss(blurred, masks)) > 1e-3
     # hand check: h=1 scale-invariant gradient across the step is (20-10)/(20+10)
     gx, _ = L.si_gradient(d0, 1)
     assert float(gx[0, 0, 0, 23]) == pytest.approx(1 / 3, abs=1e-5)
@@ -196,7 +196,7 @@ def test_edge_losses_on_edge_pixels_equal_the_dense_formula(mode):
     thr = L.edge_thresholds(d0, scales=(1, 2, 6), share=0.1)
     masks = L.edge_masks(d0, thr)
     for fast, dense in ((lambda x: L.ms_gradient_loss(x, d0, masks), lambda x: _dense_ms_loss(x, d0, masks)),
-                        (lambda x: L.contrastive_loss(x, masks, thr, mode), lambda x: _dense_contrastive_loss(x, masks, thr, mode))):
+                        (lambda x: L.contrastive_loss(x, masks, mode), lambda x: _dense_contrastive_loss(x, masks, thr, mode))):
         a, b = fast(d), dense(d)
         assert a.shape == (3,) and float(a.detach().min()) > 0
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-9)

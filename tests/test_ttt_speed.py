@@ -301,7 +301,7 @@ def test_the_split_loss_gives_the_loss_and_gradient_of_one_pass():
     target = 4 + 4 * torch.rand(2, 1, H, W, generator=g)
     cfg = TTTConfig(size=(W, H))
     halves = [(8 + torch.rand(1, 1, H, W, generator=g)).requires_grad_() for _ in range(2)]
-    args = (None, cfg, rig, thr, data, [3, 4], [(3, 4)], [3, 4], lambda: target)
+    args = (None, cfg, rig, data, [3, 4], [(3, 4)], [3, 4], lambda: target)
     loss, parts = step_loss(*args, torch.cat(halves))
     outer = torch.autograd.grad(loss, halves)
     with ThreadPoolExecutor(1) as twin:

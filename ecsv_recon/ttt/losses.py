@@ -409,7 +409,7 @@ def ms_gradient_loss(d: torch.Tensor, d0: torch.Tensor, masks: EdgeMasks) -> tor
     return _per_sample_sum(diff, batch, b) / (H * W)
 
 
-def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, thr: EdgeThresholds, mode: str = "hinge") -> torch.Tensor:
+def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, mode: str = "hinge") -> torch.Tensor:
     """L^C (paper Eq. cl): at pixels where ``g^r_h[D^0] >= alpha_h``, penalise ``g^r_h[D]``.
 
     ``mode="squared"``: the paper's literal ``(alpha_h - g^r_h[D])^2``, which also pulls
@@ -417,7 +417,7 @@ def contrastive_loss(d: torch.Tensor, masks: EdgeMasks, thr: EdgeThresholds, mod
     ``max(0, alpha_h - g^r_h[D])^2``, the paper's stated intent ("we only need to ensure
     that an edge remains present"). Mean over the ``H*W`` pixels, summed over scales;
     the ratio gradient as :func:`ratio_gradient` (depth clamped to ``>= 1e-3`` m).
-    ``masks`` must come from :func:`edge_masks` with these thresholds ``thr``.
+    The pixels and their thresholds ``alpha_h`` are those of ``masks`` (:func:`edge_masks`).
 
     Returns ``(B,)``.
     """

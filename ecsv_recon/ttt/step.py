@@ -394,7 +394,7 @@ TEMPORAL_TERMS = frozenset({"t"})
 """The loss terms of a step's temporal pairs; the others are its frames' (:func:`split_step_loss`)."""
 
 
-def split_step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.EdgeThresholds, data: StepData,
+def split_step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, data: StepData,
                     frames: list[int], group: list[tuple[int, int]], own: list[int],
                     right_target: Callable[[], torch.Tensor] | None, parts: list[torch.Tensor],
                     twin: Executor) -> tuple[torch.Tensor, dict[str, torch.Tensor], list[torch.Tensor | None]]:
@@ -405,7 +405,7 @@ def split_step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr
     parts, [d loss / d part])`` for :func:`split_gradients`."""
 
     def terms(only: frozenset[str]) -> tuple[dict[str, torch.Tensor], tuple[torch.Tensor | None, ...]]:
-        loss, got = step_loss(model, cfg, rig, thr, data, frames, group, own, right_target, torch.cat(parts), only)
+        loss, got = step_loss(model, cfg, rig, data, frames, group, own, right_target, torch.cat(parts), only)
         grads = (torch.autograd.grad(loss, parts, allow_unused=True) if loss.requires_grad
                  else (None,) * len(parts))
         return got, grads
@@ -430,7 +430,7 @@ def loss_weights(cfg: TTTConfig) -> dict[str, float]:
     return {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a, "s": cfg.w_s}
 
 
-def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.EdgeThresholds, data: StepData,
+def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, data: StepData,
               frames: list[int], group: list[tuple[int, int]], own: list[int],
               right_target: Callable[[], torch.Tensor] | None = None,
               disparity: torch.Tensor | None = None,
@@ -481,7 +481,7 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, thr: L.Ed
             target = data.d_edge if data.d_edge is not None else data.d0
             terms["ms"] = [L.ms_gradient_loss(d_own, target, data.edges)]
         if "c" in cfg.losses:
-            terms["c"] = [L.contrastive_loss(d_own, data.edges, thr, cfg.contrastive)]
+            terms["c"] = [L.contrastive_loss(d_own, data.edges, cfg.contrastive)]
         if "a" in cfg.losses:
             terms["a"] = [L.anchor_loss(d_own, data.d0, ~data.lr_mask, rig.f_l)]
     if own and "s" in cfg.losses:

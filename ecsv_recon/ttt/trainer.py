@@ -251,7 +251,7 @@ class _TTTRun:
                 self.timings["frozen_s"] = time.perf_counter() - t0
             loader = StepLoader(cfg, self.frames, self.flow_frames, self.cache, read_d0, thr, self.T_wc, rig_t,
                                 self.device, store)
-            history, skipped, resumed_from = self._train(loader, rig_t, thr,
+            history, skipped, resumed_from = self._train(loader, rig_t,
                                                          _Checkpoint(self.ckpt_dir / "checkpoint.pt", run_key))
         finally:
             for p, w in zip(frozen, was):
@@ -292,7 +292,7 @@ class _TTTRun:
                                                        self.cfg.min_disparity))
         return store.read, store.array()
 
-    def _train(self, loader: StepLoader, rig_t: RigTensors, thr, ckpt: _Checkpoint) -> tuple[list[dict], int, int | None]:
+    def _train(self, loader: StepLoader, rig_t: RigTensors, ckpt: _Checkpoint) -> tuple[list[dict], int, int | None]:
         """All epochs after the last checkpoint: ``(history, skipped steps, resumed-from epoch)``."""
         cfg, model = self.cfg, self.model
         optim = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -313,7 +313,7 @@ class _TTTRun:
         twin = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ttt-twin")
         try:
             for epoch in range(start_epoch, len(plans)):
-                rec = self._epoch(epoch, plans[epoch], loader, rig_t, thr, optim, (prefetch, twin), global_step,
+                rec = self._epoch(epoch, plans[epoch], loader, rig_t, optim, (prefetch, twin), global_step,
                                   all_steps)
                 global_step += len(plans[epoch])
                 history.append(rec)
@@ -326,7 +326,7 @@ class _TTTRun:
         self.timings["train_s"] = time.perf_counter() - t_train
         return history, skipped_total, (start_epoch if resumed else None)
 
-    def _epoch(self, epoch: int, plan: list, loader: StepLoader, rig_t: RigTensors, thr, optim: torch.optim.Optimizer,
+    def _epoch(self, epoch: int, plan: list, loader: StepLoader, rig_t: RigTensors, optim: torch.optim.Optimizer,
                pools: tuple[ThreadPoolExecutor, ThreadPoolExecutor], global_step: int, all_steps: int) -> dict:
         """One epoch of steps ``plan`` (from :func:`plan_epoch`); returns its history record.
         ``pools``: the background thread (data, right-view targets) and the twin (``parallel_halves``)."""
@@ -354,14 +354,14 @@ class _TTTRun:
             optim.zero_grad(set_to_none=True)
             if self.halves:  # forward, loss and backward each on two threads
                 halves = split_disparity(model, cfg, data, twin)
-                loss, parts, outer = split_step_loss(model, cfg, rig_t, thr, data, frames, group, own, right,
+                loss, parts, outer = split_step_loss(model, cfg, rig_t, data, frames, group, own, right,
                                                      halves, twin)
                 ok = bool(torch.isfinite(loss)) and any(g is not None for g in outer)
                 if ok:
                     for p, g in zip(params, split_gradients(None, halves, params, twin, outer)):
                         p.grad = g
             else:
-                loss, parts = step_loss(model, cfg, rig_t, thr, data, frames, group, own, right)
+                loss, parts = step_loss(model, cfg, rig_t, data, frames, group, own, right)
                 ok = bool(torch.isfinite(loss)) and loss.requires_grad
                 if ok:
                     loss.backward()
