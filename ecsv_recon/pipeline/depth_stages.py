@@ -194,6 +194,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     from ..export.depth import PreviewVideoWriter, export_depth_frame, inverse_depth_range
     from ..export.upsample import joint_bilateral_upsample
     from ..ttt.data import FrameReader
+    from ..ttt.flow import precompute_flows
     from ..ttt.plan import ttt_flow_cache
 
     progress = progress or NullProgress()
@@ -206,12 +207,14 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     out = run.path("export", "depth")
     labels = ["before TTT", "after TTT"] if kind == "ttt" else ["depth"]
     files: list[Path] = [_write_camera(out / "camera.json", out_rig, cfg.export.depth_resolution)]
+    # the left-right flow of the confidence: TTT's cached flow, else computed here on two threads
+    precompute_flows(cache, flow_frames.pair, len(seq), True, [])
     progress.start("depth export", len(seq))
     with contextlib.ExitStack() as stack:
         video = None
         for i in range(len(seq)):
             depth = load_depth(run, kind, i, cfg.depth.min_depth)
-            key = cache.key_lr(i)  # the frames are read only when the flow is not cached
+            key = cache.key_lr(i)
             pf = cache.load(key, depth.shape) or cache.put(key, *flow_frames.pair(i))
             conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, seq.rig)
             if video is None:  # colours fixed by the first frame, for previews and video alike
