@@ -225,7 +225,7 @@ def test_parallel_halves_give_the_batched_gradient_and_are_deterministic(short_s
         halves = split_disparity(m, cfg, StepData(left, right), twin)
         assert [h.shape[0] for h in halves] == [2, 1]
         loss = ((torch.cat(halves) - target) ** 2).mean()
-        grads = split_gradients(loss, halves, params, twin)
+        grads = split_gradients(torch.autograd.grad(loss, halves), halves, params, twin)
     ((m(left, right) - target) ** 2).mean().backward()
     for p, g in zip(params, grads):  # the same sums in another order: equal to rounding
         assert float((g - p.grad).norm()) <= 1e-5 * float(p.grad.norm()) + 1e-9

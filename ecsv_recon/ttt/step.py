@@ -367,14 +367,12 @@ def split_disparity(model: torch.nn.Module, cfg: TTTConfig, data: StepData,
     return [run(halves[0])] + ([second.result()] if second is not None else [])
 
 
-def split_gradients(loss: torch.Tensor | None, parts: list[torch.Tensor], params: list[torch.nn.Parameter],
-                    twin: Executor, outer: list[torch.Tensor | None] | None = None) -> list[torch.Tensor | None]:
-    """``d loss / d params`` through the network runs ``parts`` (:func:`split_disparity`): the
-    loss's gradient at each run's output (or ``outer``, already computed: :func:`split_step_loss`),
-    then each run's backward pass on its own thread, summed in a fixed order (so the result does
-    not depend on which thread finished first); None for a parameter no run reaches."""
-    if outer is None:
-        outer = torch.autograd.grad(loss, parts, allow_unused=True)
+def split_gradients(outer: list[torch.Tensor | None], parts: list[torch.Tensor], params: list[torch.nn.Parameter],
+                    twin: Executor) -> list[torch.Tensor | None]:
+    """``d loss / d params`` through the network runs ``parts`` (:func:`split_disparity`) from the
+    loss's gradient ``outer`` at each run's output (:func:`split_step_loss`): each run's backward
+    pass on its own thread, summed in a fixed order (so the result does not depend on which
+    thread finished first); None for a parameter no run reaches."""
 
     def back(k: int) -> tuple[torch.Tensor | None, ...]:
         if outer[k] is None:
@@ -415,19 +413,22 @@ def split_step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, dat
     got_t, grad_t = terms(TEMPORAL_TERMS) if group else ({}, (None,) * len(parts))
     got_f, grad_f = second.result()
     got = {**got_t, **got_f}
-    weights = loss_weights(cfg)
-    loss = parts[0].new_zeros(())
-    for k in LOSS_NAMES:  # the sum of step_loss, in its order
-        if k in got:
-            loss = loss + weights[k] * got[k].detach()
+    parts_in_order = {k: got[k] for k in LOSS_NAMES if k in got}
+    loss = weighted_sum(cfg, {k: v.detach() for k, v in parts_in_order.items()}, parts[0].new_zeros(()))
     outer = [None if a is None and b is None else a if b is None else b if a is None else a + b
              for a, b in zip(grad_t, grad_f)]
-    return loss, {k: got[k] for k in LOSS_NAMES if k in got}, outer
+    return loss, parts_in_order, outer
 
 
-def loss_weights(cfg: TTTConfig) -> dict[str, float]:
-    """The weight of each loss term in a step's sum."""
-    return {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a, "s": cfg.w_s}
+def weighted_sum(cfg: TTTConfig, parts: dict[str, torch.Tensor], zero: torch.Tensor) -> torch.Tensor:
+    """``zero + sum_k w_k parts[k]`` over the loss names in :data:`LOSS_NAMES` order (the float
+    addition order every step uses)."""
+    weights = {"lr": cfg.w_lr, "t": cfg.w_t, "ms": cfg.w_ms, "c": cfg.w_c, "a": cfg.w_a, "s": cfg.w_s}
+    loss = zero
+    for k in LOSS_NAMES:
+        if k in parts:
+            loss = loss + weights[k] * parts[k]
+    return loss
 
 
 def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, data: StepData,
@@ -486,12 +487,5 @@ def step_loss(model: torch.nn.Module, cfg: TTTConfig, rig: RigTensors, data: Ste
             terms["a"] = [L.anchor_loss(d_own, data.d0, ~data.lr_mask, rig.f_l)]
     if own and "s" in cfg.losses:
         terms["s"] = [L.smoothness_loss(disp[own_idx], data.left[own_idx], cfg.s_edge_gain)]
-    weights = loss_weights(cfg)
-    loss = depth.new_zeros(())
-    parts: dict[str, torch.Tensor] = {}
-    for k in LOSS_NAMES:  # the order of the original sum (float addition order), L^S last
-        if k in terms:
-            m = torch.cat(terms[k]).mean()
-            parts[k] = m
-            loss = loss + weights[k] * m
-    return loss, parts
+    parts = {k: torch.cat(terms[k]).mean() for k in LOSS_NAMES if k in terms}  # L^S last
+    return weighted_sum(cfg, parts, depth.new_zeros(())), parts

@@ -358,7 +358,7 @@ class _TTTRun:
                                                      halves, twin)
                 ok = bool(torch.isfinite(loss)) and any(g is not None for g in outer)
                 if ok:
-                    for p, g in zip(params, split_gradients(None, halves, params, twin, outer)):
+                    for p, g in zip(params, split_gradients(outer, halves, params, twin)):
                         p.grad = g
             else:
                 loss, parts = step_loss(model, cfg, rig_t, data, frames, group, own, right)
