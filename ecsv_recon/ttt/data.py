@@ -95,13 +95,17 @@ def pairs_to_tensors(pairs: list[tuple[np.ndarray, np.ndarray]], device) -> tupl
 
 
 def _nbytes(value: object) -> int:
-    """Bytes of the numpy arrays in ``value`` (an array, a tuple or list of them, or an object
-    whose attributes hold them)."""
+    """Bytes of the numpy arrays and torch tensors in ``value`` (one, a tuple, list or dict of
+    them, or an object whose attributes hold them, at any depth)."""
     if isinstance(value, np.ndarray):
         return value.nbytes
+    if isinstance(value, torch.Tensor):
+        return value.element_size() * value.nelement()
+    if isinstance(value, dict):
+        return sum(_nbytes(v) for v in value.values())
     if isinstance(value, (tuple, list)):
         return sum(_nbytes(v) for v in value)
-    return sum(v.nbytes for v in vars(value).values() if isinstance(v, np.ndarray)) if hasattr(value, "__dict__") else 0
+    return _nbytes(vars(value)) if hasattr(value, "__dict__") else 0
 
 
 class MemoryCache:

@@ -248,7 +248,8 @@ class StepLoader:
     its frames and their edge masks (:meth:`load`). Safe to run on a background thread
     (it only reads files and the frozen D^0), one load at a time. What does not change during
     TTT (the working-size frames, the decoded flows, the temporal masks after the joint and
-    rigid checks, the stereo edge depth) is kept in :attr:`memory` (``cfg.memory_cache_mb``)."""
+    rigid checks, the stereo edge depth, the edge masks of each step's frames) is kept in
+    :attr:`memory` (``cfg.memory_cache_mb``)."""
 
     def __init__(self, cfg: TTTConfig, frames: FrameReader, flow_frames: FrameReader, cache: FlowCache,
                  read_d0: Callable[[list[int]], np.ndarray], thresholds: L.EdgeThresholds, T_wc: np.ndarray | None,
@@ -334,7 +335,8 @@ class StepLoader:
             data = data.crop_rows(*rows)
         if data.d0 is not None:
             masks_of = data.d_edge if data.d_edge is not None and cfg.edge_source == "stereo" else data.d0
-            data.edges = L.edge_masks(masks_of, self.thr)
+            make = lambda: L.edge_masks(masks_of, self.thr)  # noqa: E731
+            data.edges = make() if rows is not None else memory.get(("edges", tuple(own)), make)
         return data
 
 
