@@ -264,6 +264,16 @@ def test_memory_cache_keeps_what_fits_and_drops_the_least_recently_used():
     nothing.get("a", lambda: make("z"))
     nothing.get("a", lambda: make("z"))
     assert made.count("z") == 2 and nothing.bytes == 0
+    # torch tensors count too, inside dicts, tuples and objects (the step's edge masks)
+    from ecsv_recon.ttt import losses as L
+
+    d0 = 5 + torch.rand(2, 1, 16, 24, generator=torch.Generator().manual_seed(0))
+    masks = L.edge_masks(d0, L.edge_thresholds(d0, scales=(1, 2)))
+    expect = sum(m.nelement() for part in (masks.ms, masks.cx, masks.cy) for m in part.values()) + sum(
+        t.element_size() * t.nelement() for t in (*masks.ms_pixels, *masks.c_pixels))
+    tensors = MemoryCache(1 << 20)
+    assert tensors.get("edges", lambda: masks) is masks and tensors.bytes == expect > 0
+    assert tensors.get("edges", lambda: None) is masks
 
 
 def test_step_inputs_in_memory_give_the_same_run(short_street, tmp_path):
