@@ -75,7 +75,8 @@ def _note(name: str, s: dict) -> str:
         return ""
     size = s.get("size", ["?", "?"])
     notes = {
-        "ingest": lambda: f"{s.get('frames')} frames at {size[0]}x{size[1]}",
+        "ingest": lambda: f"{s.get('frames')} frames at {size[0]}x{size[1]}"
+                          + (" (size from the clip's disparity, without TTT)" if s.get("size_choice") else ""),
         "poses": lambda: f"{s.get('backend')}: {s.get('posed')} posed, lost {s.get('lost_ranges') or 'none'}",
         "depth": lambda: f"{s.get('backend')}",
         "depth_export": lambda: f"{s.get('frames')} frames ({s.get('depth')}) at {size[0]}x{size[1]}",

@@ -158,7 +158,8 @@ def test_export_keeps_the_source_grid_and_aspect(layout, tmp_path):
     else:
         clip = render_sequence(tmp_path / "room", get_preset("room", frames=3, supersample=1), seed=1)
     run = tmp_path / "run"
-    cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "ingest.end=3", "depth.backend=sgbm"])
+    cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "ingest.end=3", "depth.backend=sgbm",
+                             "ingest.no_ttt_size=max_pixels"])
     run_pipeline(clip, run, cfg, until="depth_export")
     src = open_sequence(clip).rig
     proc = open_sequence(run / "input").rig

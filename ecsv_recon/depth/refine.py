@@ -115,17 +115,10 @@ class SGBMRefineNet(nn.Module):
         kept the pixel), both ``(B, 1, H, W)``, on ``left``'s device and dtype."""
         _check_pair(left, right)
         ds, vs = [], []
-        m = self.sgbm
-        pad = m.num_disparities
-        import cv2
-
         for l, r in zip(left, right):
-            lg, rg = _to_grey_u8(l), _to_grey_u8(r)
-            lp = cv2.copyMakeBorder(lg, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-            rp = cv2.copyMakeBorder(rg, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-            raw = m._matcher.compute(lp, rp)[:, pad:].astype(np.float32) / 16.0
-            valid = raw > 0
-            ds.append(np.maximum(fill_invalid(raw, valid), DISP_EPS).astype(np.float32))
+            raw = self.sgbm.raw_disparity_numpy(_to_grey_u8(l), _to_grey_u8(r))
+            valid = np.isfinite(raw)
+            ds.append(np.maximum(fill_invalid(np.where(valid, raw, 0), valid), DISP_EPS).astype(np.float32))
             vs.append(valid.astype(np.float32))
         d0 = torch.from_numpy(np.stack(ds)[:, None]).to(device=left.device, dtype=left.dtype)
         v0 = torch.from_numpy(np.stack(vs)[:, None]).to(device=left.device, dtype=left.dtype)

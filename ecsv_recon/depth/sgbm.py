@@ -6,7 +6,9 @@ gradient: it is for comparisons (and as an initial ``D^0``), not for test-time t
 
 Choices (documented in docs/backbone.md):
 - Both images are converted to grey uint8 and padded on the left by ``num_disparities``
-  replicated columns, so the left border gets a disparity too (cropped back afterwards).
+  replicated columns, so the left border gets a disparity too (cropped back afterwards). A
+  match that lands in those columns (``x - d < 0``) matched the replicated border, not the
+  image, and counts as invalid.
 - ``num_disparities`` is ``max_disparity`` rounded up to a multiple of 16.
 - Pixels SGBM leaves invalid (uniqueness / speckle / left-right check) are filled along the
   row with the smaller of the nearest valid disparities to the left and right (background
@@ -22,6 +24,11 @@ import torch
 from torch import nn
 
 from .compact import DISP_EPS, _check_pair
+
+
+MATCHER_VERSION = 2
+"""Bumped when :meth:`SGBMStereo.raw_disparity_numpy` changes its output (2: matches into the
+left padding are invalid); flow caches built on it record it."""
 
 
 class SGBMStereo(nn.Module):
@@ -74,7 +81,8 @@ class SGBMStereo(nn.Module):
         lp = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
         rp = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
         raw = self._matcher.compute(lp, rp)[:, pad:].astype(np.float32) / 16.0
-        return np.where(raw > 0, raw, np.nan).astype(np.float32)
+        inside = np.arange(raw.shape[1], dtype=np.float32)[None, :] - raw >= 0  # match not in the padding
+        return np.where((raw > 0) & inside, raw, np.nan).astype(np.float32)
 
     def disparity_numpy(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """Grey uint8 ``(H, W)`` pair -> ``(H, W)`` float32 filled left disparity (pixels)."""

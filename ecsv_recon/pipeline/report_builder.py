@@ -122,6 +122,8 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     fsum = json.loads(run.path("fusion", "summary.json").read_text())
     r = _Report(run, cfg, seq, info, poses, final_depth_kind(run, cfg.ttt.enabled), csum, fsum,
                 metrics={"consistency": csum, "fusion": fsum}, notes=list(poses.notes))
+    if records["ingest"] and records["ingest"].summary.get("size_choice"):
+        r.notes.insert(0, f"processed {records['ingest'].summary['size_choice']}")
     lost = lost_ranges(poses.valid)
     if lost:
         spans = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in lost)

@@ -29,11 +29,12 @@ from . import fusion_stages as FS
 from . import stages as S
 from .artifacts import STAGES
 from .rundir import RunDir, hash_json, listing_digest
+from .sizing import resolve_size
 from .ttt_stage import TTTEngine, test_time_training
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
-STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 4, "depth": 2, "ttt": 5, "depth_export": 2,
+STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 5, "depth": 3, "ttt": 5, "depth_export": 3,
                       "consistency": 2, "fusion": 3, "export": 3}
 
 
@@ -166,11 +167,12 @@ def run_pipeline(
     cfg = resolve_backend(copy.deepcopy(cfg))
     source = Path(source)
     force = _check_request(source, list(force or []), until)
+    torch_device = "cuda" if str(device or cfg.ttt.device).startswith("cuda") else "cpu"
+    size_choice = resolve_size(cfg, source, torch_device)
     run = RunDir(run_dir, str(source.resolve()))
     run.remove_temporaries()  # what an interrupted run was writing; its stage reruns
     atomic_write_text(run.path("config.yaml"), dump_yaml(cfg))
     grid_device = device or cfg.fusion.device
-    torch_device = "cuda" if str(device or cfg.ttt.device).startswith("cuda") else "cpu"
     en, deps = _enabled(cfg), _deps(cfg)
     for s in downstream(cfg, force) if force else []:
         run.invalidate(s)
@@ -179,7 +181,8 @@ def run_pipeline(
         shutil.rmtree(run.path("ttt", "windows"), ignore_errors=True)
     key_of: dict[str, str] = {}
     fns: dict[str, Callable[[], S.StageOutput]] = {
-        "ingest": lambda: S.ingest(source, run, cfg.ingest, progress),
+        "ingest": lambda: S.ingest(source, run, cfg.ingest, progress,
+                                   size_choice.describe() if size_choice else None),
         "poses": lambda: S.estimate_poses_stage(run, cfg.poses, progress),
         "flow": lambda: DS.compute_flow(run, cfg, torch_device, progress),
         "depth": lambda: DS.initial_depth(run, cfg, torch_device, progress),

@@ -67,10 +67,12 @@ def processing_size(source_size: tuple[int, int], cfg: IngestConfig) -> tuple[in
     return max(8, int(sw * s)), max(8, int(sh * s))  # rounded down: never above the budget
 
 
-def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progress | None = None) -> StageOutput:
+def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progress | None = None,
+           size_note: str | None = None) -> StageOutput:
     """Read the source sequence, select frames, resize to the processing size and write
     ``RUN/input/`` (left/right PNGs, rig.yaml scaled with :meth:`StereoRig.scaled`,
-    times.txt, GT poses and depth if the source has them; GT depth resampled nearest to the pixel centres)."""
+    times.txt, GT poses and depth if the source has them; GT depth resampled nearest to the pixel centres).
+    ``size_note``: how the size was chosen (:mod:`ecsv_recon.pipeline.sizing`), kept in the summary."""
     import cv2
 
     from ..io.generic import write_generic_sequence
@@ -115,7 +117,8 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     if depths is not None:
         files += [out / "depth" / f"{k:06d}.npy" for k in range(len(idx))]
     return StageOutput(files, {"frames": len(idx), "size": [w, h], "source_size": [sw, sh], "layout": seq.layout,
-                               "gt_poses": poses is not None, "gt_depth": depths is not None, "notes": seq.notes})
+                               "gt_poses": poses is not None, "gt_depth": depths is not None, "notes": seq.notes,
+                               **({"size_choice": size_note} if size_note else {})})
 
 
 # ----------------------------------------------------------------------------- poses

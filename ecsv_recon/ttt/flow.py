@@ -258,6 +258,10 @@ class FlowCache:
         self._count_lock = threading.Lock()
         meta = {"source": source, "size": [w, h], "preset": preset, "fb_threshold": fb_threshold,
                 "flow_scale": flow_scale, "stereo_tol": stereo_tol, "sgbm_matches": sgbm_matches}
+        if stereo_tol > 0:
+            from ..depth.sgbm import MATCHER_VERSION
+
+            meta["sgbm_version"] = MATCHER_VERSION
         meta_path = self.root / "source.json"
         self._valid = False
         if meta_path.is_file():
