@@ -38,6 +38,9 @@ def test_the_size_follows_the_near_disparity(monkeypatch):
     assert _choose(20.0, monkeypatch).limit == "source"
     c = _choose(20.0, monkeypatch, max_pixels=100000)  # the pixel budget: 832 * sqrt(100000 / 212992) = 570
     assert c.size == (568, 175) and c.limit == "pixels"
+    monkeypatch.setattr(sizing, "probe_near_disparity", lambda *a, **k: 20.0)
+    odd = SimpleNamespace(rig=SimpleNamespace(width=333, height=251))  # not a multiple of 8: kept as it is
+    assert sizing.size_without_ttt(odd, [0], IngestConfig(), (239, 179)).size == (333, 251)
     c = _choose(300.0, monkeypatch)  # 133 px wide would be below the TTT size
     assert c.size == (373, 115) and c.limit == "ttt-size"
 

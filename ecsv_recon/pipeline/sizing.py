@@ -84,7 +84,7 @@ def size_without_ttt(seq, indices: list[int], cfg: IngestConfig, ttt_size: tuple
     if cfg.no_ttt_max_pixels is not None:
         bounds["pixels"] = sw * (cfg.no_ttt_max_pixels / (sw * sh)) ** 0.5
     limit = min(bounds, key=bounds.get)
-    width = min(sw, int(bounds[limit] // WIDTH_STEP * WIDTH_STEP))
+    width = sw if limit == "source" else int(bounds[limit] // WIDTH_STEP * WIDTH_STEP)
     if width <= ttt_size[0]:
         return SizeChoice(ttt_size, ttt_size, near, "ttt-size")
     if width == sw:
