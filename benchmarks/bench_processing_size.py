@@ -1,6 +1,6 @@
 """Depth without TTT at three processing sizes, scored on the source grid against exact GT: the
-TTT size (``ingest.no_ttt_size=max_pixels``, at most 43008 pixels), the size chosen from the
-clip's near-surface disparity (the default, :mod:`ecsv_recon.pipeline.sizing`) and the source
+TTT size (the default, at most 43008 pixels), the size chosen from the clip's near-surface
+disparity (``ingest.no_ttt_size=disparity``, :mod:`ecsv_recon.pipeline.sizing`) and the source
 size. Synthetic clips of two kinds (4:3 hand-held rooms, wide streets), default backbone
 (``auto`` = compact-sgbm without TTT). Prints AbsRel, delta>1.25, boundary completeness and
 seconds per frame of each, and each size's ratios against the TTT size of the same run.
@@ -22,7 +22,7 @@ from ecsv_recon.ttt.evaluate import evaluate_depth_run
 
 CLIPS = {"room 640x480 (4:3 hand-held)": ("room", 640, 480), "room 1024x768 (4:3 hand-held)": ("room", 1024, 768),
          "street 832x256 (driving)": ("street", 832, 256)}
-SIZES = {"ttt-size": ["ingest.no_ttt_size=max_pixels"], "disparity": [],
+SIZES = {"ttt-size": [], "disparity": ["ingest.no_ttt_size=disparity"],
          "source": ["ingest.no_ttt_size=max_pixels", "ingest.max_pixels=null"]}
 
 

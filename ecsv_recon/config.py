@@ -49,10 +49,11 @@ class IngestConfig:
     """Without width and height: the source size scaled down, aspect kept, to at most this many
     pixels (43008 = 384 x 112, the paper's KITTI working area, where TTT takes ~6 s per frame
     on 2 CPU cores); None keeps the source size."""
-    no_ttt_size: str = "disparity"
-    """Without TTT (and without width and height): ``disparity`` picks a larger size from the
-    clip's near-surface disparity (:func:`ecsv_recon.pipeline.sizing.size_without_ttt`), up to
-    ``no_ttt_max_pixels``; ``max_pixels`` works at the TTT size as above."""
+    no_ttt_size: str = "max_pixels"
+    """Without TTT (and without width and height): ``max_pixels`` (default) works at the TTT size
+    as above; ``disparity`` picks a larger size from the clip's near-surface disparity
+    (:func:`ecsv_recon.pipeline.sizing.size_without_ttt`), up to ``no_ttt_max_pixels``: better
+    on rooms, not robust on streets (docs/backbone.md, "Processing size without TTT")."""
     no_ttt_max_pixels: int | None = 320000
     """Pixel budget of a run without TTT under ``no_ttt_size: disparity`` (None: up to the source size)."""
 

@@ -56,9 +56,9 @@ def test_the_probe_finds_the_near_disparity_of_the_gt(room):
 
 def test_a_run_without_ttt_is_processed_at_the_chosen_size(room, tmp_path):
     """The choice is made before ingest, written into config.yaml and the ingest summary, and
-    the run is processed and exported at it; with TTT the size stays the TTT budget's."""
+    the run is processed and exported at it; with TTT, or by default, the size stays the TTT budget's."""
     r = CliRunner(env={"COLUMNS": "240"}).invoke(app, ["depth", str(room), "-o", str(tmp_path / "no-ttt"), "--no-ttt",
-                                                         "--poses", "gt", "--backbone", "sgbm"])
+                                                         "--poses", "gt", "--backbone", "sgbm", "--set", "ingest.no_ttt_size=disparity"])
     assert r.exit_code == 0, r.output
     assert "size from the clip's disparity" in r.output
     assert open_sequence(tmp_path / "no-ttt" / "input").rig.width == 320  # near surfaces ~20 px: the source size
@@ -70,7 +70,7 @@ def test_a_run_without_ttt_is_processed_at_the_chosen_size(room, tmp_path):
     cfg = load_config(None, ["poses.backend=gt", "ttt.epochs=1"])
     run_pipeline(room, tmp_path / "ttt", cfg, until="ingest")
     assert open_sequence(tmp_path / "ttt" / "input").rig.width == 239
-    fixed = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "ingest.no_ttt_size=max_pixels"])
+    fixed = load_config(None, ["poses.backend=gt", "ttt.enabled=false"])
     run_pipeline(room, tmp_path / "fixed", fixed, until="ingest")
     assert open_sequence(tmp_path / "fixed" / "input").rig.width == 239
 

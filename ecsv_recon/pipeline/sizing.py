@@ -1,4 +1,6 @@
-"""The processing size of a run without TTT, chosen from the clip's disparities.
+"""The processing size of a run without TTT, chosen from the clip's disparities
+(``ingest.no_ttt_size: disparity``; an option, not the default: it is better on rooms but not
+robust on streets, docs/backbone.md "Processing size without TTT").
 
 With TTT the processing size is a time budget (``ingest.max_pixels``, 384 x 112 of pixels by
 default): every pixel is trained on. Without TTT a run only infers, so it can afford far more
