@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .compact import DISP_EPS, _check_pair, _conv, warp_right_to_left
-from .sgbm import SGBMStereo, _to_grey_u8, fill_invalid
+from .sgbm import SGBMStereo, _to_grey_u8
 
 DISP_SCALE = 64.0  # d0 is fed to the net as d0 / DISP_SCALE
 GATES = ("none", "valid")
@@ -116,9 +116,8 @@ class SGBMRefineNet(nn.Module):
         _check_pair(left, right)
         ds, vs = [], []
         for l, r in zip(left, right):
-            raw = self.sgbm.raw_disparity_numpy(_to_grey_u8(l), _to_grey_u8(r))
-            valid = np.isfinite(raw)
-            ds.append(np.maximum(fill_invalid(np.where(valid, raw, 0), valid), DISP_EPS).astype(np.float32))
+            d, valid = self.sgbm.filled_disparity_numpy(_to_grey_u8(l), _to_grey_u8(r))
+            ds.append(d)
             vs.append(valid.astype(np.float32))
         d0 = torch.from_numpy(np.stack(ds)[:, None]).to(device=left.device, dtype=left.dtype)
         v0 = torch.from_numpy(np.stack(vs)[:, None]).to(device=left.device, dtype=left.dtype)

@@ -86,9 +86,14 @@ class SGBMStereo(nn.Module):
 
     def disparity_numpy(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """Grey uint8 ``(H, W)`` pair -> ``(H, W)`` float32 filled left disparity (pixels)."""
+        return self.filled_disparity_numpy(left, right)[0]
+
+    def filled_disparity_numpy(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Grey uint8 ``(H, W)`` pair -> (``(H, W)`` float32 filled left disparity in pixels,
+        ``>= DISP_EPS``; ``(H, W)`` bool, True where SGBM itself matched)."""
         raw = self.raw_disparity_numpy(left, right)
         valid = np.isfinite(raw)
-        return np.maximum(fill_invalid(np.where(valid, raw, 0), valid), DISP_EPS).astype(np.float32)
+        return np.maximum(fill_invalid(np.where(valid, raw, 0), valid), DISP_EPS).astype(np.float32), valid
 
 
 def fill_invalid(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
