@@ -4,9 +4,8 @@ robust on streets, docs/backbone.md "Processing size without TTT").
 
 With TTT the processing size is a time budget (``ingest.max_pixels``, 384 x 112 of pixels by
 default): every pixel is trained on. Without TTT a run only infers, so it can afford far more
-pixels, and the shipped nets give better depth on more of them, as long as the clip's near
-surfaces stay within the disparities the nets hold (docs/backbone.md, "Processing size
-without TTT"). :func:`size_without_ttt` probes a few frames at the TTT size with the shipped
+pixels, and the shipped nets gave better depth on more of them on the rooms measured, less so
+on the streets (docs/backbone.md, "Processing size without TTT"). :func:`size_without_ttt` probes a few frames at the TTT size with the shipped
 compact net and picks the largest size, aspect kept, at which the probe's near-surface
 disparity (its 99.5th percentile) stays at or below :data:`HELD_DISPARITY_PX`, within
 ``ingest.no_ttt_max_pixels``, never above the source size and never below the TTT size.
@@ -24,10 +23,10 @@ from ..config import IngestConfig
 
 HELD_DISPARITY_PX = 48.0
 """Near-surface disparity (px at the processing size, a quarter of the nets' 192 px range) up
-to which more pixels gave better depth on every clip measured: four synthetic rooms improved
-up to their source size (disparities up to 155 px), but two streets, whose near facades at the
-image's left edge have no match in the right view, lost AbsRel beyond ~50 px (docs/backbone.md,
-"Processing size without TTT")."""
+to which more pixels gave better depth on the first six clips measured (four synthetic rooms
+improved up to their source size, disparities up to 155 px; two 8-12-frame streets lost AbsRel
+beyond ~50 px). A 4-frame street then failed below it (docs/backbone.md, "Processing size
+without TTT"), which is why the rule is not the default."""
 PROBE_FRAMES = 5
 """Frames the probe infers, evenly spread over the selected ones."""
 PROBE_PERCENTILE = 99.5
@@ -40,12 +39,11 @@ WIDTH_STEP = 8
 class SizeChoice:
     """Processing size of a run without TTT and why.
 
-    ``size`` ``(W, H)``; ``probe_size`` ``(W, H)`` the probe ran at; ``near_disparity_source``
-    the probe's near-surface disparity in px of the source grid; ``limit`` which bound chose the
-    size: ``disparity``, ``pixels`` (``ingest.no_ttt_max_pixels``), ``source`` or ``ttt-size``."""
+    ``size`` ``(W, H)``; ``near_disparity_source`` the probe's near-surface disparity in px of
+    the source grid; ``limit`` which bound chose the size: ``disparity``, ``pixels``
+    (``ingest.no_ttt_max_pixels``), ``source`` or ``ttt-size``."""
 
     size: tuple[int, int]
-    probe_size: tuple[int, int]
     near_disparity_source: float
     limit: str
 
@@ -88,10 +86,8 @@ def size_without_ttt(seq, indices: list[int], cfg: IngestConfig, ttt_size: tuple
     limit = min(bounds, key=bounds.get)
     width = sw if limit == "source" else int(bounds[limit] // WIDTH_STEP * WIDTH_STEP)
     if width <= ttt_size[0]:
-        return SizeChoice(ttt_size, ttt_size, near, "ttt-size")
-    if width == sw:
-        return SizeChoice((sw, sh), ttt_size, near, limit)
-    return SizeChoice((width, int(round(sh * width / sw))), ttt_size, near, limit)
+        return SizeChoice(ttt_size, near, "ttt-size")
+    return SizeChoice((width, int(round(sh * width / sw))), near, limit)
 
 
 def resolve_size(cfg, source, device: str = "cpu") -> SizeChoice | None:
