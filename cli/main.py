@@ -48,6 +48,24 @@ from . import commands_fuse  # noqa: E402,F401
 from . import commands_batch  # noqa: E402,F401
 
 
+def _usage_error_classes() -> tuple[tuple[type, ...], tuple[type, ...]]:
+    """(usage errors, aborts) of click and of the copy of click that typer >= 0.24 bundles
+    (``typer._click``): its exceptions are not subclasses of click's."""
+    import click
+
+    usage: list[type] = [click.exceptions.ClickException]
+    abort: list[type] = [click.exceptions.Abort]
+    try:
+        from typer import _click as bundled  # typer >= 0.24
+        from typer import exceptions as typer_exceptions
+    except ImportError:
+        pass
+    else:
+        usage.append(bundled.exceptions.ClickException)
+        abort.append(typer_exceptions.Abort)
+    return tuple(usage), tuple(abort)
+
+
 def _command_name(args: list[str]) -> str | None:
     """The subcommand on the command line (its first argument not starting with '-')."""
     return next((a for a in args if not a.startswith("-")), None)
@@ -84,12 +102,11 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:  # typer turns most into a returned 130 (below); this catches the rest
         rc = 130
     except Exception as exc:  # click's own usage errors
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
+        usage_errors, aborts = _usage_error_classes()
+        if isinstance(exc, usage_errors):
             exc.show()
             sys.exit(exc.exit_code)
-        if isinstance(exc, click.exceptions.Abort):
+        if isinstance(exc, aborts):
             rc = 130
         else:
             raise

@@ -320,3 +320,20 @@ def test_colour_frame_among_grey_ones(example_copy, capsys):
     cv2.imwrite(str(frame), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
     line = _expect_error(["info", str(example_copy)], "left view is colour but the first frame is grey", capsys)
     assert str(frame) in line
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["fuse"], "Missing argument 'SEQ'"),
+    (["fuse", "clip", "-o", "run", "--epochs", "1"], "No such option: --epochs"),
+    (["depth", "clip", "-o", "run", "--epochs", "abc"], "Invalid value for '--epochs'"),
+    (["nosuchcmd"], "No such command 'nosuchcmd'"),
+])
+def test_usage_errors_are_click_messages_with_exit_2(args, needle, capsys):
+    """typer >= 0.24 raises its bundled copy of click's exceptions, which are not click's:
+    they must still end as click's usage message and exit code 2, not a traceback."""
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2, err
+    assert "Traceback" not in err
+    assert needle.lower() in err.lower(), err
