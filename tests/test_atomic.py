@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -87,3 +88,13 @@ def test_sigkill_mid_write_leaves_no_final_file(tmp_path):
     assert not target.exists()
     leftovers = list(tmp_path.iterdir())
     assert all(p.name.startswith(".big.") and ".tmp" in p.name for p in leftovers)
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o002, 0o664), (0o077, 0o600)])
+def test_written_file_has_the_mode_of_a_plain_open(tmp_path, umask, mode):
+    """Not the 0600 of the temporary file: a render farm or a web server must read the outputs."""
+    target = tmp_path / "out.txt"
+    code = (f"import os; os.umask({umask}); from ecsv_recon.io.atomic import atomic_write_text; "
+            f"atomic_write_text({str(target)!r}, 'x')")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    assert stat.S_IMODE(target.stat().st_mode) == mode

@@ -1,7 +1,8 @@
 """Atomic file writes: write to a temporary name in the same folder, fsync, rename.
 
 A crash or Ctrl-C leaves either the old complete file or none, never a half-written one
-under the final name. Errors such as a full disk or missing permissions become
+under the final name. The file gets the mode a plain ``open`` would give it (``0666`` less
+the process's umask), not the ``0600`` of the temporary file. Errors such as a full disk or missing permissions become
 :class:`~ecsv_recon.errors.OutputError` naming the file.
 """
 
@@ -16,6 +17,17 @@ from pathlib import Path
 from typing import IO
 
 from ..errors import OutputError
+
+
+def _process_umask() -> int:
+    """The umask, read once at import (``os.umask`` sets it to read it: not safe to do later,
+    while other threads create files)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_process_umask()
 
 
 @contextlib.contextmanager
@@ -38,6 +50,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         if not tmp_path.exists():
             raise OutputError("writer produced no file", path)
         _fsync_file(tmp_path)
+        os.chmod(tmp_path, _FILE_MODE)
         os.replace(tmp_path, path)
     except OSError as exc:
         raise _as_output_error(exc, path) from None
