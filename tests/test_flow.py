@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -71,6 +73,25 @@ def test_cache_reuses_and_keys(tmp_path, tiny_seq):
     c3 = FlowCache(tmp_path, (160, 120), "medium", 1.0, "seqB")  # another sequence: cache dropped
     assert not any(c3.root.glob("*.npz"))
     assert not list(c3.root.glob(".*tmp*"))
+
+
+def test_sequence_cache_forgets_frames_rewritten_under_the_same_names(tmp_path, tiny_seq):
+    """Another clip of the same length ingested into the same run folder writes frames under
+    the same names: its flow must not be the old clip's."""
+    import os
+
+    from ecsv_recon.ttt.flow import sequence_flow_cache
+
+    clip = tmp_path / "clip"
+    shutil.copytree(tiny_seq, clip)
+    seq = open_sequence(clip)
+    c = sequence_flow_cache(tmp_path / "work", seq, (160, 120))
+    c.get(c.key_t(0, 1), seq.frame(0).left, seq.frame(1).left)
+    assert sequence_flow_cache(tmp_path / "work", open_sequence(clip), (160, 120)).has(c.key_t(0, 1))  # reused
+    frame = seq.source.left_paths[1]
+    st = frame.stat()
+    os.utime(frame, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # the frame rewritten
+    assert not sequence_flow_cache(tmp_path / "work", open_sequence(clip), (160, 120)).has(c.key_t(0, 1))
 
 
 def test_flow_at_higher_resolution_is_in_working_pixels_and_more_accurate(tmp_path):

@@ -113,6 +113,31 @@ def test_run_dir_checks(tmp_path):
         RunDir(f)
 
 
+def test_run_folder_of_another_clip_is_refused(tiny_seq, tmp_path):
+    run_pipeline(tiny_seq, tmp_path / "r", load_config(None, FAST), until="ingest")
+    other = tmp_path / "other"
+    shutil.copytree(tiny_seq, other)
+    with pytest.raises(OutputError, match=r"holds a run of another clip \(.*tiny"):
+        run_pipeline(other, tmp_path / "r", load_config(None, FAST), force=["all"])
+
+
+def test_a_shorter_selection_removes_the_earlier_runs_extra_frames(tiny_seq, tmp_path):
+    """Rerunning with fewer frames (or --force) leaves no frame of the earlier run behind."""
+    run = tmp_path / "r"
+    run_pipeline(tiny_seq, run, load_config(None, FAST), until="depth_export")
+    assert (run / "export" / "depth" / "000003.exr").is_file()
+    s = run_pipeline(tiny_seq, run, load_config(None, FAST + ["ingest.end=2"]), until="depth_export")
+    assert s.frames == 2
+    for folder in ("input/left", "input/right", "depth/initial"):
+        assert sorted(p.name for p in (run / folder).iterdir()) == ["000000.png", "000001.png"] if "input" in folder \
+            else ["000000.npy", "000001.npy"], folder
+    assert sorted(p.stem for p in (run / "export" / "depth").glob("*.exr")) == ["000000", "000001"]
+    assert not list((run / "stages").glob("*.previous"))
+    s = run_pipeline(tiny_seq, run, load_config(None, FAST + ["ingest.end=2"]), force=["all"], until="depth")
+    assert {st.name: st.status for st in s.stages}["ingest"] == "ran"
+    assert (run / "input" / "left" / "000001.png").is_file() and not list((run / "stages").glob("*.previous"))
+
+
 def test_unknown_force_stage_and_missing_gt_poses(tiny_seq, tmp_path):
     from ecsv_recon.errors import ConfigError, InputError
 

@@ -97,6 +97,9 @@ class RunDir:
                     self.root,
                 )
             self.meta = meta
+            if source is not None and meta.get("source") not in (None, source):
+                raise OutputError(f"run folder holds a run of another clip ({meta['source']}); choose a new -o "
+                                  "folder or delete this one", self.root)
         else:
             if self.root.is_dir() and any(self.root.iterdir()):
                 raise OutputError(
@@ -174,9 +177,35 @@ class RunDir:
             p.unlink(missing_ok=True)
         return stale
 
+    def previous_path(self, stage: str) -> Path:
+        return self.root / "stages" / f"{stage}.json.previous"
+
     def invalidate(self, stage: str) -> None:
-        """Remove ``stage``'s record so that it reruns."""
-        self.record_path(stage).unlink(missing_ok=True)
+        """Retire ``stage``'s record so that it reruns; it is kept as ``<stage>.json.previous``
+        (until the stage finishes again) so that :meth:`remove_previous_outputs` knows what
+        the earlier run wrote."""
+        p = self.record_path(stage)
+        if p.is_file():
+            os.replace(p, self.previous_path(stage))
+
+    def remove_previous_outputs(self, stage: str, keep: list[Path]) -> list[Path]:
+        """Delete the outputs of ``stage``'s retired record that are not in ``keep`` (this run's
+        outputs) and the retired record itself; returns the deleted files."""
+        prev = self.previous_path(stage)
+        try:
+            old = json.loads(prev.read_text()).get("outputs", {}) if prev.is_file() else {}
+        except (OSError, json.JSONDecodeError, AttributeError):
+            old = {}
+        root = self.root.resolve()
+        kept = {Path(k).resolve() for k in keep}
+        removed = []
+        for rel in old:
+            p = (root / rel).resolve()
+            if p.is_relative_to(root) and p not in kept and p.is_file():
+                p.unlink()
+                removed.append(p)
+        prev.unlink(missing_ok=True)
+        return removed
 
 
 def listing_digest(root: Path, small_limit: int = 1 << 16) -> str:

@@ -34,7 +34,7 @@ from .ttt_stage import TTTEngine, test_time_training
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
-STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 5, "depth": 3, "ttt": 5, "depth_export": 3,
+STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 6, "depth": 3, "ttt": 5, "depth_export": 3,
                       "consistency": 2, "fusion": 3, "export": 3}
 
 
@@ -174,8 +174,7 @@ def run_pipeline(
     atomic_write_text(run.path("config.yaml"), dump_yaml(cfg))
     grid_device = device or cfg.fusion.device
     en, deps = _enabled(cfg), _deps(cfg)
-    for s in downstream(cfg, force) if force else []:
-        run.invalidate(s)
+    forced = set(downstream(cfg, force)) if force else set()
     if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint or windows
         run.path("ttt", "checkpoint.pt").unlink(missing_ok=True)
         shutil.rmtree(run.path("ttt", "windows"), ignore_errors=True)
@@ -205,7 +204,8 @@ def run_pipeline(
             code = f"{__version__}+{STAGE_CODE_VERSION[name]}"
             conf = _stage_config(cfg, name, grid_device, torch_device)
             key_of[name] = hash_json({"stage": name, "code": code, "config": conf, "inputs": inputs})
-            report, digests[name] = _run_stage(run, name, key_of[name], code, conf, inputs, fns[name], progress)
+            report, digests[name] = _run_stage(run, name, key_of[name], code, conf, inputs, fns[name], progress,
+                                               reuse=name not in forced)
             reports.append(report)
         if until == name:
             break
@@ -213,9 +213,11 @@ def run_pipeline(
 
 
 def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: dict,
-               fn: Callable[[], S.StageOutput], progress: Progress) -> tuple[StageReport, str]:
-    """Reuse the stage's record when it is current, else run ``fn`` and record it: (report, output digest)."""
-    rec = run.record_is_current(name, key)
+               fn: Callable[[], S.StageOutput], progress: Progress, reuse: bool = True) -> tuple[StageReport, str]:
+    """Reuse the stage's record when it is current (and ``reuse``), else run ``fn`` and record
+    it: (report, output digest). Outputs of the stage's previous run that this run did not
+    write again (frames of a longer selection, say) are removed, so no folder mixes runs."""
+    rec = run.record_is_current(name, key) if reuse else None
     if rec is not None:
         progress.start(f"{name} (reused)", 0)
         progress.end()
@@ -224,6 +226,7 @@ def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: 
     t0 = time.perf_counter()
     out = fn()
     secs = time.perf_counter() - t0
+    run.remove_previous_outputs(name, out.files)
     rec = run.write_record(name, key, code, conf, inputs, out.files, secs, out.summary)
     return StageReport(name, "ran", secs, out.summary), rec.digest
 

@@ -26,6 +26,7 @@ current step in memory.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import threading
@@ -335,12 +336,32 @@ def sequence_flow_cache(work_dir: str | Path, seq, size: tuple[int, int], preset
                         sgbm_matches: bool = True) -> FlowCache:
     """The :class:`FlowCache` of ``seq`` (a :class:`~ecsv_recon.sequence.StereoSequence`) in
     ``work_dir``; its source tag is the sequence root (relative to ``work_dir`` when inside it,
-    so a copied or moved run folder keeps its flow) and length. The stereo cross-check
-    (``stereo_tol``) applies only when the rig is row-aligned."""
+    so a moved run folder keeps its flow), its length and :func:`frames_fingerprint`, so frames
+    rewritten under the same names (another clip ingested into the same run folder) are never
+    matched with the flow of the old ones. The stereo cross-check (``stereo_tol``) applies only
+    when the rig is row-aligned."""
     tol = stereo_tol if seq.rig.row_aligned else 0.0
     root, wd = Path(seq.root).resolve(), Path(work_dir).resolve()
     tag = root.relative_to(wd).as_posix() if root.is_relative_to(wd) else str(root)
-    return FlowCache(work_dir, size, preset, fb_threshold, f"{tag}|{len(seq)}", flow_scale, tol, sgbm_matches)
+    return FlowCache(work_dir, size, preset, fb_threshold, f"{tag}|{len(seq)}|{frames_fingerprint(seq)}", flow_scale,
+                     tol, sgbm_matches)
+
+
+def frames_fingerprint(seq) -> str:
+    """A digest of the files the frames of ``seq`` are read from (name, size and modification
+    time of each image, or of the videos), without reading them: it changes when a frame is
+    rewritten. Empty when the source has no files (a sequence in memory)."""
+    src = seq.source
+    files = [*getattr(src, "left_paths", []), *getattr(src, "right_paths", [])]
+    files += [p for p in (getattr(src, "left_path", None), getattr(src, "right_path", None)) if p is not None]
+    stats = []
+    for p in files:
+        try:
+            st = Path(p).stat()
+        except OSError:
+            continue
+        stats.append((Path(p).name, st.st_size, st.st_mtime_ns))
+    return hashlib.sha256(json.dumps(stats).encode()).hexdigest()[:16] if stats else ""
 
 
 FLOW_WORKERS = 2
