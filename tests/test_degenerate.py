@@ -6,6 +6,7 @@ import json
 import re
 
 import numpy as np
+import pytest
 
 from ecsv_recon.config import load_config
 from ecsv_recon.geometry import make_pose
@@ -65,3 +66,17 @@ def test_tracking_gap_is_flagged_segmented_and_reported(tmp_path):
     spans = [tuple(map(int, s.split("-"))) if "-" in s else (int(s), int(s)) for s in lost.group(1).split(", ")]
     assert any(a <= 10 and 13 <= b for a, b in spans), spans  # the black frames 10-13 are in a lost range
     assert summary.mesh_vertices > 0
+
+
+def test_slam_that_poses_nothing_names_the_cause_and_the_flag(tmp_path, capsys):
+    """A 96x72 clip is too small for ORB-SLAM3 to start: the poses stage warns, and fuse stops
+    with one line that names --poses gt (the clip has GT poses), not only "no valid pose"."""
+    from ecsv_recon_cli.main import main
+
+    clip = render_sequence(tmp_path / "tiny", get_preset("room", frames=4, width=96, height=72), seed=0)
+    with pytest.raises(SystemExit) as exc:
+        main(["fuse", str(clip), "-o", str(tmp_path / "run"), "--no-ttt"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2
+    assert "orbslam3 posed 0 of 4 frames" in err and "rerun with --poses gt" in err
+    assert "ecsv-recon: error:" in err.splitlines()[-1] and "nothing to fuse" in err.splitlines()[-1]

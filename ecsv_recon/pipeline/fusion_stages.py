@@ -15,9 +15,9 @@ from ..config import Config
 from ..errors import ConfigError, InputError
 from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress
-from .artifacts import final_depth_kind, load_depth, load_input, load_mask, load_poses
+from .artifacts import final_depth_kind, ingest_info, load_depth, load_input, load_mask, load_poses
 from .rundir import RunDir
-from .stages import StageOutput
+from .stages import StageOutput, pose_failure_message
 
 # ----------------------------------------------------------------------------- consistency
 
@@ -38,7 +38,8 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
         max_depth = cfg.fusion.depth_max or stereo_depth_max(seq.rig.focal, seq.rig.baseline, cfg.fusion.max_rel_error)
     ids = [int(i) for i in np.flatnonzero(poses.use)]
     if not ids:
-        raise InputError("no frame has a valid pose; nothing to fuse", run.path("poses"))
+        raise InputError("nothing to fuse: " + pose_failure_message(poses.backend, 0, len(seq), ingest_info(run).gt_poses),
+                         run.path("poses"))
     if len(ids) < 2:
         progress.warn("only one posed frame: the multi-view consistency check cannot run, all its depth is kept")
     elif len(ids) <= c.min_views:

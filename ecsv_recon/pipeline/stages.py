@@ -218,10 +218,22 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
     atomic_write_text(meta, json.dumps({"backend": result.backend, "notes": notes,
                                         "segments": [list(s) for s in result.segments]}, indent=1))
     progress.end()
+    if int(use.sum()) < min(2, n):
+        progress.warn(pose_failure_message(result.backend, int(valid.sum()), n, ingest_info(run).gt_poses))
     lost = lost_ranges(valid)
     return StageOutput(files + [npz, meta], {"backend": result.backend, "frames": n, "posed": int(valid.sum()),
                                              "used": int(use.sum()), "segments": len(result.segments),
                                              "lost_ranges": lost, "notes": notes})
+
+
+def pose_failure_message(backend: str, posed: int, frames: int, has_gt: bool) -> str:
+    """What to tell the user when ``backend`` posed fewer than two of ``frames`` frames: the
+    likely cause and the flag that gets poses anyway."""
+    cause = {"orbslam3": "ORB-SLAM3 starts on a stereo pair with more than 500 matched ORB features: black, "
+                         "textureless or very small frames?"}.get(backend, "too little texture or overlap?")
+    fix = ("the clip has ground-truth poses: rerun with --poses gt" if has_gt else
+           "try --poses colmap-rig, or give a trajectory with --set poses.backend=file --set poses.file=PATH")
+    return f"{backend} posed {posed} of {frames} frames ({cause}); {fix}"
 
 
 def motion_warning(T_wc: np.ndarray, baseline: float) -> str | None:
