@@ -57,6 +57,9 @@ def test_run_consistency_writes_masks_scores_cloud_on_the_surface(street, tmp_pa
     assert (tmp_path / "cons" / "masks" / "000000.png").is_file()
     assert np.load(tmp_path / "cons" / "scores" / "000011.npy").shape == (street.rig.height, street.rig.width)
     assert 0.7 < s.kept_share <= 1.0
+    gt = np.stack([street.gt_depth(i) for i in range(n)])
+    assert s.beyond_max_pixels == int((gt > 15.0).sum()) > 0  # counted, not hidden in kept_share
+    assert s.beyond_max_share == pytest.approx((gt > 15.0).sum() / (gt > 0).sum())
     pts, cols = read_cloud_ply(tmp_path / "cons" / "cloud.ply")
     assert len(pts) == s.cloud_points > 1000 and cols.dtype == np.uint8
     pcd = o3d.io.read_point_cloud(str(tmp_path / "cons" / "cloud.ply"))

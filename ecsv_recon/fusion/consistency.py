@@ -111,15 +111,24 @@ class ConsistencySummary:
     max_depth: float | None
     kept_depth_percentiles: list[float | None]
     """2nd, 50th and 98th percentile of the kept depths (m)."""
+    beyond_max_pixels: int = 0
+    """Pixels with a depth beyond ``max_depth`` (not valid, so not in ``kept_share``)."""
 
     @property
     def kept_share(self) -> float:
         """Kept / valid-depth pixels (depth in ``(0, max_depth]``)."""
         return self.kept_pixels / self.valid_pixels if self.valid_pixels else 0.0
 
+    @property
+    def beyond_max_share(self) -> float:
+        """Share of the pixels with a depth that lie beyond ``max_depth``."""
+        n = self.valid_pixels + self.beyond_max_pixels
+        return self.beyond_max_pixels / n if n else 0.0
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["kept_share"] = self.kept_share
+        d["beyond_max_share"] = self.beyond_max_share
         return d
 
 
@@ -177,7 +186,7 @@ def run_consistency(
     os.unlink(raw_path)
     progress.end()
     summary = ConsistencySummary(len(ids), totals.valid, totals.kept, totals.points, neighbours, min_views,
-                                 rel_tol, max_depth, totals.kept_percentiles())
+                                 rel_tol, max_depth, totals.kept_percentiles(), totals.beyond)
     atomic_write_text(out / "summary.json", json.dumps(summary.to_dict(), indent=2))
     return summary
 
@@ -214,6 +223,7 @@ class _Totals:
     valid: int = 0
     kept: int = 0
     points: int = 0
+    beyond: int = 0
     kept_sample: list[np.ndarray] = field(default_factory=list)
     """Up to ~2000 kept depths (m) per frame, for the percentiles."""
 
@@ -221,6 +231,7 @@ class _Totals:
         """Count one frame's valid and kept (``mask``, ``(H, W)`` bool) pixels; returns its valid count."""
         n_valid = int(_valid_depth(depth, max_depth).sum())
         self.valid += n_valid
+        self.beyond += int(_valid_depth(depth, None).sum()) - n_valid
         self.kept += int(mask.sum())
         kd = depth[mask]
         self.kept_sample.append(kd[:: max(1, kd.size // 2000)])

@@ -22,6 +22,10 @@ from .stages import StageOutput, pose_failure_message
 # ----------------------------------------------------------------------------- consistency
 
 
+BEYOND_MAX_WARN_SHARE = 0.2
+"""Warn when more than this share of the depth lies beyond the fusion's depth limit."""
+
+
 def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
     """Multi-view consistency of the final depth (:mod:`ecsv_recon.fusion.consistency`):
     ``RUN/consistency/{masks,scores}/``, ``summary.json`` and ``RUN/cloud.ply``."""
@@ -50,6 +54,12 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
         seq.rig.K_left, run.path("consistency"), c.neighbours, c.min_views, c.rel_tol, max_depth,
         c.cloud_stride, progress, cloud_path=run.path("cloud.ply"),
     )
+    if summary.beyond_max_share > BEYOND_MAX_WARN_SHARE:
+        why = (f"where 0.25 px of disparity error is {100 * cfg.fusion.max_rel_error:g} % of depth; raise --set "
+               "fusion.max_rel_error or set --set fusion.depth_max=M to fuse farther surfaces"
+               if c.max_depth is None and cfg.fusion.depth_max is None else "the depth limit of the config")
+        progress.warn(f"{100 * summary.beyond_max_share:.0f} % of the depth lies beyond {max_depth:.2f} m and is "
+                      f"not fused ({why})")
     files = [run.path("cloud.ply"), run.path("consistency", "summary.json")]
     files += [run.path("consistency", d, f"{i:06d}.{e}") for i in ids for d, e in (("masks", "png"), ("scores", "npy"))]
     return StageOutput(files, {**summary.to_dict(), "depth": kind})
@@ -90,7 +100,8 @@ def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: 
     res = fuse_frames(frames(), seq.rig.K_left, params, len(ids), progress)
     if len(res.mesh.triangles) == 0:
         progress.warn("the fused mesh is empty: no depth survived the consistency check and depth range "
-                      f"({params.depth_min:g}-{params.depth_max:g} m)")
+                      f"({params.depth_min:g}-{params.depth_max:g} m); a wider range: --set fusion.depth_max=M, "
+                      "a looser check: --set consistency.rel_tol=R")
     files = []
     formats = [fmt.lower().lstrip(".") for fmt in cfg.export.mesh_formats]
     if "ply" not in formats:
