@@ -13,7 +13,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from .errors import InputError
-from .io.images import read_image
+from .io.images import read_image, sensor_bits
 from .rig import StereoRig
 
 
@@ -41,16 +41,20 @@ class FrameSource(Protocol):
 
 @dataclass
 class ImagePairSource:
-    """Stereo pairs from two lists of image files."""
+    """Stereo pairs from two lists of image files (16-bit files scaled by the clip's bit
+    depth, :func:`ecsv_recon.io.images.sensor_bits` of the left view, found on first read)."""
 
     left_paths: list[Path]
     right_paths: list[Path]
+    bits: int | None = None
 
     def __len__(self) -> int:
         return len(self.left_paths)
 
     def read(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        return read_image(self.left_paths[index]), read_image(self.right_paths[index])
+        if self.bits is None:
+            self.bits = sensor_bits(self.left_paths)
+        return read_image(self.left_paths[index], self.bits), read_image(self.right_paths[index], self.bits)
 
     def describe(self, index: int) -> str:
         return str(self.right_paths[index])

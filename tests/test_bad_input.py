@@ -112,6 +112,22 @@ def test_sixteen_bit_and_colour_frames_are_converted_not_misread(plain_copy):
     assert left.shape == ref.shape + (3,) and np.array_equal(left[:, :, 1], ref)
 
 
+def test_twelve_bit_frames_in_sixteen_bit_files_keep_their_brightness(plain_copy):
+    """A 12-bit camera writes 0-4095 into 16-bit PNGs: scaled by 255/65535 the frames were
+    nearly black (max 16) and SLAM found nothing; the clip's bit depth is found once."""
+    from ecsv_recon.io.readers import open_sequence
+
+    seq = open_sequence(plain_copy)
+    refs = [seq.frame(i) for i in range(3)]
+    for i, f in enumerate(refs):
+        for side, img in (("image_l", f.left), ("image_r", f.right)):
+            cv2.imwrite(str(plain_copy / side / f"{i:06d}.png"), np.round(img * (4095 / 255)).astype(np.uint16))
+    seq12 = open_sequence(plain_copy)
+    for i, f in enumerate(refs):
+        assert np.array_equal(seq12.frame(i).left, f.left) and np.array_equal(seq12.frame(i).right, f.right)
+    assert seq12.source.bits == 12
+
+
 @pytest.mark.parametrize(
     "calib, needle",
     [

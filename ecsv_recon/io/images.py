@@ -1,7 +1,8 @@
 """Image reading and writing with clear errors.
 
 Images come back as uint8 ``(H, W)`` grey or ``(H, W, 3)`` RGB. 16-bit frames are scaled
-to 8 bits (not truncated); an alpha channel is dropped.
+to 8 bits (not truncated) from their bit depth: 16 unless the caller knows better (a 12-bit
+camera stores 0-4095 in a 16-bit PNG; :func:`sensor_bits` tells); an alpha channel is dropped.
 """
 
 from __future__ import annotations
@@ -17,21 +18,20 @@ from .atomic import atomic_path
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read one frame as uint8 grey ``(H, W)`` or RGB ``(H, W, 3)``.
+SENSOR_BITS = (10, 12, 14, 16)
+"""Bit depths a 16-bit image file may hold (the values right-aligned: 0 .. 2**bits - 1)."""
+
+
+def read_image(path: str | Path, bits: int = 16) -> np.ndarray:
+    """Read one frame as uint8 grey ``(H, W)`` or RGB ``(H, W, 3)``; a 16-bit file is scaled
+    by ``255 / (2**bits - 1)`` (and clipped).
 
     Raises:
         InputError: the file is missing, not an image, or truncated.
     """
-    path = Path(path)
-    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
-    if data is None:
-        raise InputError("image file not found", path)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if img is None:
-        raise InputError("not a readable image (corrupt, truncated or not an image)", path)
+    img = _decode(Path(path))
     if img.dtype == np.uint16:
-        img = (img.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+        img = np.minimum(img.astype(np.float32) * (255.0 / (2**bits - 1)) + 0.5, 255.0).astype(np.uint8)
     elif img.dtype in (np.float32, np.float64):
         img = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     elif img.dtype != np.uint8:
@@ -46,6 +46,29 @@ def read_image(path: str | Path) -> np.ndarray:
         else:
             raise InputError(f"unsupported channel count {img.shape[2]}", path)
     return np.ascontiguousarray(img)
+
+
+def _decode(path: Path) -> np.ndarray:
+    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
+    if data is None:
+        raise InputError("image file not found", path)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise InputError("not a readable image (corrupt, truncated or not an image)", path)
+    return img
+
+
+def sensor_bits(paths: list[Path]) -> int:
+    """The bit depth of a clip's 16-bit frames: the smallest of :data:`SENSOR_BITS` that holds
+    the largest value of the first, middle and last of ``paths`` (one decision for the whole
+    clip, so brightness does not jump between frames); 16 for 8-bit files or no paths."""
+    peak = 0
+    for p in {paths[0], paths[len(paths) // 2], paths[-1]} if paths else ():
+        img = _decode(Path(p))
+        if img.dtype != np.uint16:
+            return 16
+        peak = max(peak, int(img.max()))
+    return next(b for b in SENSOR_BITS if peak < 2**b)
 
 
 def to_gray(img: np.ndarray) -> np.ndarray:
