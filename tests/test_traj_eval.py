@@ -225,3 +225,28 @@ def test_equals_evo_rotation_errors_tum(tmp_path: Path) -> None:
            _evo("evo_rpe", ["tum", "gt.tum", "est.tum", "-as", "-d", "3", "-u", "f", "-r", "angle_deg"], tmp_path))
     _close(r.rpe_trans_m_per_delta_m,
            _evo("evo_rpe", ["tum", "gt.tum", "est.tum", "-as", "-d", "10", "-u", "m"], tmp_path))
+
+
+def test_straight_drive_rotation_error_is_the_orientations_not_the_noise_roll() -> None:
+    """GT on a straight line, an estimate with exact orientations and 5 mm of position noise:
+    the position fit picks a roll about the line from the noise (degrees); the reported
+    rotation APE is the orientations' error (0 here), with a note; the translation APE is
+    the position fit's."""
+    from ecsv_recon.geometry import make_pose
+
+    n = 30
+    rng = np.random.default_rng(0)
+    T = np.stack([make_pose(np.eye(3), [0.01 * np.sin(i), 0.0, 0.5 * i]) for i in range(n)])
+    gt = Trajectory(np.arange(n) * 0.1, T, True, "gt")
+    noisy = T.copy()
+    noisy[:, :3, 3] += rng.normal(0, 0.005, (n, 3))
+    est = Trajectory(gt.timestamps, noisy, True, "est")
+    r = evaluate(est, gt, align="se3")
+    R_al = r.align_R
+    roll = np.degrees(np.arccos(np.clip((np.trace(R_al) - 1) / 2, -1, 1)))
+    assert roll > 1.0  # the position fit's own rotation: noise
+    assert r.ape_rot_deg.max < 0.05 * roll
+    assert any("close to a line" in n for n in r.notes)
+    assert r.ape_trans_m.rmse < 0.01
+    curved = drive_trajectory(n=120, length_m=80.0, seed=1)  # not a line: no turn, no note
+    assert not any("close to a line" in n for n in evaluate(curved, curved, align="se3").notes)

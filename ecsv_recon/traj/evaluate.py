@@ -227,6 +227,8 @@ def evaluate(
     g_ev, e_al, (R, t, s) = _align(e_m, g_m, align, est_name)
     T_al = np.stack(e_al.poses_se3)
     ape_t, ape_rot, rpe = _ape_rpe(g_ev, e_al, g_m, T_al, m, rpe_delta_frames, rpe_delta_m, notes)
+    if align in ("se3", "sim3"):
+        ape_rot = _rotation_error_about_a_line(g_m.T_wc, T_al, ape_rot, notes)
     kitti = kitti_relative_errors(g_m.T_wc, T_al)
     length = g_m.path_length()
     if kitti.n_segments == 0:
@@ -268,6 +270,47 @@ def evaluate(
         gt_matched=g_m,
         est_aligned=Trajectory(e_m.timestamps, T_al, e_m.timed, est_name),
     )
+
+
+LINE_SPREAD_RATIO = 0.05
+"""GT positions whose second singular value (centred) is below this share of the first lie
+close to a line: a rigid fit of positions leaves the rotation about that line to noise."""
+
+
+def _rotation_error_about_a_line(T_gt: np.ndarray, T_al: np.ndarray, ape_rot: np.ndarray,
+                                 notes: list[str]) -> np.ndarray:
+    """APE rotation (M,) deg when the GT positions lie close to a line (a straight drive):
+    the rigid fit of positions then leaves the rotation about that line to the position noise
+    (a roll of ``RMSE / spread`` radians, where ``spread`` is the positions' second singular
+    value), while the orientations tell it to a fraction of their residual. The aligned
+    estimate ``T_al`` (M, 4, 4) is turned about the line, through the GT centroid, by the
+    inverse-variance mean of the two: 0 (the position fit) and the angle that matches the GT
+    orientations ``T_gt`` best. Else ``ape_rot`` unchanged. Translation APE, RPE and KITTI
+    errors are not affected (the last two are relative)."""
+    P = T_gt[:, :3, 3]
+    c = P.mean(0)
+    _, sv, vt = np.linalg.svd(P - c, full_matrices=False)
+    if len(P) < 3 or sv[0] <= 0 or sv[1] >= LINE_SPREAD_RATIO * sv[0]:
+        return ape_rot
+    u = vt[0]
+    K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+
+    def turned(theta: float) -> np.ndarray:
+        Rc = np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
+        return np.einsum("ij,njk->nik", Rc, T_al[:, :3, :3])
+
+    N = np.einsum("nij,nkj->ik", T_al[:, :3, :3], T_gt[:, :3, :3])  # sum A_i G_i^T
+    best = float(np.arctan2(np.trace(K @ N), -np.trace(K @ K @ N)))  # argmax tr(R_c N), R_c about u
+    residual = np.radians(_angles_deg(np.einsum("nji,njk->nik", turned(best), T_gt[:, :3, :3])))
+    sigma_rot = max(float(np.sqrt(np.mean(residual**2) / len(P))), 1e-9)
+    rmse = float(np.sqrt(np.mean(np.sum((T_al[:, :3, 3] - P) ** 2, 1))))
+    sigma_pos = rmse / sv[1]
+    theta = best * sigma_pos**2 / (sigma_pos**2 + sigma_rot**2)
+    notes.append(f"the GT positions lie close to a line (spread across it {sv[1] / sv[0]:.2g} of the length), "
+                 f"so they fix the rotation about it only to ~{np.degrees(sigma_pos):.2g} deg; for the rotation "
+                 f"APE the aligned estimate was turned {np.degrees(theta):.3g} deg about it, towards the GT "
+                 "orientations (evo_ape reports the unturned value)")
+    return _angles_deg(np.einsum("nji,njk->nik", turned(theta), T_gt[:, :3, :3]))
 
 
 def _check_modes(align: str, associate: str, rpe_delta_frames: int) -> None:
