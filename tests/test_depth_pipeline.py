@@ -248,3 +248,19 @@ def test_no_ttt_uses_the_sgbm_refined_backbone_by_default(short_street, tmp_path
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "stages" / "depth.json").read_text())["summary"]["backend"] == "compact-sgbm"
     assert yaml.safe_load((tmp_path / "config.yaml").read_text())["depth"]["backend"] == "compact-sgbm"
+
+
+def test_blank_frames_are_exported_without_depth(tmp_path):
+    """Black frames (a lens cap, a dropped signal) have nothing to match: their exported depth
+    is 0 with confidence 0 and the summary names them, instead of a made-up 20 m wall."""
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    clip = render_sequence(tmp_path / "clip", get_preset("room", frames=5, width=160, height=120, blackout=(2, 3)),
+                           seed=0)
+    s = run_pipeline(clip, tmp_path / "run", load_config(None, ["poses.backend=gt", "ttt.enabled=false"]),
+                     until="depth_export")
+    ex = next(st for st in s.stages if st.name == "depth_export").summary
+    assert ex["blank_frames"] == [2, 3] and "source frames 2-3" in ex["notes"][-1]
+    for i in range(5):
+        d = read_depth_exr(tmp_path / "run" / "export" / "depth" / f"{i:06d}.exr")
+        assert (d["Z"].max() == 0 and d["confidence"].max() == 0) == (i in (2, 3)), i

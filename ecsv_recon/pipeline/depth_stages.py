@@ -29,6 +29,7 @@ from ..config import Config
 from ..errors import ConfigError, InputError
 from ..geometry import backproject, depth_to_disparity, disparity_to_depth, project, transform_points
 from ..io.atomic import atomic_write_text
+from ..io.images import to_gray
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from .artifacts import (
@@ -210,6 +211,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     # the left-right flow of the confidence: TTT's cached flow, else computed here on two threads
     precompute_flows(cache, flow_frames.pair, len(seq), True, [])
     progress.start("depth export", len(seq))
+    blank: list[int] = []
     with contextlib.ExitStack() as stack:
         video = None
         for i in range(len(seq)):
@@ -217,11 +219,15 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
             key = cache.key_lr(i)
             pf = cache.load(key, depth.shape) or cache.put(key, *flow_frames.pair(i))
             conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, seq.rig)
+            frame = seq.frame(i)
+            if is_blank(frame.left) or is_blank(frame.right):  # nothing to match: no depth, not a guess
+                blank.append(int(src_index[i]))
+                depth, conf = np.zeros_like(depth), np.zeros_like(conf)
             if video is None:  # colours fixed by the first frame, for previews and video alike
                 pr = inverse_depth_range([depth])
                 video = stack.enter_context(PreviewVideoWriter(out / "preview.mp4", labels, pr, fps=10.0))
             shown = [load_depth(run, "initial", i, cfg.depth.min_depth), depth] if kind == "ttt" else [depth]
-            video.write(shown, seq.frame(i).left)
+            video.write(shown, frame.left)
             if guide is not None:
                 depth, conf = joint_bilateral_upsample(depth, guide.frame(i).left, confidence=conf)
             files += export_depth_frame(out, src_index[i], depth,
@@ -230,5 +236,31 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
             progress.advance(1)
     files.append(out / "preview.mp4")
     progress.end()
+    if blank:
+        notes.append(f"{len(blank)} frame(s) with a blank (uniform) view exported without depth (0, confidence 0): "
+                     f"source frames {describe_ranges(blank)}")
+        progress.warn(notes[-1])
     return StageOutput(files, {"frames": len(seq), "depth": kind, "size": [out_rig.width, out_rig.height],
-                               "notes": notes})
+                               "notes": notes, "blank_frames": blank})
+
+
+BLANK_GREY_RANGE = 4
+"""A view whose grey values span fewer levels than this (black, white, a lens cap) is blank."""
+
+
+def is_blank(img: np.ndarray) -> bool:
+    """Whether a uint8 ``(H, W)`` / ``(H, W, 3)`` image is uniform: no texture to match."""
+    grey = to_gray(img)
+    return int(grey.max()) - int(grey.min()) < BLANK_GREY_RANGE
+
+
+def describe_ranges(indices: list[int]) -> str:
+    """``[3, 4, 5, 9]`` -> ``"3-5, 9"``."""
+    parts, start = [], None
+    for k, i in enumerate(indices):
+        if start is None:
+            start = i
+        if k + 1 == len(indices) or indices[k + 1] != i + 1:
+            parts.append(f"{start}" if start == i else f"{start}-{i}")
+            start = None
+    return ", ".join(parts)
