@@ -176,6 +176,9 @@ class ExportConfig:
     processing size with the source image as guide) or ``processing``."""
     depth_npy: bool = False
     """Also write ``export/depth/SSSSSS.npy`` (float32 metres)."""
+    images: bool = True
+    """Write ``export/images/SSSSSS.png``: the rectified left frames on the exported depth's grid,
+    the images that ``transforms.json`` and the COLMAP model then name (with ``export.depth``)."""
     colmap: bool = True
     colmap_max_points: int = 500_000
     """At most this many consistent-cloud points go into ``points3D.txt`` (uniform sample)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,3 +129,34 @@ def test_depth_files_read_back(run):
     png = read_depth_png(out / "export" / "depth" / "000002.png")
     ok = d < 65
     assert np.allclose(png[ok], d[ok], atol=0.0011)
+
+
+def test_camera_exports_are_on_the_plates_grid_with_its_images_and_depth(tmp_path):
+    """A 640x480 plate processed at 239x179: transforms.json and the COLMAP model carry the
+    plate's own intrinsics and name the rectified left frames and depth written on that grid."""
+    import cv2
+    import pycolmap
+
+    from ecsv_recon.export.nerfstudio import read_transforms_json
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    clip = render_sequence(tmp_path / "plate", get_preset("room", frames=3, width=640, height=480), seed=0)
+    src = open_sequence(clip)
+    run_pipeline(clip, tmp_path / "run", load_config(None, ["poses.backend=gt", "ttt.enabled=false",
+                                                            "export.report=false"]))
+    data, T = read_transforms_json(tmp_path / "run" / "transforms.json")
+    K = src.rig.K_left
+    assert (data["w"], data["h"]) == (640, 480) and np.isclose(data["fl_x"], K[0, 0]) and data["cx"] == K[0, 2] + 0.5
+    assert np.allclose(T, src.gt_poses, atol=1e-9)
+    for f in data["frames"]:
+        img = cv2.imread(str(tmp_path / "run" / f["file_path"]), cv2.IMREAD_UNCHANGED)
+        depth = cv2.imread(str(tmp_path / "run" / f["depth_file_path"]), cv2.IMREAD_UNCHANGED)
+        assert img.shape[:2] == depth.shape == (480, 640) and depth.dtype == np.uint16
+    i = int(Path(data["frames"][1]["file_path"]).stem)
+    written = cv2.imread(str(tmp_path / "run" / "export" / "images" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(written[..., ::-1] if written.ndim == 3 else written, src.frame(i).left)  # the plate itself
+    rec = pycolmap.Reconstruction(str(tmp_path / "run" / "export" / "colmap"))
+    cam = next(iter(rec.cameras.values()))
+    assert (cam.width, cam.height) == (640, 480) and np.isclose(cam.focal_length_x, K[0, 0])
+    assert {img.name for img in rec.images.values()} == {f"{k:06d}.png" for k in range(3)}

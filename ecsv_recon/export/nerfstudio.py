@@ -6,8 +6,9 @@
 - Intrinsics: ``fl_x, fl_y, cx, cy, w, h`` with ``camera_model: OPENCV`` and zero
   distortion (the frames are rectified). nerfstudio, like COLMAP, puts pixel centres at
   ``+0.5``: ``cx_ns = cx + 0.5``.
-- ``file_path`` is relative to the folder holding ``transforms.json``; ``ply_file_path``
-  points at the consistent cloud (nerfstudio uses it to initialise splats).
+- ``file_path`` (and ``depth_file_path``, millimetres in a 16-bit PNG) are relative to the
+  folder holding ``transforms.json``; ``ply_file_path`` points at the consistent cloud
+  (nerfstudio uses it to initialise splats).
 """
 
 from __future__ import annotations
@@ -31,13 +32,18 @@ def write_transforms_json(
     file_paths: list[str],
     valid: np.ndarray | None = None,
     ply_file_path: str | None = None,
+    depth_file_paths: list[str] | None = None,
 ) -> Path:
-    """Write ``transforms.json`` (frames with ``valid`` False are left out)."""
+    """Write ``transforms.json`` (frames with ``valid`` False are left out). ``depth_file_paths``:
+    per frame a 16-bit PNG of depth in millimetres (nerfstudio's default
+    ``depth_unit_scale_factor`` 1e-3), 0 = no depth."""
     valid = np.ones(len(T_wc), bool) if valid is None else np.asarray(valid, bool)
-    frames = [
-        {"file_path": fp, "transform_matrix": (T @ OPENCV_TO_OPENGL).tolist(), "colmap_im_id": k + 1}
-        for k, (T, fp) in enumerate((T, fp) for T, fp, ok in zip(T_wc, file_paths, valid) if ok)
-    ]
+    depths = depth_file_paths if depth_file_paths is not None else [None] * len(T_wc)
+    frames = []
+    for T, fp, dp, ok in zip(T_wc, file_paths, depths, valid):
+        if ok:
+            frames.append({"file_path": fp, "transform_matrix": (T @ OPENCV_TO_OPENGL).tolist(),
+                           "colmap_im_id": len(frames) + 1, **({"depth_file_path": dp} if dp else {})})
     data = {
         "camera_model": "OPENCV",
         "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]),

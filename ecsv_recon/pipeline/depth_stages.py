@@ -29,7 +29,7 @@ from ..config import Config
 from ..errors import ConfigError, InputError
 from ..geometry import backproject, depth_to_disparity, disparity_to_depth, project, transform_points
 from ..io.atomic import atomic_write_text
-from ..io.images import to_gray
+from ..io.images import to_gray, write_image
 from ..progress import NullProgress, Progress
 from ..rig import StereoRig
 from .artifacts import (
@@ -186,7 +186,8 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     """Final depth of every frame for other tools in ``RUN/export/depth/``, named by source
     frame index (:func:`ecsv_recon.export.depth.export_depth_frame`: EXR with the left-right
     confidence, 16-bit mm PNG, PFM disparity, preview), ``camera.json`` (the intrinsics of
-    that grid) and ``preview.mp4`` (input | D^0 | after TTT, processing size).
+    that grid) and ``preview.mp4`` (input | D^0 | after TTT, processing size); with
+    ``export.images`` the rectified left frame on the same grid in ``RUN/export/images/``.
 
     On the source grid (``export.depth_resolution: source``, default) the depth and its
     confidence are upsampled with the source left image as guide
@@ -228,8 +229,13 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
                 video = stack.enter_context(PreviewVideoWriter(out / "preview.mp4", labels, pr, fps=10.0))
             shown = [load_depth(run, "initial", i, cfg.depth.min_depth), depth] if kind == "ttt" else [depth]
             video.write(shown, frame.left)
+            image = frame.left
             if guide is not None:
-                depth, conf = joint_bilateral_upsample(depth, guide.frame(i).left, confidence=conf)
+                image = guide.frame(i).left
+                depth, conf = joint_bilateral_upsample(depth, image, confidence=conf)
+            if cfg.export.images:
+                files.append(run.path("export", "images", f"{src_index[i]:06d}.png"))
+                write_image(files[-1], image)
             files += export_depth_frame(out, src_index[i], depth,
                                         depth_to_disparity(depth, out_rig.focal, out_rig.baseline), conf,
                                         npy=cfg.export.depth_npy, preview_range=pr)

@@ -144,10 +144,36 @@ def mesh_cloud_agreement(mesh, cloud_path: Path, voxel: float, max_points: int =
 # ----------------------------------------------------------------------------- export
 
 
+@dataclasses.dataclass
+class CameraGrid:
+    """The pixel grid the camera exports describe: intrinsics ``K`` (3, 3) of a ``width`` x
+    ``height`` left image, and per processed frame its image and depth (paths relative to the
+    run folder; ``depths`` None when there are none on this grid)."""
+
+    K: np.ndarray
+    width: int
+    height: int
+    images: list[str]
+    depths: list[str] | None
+
+
+def camera_grid(run: RunDir, cfg: Config, n: int) -> CameraGrid:
+    """The exported depth's grid (the source plate's by default) when the depth export wrote
+    its images (``export.images``), else the processing grid of ``RUN/input/left/``."""
+    camera = run.path("export", "depth", "camera.json")
+    if cfg.export.depth and cfg.export.images and camera.is_file():
+        cam = json.loads(camera.read_text())
+        names = [f"{i:06d}" for i in ingest_info(run).indices]
+        return CameraGrid(np.asarray(cam["K"], float), int(cam["width"]), int(cam["height"]),
+                          [f"export/images/{nm}.png" for nm in names], [f"export/depth/{nm}.png" for nm in names])
+    rig = load_input(run).rig
+    return CameraGrid(rig.K_left, rig.width, rig.height, [f"input/left/{i:06d}.png" for i in range(n)], None)
+
+
 def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
     """Files for other tools and the report: ``RUN/export/poses_{tum,kitti}.txt``,
-    ``RUN/export/colmap/`` (text model), ``RUN/transforms.json`` (nerfstudio),
-    ``RUN/report.{html,md,json}`` (per-frame depth: the ``depth_export`` stage)."""
+    ``RUN/export/colmap/`` (text model) and ``RUN/transforms.json`` (nerfstudio) on the grid of
+    :func:`camera_grid`, ``RUN/report.{html,md,json}`` (per-frame depth: the ``depth_export`` stage)."""
     from ..export.colmap_text import write_colmap_text
     from ..export.nerfstudio import write_transforms_json
     from ..export.poses import write_pose_exports
@@ -156,20 +182,18 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     progress = progress or NullProgress()
     seq = load_input(run)
     poses = load_poses(run)
-    n = len(seq)
     progress.start("export", 4)
     files = write_pose_exports(run.path("export"), poses.T_wc, seq.timestamps, poses.valid)
     progress.advance(1)
-    names = [f"{i:06d}.png" for i in range(n)]
+    grid = camera_grid(run, cfg, len(seq))
     if cfg.export.colmap:
         pts, cols = read_cloud_ply(run.path("cloud.ply"), max_points=cfg.export.colmap_max_points)
-        files += write_colmap_text(run.path("export", "colmap"), seq.rig.K_left, seq.rig.width, seq.rig.height,
-                                   poses.T_wc, names, poses.use, pts, cols)
+        files += write_colmap_text(run.path("export", "colmap"), grid.K, grid.width, grid.height,
+                                   poses.T_wc, [Path(p).name for p in grid.images], poses.use, pts, cols)
     progress.advance(1)
     if cfg.export.nerfstudio:
-        files.append(write_transforms_json(run.path("transforms.json"), seq.rig.K_left, seq.rig.width,
-                                           seq.rig.height, poses.T_wc, [f"input/left/{nm}" for nm in names],
-                                           poses.use, "cloud.ply"))
+        files.append(write_transforms_json(run.path("transforms.json"), grid.K, grid.width, grid.height, poses.T_wc,
+                                           grid.images, poses.use, "cloud.ply", grid.depths))
     progress.advance(1)
     summary: dict = {}
     if cfg.export.report:

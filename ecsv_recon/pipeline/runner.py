@@ -35,7 +35,7 @@ from .ttt_stage import TTTEngine, test_time_training
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
 STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 6, "depth": 3, "ttt": 5, "depth_export": 4,
-                      "consistency": 2, "fusion": 3, "export": 3}
+                      "consistency": 2, "fusion": 3, "export": 4}
 
 
 @dataclass
@@ -84,7 +84,8 @@ def _deps(cfg: Config) -> dict[str, list[str]]:
         "depth_export": ["ingest", "poses"] + depth_src + (["flow"] if en["flow"] else []),
         "consistency": ["ingest", "poses"] + depth_src,
         "fusion": ["ingest", "poses", "consistency"] + depth_src,
-        "export": ["ingest", "poses", "consistency", "fusion"] + depth_src,
+        "export": ["ingest", "poses", "consistency", "fusion"] + depth_src + (["depth_export"] if en["depth_export"]
+                                                                               else []),
     }
 
 
@@ -104,7 +105,7 @@ def _stage_config(cfg: Config, name: str, grid_device: str, torch_device: str) -
     if name in ("flow", "depth_export"):  # only the settings of the flow it reads
         out["ttt"] = without_later_settings_off({k: d["ttt"][k] for k in ("enabled", *FLOW_KEYS)})
     if name == "depth_export":
-        out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy", "depth_resolution")}
+        out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy", "depth_resolution", "images")}
     if name == "consistency":
         out["fusion"] = {k: d["fusion"][k] for k in ("depth_max", "max_rel_error")}
     if name == "fusion":
