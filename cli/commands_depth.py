@@ -14,6 +14,7 @@ from .pipeline_options import (
     device_overrides,
     pose_overrides,
     print_summary,
+    size_overrides,
     ttt_engine,
     window_overrides,
 )
@@ -50,7 +51,8 @@ def depth(
     pairs_per_step: Optional[int] = typer.Option(None, "--pairs-per-step", help="Temporal pairs per Adam step "
                                                  "(default 1, the paper's)."),
     lam: Optional[float] = typer.Option(None, "--lambda", help="Weight of the disparity term in L^LR and L^T (0.1)."),
-    size: Optional[str] = typer.Option(None, help="Processing size WxH (default: the config's, the source size)."),
+    size: Optional[str] = typer.Option(None, help="Processing size WxH (default: the clip's aspect in at most "
+                                       "ingest.max_pixels = 43008 pixels)."),
     pairs: Optional[str] = typer.Option(None, help="Temporal pairs: consecutive or hierarchical (slow video)."),
     backbone: Optional[str] = typer.Option(None, help="Stereo backbone: compact, compact-sgbm, psmnet or sgbm (sgbm: --no-ttt only); default: compact with TTT, compact-sgbm without."),
     weights: Optional[Path] = typer.Option(None, help="Backbone weights file (default: the shipped ones)."),
@@ -75,14 +77,11 @@ def depth(
     from ecsv_recon.errors import ConfigError
     from ecsv_recon.pipeline import run_pipeline
     from ecsv_recon.pipeline.depth_stages import NON_LEARNED
-    from ecsv_recon.ttt.flow import parse_size
 
     overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window)
     overrides += _ttt_overrides(losses=losses, epochs=epochs, lr=lr, pairs_per_step=pairs_per_step, lam=lam,
                                 pairs=pairs, seed=seed, edge_share=edge_share, threads=threads)
-    if size is not None:
-        w, h = parse_size(size)
-        overrides += [f"ingest.width={w}", f"ingest.height={h}"]
+    overrides += size_overrides(size)
     if backbone is not None:
         overrides.append(f"depth.backend={backbone}")
     if weights is not None:

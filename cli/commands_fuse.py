@@ -13,6 +13,7 @@ from .pipeline_options import (
     device_overrides,
     pose_overrides,
     print_summary,
+    size_overrides,
     ttt_engine,
     window_overrides,
 )
@@ -28,6 +29,9 @@ def fuse(
     poses: Optional[str] = typer.Option(None, "--poses", help="Pose source: gt, orbslam3, colmap-rig, colmap, or a "
                                         "TUM/KITTI/EuRoC trajectory file."),
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Skip test-time training (fuse the initial depth; default backbone then: compact-sgbm)."),
+    epochs: Optional[int] = typer.Option(None, help="TTT epochs (default 20; as ttt.epochs)."),
+    size: Optional[str] = typer.Option(None, help="Processing size WxH (default: the clip's aspect in at most "
+                                       "ingest.max_pixels = 43008 pixels)."),
     force: Optional[List[str]] = typer.Option(None, "--force",
                                               help="Rerun this stage (and those after it); repeatable; 'all'."),
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set fusion.voxel_size=0.05"),
@@ -53,6 +57,9 @@ def fuse(
     overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window)
     if no_ttt:
         overrides.append("ttt.enabled=false")
+    if epochs is not None:
+        overrides.append(f"ttt.epochs={epochs}")
+    overrides += size_overrides(size)
     cfg = load_config(config, overrides, "--set")
     with RichProgress(Console(stderr=True)) as progress:
         summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until=until,

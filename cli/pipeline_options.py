@@ -32,7 +32,22 @@ def device_overrides(device: str | None) -> list[str]:
         return []
     if device not in ("cpu", "cuda"):
         raise ConfigError(f"unknown --device '{device}' (cpu, cuda)", "--device")
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():  # before the run folder is made, not after ingest and poses
+            raise ConfigError("no CUDA device is visible to torch here; use --device cpu", "--device")
     return [f"ttt.device={device}", f"fusion.device={device}"]
+
+
+def size_overrides(size: str | None) -> list[str]:
+    """``--size WxH``: the processing size."""
+    from ecsv_recon.ttt.flow import parse_size
+
+    if size is None:
+        return []
+    w, h = parse_size(size)
+    return [f"ingest.width={w}", f"ingest.height={h}"]
 
 
 WINDOW_OPTIONS = {
