@@ -139,10 +139,15 @@ class FusionConfig:
     """Depths below this (metres) are not integrated."""
     depth_max: float | None = None
     """Depths beyond this are not integrated (None: where a 0.25 px disparity error is
-    ``max_rel_error`` of depth, ``f*B*max_rel_error/0.25``, capped by the 98th percentile of
-    the consistent depths)."""
+    ``max_rel_error`` of depth, ``f*B*max_rel_error/0.25``, at least the depth of
+    ``scene_share`` of the pixels, capped by the 98th percentile of the consistent depths)."""
     max_rel_error: float = 0.05
     """Relative depth error accepted at depth_max for a 0.25 px disparity error (see depth_max)."""
+    scene_share: float = 0.0
+    """The derived depth_max is never below the depth within which this share of the final
+    depth lies (0, the default: the error rule alone). 0.75 gives a short-baseline room its far
+    walls (F-score at 10 cm 0.37-0.53 -> 0.71-0.78 on three synthetic rooms, streets unchanged)
+    but lets a 160x120 clip's poor far depth in (0.55 -> 0.51); docs/pipeline.md, Fusion."""
     use_consistency: bool = True
     """Integrate only pixels kept by the consistency check."""
     weight_threshold: float = 0.5

@@ -78,6 +78,22 @@ def test_default_parameters_follow_the_stated_rule():
         default_fusion_params(f, B, depth_max=0.05)
 
 
+def test_scene_share_floor_adds_range_not_coarseness():
+    from ecsv_recon.fusion.tsdf import scene_depth
+
+    depths = [np.full((8, 8), 2.0), np.full((8, 8), 6.0), np.zeros((8, 8))]  # half near, half far, one empty
+    depths[1][0, 0] = np.nan
+    assert scene_depth(depths, 0.75, stride=1) == pytest.approx(6.0)
+    assert scene_depth(depths, 0.0) is None and scene_depth([np.zeros((4, 4))], 0.75) is None
+    f, B = 170.0, 0.09  # a hand-held rig at 239 px: the rule stops at 0.2 f B = 3.06 m
+    rule = default_fusion_params(f, B)
+    floored = default_fusion_params(f, B, scene_depth_m=6.0)
+    assert rule.depth_max == pytest.approx(3.06) and floored.depth_max == pytest.approx(6.0)
+    assert floored.voxel_size == rule.voxel_size  # the voxel still follows the rule's range
+    assert default_fusion_params(f, B, scene_depth_m=1.0).depth_max == pytest.approx(3.06)  # a floor, never a cap
+    assert default_fusion_params(f, B, depth_percentile_98=5.0, scene_depth_m=6.0).depth_max == 5.0
+
+
 def test_cuda_device_without_gpu_is_a_clear_error():
     if o3d.core.cuda.is_available():
         pytest.skip("a CUDA device exists")

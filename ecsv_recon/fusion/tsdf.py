@@ -12,9 +12,12 @@ Default parameters from the rig (:func:`default_fusion_params`):
   ``dD = D^2 e / (f B)``, so the relative error ``dD / D = D e / (f B)`` reaches
   ``max_rel_error`` at ``D = f B max_rel_error / e``. With ``e = 0.25`` px (sub-pixel
   matching) and 5 % this is ``0.2 f B``; KITTI at 384 px width: f = 221.5 px, B = 0.537 m
-  gives 23.8 m. The value is capped by the 98th percentile of the observed depths (so a
-  short-range scene does not allocate empty space).
-- ``voxel_size = max(0.01, depth_max / 256, median_depth / f)``: at least one pixel's
+  gives 23.8 m. With ``fusion.scene_share`` > 0 it is never below ``scene_depth``, the
+  depth within which that share of the final depth lies (a 9 cm hand-held rig at 239 px
+  gets 3-4 m from the rule, short of a room's far walls). It is capped by the 98th
+  percentile of the observed depths (so a short-range scene does not allocate empty space).
+- ``voxel_size = max(0.01, depth_max / 256, median_depth / f)`` (``depth_max`` of the error
+  rule, without the ``scene_depth`` floor): at least one pixel's
   footprint at the median consistent depth (finer voxels than pixels give a jagged
   surface) (KITTI 384 px: 9 cm).
 - truncation ``= trunc_voxels * voxel_size`` (4 voxels by default).
@@ -56,9 +59,21 @@ class FusionParams:
 
 
 def stereo_depth_max(focal: float, baseline: float, max_rel_error: float = 0.05,
-                     disparity_error_px: float = DISPARITY_ERROR_PX) -> float:
-    """Depth (m) at which ``disparity_error_px`` of disparity error is ``max_rel_error`` of depth."""
-    return float(focal * baseline * max_rel_error / disparity_error_px)
+                     disparity_error_px: float = DISPARITY_ERROR_PX, scene_depth: float | None = None) -> float:
+    """Depth (m) at which ``disparity_error_px`` of disparity error is ``max_rel_error`` of
+    depth, or ``scene_depth`` (m) when that is farther."""
+    rule = float(focal * baseline * max_rel_error / disparity_error_px)
+    return max(rule, float(scene_depth)) if scene_depth is not None and np.isfinite(scene_depth) else rule
+
+
+def scene_depth(depths: Iterable[np.ndarray], share: float, stride: int = 4) -> float | None:
+    """The depth (m) within which ``share`` of the valid pixels of ``depths`` (``(H, W)`` maps,
+    0 = none; every ``stride``-th pixel) lie; None when ``share`` is 0 or there is no depth."""
+    if share <= 0:
+        return None
+    vals = [d[::stride, ::stride][np.isfinite(d[::stride, ::stride]) & (d[::stride, ::stride] > 0)] for d in depths]
+    vals = np.concatenate(vals) if vals else np.zeros(0)
+    return float(np.quantile(vals, share)) if vals.size else None
 
 
 def default_fusion_params(
@@ -71,18 +86,22 @@ def default_fusion_params(
     depth_max: float | None = None,
     max_rel_error: float = 0.05,
     median_depth: float | None = None,
+    scene_depth_m: float | None = None,
     **kw,
 ) -> FusionParams:
-    """Fill ``None`` parameters from the rig (``focal`` px, ``baseline`` m) and scene depth.
+    """Fill ``None`` parameters from the rig (``focal`` px, ``baseline`` m) and scene depth
+    (``scene_depth_m``: :func:`scene_depth`).
 
     See the module docstring for the rules.
     """
+    extent = depth_max  # the depth the voxel size is scaled to
     if depth_max is None:
-        depth_max = stereo_depth_max(focal, baseline, max_rel_error)
-        if depth_percentile_98 is not None and np.isfinite(depth_percentile_98) and depth_percentile_98 > 0:
-            depth_max = min(depth_max, float(depth_percentile_98))
+        p98 = (float(depth_percentile_98) if depth_percentile_98 is not None and np.isfinite(depth_percentile_98)
+               and depth_percentile_98 > 0 else np.inf)
+        depth_max = min(stereo_depth_max(focal, baseline, max_rel_error, scene_depth=scene_depth_m), p98)
+        extent = min(stereo_depth_max(focal, baseline, max_rel_error), p98)  # the floor adds range, not coarseness
     if voxel_size is None:
-        voxel_size = max(0.01, depth_max / 256.0)
+        voxel_size = max(0.01, extent / 256.0)
         if median_depth is not None and np.isfinite(median_depth) and median_depth > 0:
             voxel_size = max(voxel_size, float(median_depth) / focal)  # one pixel's footprint
     if voxel_size <= 0 or depth_max <= depth_min or trunc_voxels <= 0:

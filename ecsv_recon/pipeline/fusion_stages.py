@@ -22,7 +22,7 @@ from .stages import StageOutput, pose_failure_message
 # ----------------------------------------------------------------------------- consistency
 
 
-BEYOND_MAX_WARN_SHARE = 0.2
+BEYOND_MAX_WARN_SHARE = 0.4
 """Warn when more than this share of the depth lies beyond the fusion's depth limit."""
 
 
@@ -30,17 +30,22 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
     """Multi-view consistency of the final depth (:mod:`ecsv_recon.fusion.consistency`):
     ``RUN/consistency/{masks,scores}/``, ``summary.json`` and ``RUN/cloud.ply``."""
     from ..fusion.consistency import run_consistency
-    from ..fusion.tsdf import stereo_depth_max
+    from ..fusion.tsdf import scene_depth, stereo_depth_max
 
     progress = progress or NullProgress()
     seq = load_input(run)
     poses = load_poses(run)
     kind = final_depth_kind(run, cfg.ttt.enabled)
     c = cfg.consistency
+    ids = [int(i) for i in np.flatnonzero(poses.use)]
+    f = cfg.fusion
+    if not 0 <= f.scene_share <= 1:
+        raise ConfigError(f"fusion.scene_share must be in [0, 1], not {f.scene_share}")
+    scene = scene_depth((load_depth(run, kind, i, cfg.depth.min_depth) for i in ids), f.scene_share)
     max_depth = c.max_depth
     if max_depth is None:
-        max_depth = cfg.fusion.depth_max or stereo_depth_max(seq.rig.focal, seq.rig.baseline, cfg.fusion.max_rel_error)
-    ids = [int(i) for i in np.flatnonzero(poses.use)]
+        max_depth = f.depth_max or stereo_depth_max(seq.rig.focal, seq.rig.baseline, f.max_rel_error,
+                                                    scene_depth=scene)
     if not ids:
         raise InputError("nothing to fuse: " + pose_failure_message(poses.backend, 0, len(seq), ingest_info(run).gt_poses),
                          run.path("poses"))
@@ -55,14 +60,14 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
         c.cloud_stride, progress, cloud_path=run.path("cloud.ply"),
     )
     if summary.beyond_max_share > BEYOND_MAX_WARN_SHARE:
-        why = (f"where 0.25 px of disparity error is {100 * cfg.fusion.max_rel_error:g} % of depth; raise --set "
-               "fusion.max_rel_error or set --set fusion.depth_max=M to fuse farther surfaces"
-               if c.max_depth is None and cfg.fusion.depth_max is None else "the depth limit of the config")
+        why = (f"where 0.25 px of disparity error is {100 * f.max_rel_error:g} % of depth; to fuse farther "
+               "surfaces: --set fusion.scene_share=0.75 (at least 3/4 of the depth) or --set fusion.depth_max=M"
+               if c.max_depth is None and f.depth_max is None else "the depth limit of the config")
         progress.warn(f"{100 * summary.beyond_max_share:.0f} % of the depth lies beyond {max_depth:.2f} m and is "
                       f"not fused ({why})")
     files = [run.path("cloud.ply"), run.path("consistency", "summary.json")]
     files += [run.path("consistency", d, f"{i:06d}.{e}") for i in ids for d, e in (("masks", "png"), ("scores", "npy"))]
-    return StageOutput(files, {**summary.to_dict(), "depth": kind})
+    return StageOutput(files, {**summary.to_dict(), "depth": kind, "scene_depth_m": scene})
 
 
 # ----------------------------------------------------------------------------- fusion
@@ -82,11 +87,13 @@ def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: 
     f = cfg.fusion
     csum = json.loads(run.path("consistency", "summary.json").read_text())
     _, p50, p98 = csum.get("kept_depth_percentiles", [None] * 3)
+    rec = run.read_record("consistency")
+    scene = rec.summary.get("scene_depth_m") if rec is not None else None  # the floor of its depth limit
     params = default_fusion_params(
         seq.rig.focal, seq.rig.baseline, p98, f.voxel_size, f.trunc_voxels, f.depth_min, f.depth_max,
         f.max_rel_error, p50, weight_threshold=f.weight_threshold, min_component_share=f.min_component_share,
         min_component_triangles=f.min_component_triangles, block_count=f.block_count,
-        block_resolution=f.block_resolution, device=device or f.device,
+        block_resolution=f.block_resolution, device=device or f.device, scene_depth_m=scene,
     )
     ids = [int(i) for i in np.flatnonzero(poses.use)]
 

@@ -35,7 +35,7 @@ from .ttt_stage import TTTEngine, test_time_training
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
 STAGE_CODE_VERSION = {"ingest": 2, "poses": 3, "flow": 6, "depth": 3, "ttt": 5, "depth_export": 4,
-                      "consistency": 2, "fusion": 3, "export": 4}
+                      "consistency": 3, "fusion": 4, "export": 4}
 
 
 @dataclass
@@ -107,7 +107,7 @@ def _stage_config(cfg: Config, name: str, grid_device: str, torch_device: str) -
     if name == "depth_export":
         out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy", "depth_resolution", "images")}
     if name == "consistency":
-        out["fusion"] = {k: d["fusion"][k] for k in ("depth_max", "max_rel_error")}
+        out["fusion"] = {k: d["fusion"][k] for k in ("depth_max", "max_rel_error", "scene_share")}
     if name == "fusion":
         out["mesh_formats"] = d["export"]["mesh_formats"]
         out["fusion"]["device"] = grid_device
