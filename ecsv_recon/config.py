@@ -261,7 +261,23 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
     for item in overrides or []:
         cfg = apply_override(cfg, item, overrides_source)
     cfg.ttt.trainer_config()  # a bad TTT setting fails here, before any stage runs
+    _check_fusion(cfg.fusion)
     return resolve_backend(cfg)
+
+
+def _check_fusion(f: "FusionConfig") -> None:
+    """A fusion setting out of range is a ConfigError naming the key, before any stage runs."""
+    positive = {"voxel_size": f.voxel_size, "trunc_voxels": f.trunc_voxels, "max_rel_error": f.max_rel_error,
+                "depth_max": f.depth_max}
+    for key, v in positive.items():
+        if v is not None and not v > 0:
+            raise ConfigError(f"fusion.{key} must be > 0, not {v}")
+    if f.depth_min < 0:
+        raise ConfigError(f"fusion.depth_min must be >= 0, not {f.depth_min}")
+    if f.depth_max is not None and f.depth_max <= f.depth_min:
+        raise ConfigError(f"fusion.depth_max ({f.depth_max}) must exceed fusion.depth_min ({f.depth_min})")
+    if not 0 <= f.scene_share <= 1:
+        raise ConfigError(f"fusion.scene_share must be in [0, 1], not {f.scene_share}")
 
 
 BACKBONE_WITH_TTT, BACKBONE_WITHOUT_TTT = "compact", "compact-sgbm"

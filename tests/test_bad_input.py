@@ -66,7 +66,8 @@ def test_unknown_layout(tmp_path, capsys):
 
 def test_unequal_counts(plain_copy, capsys):
     (plain_copy / "image_r" / "000002.png").unlink()
-    _expect_error(["info", str(plain_copy)], "3 left frames but 2 right frames", capsys)
+    line = _expect_error(["info", str(plain_copy)], "3 left frames but 2 right frames", capsys)
+    assert "without a partner: 000002" in line
 
 
 def test_truncated_image(plain_copy, capsys):
@@ -340,7 +341,7 @@ def test_colour_frame_among_grey_ones(example_copy, capsys):
 
 @pytest.mark.parametrize("args, needle", [
     (["fuse"], "Missing argument 'SEQ'"),
-    (["fuse", "clip", "-o", "run", "--epochs", "1"], "No such option: --epochs"),
+    (["fuse", "clip", "-o", "run", "--bogus", "1"], "No such option: --bogus"),
     (["depth", "clip", "-o", "run", "--epochs", "abc"], "Invalid value for '--epochs'"),
     (["nosuchcmd"], "No such command 'nosuchcmd'"),
 ])
@@ -353,3 +354,13 @@ def test_usage_errors_are_click_messages_with_exit_2(args, needle, capsys):
     assert exc.value.code == 2, err
     assert "Traceback" not in err
     assert needle.lower() in err.lower(), err
+
+
+@pytest.mark.parametrize("setting, needle", [
+    ("fusion.voxel_size=-1", "fusion.voxel_size must be > 0"),
+    ("fusion.depth_max=0.05", "fusion.depth_max (0.05) must exceed fusion.depth_min (0.1)"),
+    ("fusion.scene_share=2", "fusion.scene_share must be in [0, 1]"),
+])
+def test_bad_fusion_setting_is_refused_before_the_run_folder_is_made(plain_copy, tmp_path, capsys, setting, needle):
+    _expect_error(["fuse", str(plain_copy), "-o", str(tmp_path / "run"), "--set", setting], needle, capsys)
+    assert not (tmp_path / "run").exists()

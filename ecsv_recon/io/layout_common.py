@@ -36,8 +36,10 @@ def image_pairs(left_dir: Path, right_dir: Path) -> ImagePairSource:
     """Left/right image pairs of two folders, matched by position; names must agree."""
     left, right = list_images(left_dir), list_images(right_dir)
     if len(left) != len(right):
+        missing = sorted({p.stem for p in left} ^ {p.stem for p in right})
+        which = f" (without a partner: {', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''})" if missing else ""
         raise InputError(
-            f"{len(left)} left frames but {len(right)} right frames in {right_dir}", left_dir
+            f"{len(left)} left frames but {len(right)} right frames in {right_dir}{which}", left_dir
         )
     for a, b in zip(left, right):
         if a.stem != b.stem:

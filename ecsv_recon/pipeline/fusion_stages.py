@@ -39,8 +39,6 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
     c = cfg.consistency
     ids = [int(i) for i in np.flatnonzero(poses.use)]
     f = cfg.fusion
-    if not 0 <= f.scene_share <= 1:
-        raise ConfigError(f"fusion.scene_share must be in [0, 1], not {f.scene_share}")
     scene = scene_depth((load_depth(run, kind, i, cfg.depth.min_depth) for i in ids), f.scene_share)
     max_depth = c.max_depth
     if max_depth is None:
