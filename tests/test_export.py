@@ -160,3 +160,9 @@ def test_camera_exports_are_on_the_plates_grid_with_its_images_and_depth(tmp_pat
     cam = next(iter(rec.cameras.values()))
     assert (cam.width, cam.height) == (640, 480) and np.isclose(cam.focal_length_x, K[0, 0])
     assert {img.name for img in rec.images.values()} == {f"{k:06d}.png" for k in range(3)}
+
+
+def test_report_of_a_run_without_ttt_does_not_caption_a_ttt_comparison(run):
+    out, _ = run  # ttt.enabled=false
+    html = (out / "report.html").read_text()
+    assert "Depth (without test-time training)" in html and "before / after TTT" not in html

@@ -43,6 +43,8 @@ class ReportData:
     notes: list[str] = field(default_factory=list)
     metrics: dict = field(default_factory=dict)
     viewer: dict | None = None
+    captions: dict[str, str] = field(default_factory=dict)
+    """Figure captions that replace the defaults (:data:`CAPTIONS`)."""
 
 
 def _png(fig) -> bytes:
@@ -379,7 +381,7 @@ def write_report(run_root: str | Path, data: ReportData) -> list[Path]:
     for title, rows in data.tables.items():
         table(title, rows)
     for name, png in data.figures.items():
-        cap = CAPTIONS.get(name, name)
+        cap = data.captions.get(name, CAPTIONS.get(name, name))
         md.append(f"\n## {cap}\n\n![{name}](report_assets/{name}.png)")
         if name == "mesh_thumbnail" and data.viewer is not None:
             parts.append("<h2>3D view: mesh, consistent cloud, camera path</h2>"

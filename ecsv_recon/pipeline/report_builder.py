@@ -70,6 +70,7 @@ class _Report:
     metrics: dict = field(default_factory=dict)
     tables: dict[str, list[list[str]]] = field(default_factory=dict)
     figures: dict[str, bytes] = field(default_factory=dict)
+    captions: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -145,7 +146,7 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
         rec = records.get(s)
         stages.append({"stage": s, "status": "done" if rec else "disabled", "seconds": rec.seconds if rec else 0.0})
     data = ReportData(f"ecsv-recon run: {Path(r.info.source).name}", _summary_rows(r), stages, r.tables, r.figures,
-                      r.notes, r.metrics, viewer)
+                      r.notes, r.metrics, viewer, r.captions)
     return write_report(run.root, data), r.metrics
 
 
@@ -237,6 +238,8 @@ def _depth_preview_section(r: _Report) -> None:
     drange = robust_depth_range([p[k] for p in prev for k in r.kinds])
     r.metrics["depth_preview_range_m"] = list(drange)
     r.figures["depth_previews"] = depth_preview_figure(prev, drange)
+    if "ttt" not in r.kinds:
+        r.captions["depth_previews"] = "Depth (without test-time training), the confidence"
     if r.seq.gt_depth_paths is not None:
         edge_rows = [{"index": p["index"], "left": p["left"], "gt": r.seq.gt_depth(p["index"]),
                       **{k: p[k] for k in r.kinds}} for p in prev[:3]]
