@@ -57,6 +57,8 @@ def test_tracking_gap_is_flagged_segmented_and_reported(tmp_path):
     used = np.nonzero(poses.use)[0]
     assert used.min() >= a and used.max() <= b  # only the largest segment is fused
     assert used.max() < 10 or used.min() > 13  # never across the gap
+    kitti = np.loadtxt(tmp_path / "run" / "export" / "poses_kitti.txt")  # the exports: the fused segment only
+    assert np.array_equal(np.isfinite(kitti).all(1), poses.use)
     states = json.loads((tmp_path / "run" / "poses" / "orbslam3.frames.json").read_text())
     rows = states["frames"] if isinstance(states, dict) else states
     assert all(not r["valid"] for r in rows[10:14])

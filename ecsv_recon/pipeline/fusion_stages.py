@@ -188,7 +188,8 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     seq = load_input(run)
     poses = load_poses(run)
     progress.start("export", 4)
-    files = write_pose_exports(run.path("export"), poses.T_wc, seq.timestamps, poses.valid)
+    # the main tracked segment only (poses.use): another segment is another map, in its own frame
+    files = write_pose_exports(run.path("export"), poses.T_wc, seq.timestamps, poses.use)
     progress.advance(1)
     grid = camera_grid(run, cfg, len(seq))
     if cfg.export.colmap:
