@@ -208,7 +208,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     out_rig, guide, notes = _export_grid(run, cfg, seq)
     out = run.path("export", "depth")
     labels = ["before TTT", "after TTT"] if kind == "ttt" else ["depth"]
-    files: list[Path] = [_write_camera(out / "camera.json", out_rig, cfg.export.depth_resolution)]
+    files: list[Path] = []
     # the left-right flow of the confidence: TTT's cached flow, else computed here on two threads
     precompute_flows(cache, flow_frames.pair, len(seq), True, [])
     progress.start("depth export", len(seq))
@@ -241,6 +241,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
                                         npy=cfg.export.depth_npy, preview_range=pr)
             progress.advance(1)
     files.append(out / "preview.mp4")
+    files.append(_write_camera(out / "camera.json", out_rig, cfg.export.depth_resolution))  # last: the folder is complete
     progress.end()
     if blank:
         notes.append(f"{len(blank)} frame(s) with a blank (uniform) view exported without depth (0, confidence 0): "
