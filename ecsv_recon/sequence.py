@@ -73,6 +73,8 @@ class StereoSequence:
         gt_poses: ``(N, 4, 4)`` ground-truth ``T_wc`` of the left camera, or None.
         gt_depth_paths: per-frame ``.npy`` float32 z-depth (metres, 0 = none), or None.
         transform: optional per-pair transform applied after reading (rectification).
+        depth_transform: optional transform of the GT depth read from ``gt_depth_paths`` (the
+            same rectification: depth of the raw left camera -> of the rectified one).
     """
 
     root: Path
@@ -84,6 +86,7 @@ class StereoSequence:
     gt_depth_paths: list[Path] | None = None
     transform: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
     notes: list[str] = field(default_factory=list)
+    depth_transform: Callable[[np.ndarray], np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.source)
@@ -117,7 +120,8 @@ class StereoSequence:
         """Ground-truth left z-depth ``(H, W)`` float32 in metres (0 = none), or None."""
         if self.gt_depth_paths is None:
             return None
-        return np.load(self.gt_depth_paths[index]).astype(np.float32)
+        depth = np.load(self.gt_depth_paths[index]).astype(np.float32)
+        return self.depth_transform(depth) if self.depth_transform is not None else depth
 
     @property
     def has_gt_poses(self) -> bool:

@@ -147,3 +147,29 @@ def test_video_layout(tiny_seq, tmp_path, side_by_side):
         assert f.left.shape == (120, 160, 3)
         assert np.abs(f.left.astype(int) - pairs[i][0]).mean() < 8  # MJPG is lossy
         assert np.abs(f.right.astype(int) - pairs[i][1]).mean() < 8
+
+
+def test_unrectified_generic_clip_gt_is_moved_into_the_rectified_camera(tmp_path):
+    """Rectifying on the fly rotates the left camera too (R1): the GT poses and depth must be
+    those of the rectified left camera, or every metric against them is off. Checked by ray
+    casting the GT mesh from the rectified camera the sequence reports."""
+    import open3d as o3d
+
+    rig = _unrectified_rig(240, 180)
+    rendered = render_sequence(tmp_path / "render", get_preset("room", frames=2, width=240, height=180,
+                                                               supersample=1), seed=3, rig=rig)
+    seq = open_sequence(rendered)
+    raw_T = np.loadtxt(rendered / "poses.txt").reshape(-1, 3, 4)
+    assert not np.allclose(seq.gt_poses[0][:3, :3], raw_T[0][:3, :3], atol=1e-3)  # R1 is not the identity
+    assert np.allclose(seq.gt_poses[:, :3, 3], raw_T[:, :3, 3])  # same centres
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(rendered / "gt_mesh.ply"))))
+    K, T = seq.rig.K_left, seq.gt_poses[1]
+    u, v = np.meshgrid(np.arange(240.0), np.arange(180.0))
+    dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ T[:3, :3].T
+    rays = np.concatenate([np.broadcast_to(T[:3, 3], dirs.shape), dirs], -1).reshape(-1, 6).astype(np.float32)
+    cast = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(180, 240)  # z-depth (dirs have z = 1)
+    gt = seq.gt_depth(1)
+    both = (gt > 0) & np.isfinite(cast)
+    assert both.mean() > 0.8
+    assert np.median(np.abs(gt[both] - cast[both]) / cast[both]) < 0.005

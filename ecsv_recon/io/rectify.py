@@ -40,4 +40,29 @@ def attach_rectification(seq: StereoSequence, source: Path) -> np.ndarray:
 
     seq.transform = rectify
     seq.notes.append("rectified on the fly (OpenCV stereoRectify)")
+    R1_4 = np.eye(4)
+    R1_4[:3, :3] = R1
+    if seq.gt_poses is not None:  # world-from-raw-left -> world-from-rectified-left
+        seq.gt_poses = seq.gt_poses @ R1_4.T
+    if seq.gt_depth_paths is not None:
+        seq.depth_transform = _depth_rectifier(maps_l, R1, P1[:3, :3], size)
     return R1
+
+
+def _depth_rectifier(maps: tuple[np.ndarray, np.ndarray], R1: np.ndarray, K_rect: np.ndarray,
+                     size: tuple[int, int]):
+    """GT z-depth of the raw left camera ``(H, W)`` -> that of the rectified left camera: each
+    rectified pixel takes the depth of the raw pixel on its ray (nearest, so edges stay edges)
+    and rescales it from the raw camera's z axis to the rectified one's (same centre, rotated:
+    ``z_rect = z_raw / (R1^T K_rect^-1 [u, v, 1])_z``)."""
+    w, h = size
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K_rect).T @ R1  # rows: R1^T K^-1 [u v 1]
+    scale = (1.0 / rays[..., 2]).astype(np.float32)
+
+    def rectify_depth(depth: np.ndarray) -> np.ndarray:
+        z = cv2.remap(depth.astype(np.float32), maps[0], maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                      borderValue=0.0)
+        return np.where(z > 0, z * scale, 0.0).astype(np.float32)
+
+    return rectify_depth
