@@ -264,3 +264,20 @@ def test_blank_frames_are_exported_without_depth(tmp_path):
     for i in range(5):
         d = read_depth_exr(tmp_path / "run" / "export" / "depth" / f"{i:06d}.exr")
         assert (d["Z"].max() == 0 and d["confidence"].max() == 0) == (i in (2, 3)), i
+
+
+def test_eval_depth_gt_folder_is_matched_by_source_frame(tmp_path):
+    """With ingest.start / stride the run's frame i is source frame start + i * stride: a GT
+    folder (named by source frame, as export/depth/) gives the numbers of the clip's own GT,
+    for the processing grid and for the export."""
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    clip = render_sequence(tmp_path / "clip", get_preset("street", frames=6, width=208, height=64), seed=3)
+    run = tmp_path / "run"
+    run_pipeline(clip, run, load_config(None, ["poses.backend=gt", "ttt.enabled=false", "ingest.start=1",
+                                               "ingest.stride=2"]), until="depth_export")
+    own = evaluate_depth_run(run)
+    given = evaluate_depth_run(run, gt=clip / "depth")
+    assert own["frames"] == 3
+    assert given["after"]["gt_abs_rel"] == pytest.approx(own["after"]["gt_abs_rel"], rel=1e-9)
+    assert given["export"]["gt_abs_rel"] == pytest.approx(own["export"]["gt_abs_rel"], rel=1e-9)

@@ -36,12 +36,14 @@ def _read_depth_file(path: Path) -> np.ndarray:
     raise InputError("unknown depth file type", path)
 
 
-def _frame_maps(folder: Path, n: int, suffixes: tuple[str, ...], what: str, required: bool = False) -> MapSequence:
-    """Per-frame maps ``NNNNNN<suffix>`` of ``folder`` for frames ``0..n-1``, read on access
-    (None where absent; with ``required`` a missing frame is an error, found up front)."""
+def _frame_maps(folder: Path, n: int, suffixes: tuple[str, ...], what: str, required: bool = False,
+                names: Sequence[int] | None = None) -> MapSequence:
+    """Per-frame maps ``NNNNNN<suffix>`` of ``folder`` for frames ``0..n-1`` (file numbers
+    ``names[i]``, default ``i``), read on access (None where absent; with ``required`` a
+    missing frame is an error, found up front)."""
     if not folder.is_dir():
         raise InputError(f"{what} folder not found", folder)
-    paths = [_find_frame_file(folder, i, suffixes) for i in range(n)]
+    paths = [_find_frame_file(folder, int(names[i]) if names is not None else i, suffixes) for i in range(n)]
     if required and None in paths:
         raise InputError(f"{what} of frame {paths.index(None)} missing", folder)
     return MapSequence(n, lambda i: _read_depth_file(paths[i]) if paths[i] else None)
@@ -128,16 +130,17 @@ def evaluate_depth_run(
     """Metrics before and after TTT of a run folder (``ecsv-recon depth`` or ``fuse``).
 
     Args:
-        gt: folder of GT depth per ingested frame (``NNNNNN.npy``/``.exr``/``.png``, metres or
-            mm PNG, any resolution); default: the sequence's own GT depth if it has one.
-        gt_disparity: folder of GT left disparity (``NNNNNN.pfm``/``.npy``, pixels of that
-            file's resolution).
+        gt: folder of GT depth named by **source** frame index, as ``export/depth/``
+            (``SSSSSS.npy``/``.exr``/``.png``, metres or mm PNG, any resolution); default: the
+            sequence's own GT depth if it has one.
+        gt_disparity: folder of GT left disparity (``SSSSSS.pfm``/``.npy``, source frame index,
+            pixels of that file's resolution).
     Returns:
         ``{"before": {...} (TTT runs), "after": {...}, "frames": N, ...}``; also written to
         ``RUN/depth_metrics.json``.
     """
     from ..config import from_dict
-    from ..pipeline.artifacts import final_depth_kind, load_input, load_poses
+    from ..pipeline.artifacts import final_depth_kind, ingest_info, load_input, load_poses
     from ..pipeline.rundir import RunDir
     from .plan import ttt_flow_cache
 
@@ -158,11 +161,16 @@ def evaluate_depth_run(
     after = _frame_maps(folder(kind), n, (".npy",), "depth", required=True)
     before = _frame_maps(folder("initial"), n, (".npy",), "depth before TTT", required=True) if kind == "ttt" else None
     gt_depths = None
+    source_index = ingest_info(run).indices[:n]  # GT folders are numbered as the source's frames
     if gt is not None:
-        gt_depths = _frame_maps(Path(gt), n, (".npy", ".exr", ".png"), "GT depth")
+        gt_depths = _frame_maps(Path(gt), n, (".npy", ".exr", ".png"), "GT depth", names=source_index)
+        if all(p is None for p in gt_depths):
+            raise InputError(f"no GT depth file for any of the {n} frames (named by source frame, e.g. "
+                             f"{source_index[0]:06d}.npy)", Path(gt))
     elif seq.gt_depth_paths is not None:
         gt_depths = MapSequence(n, seq.gt_depth)
-    gt_disp = None if gt_disparity is None else _frame_maps(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity")
+    gt_disp = (None if gt_disparity is None else
+               _frame_maps(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity", names=source_index))
     tcfg = cfg.ttt.trainer_config()
     cache = ttt_flow_cache(run_dir, seq, tcfg)
     res: dict = {"run": str(run_dir), "frames": n, "size": list(size), "ttt": kind == "ttt",
@@ -171,7 +179,7 @@ def evaluate_depth_run(
     if before is not None:
         res["before"] = evaluate_depth_series(seq, before, size, T_wc, cache, **kw)
     res["after"] = evaluate_depth_series(seq, after, size, T_wc, cache, **kw)
-    exported = _evaluate_export(run, n, max_depth) if gt is None else None
+    exported = _evaluate_export(run, n, max_depth, gt_depths if gt is not None else None)
     if exported:
         res["export"] = exported
     if before is not None:
@@ -184,18 +192,19 @@ def evaluate_depth_run(
     return res
 
 
-def _evaluate_export(run, n: int, max_depth: float | None) -> dict | None:
+def _evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.ndarray | None] | None = None
+                     ) -> dict | None:
     """GT depth errors and boundary errors of ``export/depth/SSSSSS.exr`` on its own grid
-    (the source's, by default) against the source sequence's GT depth at that grid; None
-    when there is no export or the source has no GT depth at that size."""
+    (the source's, by default) against ``gt_maps`` (per ingested frame) or the source
+    sequence's GT depth at that grid; None when there is no export or no GT at its size."""
     from ..export.depth import read_depth_exr
     from ..pipeline.artifacts import ingest_info, source_sequence
 
     folder = run.path("export", "depth")
     if not (folder / "camera.json").is_file():
         return None
-    src = source_sequence(run)
-    if src.gt_depth_paths is None:
+    src = source_sequence(run) if gt_maps is None else None
+    if src is not None and src.gt_depth_paths is None:
         return None
     sums, boundary = DepthErrorSums(max_depth), BoundaryErrorSums()
     size = None
@@ -203,7 +212,9 @@ def _evaluate_export(run, n: int, max_depth: float | None) -> dict | None:
         path = folder / f"{s_idx:06d}.exr"
         if not path.is_file():
             continue
-        z, g = read_depth_exr(path)["Z"], src.gt_depth(i)
+        z, g = read_depth_exr(path)["Z"], (src.gt_depth(i) if src is not None else gt_maps[i])
+        if g is None:
+            continue
         if z.shape != g.shape:  # exported at the processing size: its GT is the ingested one
             return None
         size = [z.shape[1], z.shape[0]]
