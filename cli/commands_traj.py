@@ -11,6 +11,27 @@ import typer
 from .main import app
 
 
+def _times_beside(path: Path, fmt: str | None) -> Path | None:
+    """``times.txt`` in the folder of a KITTI pose file when it has one line per pose row (how
+    ``export/`` and the KITTI layout store them): KITTI rows have no time, and matching a
+    strided or cut estimate to the GT by row number pairs the wrong frames."""
+    from ecsv_recon.errors import UserError
+    from ecsv_recon.traj.reading import detect_format
+
+    times = path.parent / "times.txt"
+    try:
+        kitti = (fmt or detect_format(path)).lower() == "kitti"
+    except UserError:
+        return None
+    if not (kitti and times.is_file() and path.is_file()):
+        return None
+    count = lambda p: sum(1 for line in p.read_text().splitlines() if line.strip() and not line.startswith("#"))  # noqa: E731
+    if count(times) != count(path):
+        return None
+    typer.echo(f"times      {times} (beside {path.name})")
+    return times
+
+
 @app.command("eval-traj")
 def eval_traj(
     est: Path = typer.Argument(..., help="Estimated trajectory (TUM, KITTI or EuRoC csv)."),
@@ -18,8 +39,10 @@ def eval_traj(
     align: str = typer.Option("se3", help="se3 (rigid Umeyama), sim3 (with scale), origin, none."),
     est_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
     gt_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
-    est_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for a KITTI estimate, one per line."),
-    gt_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for KITTI ground truth, one per line."),
+    est_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for a KITTI estimate, one per line "
+                                             "(default: a times.txt beside it with as many lines)."),
+    gt_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for KITTI ground truth, one per line "
+                                            "(default: a times.txt beside it with as many lines)."),
     associate: str = typer.Option("auto", help="timestamp, index, or auto (timestamp when both have times)."),
     max_diff: float = typer.Option(0.01, help="Largest timestamp difference (s) for a match."),
     time_offset: float = typer.Option(0.0, help="Seconds added to the estimate's timestamps before matching."),
@@ -37,6 +60,8 @@ def eval_traj(
     from ecsv_recon.traj.evaluate import DegenerateAlignmentError, evaluate
     from ecsv_recon.traj.io import read_trajectory
 
+    gt_times = gt_times or _times_beside(gt, gt_format)
+    est_times = est_times or _times_beside(est, est_format)
     g = read_trajectory(gt, gt_format, gt_times)
     inputs = [read_trajectory(est, est_format, est_times)]
     if baseline is not None:

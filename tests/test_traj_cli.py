@@ -112,3 +112,23 @@ def test_eval_traj_cli_time_offset_and_euroc(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit) as ei:
         main(["eval-traj", str(tmp_path / "est.tum"), str(tmp_path / "gt.csv")])
     assert ei.value.code == 2 and "match" in capsys.readouterr().err
+
+
+def test_eval_traj_cli_uses_the_times_beside_a_kitti_file(tmp_path: Path, capsys) -> None:
+    """A strided run's export/poses_kitti.txt has a row per processed frame: matched to the
+    GT by row number it paired the wrong frames; the times.txt beside it fixes that."""
+    gt = drive_trajectory(n=40, length_m=30.0, seed=2)
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "est").mkdir()
+    write_trajectory(tmp_path / "gt" / "poses.txt", gt, "kitti")
+    (tmp_path / "gt" / "times.txt").write_text("\n".join(f"{t:.6f}" for t in gt.timestamps) + "\n")
+    est = gt.subset(np.arange(2, 40, 3))  # ingest.start=2, stride=3
+    write_trajectory(tmp_path / "est" / "poses_kitti.txt", est, "kitti")
+    (tmp_path / "est" / "times.txt").write_text("\n".join(f"{t:.6f}" for t in est.timestamps) + "\n")
+    main(["eval-traj", str(tmp_path / "est" / "poses_kitti.txt"), str(tmp_path / "gt" / "poses.txt"),
+          "--json", str(tmp_path / "r.json")])
+    out = capsys.readouterr().out
+    assert "beside poses_kitti.txt" in out
+    d = json.loads((tmp_path / "r.json").read_text())
+    assert d["association"] == "timestamp" and d["counts"]["matched"] == len(est)
+    assert d["ape_translation_m"]["rmse"] < 1e-6

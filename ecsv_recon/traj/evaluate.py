@@ -306,10 +306,11 @@ def _rotation_error_about_a_line(T_gt: np.ndarray, T_al: np.ndarray, ape_rot: np
     rmse = float(np.sqrt(np.mean(np.sum((T_al[:, :3, 3] - P) ** 2, 1))))
     sigma_pos = rmse / sv[1]
     theta = best * sigma_pos**2 / (sigma_pos**2 + sigma_rot**2)
+    known = (f"only to ~{np.degrees(sigma_pos):.2g} deg" if sigma_pos < np.pi / 2 else "not at all")
     notes.append(f"the GT positions lie close to a line (spread across it {sv[1] / sv[0]:.2g} of the length), "
-                 f"so they fix the rotation about it only to ~{np.degrees(sigma_pos):.2g} deg; for the rotation "
-                 f"APE the aligned estimate was turned {np.degrees(theta):.3g} deg about it, towards the GT "
-                 "orientations (evo_ape reports the unturned value)")
+                 f"so they fix the rotation about it {known}; for the rotation APE the aligned estimate was "
+                 f"turned {np.degrees(theta):.3g} deg about it, towards the GT orientations (evo_ape reports the "
+                 "unturned value)")
     return _angles_deg(np.einsum("nji,njk->nik", turned(theta), T_gt[:, :3, :3]))
 
 
