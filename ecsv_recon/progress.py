@@ -35,3 +35,35 @@ class NullProgress:
 
     def warn(self, message: str) -> None:
         self.warnings.append(message)
+
+
+class WarningRecorder:
+    """A :class:`Progress` that passes everything on to ``inner`` and also keeps the warnings
+    given since the last :meth:`take` (a stage's, so that a reused stage can repeat them)."""
+
+    def __init__(self, inner: Progress) -> None:
+        self.inner = inner
+        self._since: list[str] = []
+
+    def start(self, stage: str, total: int | None = None) -> None:
+        self.inner.start(stage, total)
+
+    def advance(self, n: int = 1, **metrics: float) -> None:
+        self.inner.advance(n, **metrics)
+
+    def end(self) -> None:
+        self.inner.end()
+
+    def warn(self, message: str) -> None:
+        self._since.append(message)
+        self.inner.warn(message)
+
+    @property
+    def warnings(self) -> list[str]:
+        """The inner progress's kept warnings (:class:`NullProgress` and the CLI's keep them)."""
+        return getattr(self.inner, "warnings", [])
+
+    def take(self) -> list[str]:
+        """The warnings since the last call."""
+        out, self._since = self._since, []
+        return out

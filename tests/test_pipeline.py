@@ -218,3 +218,17 @@ def test_pipeline_with_gt_depth_and_poses_is_accurate(tiny_seq, tmp_path):
     # recall counts every GT pixel the cameras saw; the masks keep only multi-view-consistent ones
     assert s2["recall"] >= 0.9 * m["consistency"]["kept_share"]
     assert m["depth"]["initial"]["abs_rel"] < 1e-6
+
+
+def test_a_reused_stage_gives_its_warnings_again(tmp_path):
+    """A rerun that reuses every stage still says what was wrong (batch.json listed none)."""
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    clip = render_sequence(tmp_path / "clip", get_preset("room", frames=4, width=160, height=120, blackout=(1, 1)),
+                           seed=0)
+    cfg = load_config(None, FAST + ["export.report=false"])
+    first = run_pipeline(clip, tmp_path / "run", cfg, until="depth_export")
+    again = run_pipeline(clip, tmp_path / "run", cfg, until="depth_export")
+    assert any("blank" in w for w in first.warnings)
+    assert all(s.status in ("cached", "disabled") for s in again.stages)
+    assert again.warnings == first.warnings

@@ -22,7 +22,7 @@ from .. import __version__
 from ..config import Config, dump_yaml, resolve_backend
 from ..errors import ConfigError
 from ..io.atomic import atomic_write_text
-from ..progress import NullProgress, Progress
+from ..progress import NullProgress, Progress, WarningRecorder
 from ..ttt.config import FLOW_KEYS, without_later_settings_off
 from . import depth_stages as DS
 from . import fusion_stages as FS
@@ -163,7 +163,7 @@ def run_pipeline(
         ConfigError: unknown stage name in ``force`` / ``until``; OutputError: bad run dir;
         InputError: bad sequence.
     """
-    progress = progress or NullProgress()
+    progress = WarningRecorder(progress or NullProgress())
     t_start = time.perf_counter()
     cfg = resolve_backend(copy.deepcopy(cfg))
     source = Path(source)
@@ -214,19 +214,28 @@ def run_pipeline(
 
 
 def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: dict,
-               fn: Callable[[], S.StageOutput], progress: Progress, reuse: bool = True) -> tuple[StageReport, str]:
+               fn: Callable[[], S.StageOutput], progress: WarningRecorder, reuse: bool = True
+               ) -> tuple[StageReport, str]:
     """Reuse the stage's record when it is current (and ``reuse``), else run ``fn`` and record
     it: (report, output digest). Outputs of the stage's previous run that this run did not
-    write again (frames of a longer selection, say) are removed, so no folder mixes runs."""
+    write again (frames of a longer selection, say) are removed, so no folder mixes runs. The
+    stage's warnings are kept in its record and given again when it is reused."""
     rec = run.record_is_current(name, key) if reuse else None
     if rec is not None:
         progress.start(f"{name} (reused)", 0)
         progress.end()
+        for message in rec.summary.get("warnings", []):
+            progress.warn(message)
+        progress.take()
         return StageReport(name, "cached", 0.0, rec.summary), rec.digest
     run.invalidate(name)
+    progress.take()
     t0 = time.perf_counter()
     out = fn()
     secs = time.perf_counter() - t0
+    warnings = progress.take()
+    if warnings:
+        out.summary["warnings"] = warnings
     run.remove_previous_outputs(name, out.files)
     rec = run.write_record(name, key, code, conf, inputs, out.files, secs, out.summary)
     return StageReport(name, "ran", secs, out.summary), rec.digest
