@@ -75,7 +75,7 @@ def _print_table(result) -> None:
     from rich.table import Table
 
     table = Table(title=f"ecsv-recon batch: {result.total} clips ({result.engine})")
-    for col in ("clip", "status", "posed", "ATE m", "AbsRel", "mesh v / t", "s", "stages"):
+    for col in ("clip", "status", "posed", "ATE m", "AbsRel (GT <= depth_max)", "mesh v / t", "s", "stages"):
         table.add_column(col, justify="left" if col in ("clip", "status", "stages") else "right",
                          overflow="fold")
     for c in result.clips:

@@ -173,3 +173,25 @@ def test_unrectified_generic_clip_gt_is_moved_into_the_rectified_camera(tmp_path
     both = (gt > 0) & np.isfinite(cast)
     assert both.mean() > 0.8
     assert np.median(np.abs(gt[both] - cast[both]) / cast[both]) < 0.005
+
+
+def test_kitti_colour_pair_gt_is_that_of_camera_2(kitti_clip, tmp_path):
+    """KITTI's poses are camera 0's; the colour pair's left camera sits K^-1 P2[:, 3] from it."""
+    root = _make_kitti_layout(kitti_clip, tmp_path / "sequences" / "06")
+    grey = open_sequence(root)
+    for a, b in (("image_0", "image_2"), ("image_1", "image_3")):
+        (root / a).rename(root / b)
+    rows = (root / "calib.txt").read_text().splitlines()
+    p0 = np.array(rows[0].split()[1:], float).reshape(3, 4)
+    p2 = p0.copy()
+    p2[:, 3] = [46.89, 0.0, 0.0]  # camera 2 at -46.89 / fx = -6.6 cm along camera 0's x (as in KITTI)
+    p3 = p2.copy()
+    p3[0, 3] -= 379.81
+    rows[2], rows[3] = "P2: " + " ".join(map(str, p2.ravel())), "P3: " + " ".join(map(str, p3.ravel()))
+    (root / "calib.txt").write_text("\n".join(rows) + "\n")
+    colour = open_sequence(root)
+    centre_in_cam0 = np.array([-46.89 / p0[0, 0], 0.0, 0.0])
+    expected = grey.gt_poses[:, :3, :3] @ centre_in_cam0 + grey.gt_poses[:, :3, 3]
+    assert np.allclose(colour.gt_poses[:, :3, 3], expected, atol=1e-9)
+    assert np.allclose(colour.gt_poses[:, :3, :3], grey.gt_poses[:, :3, :3])
+    assert colour.rig.baseline == pytest.approx(379.81 / p0[0, 0], rel=1e-6)

@@ -130,7 +130,7 @@ def depth_preview_figure(rows: list[dict], depth_range: tuple[float, float]) -> 
     fig, axes = plt.subplots(len(rows), len(cols), figsize=(cw * len(cols), len(rows) * cw * h / w + 1.1),
                              squeeze=False, constrained_layout=True)
     titles = {"left": "left image", "initial": "initial depth D0", "ttt": "after TTT",
-              "diff": "after TTT minus D0 (% of D0)", "score": "confidence (rejected: dimmed)"}
+              "diff": "after TTT minus D0 (% of D0)", "score": "consistency (rejected or beyond the depth limit: dimmed)"}
     diffs = {}
     if "diff" in cols:
         for r, row in enumerate(rows):
@@ -332,7 +332,7 @@ def _img_png(img: np.ndarray) -> bytes:
 
 CAPTIONS = {
     "trajectory": "Trajectory (top view)",
-    "depth_previews": "Depth before / after TTT, the change, the confidence",
+    "depth_previews": "Depth before / after TTT, the change, the multi-view consistency",
     "depth_edges": "Depth boundaries against GT (GT edge pixels: green kept, red lost)",
     "depth_per_frame": "Depth per frame (consecutive fused frames)",
     "mesh_thumbnail": "Mesh (static view from behind the camera path)",

@@ -109,6 +109,13 @@ def open_kitti(root: Path) -> StereoSequence:
     else:
         gt, gt_notes = dataset_poses(root.parent.parent / "poses" / f"{root.name}.txt", source, times)
         notes += gt_notes
+    if gt is not None and keys[0] != "P0" and "P0" in rows:
+        # KITTI's GT is camera 0's; camera 2 sits at K^-1 P2[:, 3] in camera 0's (shared, rectified) frame
+        offset = np.eye(4)
+        P0, P2 = rows["P0"].reshape(3, 4), rows[keys[0]].reshape(3, 4)
+        offset[:3, 3] = -(np.linalg.inv(P2[:, :3]) @ P2[:, 3] - np.linalg.inv(P0[:, :3]) @ P0[:, 3])
+        gt = gt @ offset
+        notes.append(f"GT poses moved from camera 0 to camera {keys[0][1]} ({np.linalg.norm(offset[:3, 3]):.3f} m)")
     return StereoSequence(root, "kitti", rig, source, times, gt, notes=notes)
 
 

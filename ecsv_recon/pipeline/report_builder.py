@@ -239,7 +239,7 @@ def _depth_preview_section(r: _Report) -> None:
     r.metrics["depth_preview_range_m"] = list(drange)
     r.figures["depth_previews"] = depth_preview_figure(prev, drange)
     if "ttt" not in r.kinds:
-        r.captions["depth_previews"] = "Depth (without test-time training), the confidence"
+        r.captions["depth_previews"] = "Depth (without test-time training), the multi-view consistency"
     if r.seq.gt_depth_paths is not None:
         edge_rows = [{"index": p["index"], "left": p["left"], "gt": r.seq.gt_depth(p["index"]),
                       **{k: p[k] for k in r.kinds}} for p in prev[:3]]
