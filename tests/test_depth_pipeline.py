@@ -47,7 +47,10 @@ def test_depth_writes_the_pipeline_layout(depth_run):
         ch = read_depth_exr(run / "export" / "depth" / f"{i:06d}.exr")
         assert set(ch) == {"Z", "confidence"} and ch["Z"].shape == (src.height, src.width)
         assert ch["confidence"].min() >= 0 and ch["confidence"].max() <= 1
-        assert (ch["confidence"] > 0.5).mean() > 0.3  # most pixels agree with the left-right flow
+        gt = open_sequence(seq_dir).gt_depth(i)
+        conf = ch["confidence"]
+        assert (conf[gt > 0] > 0.5).mean() > 0.2  # many surface pixels agree with the left-right flow (1 epoch)
+        assert conf[gt == 0].mean() < conf[gt > 0].mean()  # the sky: flow agrees, but nothing fixed its depth
         after = np.load(run / "depth" / "ttt" / f"{i:06d}.npy")
         assert (ch["Z"] > 0).all()  # dense: occlusions get a depth, with a low confidence
         assert np.median(ch["Z"]) == pytest.approx(np.median(after), rel=0.05)

@@ -12,7 +12,10 @@ Files (``NNNNNN`` = frame index of the ingested sequence, ``SSSSSS`` = source fr
 
 Depth export confidence (``[0, 1]``): 0 where the left-right flow is not forward-backward
 consistent, else ``exp(-e)`` with ``e`` the distance in pixels between the depth-reprojected
-and the flow-displaced pixel in the right view (the spatial term of L^LR).
+and the flow-displaced pixel in the right view (the spatial term of L^LR), times the image's
+texture ``min(1, t / TEXTURE_FULL)`` (``t``: mean gradient magnitude, grey levels per pixel,
+in a 5x5 window): a flat region (sky, a blank wall) has consistent flow but nothing that
+fixed its depth (a synthetic street's sky had confidence 0.86-0.88, above its surfaces).
 """
 
 from __future__ import annotations
@@ -144,9 +147,26 @@ def compute_flow(run: RunDir, cfg: Config, device: str = "cpu", progress: Progre
                                "cache": run.rel(cache.root)})
 
 
-def lr_confidence(depth: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, rig: StereoRig) -> np.ndarray:
+TEXTURE_FULL = 2.0
+"""Mean gradient magnitude (grey levels per pixel) at which texture no longer lowers the
+confidence: synthetic surfaces measure 4-9 (1st-50th percentile), their sky 0.3 (median)."""
+
+
+def texture_weight(image: np.ndarray) -> np.ndarray:
+    """``(H, W)`` float32 in ``[0, 1]``: ``min(1, t / TEXTURE_FULL)``, ``t`` the 5x5 mean of the
+    grey image's Sobel gradient magnitude (grey levels per pixel) of a uint8 ``image``."""
+    import cv2
+
+    grey = to_gray(image).astype(np.float32)
+    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3) / 8
+    return np.minimum(cv2.blur(np.hypot(gx, gy), (5, 5)) / TEXTURE_FULL, 1.0).astype(np.float32)
+
+
+def lr_confidence(depth: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, rig: StereoRig,
+                  image: np.ndarray | None = None) -> np.ndarray:
     """Per-pixel confidence ``(H, W)`` float32 of ``depth`` (see the module docstring) from the
-    left->right flow ``(H, W, 2)`` and its mask ``(H, W)``; ``rig`` at this size."""
+    left->right flow ``(H, W, 2)`` and its mask ``(H, W)``; ``rig`` at this size; ``image``: the
+    left image on the same grid (its texture weighs the confidence)."""
     h, w = depth.shape
     ok = np.isfinite(depth) & (depth > 0)
     uv, z = project(transform_points(rig.T_rl, backproject(np.where(ok, depth, 1.0), rig.K_left)), rig.K_right)
@@ -154,6 +174,8 @@ def lr_confidence(depth: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, r
     f = np.stack([u + flow_lr[..., 0], v + flow_lr[..., 1]], -1)
     err = np.linalg.norm(np.nan_to_num(uv, nan=1e6) - f, axis=-1)
     conf = np.exp(-err) * (mask_lr & ok & (z > 0))
+    if image is not None:
+        conf = conf * texture_weight(image)
     return conf.astype(np.float32)
 
 
@@ -219,8 +241,8 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
             depth = load_depth(run, kind, i, cfg.depth.min_depth)
             key = cache.key_lr(i)
             pf = cache.load(key, depth.shape) or cache.put(key, *flow_frames.pair(i))
-            conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, seq.rig)
             frame = seq.frame(i)
+            conf = lr_confidence(depth, pf.flow_ab, pf.mask_ab, seq.rig, frame.left)
             if is_blank(frame.left) or is_blank(frame.right):  # nothing to match: no depth, not a guess
                 blank.append(int(src_index[i]))
                 depth, conf = np.zeros_like(depth), np.zeros_like(conf)
