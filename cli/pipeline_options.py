@@ -100,7 +100,7 @@ def _note(name: str, s: dict) -> str:
                                   if s.get("beyond_max_share", 0) >= 0.005 else ""),
         "fusion": lambda: f"{s.get('vertices')} vertices, {s.get('triangles')} triangles, "
                           f"voxel {s.get('params', {}).get('voxel_size', 0):.3f} m",
-        "flow": lambda: f"{s.get('pairs')} pairs",
+        "flow": lambda: f"{s.get('pairs')} temporal pairs, {s.get('lr_pairs', 0)} left-right",
         "ttt": lambda: (f"{len(s['windows'])} windows (border/inside "
                         f"{s.get('border_consistency', {}).get('ttt', {}).get('ratio', float('nan')):.2f}), "
                         if s.get("windows") else "")
