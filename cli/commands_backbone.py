@@ -69,8 +69,16 @@ def train_backbone_cmd(
     from ecsv_recon.depth.train import TrainConfig, train_backbone
     from ecsv_recon.errors import UserError
 
-    if steps < 1 or batch < 1 or pairs < 1:
-        raise UserError("--steps, --batch and --pairs must be at least 1")
+    if steps < 1 or batch < 1 or pairs < 1 or threads < 1:
+        raise UserError("--steps, --batch, --pairs and --threads must be at least 1")
+    negative = [n for n, v in (("--photo-weight", photo_weight), ("--real-weight", real_weight),
+                               ("--real-smooth-weight", real_smooth_weight), ("--corr-weight", corr_weight)) if v < 0]
+    if negative:
+        raise UserError(f"{negative[0]} must be >= 0 (a loss weight)")
+    if out.suffix != ".pt":
+        raise UserError(f"{out}: the weights file must end in .pt (its .json and .pt.ckpt go beside it)")
+    if not out.parent.is_dir():
+        raise UserError(f"{out.parent}: the output folder does not exist")
     cmd = "ecsv-recon " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     refine = {"gate": gate} if gate is not None else {}
     cfg = TrainConfig(steps=steps, seed=seed, batch=batch, pairs=pairs, photo_weight=photo_weight,

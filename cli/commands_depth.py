@@ -78,7 +78,7 @@ def depth(
     from ecsv_recon.pipeline import run_pipeline
     from ecsv_recon.pipeline.depth_stages import NON_LEARNED
 
-    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window)
+    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window, set_)
     overrides += _ttt_overrides(losses=losses, epochs=epochs, lr=lr, pairs_per_step=pairs_per_step, lam=lam,
                                 pairs=pairs, seed=seed, edge_share=edge_share, threads=threads)
     overrides += size_overrides(size)

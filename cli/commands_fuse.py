@@ -54,7 +54,7 @@ def fuse(
     from ecsv_recon.config import load_config
     from ecsv_recon.pipeline import run_pipeline
 
-    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window)
+    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window, set_)
     if no_ttt:
         overrides.append("ttt.enabled=false")
     if epochs is not None:

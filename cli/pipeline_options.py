@@ -62,9 +62,18 @@ WINDOW_OPTIONS = {
 """The options of ``fuse`` and ``depth`` for TTT windows (:func:`window_overrides`, :func:`ttt_engine`)."""
 
 
-def window_overrides(window: int | None) -> list[str]:
-    """``--window``: TTT window length in frames (0 = the whole clip in one run)."""
-    return [] if window is None else [f"ttt.window={window}"]
+def window_overrides(window: int | None, settings: list[str] | None = None) -> list[str]:
+    """``--window``: TTT window length in frames (0 = the whole clip in one run). Unless
+    ``settings`` (the ``--set`` items) choose ``ttt.window_overlap``, the overlap is the
+    default's 8 frames or half the window, whichever is less (8 would refuse windows below 16)."""
+    from ecsv_recon.config import TTTSection
+
+    if window is None:
+        return []
+    out = [f"ttt.window={window}"]
+    if not any(item.split("=", 1)[0].strip() == "ttt.window_overlap" for item in settings or []):
+        out.append(f"ttt.window_overlap={min(TTTSection().window_overlap, window // 2)}")
+    return out
 
 
 def ttt_engine(cfg, engine: str, address: str | None, cpus: float = 1.0, gpus: float = 0.0):

@@ -255,10 +255,17 @@ def test_disparity_errors_known_values():
 def test_cli_rejects_bad_train_arguments(tmp_path, capsys):
     from ecsv_recon_cli.main import main
 
-    with pytest.raises(SystemExit) as exc:
-        main(["train-backbone", str(tmp_path / "w.pt"), "--steps", "0"])
-    assert exc.value.code == 2
-    assert "--steps" in capsys.readouterr().err
+    for args, says in ((["--steps", "0"], "--steps"), (["--threads", "0"], "--threads"),
+                       (["--photo-weight", "-1"], "--photo-weight must be >= 0")):
+        with pytest.raises(SystemExit) as exc:
+            main(["train-backbone", str(tmp_path / "w.pt"), *args])
+        assert exc.value.code == 2
+        assert says in capsys.readouterr().err
+    for out, says in ((tmp_path / "w.txt", "must end in .pt"), (tmp_path / "typo" / "w.pt", "does not exist")):
+        with pytest.raises(SystemExit) as exc:
+            main(["train-backbone", str(out), "--steps", "1"])
+        assert exc.value.code == 2 and says in capsys.readouterr().err
+    assert not (tmp_path / "typo").exists()
 
 
 @pytest.mark.slow

@@ -82,3 +82,21 @@ def test_slam_that_poses_nothing_names_the_cause_and_the_flag(tmp_path, capsys):
     assert exc.value.code == 2
     assert "orbslam3 posed 0 of 4 frames" in err and "rerun with --poses gt" in err
     assert "ecsv-recon: error:" in err.splitlines()[-1] and "nothing to fuse" in err.splitlines()[-1]
+
+
+def test_a_slam_crash_is_one_line_naming_another_pose_source(tmp_path, monkeypatch):
+    """ORB-SLAM3 can die on a clip's frames (a 100x1000 portrait: signal 11); that ended in a
+    traceback and exit 1. It is an input problem with a way out."""
+    import ecsv_recon.poses as poses_pkg
+    from ecsv_recon.errors import InputError
+    from ecsv_recon.poses.orbslam3 import OrbSlam3Crash
+
+    def crash(*args, **kwargs):
+        raise OrbSlam3Crash("ORB-SLAM3 process ended while tracking (signal 11); last lines of its log x:\n...",
+                            "tracking")
+
+    monkeypatch.setattr(poses_pkg, "estimate_poses", crash)
+    clip = render_sequence(tmp_path / "clip", get_preset("room", frames=3, width=96, height=72), seed=0)
+    with pytest.raises(InputError, match=r"signal 11.*another pose source: --poses gt") as exc:
+        run_pipeline(clip, tmp_path / "run", load_config(None, ["poses.backend=orbslam3", "ttt.enabled=false"]))
+    assert "\n" not in str(exc.value)

@@ -191,3 +191,19 @@ def test_fuse_continues_a_windowed_run_and_reports_the_windows(windowed_run):
     assert st["ttt"] == "cached" and st["fusion"] == "ran"  # (104x32 is too small for a mesh; the report is the point)
     report = (run / "report.md").read_text()
     assert "TTT windows" in report and "3 windows of 6 frames" in report
+
+
+def test_a_short_window_gets_an_overlap_that_fits_it():
+    """--window 6 with the default overlap (8) was refused; the overlap is now at most half the
+    window unless --set chooses it (then a bad one is an error naming the fix)."""
+    from ecsv_recon_cli.pipeline_options import window_overrides
+
+    from ecsv_recon.errors import ConfigError
+
+    assert window_overrides(6) == ["ttt.window=6", "ttt.window_overlap=3"]
+    assert window_overrides(40) == ["ttt.window=40", "ttt.window_overlap=8"]
+    assert window_overrides(6, ["ttt.window_overlap=2"]) == ["ttt.window=6"]
+    cfg = load_config(None, window_overrides(6))
+    assert (cfg.ttt.window, cfg.ttt.window_overlap) == (6, 3)
+    with pytest.raises(ConfigError, match=r"--set ttt.window_overlap=3"):
+        load_config(None, ["ttt.window_overlap=5", *window_overrides(6, ["ttt.window_overlap=5"])])

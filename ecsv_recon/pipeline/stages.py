@@ -153,9 +153,15 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
         return PoseResult(cfg.backend, np.eye(4)[None], np.ones(1, bool), ["OK"], [(0, 0)], {"total": 0.0},
                           ["one frame: its camera is the world frame (identity pose)"])
     from ..poses import estimate_poses
+    from ..poses.orbslam3 import OrbSlam3Crash
 
     pseq = source_sequence(run) if cfg.source_resolution else seq
-    return estimate_poses(pseq, backend=cfg.backend, progress=progress, **dict(cfg.options))
+    try:
+        return estimate_poses(pseq, backend=cfg.backend, progress=progress, **dict(cfg.options))
+    except OrbSlam3Crash as exc:  # a crash of the child on this clip's frames: the user can pick another source
+        fix = "--poses gt (the clip has ground-truth poses)" if info.gt_poses else "--poses colmap-rig"
+        raise InputError(f"{str(exc).splitlines()[0].rstrip(':')}; this clip needs another pose source: {fix}",
+                         info.source) from exc
 
 
 def _poses_from_file(seq, info: IngestInfo, path: str | None) -> tuple[np.ndarray, str]:

@@ -213,8 +213,8 @@ class TTTConfig:
         if self.window < 0 or (self.window and self.window < 4):
             raise ConfigError(f"window must be 0 (whole clip) or at least 4 frames, not {self.window}")
         if self.window and not 0 <= 2 * self.window_overlap <= self.window:
-            raise ConfigError(f"window_overlap must be in [0, window / 2] = [0, {self.window // 2}], "
-                              f"not {self.window_overlap}")
+            raise ConfigError(f"ttt.window_overlap must be in [0, window / 2] = [0, {self.window // 2}], "
+                              f"not {self.window_overlap}: --set ttt.window_overlap={self.window // 2}")
         if self.pairs not in ("consecutive", "hierarchical"):
             raise ConfigError(f"pairs must be 'consecutive' or 'hierarchical', not {self.pairs!r}")
         return self
