@@ -284,3 +284,9 @@ def test_eval_depth_gt_folder_is_matched_by_source_frame(tmp_path):
     assert own["frames"] == 3
     assert given["after"]["gt_abs_rel"] == pytest.approx(own["after"]["gt_abs_rel"], rel=1e-9)
     assert given["export"]["gt_abs_rel"] == pytest.approx(own["export"]["gt_abs_rel"], rel=1e-9)
+
+
+def test_a_few_epochs_of_ttt_are_warned_about(tiny_seq, tmp_path):
+    s = run_pipeline(tiny_seq, tmp_path / "run", load_config(None, ["poses.backend=gt", "ttt.epochs=1"]),
+                     until="ttt")
+    assert any("TTT with 1 epoch(s)" in w and "--no-ttt" in w for w in s.warnings)

@@ -203,6 +203,10 @@ def _border_figures(run: RunDir, cfg: Config, T: np.ndarray, K: np.ndarray, wind
     return out
 
 
+FEW_EPOCHS = 5
+"""Fewer epochs than this get a warning: their depth can be worse than D^0 (measured above)."""
+
+
 def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None,
                        resume_tag: str = "", engine: TTTEngine | None = None) -> StageOutput:
     """Fine-tune the backbone on this sequence (:func:`ecsv_recon.ttt.run_ttt`, starting from
@@ -219,6 +223,10 @@ def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: 
         raise ConfigError(f"test-time training needs a learned backbone, not depth.backend={cfg.depth.backend}; "
                           "set ttt.enabled=false")
     tcfg, seq, T, _ = ttt_inputs(run, cfg, device)
+    if 0 < tcfg.epochs < FEW_EPOCHS and tcfg.step_budget == 0:
+        progress.warn(f"TTT with {tcfg.epochs} epoch(s): the first epochs move the depth away from D^0 before later "
+                      "ones improve it (a 12-frame room: AbsRel 0.093 -> 0.113 after 1 epoch, 0.094 after 3, 0.066 "
+                      "after 5); use the default 20, or --no-ttt for depth without it")
     n = len(seq)
     windows = plan_windows(n, tcfg.window, tcfg.window_overlap)
     if len(windows) == 1:
