@@ -174,14 +174,14 @@ def run_consistency(
             d = depth_of(i)
             nbs = [(depth_of(j), poses[j]) for j in neighbour_indices(i, ids, neighbours)]
             mask, _, score = check_frame(d, poses[i], nbs, K, rel_tol, min_views, max_depth)
-            n_valid = totals.add_frame(d, mask, max_depth)
+            totals.add_frame(d, mask, max_depth)
             _write_frame_maps(out, i, mask, score)
             sel = _cloud_pixels(mask, cloud_stride)
             if sel.any():
                 rec = _cloud_records(d, sel, poses[i], K, read_colour(i))
                 raw.write(rec.tobytes())
                 totals.points += len(rec)
-            progress.advance(1, kept=float(mask.sum()) / max(1, n_valid))
+            progress.advance(1, kept=totals.kept / max(1, totals.valid))  # the running share, as the summary gives it
     write_ply_from_raw(Path(cloud_path) if cloud_path else out / "cloud.ply", raw_path, totals.points)
     os.unlink(raw_path)
     progress.end()
