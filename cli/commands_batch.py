@@ -83,8 +83,9 @@ def _print_table(result) -> None:
         ran = sum(v == "ran" for v in c.stages.values())
         cached = sum(v == "cached" for v in c.stages.values())
         note = f"failed in {c.stage}" if not c.ok else f"{ran} ran, {cached} reused"
-        table.add_row(c.clip, c.status, f"{c.frames_posed}/{c.frames}", _fmt(c.ate_rmse_m, ".3f"),
-                      _fmt(depth, ".3f"), f"{c.mesh_vertices} / {c.mesh_triangles}", f"{c.seconds:.1f}", note)
+        table.add_row(c.clip, c.status, f"{c.frames_posed}/{c.frames}" if c.frames else "-",
+                      _fmt(c.ate_rmse_m, ".3f"), _fmt(depth, ".3f"),
+                      f"{c.mesh_vertices} / {c.mesh_triangles}" if c.ok else "-", f"{c.seconds:.1f}", note)
     console = Console()
     console.print(table)
     for c in result.clips:  # the whole message, one line per clip, below the table

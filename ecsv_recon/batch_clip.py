@@ -73,6 +73,7 @@ def run_clip(source: str | Path, run_dir: str | Path, cfg: Config, device: str |
         res.seconds = time.perf_counter() - t0
         res.stage = failed_stage(run_dir, cfg)
         res.error = _one_line(exc)
+        res.frames, res.frames_posed = _counts_so_far(run_dir)
         if not isinstance(exc, UserError):
             res.traceback = traceback.format_exc()
         return res
@@ -87,6 +88,18 @@ def run_clip(source: str | Path, run_dir: str | Path, cfg: Config, device: str |
     except Exception as exc:  # noqa: BLE001 - a metric failing must not fail a finished clip
         res.error = f"metrics not computed: {_one_line(exc)}"
     return res
+
+
+def _counts_so_far(run_dir: Path) -> tuple[int, int]:
+    """(frames ingested, frames posed) of a run that stopped: from the records of the stages
+    that finished (0 where they did not)."""
+    from .pipeline.rundir import RunDir
+
+    if not (run_dir / "run.json").is_file():
+        return 0, 0
+    run = RunDir(run_dir)
+    summary = lambda name: run.read_record(name).summary if run.read_record(name) else {}  # noqa: E731
+    return int(summary("ingest").get("frames", 0)), int(summary("poses").get("posed", 0))
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")

@@ -356,3 +356,15 @@ def test_existing_cluster_with_address(clips, tmp_path):
         time.sleep(0.2)
     assert not _session_processes(head.pid)
     shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_a_clip_failing_after_ingest_reports_its_frames(tmp_path):
+    """A 96x72 clip ORB-SLAM3 cannot start on fails in consistency: batch.json said "frames": 0."""
+    from ecsv_recon.batch_clip import run_clip
+    from ecsv_recon.config import load_config
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    clip = render_sequence(tmp_path / "tiny", get_preset("room", frames=4, width=96, height=72), seed=0)
+    res = run_clip(clip, tmp_path / "run", load_config(None, ["ttt.enabled=false"]))
+    assert res.status == "failed" and res.stage == "consistency"
+    assert (res.frames, res.frames_posed) == (4, 0) and "--poses gt" in res.error
