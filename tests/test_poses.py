@@ -177,7 +177,9 @@ def test_crash_while_tracking_is_retried_then_reported(monkeypatch, short_street
     with pytest.raises(orb.OrbSlam3Crash) as info:
         estimate_poses(open_sequence(short_street))
     assert info.value.phase == "tracking"
-    assert "length_error" in str(info.value)
+    # the abort's own line; when two of its threads abort at once the log ends in
+    # "terminate called recursively" instead (seen once in CI)
+    assert "length_error" in str(info.value) or "terminate called" in str(info.value)
     assert "signal 6" in str(info.value)
 
 
