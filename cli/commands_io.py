@@ -44,7 +44,8 @@ def info(
     typer.echo(f"image      {s['image_size'][0]}x{s['image_size'][1]}")
     typer.echo(f"intrinsics fx={s['fx']:.4f} fy={s['fy']:.4f} cx={s['cx']:.4f} cy={s['cy']:.4f}")
     typer.echo(f"baseline   {s['baseline_m']:.4f} m")
-    typer.echo(f"rectified  {'yes' if s['rectified'] else 'no'}")
+    on_the_fly = " (on the fly from the raw pair: the intrinsics above are the rectified camera's)"
+    typer.echo(f"rectified  {'yes' if s['rectified'] else 'no'}{on_the_fly if sequence.transform is not None else ''}")
     typer.echo(f"GT poses   {'yes' if s['gt_poses'] else 'no'}")
     typer.echo(f"GT depth   {'yes' if s['gt_depth'] else 'no'}")
     for note in s["notes"]:

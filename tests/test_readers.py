@@ -149,7 +149,7 @@ def test_video_layout(tiny_seq, tmp_path, side_by_side):
         assert np.abs(f.right.astype(int) - pairs[i][1]).mean() < 8
 
 
-def test_unrectified_generic_clip_gt_is_moved_into_the_rectified_camera(tmp_path):
+def test_unrectified_generic_clip_gt_is_moved_into_the_rectified_camera(tmp_path, capsys):
     """Rectifying on the fly rotates the left camera too (R1): the GT poses and depth must be
     those of the rectified left camera, or every metric against them is off. Checked by ray
     casting the GT mesh from the rectified camera the sequence reports."""
@@ -164,6 +164,10 @@ def test_unrectified_generic_clip_gt_is_moved_into_the_rectified_camera(tmp_path
     assert np.allclose(seq.gt_poses[:, :3, 3], raw_T[:, :3, 3])  # same centres
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(rendered / "gt_mesh.ply"))))
+    from ecsv_recon_cli.main import main
+
+    main(["info", str(rendered)])
+    assert "rectified  yes (on the fly from the raw pair" in capsys.readouterr().out
     K, T = seq.rig.K_left, seq.gt_poses[1]
     u, v = np.meshgrid(np.arange(240.0), np.arange(180.0))
     dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ T[:3, :3].T
