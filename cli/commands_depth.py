@@ -13,6 +13,7 @@ from .pipeline_options import (
     WINDOW_OPTIONS,
     device_overrides,
     pose_overrides,
+    SIZE_OPTION,
     print_summary,
     size_overrides,
     ttt_engine,
@@ -51,8 +52,7 @@ def depth(
     pairs_per_step: Optional[int] = typer.Option(None, "--pairs-per-step", help="Temporal pairs per Adam step "
                                                  "(default 1, the paper's)."),
     lam: Optional[float] = typer.Option(None, "--lambda", help="Weight of the disparity term in L^LR and L^T (0.1)."),
-    size: Optional[str] = typer.Option(None, help="Processing size WxH (default: the clip's aspect in at most "
-                                       "ingest.max_pixels = 43008 pixels)."),
+    size: Optional[str] = SIZE_OPTION,
     pairs: Optional[str] = typer.Option(None, help="Temporal pairs: consecutive or hierarchical (slow video)."),
     backbone: Optional[str] = typer.Option(None, help="Stereo backbone: compact, compact-sgbm, psmnet or sgbm (sgbm: --no-ttt only); default: compact with TTT, compact-sgbm without."),
     weights: Optional[Path] = typer.Option(None, help="Backbone weights file (default: the shipped ones)."),

@@ -12,6 +12,7 @@ from .pipeline_options import (
     WINDOW_OPTIONS,
     device_overrides,
     pose_overrides,
+    SIZE_OPTION,
     print_summary,
     size_overrides,
     ttt_engine,
@@ -30,8 +31,7 @@ def fuse(
                                         "TUM/KITTI/EuRoC trajectory file."),
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Skip test-time training (fuse the initial depth; default backbone then: compact-sgbm)."),
     epochs: Optional[int] = typer.Option(None, help="TTT epochs (default 20; as ttt.epochs)."),
-    size: Optional[str] = typer.Option(None, help="Processing size WxH (default: the clip's aspect in at most "
-                                       "ingest.max_pixels = 43008 pixels)."),
+    size: Optional[str] = SIZE_OPTION,
     force: Optional[List[str]] = typer.Option(None, "--force",
                                               help="Rerun this stage (and those after it); repeatable; 'all'."),
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set fusion.voxel_size=0.05"),

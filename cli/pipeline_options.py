@@ -40,6 +40,11 @@ def device_overrides(device: str | None) -> list[str]:
     return [f"ttt.device={device}", f"fusion.device={device}"]
 
 
+SIZE_OPTION = typer.Option(None, "--size", help="Processing size WxH (default: the clip's aspect in at most "
+                           "ingest.max_pixels = 43008 pixels).")
+"""``--size`` of ``fuse`` and ``depth`` (:func:`size_overrides`)."""
+
+
 def size_overrides(size: str | None) -> list[str]:
     """``--size WxH``: the processing size."""
     from ecsv_recon.ttt.flow import parse_size

@@ -98,8 +98,8 @@ def _counts_so_far(run_dir: Path) -> tuple[int, int]:
     if not (run_dir / "run.json").is_file():
         return 0, 0
     run = RunDir(run_dir)
-    summary = lambda name: run.read_record(name).summary if run.read_record(name) else {}  # noqa: E731
-    return int(summary("ingest").get("frames", 0)), int(summary("poses").get("posed", 0))
+    ingest, poses = run.read_record("ingest"), run.read_record("poses")
+    return (int(ingest.summary.get("frames", 0)) if ingest else 0), (int(poses.summary.get("posed", 0)) if poses else 0)
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")

@@ -71,7 +71,8 @@ def scene_depth(depths: Iterable[np.ndarray], share: float, stride: int = 4) -> 
     0 = none; every ``stride``-th pixel) lie; None when ``share`` is 0 or there is no depth."""
     if share <= 0:
         return None
-    vals = [d[::stride, ::stride][np.isfinite(d[::stride, ::stride]) & (d[::stride, ::stride] > 0)] for d in depths]
+    samples = (d[::stride, ::stride] for d in depths)
+    vals = [s[np.isfinite(s) & (s > 0)] for s in samples]
     vals = np.concatenate(vals) if vals else np.zeros(0)
     return float(np.quantile(vals, share)) if vals.size else None
 

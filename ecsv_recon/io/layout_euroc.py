@@ -83,16 +83,12 @@ def open_euroc(root: Path) -> StereoSequence:
     T_rl = invert_pose(T_b1) @ T_b0  # cam1-from-cam0
     raw = StereoRig(K0, K1, size0[0], size0[1], T_rl, d0, d1, rectified=False)
     raw.validate(base / "cam1" / "sensor.yaml")
-    seq = StereoSequence(root, "euroc", raw, ImagePairSource(p0, p1), t0)
-    R1 = attach_rectification(seq, base / "cam1" / "sensor.yaml")
     gt_csv = base / "state_groundtruth_estimate0" / "data.csv"
-    if gt_csv.is_file():
-        T_wb = interpolate_euroc_gt(gt_csv, t0)
-        R1_4 = np.eye(4)
-        R1_4[:3, :3] = R1
-        seq.gt_poses = T_wb @ T_b0 @ invert_pose(R1_4)  # world-from-rectified-left
-        if np.isnan(seq.gt_poses).any():
-            seq.notes.append("ground truth does not cover every frame: those poses are NaN")
+    gt = interpolate_euroc_gt(gt_csv, t0) @ T_b0 if gt_csv.is_file() else None  # world-from-raw-cam0
+    seq = StereoSequence(root, "euroc", raw, ImagePairSource(p0, p1), t0, gt)
+    attach_rectification(seq, base / "cam1" / "sensor.yaml")  # moves the GT into the rectified camera
+    if gt is not None and np.isnan(seq.gt_poses).any():
+        seq.notes.append("ground truth does not cover every frame: those poses are NaN")
     return seq
 
 

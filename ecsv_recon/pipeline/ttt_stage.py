@@ -204,7 +204,7 @@ def _border_figures(run: RunDir, cfg: Config, T: np.ndarray, K: np.ndarray, wind
 
 
 FEW_EPOCHS = 5
-"""Fewer epochs than this get a warning: their depth can be worse than D^0 (measured above)."""
+"""Fewer epochs than this get a warning: their depth can be worse than D^0 (docs/depth_ttt.md, Commands)."""
 
 
 def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None,
