@@ -96,6 +96,15 @@ class StereoRig:
             raise InputError(f"stereo baseline is {b:g} m; it must be positive", source)
         # The right camera sits at C_r = -R^T t in left coordinates; for a rectified rig
         # (and for any rig the stereo network can use) it must be to the right.
+        if self.rectified:
+            gap = np.abs(self.K_left - self.K_right).max()
+            if gap > 1e-3 * max(1.0, abs(float(self.K_left[0, 0]))):
+                raise InputError(
+                    "a rectified rig needs the same left and right intrinsics (the largest "
+                    f"difference is {gap:g} px), since depth is f*B/d along rows; "
+                    "for a raw pair set 'rectified: false' to rectify it on the fly",
+                    source,
+                )
         c_right = self.T_lr[:3, 3]
         if self.rectified and c_right[0] <= 0:
             raise InputError(

@@ -52,6 +52,25 @@ def test_plane_lands_where_the_pose_says():
     assert u.min() > -2 and u.max() < 162
 
 
+def test_a_slanted_plane_lands_on_itself_not_half_a_pixel_off():
+    """Depth rendered at integer pixel centres (our convention) of a plane slanted along x:
+    the fused surface must lie on the plane. Open3D truncates the projected pixel, so
+    without the +0.5 on cx, cy the surface moved by 0.5 px sideways (+40 mm at 20 m here)."""
+    W, H, f, z0, slope = 384, 112, 221.5, 20.0, 0.8
+    K = np.array([[f, 0, 191.5], [0, f, 55.5], [0, 0, 1.0]])
+    u = np.arange(W, dtype=np.float64)[None].repeat(H, 0)
+    depth = (z0 / (1 - slope * (u - K[0, 2]) / f)).astype(np.float32)  # the plane z = z0 + slope * x
+    fusion = TSDFFusion(FusionParams(voxel_size=0.05, trunc_voxels=4, depth_min=0.1, depth_max=60.0,
+                                     block_count=40000))
+    fusion.integrate(depth, None, K, np.eye(4))
+    pts = fusion.extract_points()
+    normal = np.array([slope, 0.0, -1.0]) / np.hypot(slope, 1.0)
+    signed = pts @ normal + z0 / np.hypot(slope, 1.0)  # distance to the plane, metres
+    assert len(pts) > 10000
+    half_pixel = 0.5 * z0 / f * slope / np.hypot(slope, 1.0)  # 28 mm: the bias of a 0.5 px shift
+    assert abs(float(np.mean(signed))) < 0.2 * half_pixel
+
+
 def test_depth_max_clips_and_nonfinite_depth_is_ignored():
     K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
     depth = np.full((120, 160), 4.0, np.float32)

@@ -1,5 +1,7 @@
 """Round trips of the conventions in ecsv_recon.geometry and the rig."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -90,6 +92,17 @@ def test_rig_validation(kwargs, message):
     args = dict(fx=500.0, fy=500.0, cx=100.0, cy=80.0, baseline=0.3, width=200, height=160) | kwargs
     with pytest.raises(InputError, match=message):
         StereoRig.rectified_pair(**args).validate("calib.txt")
+
+
+def test_rectified_rig_with_unequal_intrinsics_is_refused():
+    """``D = f B / d`` holds only when both views share K; a right cx 20 px off would put a
+    point at 6 m at 2 m without a word."""
+    rig = StereoRig.rectified_pair(500.0, 500.0, 100.0, 80.0, 0.3, 200, 160)
+    K_right = rig.K_right.copy()
+    K_right[0, 2] -= 20.0
+    with pytest.raises(InputError, match="same left and right intrinsics.*rectified: false"):
+        replace(rig, K_right=K_right).validate("rig.yaml")
+    replace(rig, K_right=K_right, rectified=False).validate("rig.yaml")  # a raw pair may differ
 
 
 def test_resize_nearest_samples_at_pixel_centres():

@@ -4,7 +4,11 @@ Conventions (see :mod:`ecsv_recon.geometry`): depth maps are ``(H, W)`` float32 
 in metres, 0 = none; poses are ``T_wc`` camera-to-world of the left camera. Open3D's
 ``integrate`` takes the *world-to-camera* extrinsic ``inv(T_wc)``; we pass depth in
 metres with ``depth_scale = 1.0`` (Open3D's default 1000 would read millimetres) and our
-own ``depth_max`` (Open3D's default 3 m would clip almost everything outdoors).
+own ``depth_max`` (Open3D's default 3 m would clip almost everything outdoors). Open3D
+reads the depth of a voxel that projects to ``(u, v)`` at pixel ``(int(u), int(v))``
+(truncation: pixel centres at +0.5), while ours are at integer coordinates, so the
+intrinsics handed to it have ``cx, cy`` + 0.5 (:func:`open3d_intrinsics`); without that
+every surface sat half a pixel off (a slanted plane at 20 m: +40 mm instead of +2 mm).
 
 Default parameters from the rig (:func:`default_fusion_params`):
 
@@ -166,7 +170,7 @@ class TSDFFusion:
             if c.ndim == 2:
                 c = np.repeat(c[:, :, None], 3, axis=2)
         ext = o3c.Tensor(np.linalg.inv(T_wc), o3c.float64)
-        intr = o3c.Tensor(np.asarray(K, np.float64), o3c.float64)
+        intr = o3c.Tensor(open3d_intrinsics(K), o3c.float64)
         di = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d))).to(self.device)
         ci = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c))).to(self.device)
         dmax, trunc = float(p.depth_max), float(p.trunc_voxels)
@@ -193,6 +197,16 @@ class TSDFFusion:
         if self.grid.hashmap().size() == 0:
             return np.zeros((0, 3), np.float32)
         return self.grid.extract_point_cloud(self.params.weight_threshold).point.positions.cpu().numpy()
+
+
+def open3d_intrinsics(K: np.ndarray) -> np.ndarray:
+    """``K`` (3, 3), pixel centres at integers (ours), as Open3D's TSDF kernels need it:
+    they truncate the projected ``(u, v)`` to a pixel index, so ``cx, cy`` + 0.5 turn that
+    truncation into rounding to the nearest pixel centre."""
+    Ko = np.array(K, np.float64)
+    Ko[0, 2] += 0.5
+    Ko[1, 2] += 0.5
+    return Ko
 
 
 def remove_small_components(mesh, min_share: float, min_triangles: int):
