@@ -61,7 +61,8 @@ def _ttt_config(args, **run):
     from ecsv_recon.ttt.config import TTTConfig
 
     return TTTConfig(size=(384, 112), device=args.device, flow_scale=args.flow_scale, lr=args.lr,
-                     lr_schedule=args.lr_schedule, frame_losses_every_step=args.frame_losses_every_step,
+                     lr_schedule=args.lr_schedule, lr_warmup=args.lr_warmup,
+                     frame_losses_every_step=args.frame_losses_every_step,
                      stereo_tol=args.stereo_tol, rigid_tol=args.rigid_tol, lr_sgbm=not args.no_lr_sgbm,
                      right_view_grad=args.right_view_grad, pairs_per_step=args.pairs_per_step, threads=args.threads,
                      w_a=args.anchor_weight, contrastive=args.contrastive, freeze=args.freeze, autocast=args.autocast,
@@ -113,7 +114,7 @@ def kitti_part(args, work: Path) -> dict:
     out = {
         "frames": len(seq), "epochs": args.epochs, "seed": args.seed, "losses": args.losses, "weights": wname, "poses": pose_src,
         "ttt_seconds": ttt_s, "ttt_cpu_seconds": ttt_cpu, "flow_scale": args.flow_scale, "lr": args.lr,
-        "lr_schedule": args.lr_schedule, "frame_losses_every_step": args.frame_losses_every_step, "stereo_tol": args.stereo_tol,
+        "lr_schedule": args.lr_schedule, "lr_warmup": args.lr_warmup, "frame_losses_every_step": args.frame_losses_every_step, "stereo_tol": args.stereo_tol,
         "rigid_tol": args.rigid_tol, "lr_sgbm": not args.no_lr_sgbm,
         "right_view_grad": args.right_view_grad, "pairs_per_step": args.pairs_per_step,
         "freeze": args.freeze, "autocast": args.autocast, "step_budget": args.step_budget,
@@ -228,6 +229,7 @@ def main() -> None:
     ap.add_argument("--contrastive", choices=("hinge", "squared"), default=TTTConfig.contrastive,
                     help="L^C form (squared: the paper's formula)")
     ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default=TTTConfig.lr_schedule)
+    ap.add_argument("--lr-warmup", type=int, default=TTTConfig.lr_warmup, help="steps of linear LR warm-up (0 = none)")
     ap.add_argument("--frame-losses-every-step", action=argparse.BooleanOptionalAction,
                     default=TTTConfig.frame_losses_every_step,
                     help="L^LR/L^MS/L^C on every frame of every step (--no-...: once per frame and epoch)")

@@ -181,6 +181,10 @@ class ExportConfig:
     processing size with the source image as guide) or ``processing``."""
     depth_npy: bool = False
     """Also write ``export/depth/SSSSSS.npy`` (float32 metres)."""
+    min_confidence: float = 0.0
+    """Pixels whose left-right confidence is below this are written as holes (depth 0, and
+    so no PFM disparity) in every depth file; 0 (default) keeps the depth dense, occlusions
+    and sky included, with their low confidence in the EXR only."""
     images: bool = True
     """Write ``export/images/SSSSSS.png``: the rectified left frames on the exported depth's grid,
     the images that ``transforms.json`` and the COLMAP model then name (with ``export.depth``)."""
@@ -262,6 +266,8 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
         cfg = apply_override(cfg, item, overrides_source)
     cfg.ttt.trainer_config()  # a bad TTT setting fails here, before any stage runs
     _check_fusion(cfg.fusion)
+    if not 0 <= cfg.export.min_confidence < 1:
+        raise ConfigError(f"export.min_confidence must be in [0, 1), not {cfg.export.min_confidence}")
     return resolve_backend(cfg)
 
 

@@ -18,6 +18,26 @@ from .geometry import invert_pose, is_rigid
 RIG_FORMAT = "ecsv-recon-rig/1"
 
 
+RIG_KEYS = ("format", "image_size", "rectified", "left", "right", "T_right_left", "baseline_m")
+"""The keys of ``rig.yaml`` (:meth:`StereoRig.to_dict`); ``baseline_m`` is informative and
+must agree with ``T_right_left``."""
+CAMERA_KEYS = ("K", "dist")
+MAX_BASELINE_M = 5.0
+"""Baselines beyond this (metres) are refused: wide driving rigs are ~0.5-1.5 m, and a
+baseline in millimetres (120 for 12 cm) would make every depth 1000x too far."""
+
+
+def _check_keys(data: dict, known: tuple[str, ...], prefix: str, source: str | Path) -> None:
+    """Raise :class:`InputError` for a key of ``data`` not in ``known``, with the nearest known one."""
+    import difflib
+
+    for key in data:
+        if key not in known:
+            near = difflib.get_close_matches(str(key), known, n=1, cutoff=0.5)
+            hint = f" (did you mean '{prefix}{near[0]}'?)" if near else f" (known: {', '.join(known)})"
+            raise InputError(f"unknown key '{prefix}{key}'{hint}", source)
+
+
 @dataclass(frozen=True)
 class StereoRig:
     """A calibrated stereo pair.
@@ -94,6 +114,9 @@ class StereoRig:
         b = self.baseline
         if not math.isfinite(b) or b <= 1e-6:
             raise InputError(f"stereo baseline is {b:g} m; it must be positive", source)
+        if b > MAX_BASELINE_M:
+            raise InputError(f"stereo baseline is {b:g} m, more than any video stereo rig "
+                             f"({MAX_BASELINE_M:g} m): calibration takes metres; is it in millimetres?", source)
         # The right camera sits at C_r = -R^T t in left coordinates; for a rectified rig
         # (and for any rig the stereo network can use) it must be to the right.
         if self.rectified:
@@ -128,7 +151,18 @@ class StereoRig:
 
     @staticmethod
     def from_dict(data: dict, source: str | Path) -> "StereoRig":
-        """Inverse of :meth:`to_dict`; raises :class:`InputError` naming ``source``."""
+        """Inverse of :meth:`to_dict`; raises :class:`InputError` naming ``source`` for a
+        missing, unknown (a typo would be dropped silently) or contradictory key."""
+        _check_keys(data, RIG_KEYS, "", source)
+        for side in ("left", "right"):
+            if isinstance(data.get(side), dict):
+                _check_keys(data[side], CAMERA_KEYS, f"{side}.", source)
+        for key in ("image_size", "left", "right", "T_right_left"):
+            if key not in data:
+                raise InputError(f"missing key '{key}'", source)
+        rectified = data.get("rectified", True)
+        if not isinstance(rectified, bool):
+            raise InputError(f"'rectified' must be true or false, not {rectified!r}", source)
         try:
             w, h = (int(x) for x in data["image_size"])
             rig = StereoRig(
@@ -139,13 +173,23 @@ class StereoRig:
                 np.asarray(data["T_right_left"], dtype=np.float64),
                 np.asarray(data["left"].get("dist", []) or [], dtype=np.float64),
                 np.asarray(data["right"].get("dist", []) or [], dtype=np.float64),
-                bool(data.get("rectified", True)),
+                rectified,
             )
-        except (KeyError, TypeError, ValueError) as exc:
+        except KeyError as exc:
+            raise InputError(f"missing key {exc}", source) from None
+        except (TypeError, ValueError, AttributeError) as exc:
             raise InputError(f"malformed rig file ({type(exc).__name__}: {exc})", source) from None
         if rig.T_rl.shape != (4, 4):
             raise InputError("T_right_left must be a 4x4 matrix", source)
-        return rig.validate(source)
+        rig.validate(source)
+        stated = data.get("baseline_m")
+        if stated is not None:
+            if not isinstance(stated, (int, float)) or isinstance(stated, bool):
+                raise InputError(f"baseline_m must be a number, not {stated!r}", source)
+            if abs(float(stated) - rig.baseline) > 0.01 * rig.baseline:
+                raise InputError(f"baseline_m {stated:g} contradicts T_right_left, whose translation is "
+                                 f"{rig.baseline:g} m (the one used); fix or remove baseline_m", source)
+        return rig
 
     def save(self, path: str | Path) -> None:
         """Write ``rig.yaml`` atomically."""

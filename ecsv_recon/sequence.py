@@ -34,8 +34,8 @@ class FrameSource(Protocol):
 
     def read(self, index: int) -> tuple[np.ndarray, np.ndarray]: ...
 
-    def describe(self, index: int) -> str:
-        """Where frame ``index`` comes from (for error messages)."""
+    def describe(self, index: int, side: str = "left") -> str:
+        """Where frame ``index`` of the ``left`` or ``right`` view comes from (for error messages)."""
         ...
 
 
@@ -56,8 +56,8 @@ class ImagePairSource:
             self.bits = sensor_bits(self.left_paths)
         return read_image(self.left_paths[index], self.bits), read_image(self.right_paths[index], self.bits)
 
-    def describe(self, index: int) -> str:
-        return str(self.right_paths[index])
+    def describe(self, index: int, side: str = "left") -> str:
+        return str((self.right_paths if side == "right" else self.left_paths)[index])
 
 
 @dataclass
@@ -97,10 +97,12 @@ class StereoSequence:
             raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
         left, right = self.source.read(index)
         if left.shape[:2] != right.shape[:2]:
+            odd = "left" if left.shape[:2] != (self.rig.height, self.rig.width) else "right"
             raise InputError(
                 f"left and right frames differ in size ({left.shape[1]}x{left.shape[0]} vs "
-                f"{right.shape[1]}x{right.shape[0]})",
-                self.source.describe(index),
+                f"{right.shape[1]}x{right.shape[0]}; the {odd} one is not the rig's "
+                f"{self.rig.width}x{self.rig.height})",
+                self.source.describe(index, odd),
             )
         if self.transform is not None:
             left, right = self.transform(left, right)

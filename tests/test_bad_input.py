@@ -82,10 +82,12 @@ def test_non_image_among_frames(plain_copy, capsys):
     _expect_error(["info", str(plain_copy)], "README.txt: not an image file", capsys)
 
 
-def test_left_right_size_mismatch(plain_copy, capsys):
-    p = plain_copy / "image_r" / "000000.png"
+@pytest.mark.parametrize("side", ["image_l", "image_r"])
+def test_left_right_size_mismatch(plain_copy, capsys, side):
+    p = plain_copy / side / "000001.png"  # not frame 0, whose left image sets the plain layout's size
     cv2.imwrite(str(p), cv2.imread(str(p))[:, :600])
-    _expect_error(["info", str(plain_copy)], "left and right frames differ in size", capsys)
+    line = _expect_error(["info", str(plain_copy)], "left and right frames differ in size", capsys)
+    assert f"error: {p}:" in line, line  # the file that differs from the rig, not always the right one
 
 
 def test_size_change_mid_sequence(plain_copy):
@@ -189,9 +191,43 @@ def test_malformed_rig_yaml(tiny_seq, tmp_path, capsys):
     root = tmp_path / "g"
     shutil.copytree(tiny_seq, root)
     (root / "rig.yaml").write_text("image_size: [160, 120]\nleft: {K: 3}\n")
-    _expect_error(["info", str(root)], "rig.yaml: malformed rig file", capsys)
+    _expect_error(["info", str(root)], "rig.yaml: missing key 'right'", capsys)
     (root / "rig.yaml").write_text("image_size: [160, 120\n")
     _expect_error(["info", str(root)], "rig.yaml: not valid YAML", capsys)
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda d: d.update(rectifed=False), "unknown key 'rectifed' (did you mean 'rectified'?)"),
+    (lambda d: d["left"].update(distortion=d["left"].pop("dist")), "unknown key 'left.distortion' (did you mean 'left.dist'?)"),
+    (lambda d: d.update(rectified="no"), "'rectified' must be true or false"),
+    (lambda d: d.update(baseline_m=0.065), "baseline_m 0.065 contradicts T_right_left"),
+    (lambda d: (d["T_right_left"][0].__setitem__(3, -1000 * d["T_right_left"][0][3]),
+                d.update(baseline_m=-d["T_right_left"][0][3])), "is it in millimetres?"),
+])
+def test_rig_yaml_mistakes_are_named_not_ignored(tiny_seq, tmp_path, capsys, edit, needle):
+    """A typo in a key used to be dropped silently (a raw rig read as rectified, distortion
+    lost); a baseline in millimetres made every depth 1000x too far."""
+    import yaml
+
+    root = tmp_path / "g"
+    shutil.copytree(tiny_seq, root)
+    data = yaml.safe_load((root / "rig.yaml").read_text())
+    edit(data)
+    (root / "rig.yaml").write_text(yaml.safe_dump(data))
+    _expect_error(["info", str(root)], needle, capsys)
+
+
+def test_a_grey_frame_in_a_colour_clip_stops_ingest_as_it_stops_info(tiny_seq, tmp_path, capsys):
+    root = tmp_path / "g"
+    shutil.copytree(tiny_seq, root)
+    p = root / "left" / "000002.png"
+    cv2.imwrite(str(p), cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))
+    _expect_error(["info", str(root)], "left view is grey but the first frame is colour", capsys)
+    with pytest.raises(SystemExit) as exc:
+        main(["fuse", str(root), "-o", str(tmp_path / "run"), "--no-ttt", "--until", "ingest"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "Traceback" not in err
+    assert f"{p}: left view is grey" in err.strip().splitlines()[-1], err  # after the ingest bar
 
 
 # ----------------------------------------------------------------------------- issue #16 gaps

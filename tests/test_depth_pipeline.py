@@ -290,3 +290,40 @@ def test_a_few_epochs_of_ttt_are_warned_about(tiny_seq, tmp_path):
     s = run_pipeline(tiny_seq, tmp_path / "run", load_config(None, ["poses.backend=gt", "ttt.epochs=1"]),
                      until="ttt")
     assert any("TTT with 1 epoch(s)" in w and "--no-ttt" in w for w in s.warnings)
+
+
+def test_min_confidence_writes_holes_in_every_depth_file(short_street, tmp_path):
+    """``export.min_confidence``: pixels below it are 0 in the EXR, PNG and PFM alike; the
+    default keeps the depth dense."""
+    from ecsv_recon.export.depth import read_depth_png
+
+    dense, holes = tmp_path / "dense", tmp_path / "holes"
+    for run, extra in ((dense, []), (holes, ["export.min_confidence=0.5"])):
+        run_pipeline(short_street, run, load_config(None, SAME_CONFIG + ["ttt.enabled=false"] + extra),
+                     until="depth_export")
+    d = read_depth_exr(dense / "export" / "depth" / "000003.exr")
+    h = read_depth_exr(holes / "export" / "depth" / "000003.exr")
+    low = d["confidence"] < 0.5
+    assert (d["Z"] > 0).all() and 0.02 < low.mean() < 0.98
+    assert np.array_equal(h["Z"] == 0, low) and np.array_equal(h["Z"][~low], d["Z"][~low])
+    assert np.array_equal(read_depth_png(holes / "export" / "depth" / "000003.png") == 0, low)
+    assert np.array_equal(read_pfm(holes / "export" / "depth" / "000003.pfm") == 0, low)
+
+
+def test_processing_sizes_that_stretch_or_upsample_are_named():
+    from ecsv_recon.pipeline.stages import size_notes
+
+    assert size_notes((640, 480), (320, 240)) == []
+    up, = size_notes((640, 480), (1280, 960))
+    assert "larger than the source's 640x480" in up
+    stretch, = size_notes((640, 480), (640, 240))
+    assert "changes the source's aspect" in stretch
+
+
+def test_the_report_repeats_the_warnings_of_the_run(short_street, tmp_path):
+    cfg = load_config(None, SAME_CONFIG + ["ttt.enabled=false", "ingest.height=40"])  # 104x40: stretched
+    run_pipeline(short_street, tmp_path / "run", cfg)
+    for name in ("report.md", "report.html"):
+        text = (tmp_path / "run" / name).read_text()
+        assert "warning (ingest): processing size 104x40 changes the source&#x27;s aspect".replace(
+            "&#x27;", "'" if name == "report.md" else "&#x27;") in text, name

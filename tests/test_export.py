@@ -18,7 +18,8 @@ from ecsv_recon.pipeline import run_pipeline
 def run(tiny_seq, tmp_path_factory):
     out = tmp_path_factory.mktemp("export") / "run"
     cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "depth.backend=sgbm",
-                             "export.mesh_formats=[ply, obj, glb]", "export.depth_previews=2"])
+                             "export.mesh_formats=[ply, obj, glb]", "export.depth_previews=2",
+                             "export.colmap_max_points=120"])
     run_pipeline(tiny_seq, out, cfg)
     from ecsv_recon.io.readers import open_sequence
 
@@ -36,7 +37,8 @@ def test_mesh_reads_back_in_open3d_and_trimesh(run, fmt):
     path = out / f"mesh.{fmt}"
     tm = trimesh.load(str(path), force="mesh", process=False)
     assert len(tm.faces) == len(ref.triangles)
-    assert np.allclose(np.sort(tm.vertices, axis=0), np.sort(np.asarray(ref.vertices), axis=0), atol=1e-4)
+    expected = np.asarray(ref.vertices) * ([1, -1, -1] if fmt == "glb" else 1)  # glTF: +Y up, -Z forward
+    assert np.allclose(np.sort(tm.vertices, axis=0), np.sort(expected, axis=0), atol=1e-4)
     if fmt in ("ply", "obj"):
         m = o3d.io.read_triangle_mesh(str(path))
         assert len(m.triangles) == len(ref.triangles)
@@ -50,7 +52,7 @@ def test_colmap_model_reads_back_with_camera_centres_equal_to_T_wc(run):
 
     out, seq = run
     rec = pycolmap.Reconstruction(str(out / "export" / "colmap"))
-    assert rec.num_images() == len(seq) and rec.num_cameras() == 1 and rec.num_points3D() > 100
+    assert rec.num_images() == len(seq) and rec.num_cameras() == 1 and rec.num_points3D() == 120  # colmap_max_points
     cam = next(iter(rec.cameras.values()))
     K = seq.rig.K_left
     assert cam.width == seq.rig.width and np.isclose(cam.focal_length_x, K[0, 0])

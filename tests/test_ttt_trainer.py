@@ -178,6 +178,13 @@ def test_step_lr_schedules():
     assert all(step_lr(cos, s, 10) > step_lr(cos, s + 1, 10) for s in range(9))
     with pytest.raises(ConfigError):
         cfg(lr_schedule="step").validate()
+    warm = cfg(lr=1e-3, lr_warmup=4)
+    assert [step_lr(warm, s, 10) for s in (0, 1, 3, 4, 9)] == pytest.approx([0.25e-3, 0.5e-3, 1e-3, 1e-3, 1e-3])
+    warm_cos = cfg(lr=1e-3, lr_warmup=4, lr_schedule="cosine")
+    assert step_lr(warm_cos, 0, 10) == pytest.approx(0.25e-3)
+    assert step_lr(warm_cos, 5, 10) == pytest.approx(step_lr(cos, 5, 10))
+    with pytest.raises(ConfigError):
+        cfg(lr_warmup=-1).validate()
 
 
 def test_nan_steps_are_skipped_and_never_written(short_street, tmp_path):

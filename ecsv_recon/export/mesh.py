@@ -1,7 +1,11 @@
 """Mesh files: PLY (binary, vertex colours), OBJ and binary glTF (GLB), written atomically.
 
 All three are read back by Open3D and trimesh (tests/test_export.py). Coordinates are
-the run's world frame (the first camera's frame for SLAM poses), metres.
+metres in the run's world frame (the first camera's frame for SLAM poses: OpenCV axes, x
+right, y down, z forward). GLB follows glTF's axes instead (+Y up, the camera looking
+along -Z): its vertices are the world's turned 180 degrees about x, ``(x, -y, -z)``
+(:data:`GLTF_FROM_WORLD`), so viewers (Blender, three.js, AR Quick Look) show it upright;
+PLY and OBJ keep the run's frame, as the poses do.
 """
 
 from __future__ import annotations
@@ -9,6 +13,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
+
+GLTF_FROM_WORLD = np.diag([1.0, -1.0, -1.0])
+"""Rotation from the run's OpenCV-axes world to glTF's (+Y up, -Z forward) frame."""
 
 
 def save_mesh(mesh, path: str | Path) -> None:
@@ -62,12 +70,12 @@ def _write_ply(mesh, path: Path) -> None:
 
 
 def _write_glb(mesh, path: Path) -> None:
-    """Minimal binary glTF 2.0: positions, RGB vertex colours (float), uint32 indices."""
+    """Minimal binary glTF 2.0: positions (glTF axes), RGB vertex colours (float), uint32 indices."""
     import json
     import struct
 
-    v = np.asarray(mesh.vertices, np.float32)
-    f = np.asarray(mesh.triangles, np.uint32).reshape(-1)
+    v = (np.asarray(mesh.vertices, np.float64) @ GLTF_FROM_WORLD.T).astype(np.float32)
+    f = np.asarray(mesh.triangles, np.uint32).reshape(-1)  # a rotation: the winding stays
     c = np.asarray(mesh.vertex_colors, np.float32) if mesh.has_vertex_colors() else None
     blobs = [v.tobytes(), f.tobytes()] + ([c.tobytes()] if c is not None else [])
     offsets, buf = [], b""

@@ -99,15 +99,22 @@ def check_frames(seq: StereoSequence) -> int:
     """
     channels = None
     for i in range(len(seq)):
-        frame = seq.frame(i)
-        for side, img in (("left", frame.left), ("right", frame.right)):
-            c = 1 if img.ndim == 2 else img.shape[2]
-            if channels is None:
-                channels = c
-            elif c != channels:
-                raise InputError(f"{side} view is {_kind(c)} but the first frame is {_kind(channels)}: a sequence's "
-                                 "frames must all be grey or all colour", _describe(seq, i, side))
+        channels = check_channels(seq, seq.frame(i), channels)
     return len(seq)
+
+
+def check_channels(seq: StereoSequence, frame, channels: int | None) -> int:
+    """The channel count of ``frame`` (a :class:`StereoFrame` of ``seq``), both views; raises
+    :class:`InputError` naming the file where it is not ``channels`` (the first frame's; None:
+    this is the first)."""
+    for side, img in (("left", frame.left), ("right", frame.right)):
+        c = 1 if img.ndim == 2 else img.shape[2]
+        if channels is None:
+            channels = c
+        elif c != channels:
+            raise InputError(f"{side} view is {_kind(c)} but the first frame is {_kind(channels)}: a sequence's "
+                             "frames must all be grey or all colour", _describe(seq, frame.index, side))
+    return channels
 
 
 def _kind(channels: int) -> str:
@@ -117,4 +124,4 @@ def _kind(channels: int) -> str:
 def _describe(seq: StereoSequence, index: int, side: str) -> str:
     """The file of one view of frame ``index`` where the source has files, else its description."""
     paths = getattr(seq.source, f"{side}_paths", None)
-    return str(paths[index]) if paths is not None else seq.source.describe(index)
+    return str(paths[index]) if paths is not None else seq.source.describe(index, side)

@@ -51,8 +51,9 @@ class VideoPairSource:
             return np.ascontiguousarray(frame[:, :w]), np.ascontiguousarray(frame[:, w : 2 * w])
         return self._read(self.left_path, index), self._read(self.right_path, index)
 
-    def describe(self, index: int) -> str:
-        return f"{self.left_path} (frame {index})"
+    def describe(self, index: int, side: str = "left") -> str:
+        path = self.right_path if side == "right" and self.right_path is not None else self.left_path
+        return f"{path} (frame {index})"
 
 
 def count_frames(path: Path) -> tuple[int, float]:

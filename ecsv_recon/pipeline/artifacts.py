@@ -36,8 +36,8 @@ class _SubsetSource:
     def read(self, index: int):
         return self.base.read(self.indices[index])
 
-    def describe(self, index: int) -> str:
-        return self.base.describe(self.indices[index])
+    def describe(self, index: int, side: str = "left") -> str:
+        return self.base.describe(self.indices[index], side)
 
 
 def subset_sequence(seq: StereoSequence, indices: list[int]) -> StereoSequence:

@@ -204,6 +204,12 @@ def _write_camera(path: Path, rig: StereoRig, kind: str) -> Path:
     return path
 
 
+PNG_MAX_DEPTH_M = 65.535
+"""The farthest depth a 16-bit millimetre PNG holds."""
+PNG_CLIPPED_WARN_SHARE = 0.01
+"""A warning names the share of depth beyond :data:`PNG_MAX_DEPTH_M` above this."""
+
+
 def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: Progress | None = None) -> StageOutput:
     """Final depth of every frame for other tools in ``RUN/export/depth/``, named by source
     frame index (:func:`ecsv_recon.export.depth.export_depth_frame`: EXR with the left-right
@@ -235,6 +241,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     precompute_flows(cache, flow_frames.pair, len(seq), True, [])
     progress.start("depth export", len(seq))
     blank: list[int] = []
+    clipped = counted = 0  # pixels beyond the mm PNG's 65.535 m, pixels with depth
     with contextlib.ExitStack() as stack:
         video = None
         for i in range(len(seq)):
@@ -255,6 +262,10 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
             if guide is not None:
                 image = guide.frame(i).left
                 depth, conf = joint_bilateral_upsample(depth, image, confidence=conf)
+            if cfg.export.min_confidence > 0:
+                depth = np.where(conf >= cfg.export.min_confidence, depth, 0).astype(np.float32)
+            clipped += int(np.count_nonzero(depth > PNG_MAX_DEPTH_M))
+            counted += int(np.count_nonzero(depth > 0))
             if cfg.export.images:
                 files.append(run.path("export", "images", f"{src_index[i]:06d}.png"))
                 write_image(files[-1], image)
@@ -268,6 +279,10 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     if blank:
         notes.append(f"{len(blank)} frame(s) with a blank (uniform) view exported without depth (0, confidence 0): "
                      f"source frames {describe_ranges(blank)}")
+        progress.warn(notes[-1])
+    if clipped > PNG_CLIPPED_WARN_SHARE * max(counted, 1):
+        notes.append(f"{100 * clipped / counted:.0f} % of the depth lies beyond {PNG_MAX_DEPTH_M} m, where the "
+                     "16-bit mm PNG saturates; read the EXR or PFM for it")
         progress.warn(notes[-1])
     return StageOutput(files, {"frames": len(seq), "depth": kind, "size": [out_rig.width, out_rig.height],
                                "notes": notes, "blank_frames": blank})

@@ -195,7 +195,8 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     if cfg.export.colmap:
         pts, cols = read_cloud_ply(run.path("cloud.ply"), max_points=cfg.export.colmap_max_points)
         files += write_colmap_text(run.path("export", "colmap"), grid.K, grid.width, grid.height,
-                                   poses.T_wc, [Path(p).name for p in grid.images], poses.use, pts, cols)
+                                   poses.T_wc, [Path(p).name for p in grid.images], poses.use, pts, cols,
+                                   max_points=cfg.export.colmap_max_points)
     progress.advance(1)
     if cfg.export.nerfstudio:
         files.append(write_transforms_json(run.path("transforms.json"), grid.K, grid.width, grid.height, poses.T_wc,

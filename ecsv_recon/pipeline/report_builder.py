@@ -125,6 +125,9 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
                 metrics={"consistency": csum, "fusion": fsum}, notes=list(poses.notes))
     if records["ingest"] and records["ingest"].summary.get("size_choice"):
         r.notes.insert(0, f"processed {records['ingest'].summary['size_choice']}")
+    for s in STAGES:  # the warnings the terminal showed, so the report does not read as all clear
+        rec = records.get(s)
+        r.notes += [f"warning ({s}): {w}" for w in (rec.summary.get("warnings", []) if rec else [])]
     lost = lost_ranges(poses.valid)
     if lost:
         spans = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in lost)

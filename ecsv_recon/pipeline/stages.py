@@ -75,6 +75,7 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     ``size_note``: how the size was chosen (:mod:`ecsv_recon.pipeline.sizing`), kept in the summary."""
     import cv2
 
+    from ..io.checks import check_channels
     from ..io.generic import write_generic_sequence
     from ..io.readers import open_sequence
 
@@ -86,6 +87,9 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     w, h = processing_size((sw, sh), cfg)
     rig = seq.rig.scaled(w, h) if (w, h) != (sw, sh) else seq.rig
     out = run.path("input")
+    if cfg.width or cfg.height:  # a size the user gave (the budget's own rounding is not stretching)
+        for note in size_notes((sw, sh), (w, h)):
+            progress.warn(note)
 
     def resize(img: np.ndarray) -> np.ndarray:
         if img.shape[1] == w and img.shape[0] == h:
@@ -95,8 +99,10 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     progress.start("ingest", len(idx))
 
     def frames():
+        channels = None  # all grey or all colour, as `info` checks
         for i in idx:
             f = seq.frame(i)
+            channels = check_channels(seq, f, channels)
             progress.advance(1)
             yield resize(f.left), resize(f.right)
 
@@ -180,6 +186,23 @@ def _poses_from_file(seq, info: IngestInfo, path: str | None) -> tuple[np.ndarra
         return traj.T_wc[np.asarray(info.indices)].copy(), f"poses from {p} (rows of the selected frames)"
     T, _ = load_sequence_poses(seq, p)
     return T, f"poses from {p}"
+
+
+ASPECT_TOLERANCE = 0.01
+"""A processing size whose aspect differs from the source's by more than this gets a warning."""
+
+
+def size_notes(source: tuple[int, int], size: tuple[int, int]) -> list[str]:
+    """Warnings for a processing ``size (W, H)`` that upsamples or stretches the ``source`` frames."""
+    (sw, sh), (w, h) = source, size
+    notes = []
+    if w > sw or h > sh:
+        notes.append(f"processing size {w}x{h} is larger than the source's {sw}x{sh}: upsampled frames add "
+                     "pixels to compute, not detail")
+    if abs((w / h) / (sw / sh) - 1) > ASPECT_TOLERANCE:
+        notes.append(f"processing size {w}x{h} changes the source's aspect ({sw}x{sh}): the network sees "
+                     "stretched frames; pick a size of the source's aspect")
+    return notes
 
 
 def _true_ranges(ok: np.ndarray) -> list[tuple[int, int]]:

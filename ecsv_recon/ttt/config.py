@@ -25,7 +25,7 @@ AUTOCAST_MODES = ("none", "bf16", "auto")
 EDGE_SOURCES = ("d0", "stereo", "d0+stereo")
 LATER_SETTINGS_OFF: dict[str, object] = {"freeze": "none", "autocast": "none", "step_budget": 0.0,
                                          "channels_last": False, "row_crop": 1.0, "parallel_halves": False,
-                                         "edge_source": "d0"}
+                                         "edge_source": "d0", "lr_warmup": 0}
 """Settings added after runs were first cached, each with the value that behaves as before it:
 at that value a setting is left out of the run key and the flow stage's key, so the runs
 before it keep their keys (:func:`without_later_settings_off`)."""
@@ -61,6 +61,9 @@ class TTTConfig:
     lr_schedule: str = "constant"
     """``constant`` (the paper) or ``cosine``: the rate falls from ``lr`` to 0 over all steps
     of all epochs, ``lr * (1 + cos(pi * s / S)) / 2`` at step ``s`` of ``S``."""
+    lr_warmup: int = 0
+    """Optimiser steps over which the rate rises linearly from ``lr / lr_warmup`` to ``lr``
+    (then ``lr_schedule`` applies); 0 = none (the paper)."""
     size: tuple[int, int] | None = None
     """Working resolution ``(W, H)``; None: the sequence's own size (the pipeline's input is
     already at the processing size)."""
@@ -198,6 +201,8 @@ class TTTConfig:
             raise ConfigError(f"contrastive must be 'hinge' or 'squared', not {self.contrastive!r}")
         if self.lr_schedule not in ("constant", "cosine"):
             raise ConfigError(f"lr_schedule must be 'constant' or 'cosine', not {self.lr_schedule!r}")
+        if self.lr_warmup < 0:
+            raise ConfigError(f"lr_warmup must be >= 0 steps (0 = none), not {self.lr_warmup}")
         if self.size is not None and (len(self.size) != 2 or min(self.size) < 8):
             raise ConfigError(f"size must be (W, H) of at least 8 pixels each, not {self.size}")
         if self.freeze not in FREEZE_MODES:

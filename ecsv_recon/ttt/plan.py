@@ -75,9 +75,10 @@ def ttt_plan(n: int, T_wc: np.ndarray | None, cfg: TTTConfig) -> TTTPlan:
 def step_lr(cfg: TTTConfig, step: int, total_steps: int) -> float:
     """Learning rate of optimiser step ``step`` (0-based) of ``total_steps`` (a pure function
     of the step, so a resumed run continues the same schedule)."""
+    warm = min(1.0, (step + 1) / cfg.lr_warmup) if cfg.lr_warmup > 0 else 1.0
     if cfg.lr_schedule == "cosine" and total_steps > 0:
-        return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * step / total_steps))
-    return cfg.lr
+        return warm * cfg.lr * 0.5 * (1.0 + math.cos(math.pi * step / total_steps))
+    return warm * cfg.lr
 
 
 def plan_epoch(frames: int | Sequence[int], tpairs: list[tuple[int, int]], cfg: TTTConfig, rng: np.random.Generator) -> list[tuple[list[int], list[tuple[int, int]], list[int]]]:
