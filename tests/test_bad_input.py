@@ -217,6 +217,13 @@ def test_rig_yaml_mistakes_are_named_not_ignored(tiny_seq, tmp_path, capsys, edi
     _expect_error(["info", str(root)], needle, capsys)
 
 
+def test_a_layout_missing_one_part_names_it(tiny_seq, tmp_path, capsys):
+    root = tmp_path / "g"
+    shutil.copytree(tiny_seq, root)
+    shutil.rmtree(root / "left")
+    _expect_error(["info", str(root)], "left not found (the folder has right and rig.yaml)", capsys)
+
+
 def test_a_grey_frame_in_a_colour_clip_stops_ingest_as_it_stops_info(tiny_seq, tmp_path, capsys):
     root = tmp_path / "g"
     shutil.copytree(tiny_seq, root)

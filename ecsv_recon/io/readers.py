@@ -82,6 +82,12 @@ def detect_layout(root: Path) -> str:
         return "kitti"
     if {"image_l", "image_r"} <= names:
         return "plain"
+    for pair, other in ((("left", "right"), "rig.yaml"), (("image_0", "image_1"), "calib.txt"),
+                        (("image_2", "image_3"), "calib.txt"), (("image_l", "image_r"), "calib.txt")):
+        present = [n for n in (*pair, other) if n in names]
+        if len(present) == 2:  # one part of a layout missing: name it
+            missing = next(n for n in (*pair, other) if n not in names)
+            raise InputError(f"{missing} not found (the folder has {' and '.join(present)})", root)
     raise InputError(
         "unknown layout: expected left/ right/ rig.yaml, image_0/ image_1/ calib.txt, "
         "image_l/ image_r/ calib.txt, mav0/ (EuRoC) or videos with rig.yaml",
