@@ -4,32 +4,57 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
 
 from .main import app
 
+if TYPE_CHECKING:
+    from ecsv_recon.traj.io import Trajectory
 
-def _times_beside(path: Path, fmt: str | None) -> Path | None:
-    """``times.txt`` in the folder of a KITTI pose file when it has one line per pose row (how
-    ``export/`` and the KITTI layout store them): KITTI rows have no time, and matching a
-    strided or cut estimate to the GT by row number pairs the wrong frames."""
-    from ecsv_recon.errors import UserError
+
+def _read_input(path: Path, fmt: str | None, times: Path | None, flag: str,
+                beside: bool = True) -> Trajectory:
+    """The :class:`~ecsv_recon.traj.io.Trajectory` of ``path``, with ``times`` for KITTI poses.
+
+    Without ``times``, a KITTI file takes the ``times.txt`` in its folder (how ``export/`` and
+    the KITTI layout store them) when ``beside``: KITTI rows have no time, and matching a
+    strided or cut estimate to the GT by row number pairs the wrong frames. A ``times.txt``
+    there with another line count than the file's pose rows is an error naming it.
+    """
+    from ecsv_recon.errors import InputError
+    from ecsv_recon.traj.io import Trajectory, read_timestamps, read_trajectory
     from ecsv_recon.traj.reading import detect_format
 
-    times = path.parent / "times.txt"
-    try:
-        kitti = (fmt or detect_format(path)).lower() == "kitti"
-    except UserError:
-        return None
-    if not (kitti and times.is_file() and path.is_file()):
-        return None
-    count = lambda p: sum(1 for line in p.read_text().splitlines() if line.strip() and not line.startswith("#"))  # noqa: E731
-    if count(times) != count(path):
-        return None
-    typer.echo(f"times      {times} (beside {path.name})")
-    return times
+    if times is not None:
+        return read_trajectory(path, fmt, times)
+    traj = read_trajectory(path, fmt)
+    near = path.parent / "times.txt"
+    if not (beside and near.is_file() and (fmt or detect_format(path)).lower() == "kitti"):
+        return traj
+    t = read_timestamps(near)
+    if len(t) != len(traj):
+        raise InputError(f"has {len(t)} timestamps but {path.name} beside it has {len(traj)} pose rows (one per "
+                         f"row); fix it, name the right file with {flag}, or use --associate index", near)
+    typer.echo(f"times      {near} (beside {path.name})")
+    return Trajectory(t, traj.T_wc, True, traj.name, traj.source)
+
+
+def _check_options(max_diff: float, time_offset: float, delta: int, delta_m: float | None) -> None:
+    """One-line :class:`UserError` for a numeric option out of its range."""
+    import math
+
+    from ecsv_recon.errors import UserError
+
+    if not (math.isfinite(max_diff) and max_diff > 0):
+        raise UserError(f"--max-diff must be a positive number of seconds, not {max_diff:g}")
+    if not math.isfinite(time_offset):
+        raise UserError(f"--time-offset must be a finite number of seconds, not {time_offset:g}")
+    if delta < 1:
+        raise UserError(f"--delta must be at least 1 frame, not {delta}")
+    if delta_m is not None and not (math.isfinite(delta_m) and delta_m > 0):
+        raise UserError(f"--delta-m must be a positive number of metres, not {delta_m:g}")
 
 
 @app.command("eval-traj")
@@ -40,9 +65,9 @@ def eval_traj(
     est_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
     gt_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
     est_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for a KITTI estimate, one per line "
-                                             "(default: a times.txt beside it with as many lines)."),
+                                             "(default: the times.txt beside it)."),
     gt_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for KITTI ground truth, one per line "
-                                            "(default: a times.txt beside it with as many lines)."),
+                                            "(default: the times.txt beside it)."),
     associate: str = typer.Option("auto", help="timestamp, index, or auto (timestamp when both have times)."),
     max_diff: float = typer.Option(0.01, help="Largest timestamp difference (s) for a match."),
     time_offset: float = typer.Option(0.0, help="Seconds added to the estimate's timestamps before matching."),
@@ -50,6 +75,8 @@ def eval_traj(
     delta_m: Optional[float] = typer.Option(None, help="Also the RPE over this path length (m)."),
     baseline: Optional[Path] = typer.Option(None, help="A second estimate (e.g. COLMAP) evaluated and plotted too."),
     baseline_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
+    baseline_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for a KITTI baseline, one per line "
+                                                  "(default: the times.txt beside it)."),
     baseline_align: Optional[str] = typer.Option(None, help="Alignment of the baseline (default: --align; sim3 for mono COLMAP)."),
     plot: Optional[Path] = typer.Option(None, help="Write a trajectory figure (PNG)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON."),
@@ -57,15 +84,14 @@ def eval_traj(
     """Compare an estimated trajectory with ground truth: APE, RPE and KITTI relative errors."""
     from ecsv_recon.errors import UserError
     from ecsv_recon.io.atomic import atomic_write_text
-    from ecsv_recon.traj.evaluate import DegenerateAlignmentError, evaluate
-    from ecsv_recon.traj.io import read_trajectory
+    from ecsv_recon.traj.evaluate import AssociationError, DegenerateAlignmentError, evaluate
 
-    gt_times = gt_times or _times_beside(gt, gt_format)
-    est_times = est_times or _times_beside(est, est_format)
-    g = read_trajectory(gt, gt_format, gt_times)
-    inputs = [read_trajectory(est, est_format, est_times)]
+    _check_options(max_diff, time_offset, delta, delta_m)
+    beside = associate != "index"  # times are not needed to match row i with row i
+    g = _read_input(gt, gt_format, gt_times, "--gt-times", beside)
+    inputs = [_read_input(est, est_format, est_times, "--est-times", beside)]
     if baseline is not None:
-        inputs.append(read_trajectory(baseline, baseline_format))
+        inputs.append(_read_input(baseline, baseline_format, baseline_times, "--baseline-times", beside))
         if inputs[1].name == inputs[0].name:
             inputs[1].name += " (baseline)"
     reports = {}
@@ -77,6 +103,11 @@ def eval_traj(
         except DegenerateAlignmentError as exc:  # the library names its parameter; we name our flag
             flag = "--align" if k == 0 or baseline_align is None else "--baseline-align"
             raise UserError(f"{exc.reason}; use {flag} origin or none") from None
+        except AssociationError as exc:
+            flags = {"est": "--baseline-times" if k else "--est-times", "gt": "--gt-times"}
+            give = " / ".join(f"{flags[r]} FILE" for r in exc.untimed)
+            raise UserError(f"{exc.reason}; give the timestamps with {give} (one per pose row), "
+                            "or match row i with row i by --associate index") from None
         reports[e.name or f"estimate {k + 1}"] = r
         if k:
             typer.echo("")
@@ -119,6 +150,7 @@ def format_report(r) -> list[str]:
         f"{'':<24} {'rmse':>9} {'mean':>9} {'median':>9} {'std':>9} {'max':>9}",
         row("APE translation", r.ape_trans_m, "m"),
         row("APE rotation", r.ape_rot_deg, "deg"),
+        *([row("APE rot, line-corr.", r.ape_rot_line_deg, "deg")] if r.ape_rot_line_deg is not None else []),
         row(f"RPE trans ({r.rpe_delta_frames} fr)", r.rpe_trans_m, "m"),
         row(f"RPE rot ({r.rpe_delta_frames} fr)", r.rpe_rot_deg, "deg"),
     ]

@@ -26,8 +26,9 @@ def test_eval_traj_cli_kitti_clip(tmp_path: Path, kitti_clip: Path, capsys) -> N
     est.T_wc[7] = np.nan
     write_trajectory(tmp_path / "est.kitti", est)
     out_json, out_png = tmp_path / "r.json", tmp_path / "fig.png"
+    # est.kitti has no times (the GT has, beside it): by row index only when asked
     main(["eval-traj", str(tmp_path / "est.kitti"), str(kitti_clip / "poses.txt"), "--gt-format", "kitti",
-          "--delta", "2", "--delta-m", "10", "--json", str(out_json), "--plot", str(out_png)])
+          "--associate", "index", "--delta", "2", "--delta-m", "10", "--json", str(out_json), "--plot", str(out_png)])
     text = capsys.readouterr().out
     assert "APE translation" in text and "matched    50 of 51" in text and "1 without pose" in text
     assert "NOT the KITTI benchmark metric" in text
@@ -132,3 +133,108 @@ def test_eval_traj_cli_uses_the_times_beside_a_kitti_file(tmp_path: Path, capsys
     d = json.loads((tmp_path / "r.json").read_text())
     assert d["association"] == "timestamp" and d["counts"]["matched"] == len(est)
     assert d["ape_translation_m"]["rmse"] < 1e-6
+
+
+def _one_line_error(args: list[str], capsys) -> str:
+    """The stderr of a CLI call that must end with exit code 2 and one line."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as ei:
+        main(args)
+    err = capsys.readouterr().err.strip()
+    assert ei.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def _strided_kitti(folder: Path, gt: Trajectory, times_rows: int | None = None) -> Path:
+    """``folder/poses_kitti.txt`` of every 3rd GT frame from 2, and a times.txt (``times_rows`` lines)."""
+    folder.mkdir()
+    est = gt.subset(np.arange(2, len(gt), 3))
+    write_trajectory(folder / "poses_kitti.txt", est, "kitti")
+    if times_rows != 0:
+        t = est.timestamps[:times_rows]
+        (folder / "times.txt").write_text("\n".join(f"{v:.6f}" for v in t) + "\n")
+    return folder / "poses_kitti.txt"
+
+
+def test_eval_traj_cli_baseline_uses_the_times_beside_it(tmp_path: Path, capsys) -> None:
+    """A KITTI baseline ignored its times.txt and was matched by row index (APE 25 m)."""
+    gt = drive_trajectory(n=40, length_m=30.0, seed=2)
+    write_trajectory(tmp_path / "gt.tum", gt)
+    base = _strided_kitti(tmp_path / "base", gt)
+    main(["eval-traj", str(tmp_path / "gt.tum"), str(tmp_path / "gt.tum"), "--baseline", str(base),
+          "--json", str(tmp_path / "r.json")])
+    b = json.loads((tmp_path / "r.json").read_text())["estimates"][1]
+    assert b["association"] == "timestamp" and b["counts"]["matched"] == 13
+    assert b["ape_translation_m"]["rmse"] < 1e-6
+    (tmp_path / "t.txt").write_text((base.parent / "times.txt").read_text())
+    (base.parent / "times.txt").unlink()
+    main(["eval-traj", str(tmp_path / "gt.tum"), str(tmp_path / "gt.tum"), "--baseline", str(base),
+          "--baseline-times", str(tmp_path / "t.txt"), "--json", str(tmp_path / "r.json")])
+    b = json.loads((tmp_path / "r.json").read_text())["estimates"][1]
+    assert b["association"] == "timestamp" and b["ape_translation_m"]["rmse"] < 1e-6
+    err = _one_line_error(["eval-traj", str(tmp_path / "gt.tum"), str(tmp_path / "gt.tum"), "--baseline", str(base)],
+                          capsys)
+    assert "has no timestamps" in err and "--baseline-times FILE" in err
+
+
+def test_eval_traj_cli_refuses_to_pair_rows_without_times(tmp_path: Path, capsys) -> None:
+    """An untimed KITTI estimate of 13 rows vs a timed 40-row GT was matched by row index
+    (garbage, exit 0); a times.txt beside it with the wrong line count was dropped silently."""
+    gt = drive_trajectory(n=40, length_m=30.0, seed=2)
+    write_trajectory(tmp_path / "gt.tum", gt)
+    est = _strided_kitti(tmp_path / "est", gt, times_rows=0)
+    err = _one_line_error(["eval-traj", str(est), str(tmp_path / "gt.tum")], capsys)
+    assert str(est) in err and "has no timestamps" in err and "--est-times FILE" in err and "--associate index" in err
+    write_trajectory(tmp_path / "gt.kitti", gt)  # neither has times, 13 vs 40 rows
+    err = _one_line_error(["eval-traj", str(est), str(tmp_path / "gt.kitti")], capsys)
+    assert "different row counts" in err and "--est-times FILE / --gt-times FILE" in err
+    bad = _strided_kitti(tmp_path / "bad", gt, times_rows=12)
+    err = _one_line_error(["eval-traj", str(bad), str(tmp_path / "gt.tum")], capsys)
+    assert err.startswith(f"ecsv-recon: error: {bad.parent / 'times.txt'}: has 12 timestamps") and "13 pose rows" in err
+    main(["eval-traj", str(bad), str(tmp_path / "gt.tum"), "--associate", "index"])  # asked for: allowed
+    assert "associated by index, but the estimate has 13 rows and the GT 40" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("opt", [["--delta-m", "-5"], ["--delta-m", "0"], ["--max-diff", "-1"],
+                                 ["--max-diff", "0"], ["--delta", "0"], ["--time-offset", "nan"]])
+def test_eval_traj_cli_numeric_options_out_of_range(tmp_path: Path, capsys, opt: list[str]) -> None:
+    """--delta-m -5 ended in a traceback; --delta-m 0 and --max-diff -1 were accepted."""
+    gt = drive_trajectory(n=20, length_m=20.0, seed=2)
+    write_trajectory(tmp_path / "gt.tum", gt)
+    err = _one_line_error(["eval-traj", str(tmp_path / "gt.tum"), str(tmp_path / "gt.tum"), *opt], capsys)
+    assert opt[0] in err
+
+
+def test_eval_traj_cli_bad_files_are_one_line(tmp_path: Path, capsys) -> None:
+    gt = drive_trajectory(n=20, length_m=20.0, seed=2)
+    write_trajectory(tmp_path / "gt.tum", gt)
+    (tmp_path / "bin.tum").write_bytes(b"\x7fELF\x02\x01\x01\x00" + bytes(range(256)))
+    err = _one_line_error(["eval-traj", str(tmp_path / "bin.tum"), str(tmp_path / "gt.tum")], capsys)
+    assert "bin.tum: is not UTF-8 text" in err
+    err = _one_line_error(["eval-traj", str(tmp_path), str(tmp_path / "gt.tum")], capsys)
+    assert "is a directory" in err
+    write_trajectory(tmp_path / "ns.tum", Trajectory(gt.timestamps * 1e9 + 1e18, gt.T_wc))
+    err = _one_line_error(["eval-traj", str(tmp_path / "ns.tum"), str(tmp_path / "gt.tum")], capsys)
+    assert f"'{tmp_path / 'ns.tum'}' look like nanoseconds" in err
+
+
+def test_eval_traj_cli_line_corrected_rotation_is_a_second_figure(tmp_path: Path, capsys) -> None:
+    """On a straight path the main 'APE rotation' row is evo's; the line-corrected one is extra."""
+    from ecsv_recon.geometry import make_pose
+
+    n = 30
+    T = np.stack([make_pose(np.eye(3), [0.01 * np.sin(i), 0.0, 0.5 * i]) for i in range(n)])
+    gt = Trajectory(np.arange(n) * 0.1, T, True, "gt")
+    est = _noisy(gt, 0.005, 0, "est")
+    write_trajectory(tmp_path / "gt.tum", gt)
+    write_trajectory(tmp_path / "est.tum", est)
+    main(["eval-traj", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"), "--json", str(tmp_path / "r.json")])
+    out = capsys.readouterr().out
+    d = json.loads((tmp_path / "r.json").read_text())
+    assert "APE rot, line-corr." in out and "evo's" in out
+    assert d["ape_rotation_line_corrected_deg"]["rmse"] < 0.1 * d["ape_rotation_deg"]["rmse"]
+    curved = drive_trajectory(n=120, length_m=80.0, seed=1)  # not close to a line
+    write_trajectory(tmp_path / "c.tum", curved)
+    main(["eval-traj", str(tmp_path / "c.tum"), str(tmp_path / "c.tum"), "--json", str(tmp_path / "r.json")])
+    assert "line-corr." not in capsys.readouterr().out
+    assert json.loads((tmp_path / "r.json").read_text())["ape_rotation_line_corrected_deg"] is None

@@ -117,7 +117,7 @@ def test_index_association_counts_and_nan_rows() -> None:
     est.T_wc[[3, 4]] = np.nan
     g2 = Trajectory(gt.timestamps, gt.T_wc.copy())
     g2.T_wc[20] = np.nan
-    r = evaluate(est, g2)
+    r = evaluate(est, g2, associate="index")  # "auto" refuses: one has timestamps, the other not
     assert r.association == "index"
     assert r.n_matched == 35 - 2 - 1
     assert (r.est_without_pose, r.est_unmatched) == (2, 1)
@@ -245,8 +245,102 @@ def test_straight_drive_rotation_error_is_the_orientations_not_the_noise_roll() 
     R_al = r.align_R
     roll = np.degrees(np.arccos(np.clip((np.trace(R_al) - 1) / 2, -1, 1)))
     assert roll > 1.0  # the position fit's own rotation: noise
-    assert r.ape_rot_deg.max < 0.05 * roll
+    assert r.ape_rot_deg.rmse == pytest.approx(roll, rel=1e-9)  # evo's figure: the alignment's rotation
+    assert r.ape_rot_line_deg.max < 0.05 * roll  # the second, line-corrected figure
+    assert r.to_dict()["ape_rotation_line_corrected_deg"]["max"] == r.ape_rot_line_deg.max
     assert any("close to a line" in n for n in r.notes)
     assert r.ape_trans_m.rmse < 0.01
     curved = drive_trajectory(n=120, length_m=80.0, seed=1)  # not a line: no turn, no note
-    assert not any("close to a line" in n for n in evaluate(curved, curved, align="se3").notes)
+    rc = evaluate(curved, curved, align="se3")
+    assert not any("close to a line" in n for n in rc.notes) and rc.ape_rot_line_deg is None
+    assert rc.to_dict()["ape_rotation_line_corrected_deg"] is None
+
+
+def test_rotation_ape_is_evos_on_both_sides_of_the_straight_path_threshold() -> None:
+    """The main rotation APE is the alignment's (evo's) whether or not the path counts as
+    straight: it was replaced by the line-corrected value below a 5 % spread and jumped there."""
+    from scipy.spatial.transform import Rotation
+
+    from ecsv_recon.traj.evaluate import LINE_SPREAD_RATIO
+
+    n, rng = 60, np.random.default_rng(0)
+    noise = rng.normal(0, 0.5, (n, 3))
+    dR = Rotation.from_rotvec(rng.normal(0, np.radians(0.3), (n, 3))).as_matrix()
+    for ratio in (0.97 * LINE_SPREAD_RATIO, 1.03 * LINE_SPREAD_RATIO):
+        z = np.arange(n, dtype=float)
+        T = np.tile(np.eye(4), (n, 1, 1))
+        T[:, 2, 3] = z
+        T[:, 0, 3] = np.sin(z / n * 2 * np.pi)
+        P = T[:, :3, 3]
+        sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
+        T[:, 0, 3] *= ratio / (sv[1] / sv[0])  # set the spread ratio
+        E = T.copy()
+        E[:, :3, 3] += noise
+        E[:, :3, :3] = E[:, :3, :3] @ dR
+        t = np.arange(n) * 0.1
+        r = evaluate(Trajectory(t, E), Trajectory(t, T))
+        evo_style = np.degrees(Rotation.from_matrix(
+            np.einsum("ij,njk->nik", r.align_R, E[:, :3, :3]).transpose(0, 2, 1) @ T[:, :3, :3]).magnitude())
+        np.testing.assert_allclose(r.ape_rot_deg.rmse, np.sqrt(np.mean(evo_style**2)), rtol=1e-9)
+        assert (r.ape_rot_line_deg is not None) == (ratio < LINE_SPREAD_RATIO)
+
+
+def test_auto_association_refuses_rows_it_cannot_pair() -> None:
+    """'auto' matched by row index when one side had no timestamps or the counts differed
+    (240 rows vs 300: APE 25 m, exit 0); now a clear error, and equal untimed counts stay allowed."""
+    from ecsv_recon.traj.evaluate import AssociationError
+
+    gt = drive_trajectory(n=40, length_m=30.0, seed=8)
+    untimed = Trajectory.from_poses(gt.T_wc[:30].copy(), name="est")
+    with pytest.raises(AssociationError, match="'est' has no timestamps but") as ei:
+        evaluate(untimed, gt)
+    assert ei.value.untimed == ["est"] and "associate='index'" in str(ei.value)
+    with pytest.raises(AssociationError, match="different row counts"):
+        evaluate(untimed, Trajectory.from_poses(gt.T_wc.copy()))
+    r = evaluate(Trajectory.from_poses(gt.T_wc.copy()), Trajectory.from_poses(gt.T_wc.copy()))
+    assert r.association == "index" and any("row index" in n for n in r.notes)
+
+
+def test_timestamp_association_is_one_to_one() -> None:
+    """A tolerance above half the frame interval let two estimate rows share one GT pose
+    (300 matched, 299 distinct GT rows, gt_unmatched 0): each pose now matches once."""
+    gt = drive_trajectory(n=50, length_m=40.0, rate_hz=10.0, seed=3)
+    est = Trajectory(gt.timestamps.copy(), gt.T_wc.copy())
+    r = evaluate(est, gt, max_time_diff=0.2, time_offset=0.1)
+    assert len(np.unique(r.gt_matched.timestamps)) == len(np.unique(r.est_aligned.timestamps)) == r.n_matched
+    assert r.n_matched == 49 and r.gt_unmatched == 1 and r.est_unmatched == 1
+    assert r.n_matched + r.gt_unmatched == r.n_gt and any("matched once" in n for n in r.notes)
+    # GT row 49 keeps its nearest partner (est 48, 0 s away), not est 49 (0.1 s away)
+    np.testing.assert_allclose(r.gt_matched.timestamps - r.est_aligned.timestamps, 0.1, atol=1e-9)
+
+
+def test_nanosecond_timestamps_get_a_hint() -> None:
+    gt = drive_trajectory(n=30, length_m=20.0, seed=4)
+    ns = Trajectory(gt.timestamps * 1e9 + 1e18, gt.T_wc.copy(), name="ns")
+    with pytest.raises(UserError, match="'ns' look like nanoseconds"):
+        evaluate(ns, gt)
+    with pytest.raises(UserError, match="look like nanoseconds"):
+        evaluate(Trajectory(gt.timestamps * 1e9, gt.T_wc.copy()), gt)  # small ns values: by the time span
+    shifted = Trajectory(gt.timestamps + 100.0, gt.T_wc.copy())
+    with pytest.raises(UserError) as ei:
+        evaluate(shifted, gt)
+    assert "nanoseconds" not in str(ei.value)
+
+
+def test_match_error_names_the_paths(tmp_path: Path) -> None:
+    gt = drive_trajectory(n=20, length_m=20.0, seed=5)
+    write_trajectory(tmp_path / "gt.tum", gt)
+    write_trajectory(tmp_path / "shifted.tum", Trajectory(gt.timestamps + 50.0, gt.T_wc))
+    with pytest.raises(UserError) as ei:
+        evaluate(read_trajectory(tmp_path / "shifted.tum"), read_trajectory(tmp_path / "gt.tum"))
+    assert f"'{tmp_path / 'shifted.tum'}'" in str(ei.value) and f"'{tmp_path / 'gt.tum'}'" in str(ei.value)
+
+
+@pytest.mark.parametrize("bad", [dict(rpe_delta_m=-5.0), dict(rpe_delta_m=0.0), dict(max_time_diff=-1.0),
+                                 dict(max_time_diff=0.0), dict(max_time_diff=float("nan")),
+                                 dict(time_offset=float("inf"))])
+def test_numeric_parameters_out_of_range(bad: dict) -> None:
+    """rpe_delta_m=-5 ended in evo's MetricsException (a traceback); 0 printed "RPE (0 m)"."""
+    gt = drive_trajectory(n=20, length_m=20.0, seed=5)
+    with pytest.raises(UserError, match=next(iter(bad))):
+        evaluate(gt, gt, **bad)

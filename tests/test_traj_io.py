@@ -152,3 +152,37 @@ def test_shared_kitti_clip_reads(kitti_clip: Path) -> None:
     tr = read_trajectory(kitti_clip / "poses.txt", times=kitti_clip / "times.txt")
     assert len(tr) == 51 and tr.timed and tr.valid.all()
     assert tr.path_length() == pytest.approx(59.86, abs=0.01)
+
+
+def test_extension_wins_and_commas_in_tum_are_refused(tmp_path: Path) -> None:
+    """A comma-separated ``x.tum`` was read as EuRoC (ns times, scalar-first quaternion)."""
+    p = tmp_path / "x.tum"
+    p.write_text("0.0,0,0,0,0,0,0,1\n0.1,1,0,0,0,0,0,1\n")
+    assert detect_format(p) == "tum"
+    with pytest.raises(InputError, match="line 1: comma-separated values, but TUM rows") as ei:
+        read_trajectory(p)
+    assert str(p) in str(ei.value)
+    assert len(read_trajectory(p, "euroc")) == 2  # the format given wins
+
+
+def test_bom_is_dropped_and_binary_is_one_line(tmp_path: Path) -> None:
+    """A UTF-8 byte-order mark made line 1 "not numeric"; a binary file raised UnicodeDecodeError."""
+    (tmp_path / "bom.tum").write_bytes(b"\xef\xbb\xbf" + GOOD_TUM.encode())
+    assert len(read_trajectory(tmp_path / "bom.tum")) == 2
+    (tmp_path / "bom.txt").write_bytes(b"\xef\xbb\xbf" + GOOD_TUM.encode())  # detection reads it too
+    assert detect_format(tmp_path / "bom.txt") == "tum"
+    (tmp_path / "k.kitti").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 1\n")
+    (tmp_path / "times.txt").write_bytes(b"\xef\xbb\xbf0.0\n0.1\n")
+    assert read_trajectory(tmp_path / "k.kitti", times=tmp_path / "times.txt").timestamps[1] == 0.1
+    for name in ("bin.tum", "bin.txt"):
+        (tmp_path / name).write_bytes(b"\x7fELF\x02\x01\x01\x00" + bytes(range(256)))
+        with pytest.raises(InputError, match="is not UTF-8 text") as ei:
+            read_trajectory(tmp_path / name)
+        assert str(tmp_path / name) in str(ei.value) and "\n" not in str(ei.value)
+
+
+def test_directory_is_named_as_one(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="is a directory, not a trajectory file"):
+        read_trajectory(tmp_path)
+    with pytest.raises(InputError, match="is a directory"):
+        detect_format(tmp_path)

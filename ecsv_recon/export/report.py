@@ -130,7 +130,7 @@ def depth_preview_figure(rows: list[dict], depth_range: tuple[float, float]) -> 
     fig, axes = plt.subplots(len(rows), len(cols), figsize=(cw * len(cols), len(rows) * cw * h / w + 1.1),
                              squeeze=False, constrained_layout=True)
     titles = {"left": "left image", "initial": "initial depth D0", "ttt": "after TTT",
-              "diff": "after TTT minus D0 (% of D0)", "score": "consistency (rejected or beyond the depth limit: dimmed)"}
+              "diff": "after TTT - D0\n(% of D0)", "score": "consistency\n(dimmed: not fused)"}
     diffs = {}
     if "diff" in cols:
         for r, row in enumerate(rows):

@@ -72,6 +72,8 @@ class TrajectoryReport:
     Counts: ``n_est = n_matched + est_without_pose + est_unmatched`` (and the same for GT).
     Alignment: ``align_R`` (3, 3), ``align_t`` (3,) metres, ``align_scale``; the aligned
     estimate is ``s R p + t``.
+    ``ape_rot_deg`` is evo's rotation APE (of the alignment that gives ``ape_trans_m``);
+    ``ape_rot_line_deg`` the line-corrected one, only on near-straight GT paths (else None).
     Per-pose arrays (for plots): ``timestamps`` (M,) s of the GT rows, ``ape_errors`` (M,) m,
     ``gt_matched`` and ``est_aligned`` (M rows each).
     """
@@ -102,6 +104,7 @@ class TrajectoryReport:
     rpe_rot_deg_per_delta_m: Stats | None
     kitti: KittiErrors
     kitti_short: KittiErrors
+    ape_rot_line_deg: Stats | None = None
     notes: list[str] = field(default_factory=list)
     timestamps: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
     ape_errors: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
@@ -137,6 +140,7 @@ class TrajectoryReport:
             },
             "ape_translation_m": st(self.ape_trans_m),
             "ape_rotation_deg": st(self.ape_rot_deg),
+            "ape_rotation_line_corrected_deg": st(self.ape_rot_line_deg),
             "rpe": {
                 "delta_frames": self.rpe_delta_frames,
                 "translation_m": st(self.rpe_trans_m),
@@ -167,32 +171,96 @@ def to_evo(traj: Trajectory):
     return PoseTrajectory3D(poses_se3=list(traj.T_wc), timestamps=traj.timestamps.copy(), name=traj.name)
 
 
+class AssociationError(UserError):
+    """``associate='auto'`` cannot match the rows: one trajectory has timestamps and the other
+    not, or neither has and their row counts differ (row i would not be frame i).
+
+    ``reason`` is the problem alone and ``untimed`` the roles (``"est"``, ``"gt"``) without
+    timestamps, for a caller (the CLI) that words its own advice.
+    """
+
+    def __init__(self, reason: str, untimed: list[str]) -> None:
+        self.reason, self.untimed = reason, untimed
+        super().__init__(f"{reason}; give the timestamps (a times file for KITTI poses) or associate='index'")
+
+
+def _label(traj: Trajectory, default: str) -> str:
+    """The file path of ``traj`` when it was read from one, else its name (or ``default``)."""
+    return str(traj.source) if traj.source is not None else (traj.name or default)
+
+
+def _auto_mode(est: Trajectory, gt: Trajectory) -> str:
+    """``timestamp`` when both have timestamps, ``index`` when neither has and the row counts
+    are equal; else :class:`AssociationError`."""
+    if est.timed and gt.timed:
+        return "timestamp"
+    e, g = _label(est, "estimate"), _label(gt, "ground truth")
+    if est.timed != gt.timed:
+        (timed, untimed), role = ((g, e), "est") if gt.timed else ((e, g), "gt")
+        raise AssociationError(f"'{untimed}' has no timestamps but '{timed}' has, so their rows cannot be "
+                               "matched by time", [role])
+    if len(est) != len(gt):
+        raise AssociationError(f"neither '{e}' ({len(est)} rows) nor '{g}' ({len(gt)} rows) has timestamps, and "
+                               "with different row counts row i is not frame i", ["est", "gt"])
+    return "index"
+
+
 def _associate(
     est: Trajectory, gt: Trajectory, mode: str, max_time_diff: float, time_offset: float
-) -> tuple[Trajectory, Trajectory]:
-    """Matched rows with poses in both: ``(est_m, gt_m)`` of equal length."""
+) -> tuple[Trajectory, Trajectory, int]:
+    """Matched rows with poses in both, ``(est_m, gt_m)`` of equal length, one to one, and the
+    number of matches dropped because their pose was already matched more closely.
+
+    By timestamp: evo's ``matching_time_indices`` as ``associate_trajectories`` calls it
+    (each row of the shorter trajectory to the nearest row of the longer one within
+    ``max_time_diff``, GT first as in ``evo_ape``), then each row of the longer one keeps
+    only its nearest partner. With ``max_time_diff`` below half the frame interval no row is
+    matched twice and the matches are evo's.
+    """
+    none = np.zeros(0, dtype=int)
     if mode == "index":
         n = min(len(est), len(gt))
         both = est.valid[:n] & gt.valid[:n]
         idx = np.nonzero(both)[0]
-        return est.subset(idx), gt.subset(idx)
+        return est.subset(idx), gt.subset(idx), 0
     from evo.core import sync
 
     for tr in (est, gt):
         if np.any(np.diff(tr.timestamps) <= 0):
-            raise UserError(f"timestamps of '{tr.name or 'trajectory'}' are not strictly increasing")
+            raise UserError(f"timestamps of '{_label(tr, 'trajectory')}' are not strictly increasing")
     e, g = est.subset(est.valid), gt.subset(gt.valid)
     if len(e) == 0 or len(g) == 0:
-        return e.subset(np.zeros(0, dtype=int)), g.subset(np.zeros(0, dtype=int))
-    # Same call and order as evo_ape (reference first), so the matches are the same.
-    g_ev, e_ev = to_evo(g), to_evo(e)
-    try:
-        g_s, e_s = sync.associate_trajectories(g_ev, e_ev, max_diff=max_time_diff, offset_2=time_offset)
-    except sync.SyncException:
-        return e.subset(np.zeros(0, dtype=int)), g.subset(np.zeros(0, dtype=int))
-    ie = np.searchsorted(e.timestamps, e_s.timestamps)
-    ig = np.searchsorted(g.timestamps, g_s.timestamps)
-    return e.subset(ie), g.subset(ig)
+        return e.subset(none), g.subset(none), 0
+    est_longer = len(e) > len(g)  # evo starts from the shorter one (the GT on a tie)
+    short, long = (g, e) if est_longer else (e, g)
+    off = time_offset if est_longer else -time_offset
+    i_s, i_l = (np.asarray(i, dtype=int) for i in
+                sync.matching_time_indices(short.timestamps, long.timestamps, max_time_diff, off))
+    if len(i_s) == 0:
+        return e.subset(none), g.subset(none), 0
+    gap = np.abs(short.timestamps[i_s] - long.timestamps[i_l] - off)
+    order = np.lexsort((i_s, gap, i_l))  # by row of the longer one, nearest first
+    _, first = np.unique(i_l[order], return_index=True)
+    keep = np.sort(order[first])
+    i_s, i_l, dropped = i_s[keep], i_l[keep], len(i_s) - len(keep)
+    ie, ig = (i_l, i_s) if est_longer else (i_s, i_l)
+    return e.subset(ie), g.subset(ig), dropped
+
+
+def _unit_hint(est: Trajectory, gt: Trajectory) -> str:
+    """A hint when one trajectory's timestamps look like nanoseconds and the other's like
+    seconds (values above 1e12, or time spans ~1e9 apart); else ``""``."""
+    e, g = est.timestamps[est.valid], gt.timestamps[gt.valid]
+    if len(e) == 0 or len(g) == 0:
+        return ""
+    big = [float(np.abs(t).max()) > 1e12 for t in (e, g)]
+    spans = [float(t[-1] - t[0]) for t in (e, g)]
+    ratio = spans[0] / spans[1] if min(spans) > 0 else 1.0
+    if big[0] == big[1] and not (1e8 < ratio < 1e10 or 1e8 < 1 / ratio < 1e10):
+        return ""
+    ns, s = ((est, gt) if (big[0] and not big[1]) or (big[0] == big[1] and ratio > 1) else (gt, est))
+    return (f"; the timestamps of '{_label(ns, 'trajectory')}' look like nanoseconds and those of "
+            f"'{_label(s, 'trajectory')}' like seconds: write both in seconds")
 
 
 def evaluate(
@@ -210,25 +278,29 @@ def evaluate(
     ``align``: ``se3`` (Umeyama, rigid), ``sim3`` (Umeyama with scale, for scale-free
     estimates), ``origin`` (first matched poses coincide), ``none``.
     ``associate``: ``timestamp`` (nearest within ``max_time_diff`` s, estimate times shifted
-    by ``time_offset`` s), ``index`` (row i with row i), ``auto`` (timestamp when both have
-    real timestamps, else index). Rows without a pose are dropped and counted.
-    RPE: over ``rpe_delta_frames`` matched poses, and over ``rpe_delta_m`` metres of path
-    when given. KITTI errors: on the aligned estimate (equal to the devkit's for se3,
+    by ``time_offset`` s; one to one, see :func:`_associate`), ``index`` (row i with row i),
+    ``auto`` (timestamp when both have real timestamps, index when neither has and the row
+    counts are equal, else :class:`AssociationError`). Rows without a pose are dropped and counted.
+    RPE: over ``rpe_delta_frames`` matched poses, and over ``rpe_delta_m`` (> 0) metres of
+    path when given. KITTI errors: on the aligned estimate (equal to the devkit's for se3,
     origin and none; with sim3 the scale is corrected first).
+    APE rotation: evo's, of the same alignment as the translation; on a near-straight GT
+    path (``se3``/``sim3``) also ``ape_rot_line_deg``, see :func:`_rotation_error_about_a_line`.
     Raises :class:`UserError` when fewer than 2 poses match or the alignment is degenerate.
     """
-    _check_modes(align, associate, rpe_delta_frames)
-    mode = associate
-    if mode == "auto":
-        mode = "timestamp" if (est.timed and gt.timed) else "index"
+    _check_modes(align, associate, rpe_delta_frames, max_time_diff, rpe_delta_m, time_offset)
+    mode = _auto_mode(est, gt) if associate == "auto" else associate
     est_name = est.name or "estimate"
     e_m, g_m, notes = _matched_poses(est, gt, mode, max_time_diff, time_offset)
+    if associate == "auto" and mode == "index":
+        notes.append("associated by row index: neither trajectory has timestamps")
     m = len(e_m)
     g_ev, e_al, (R, t, s) = _align(e_m, g_m, align, est_name)
     T_al = np.stack(e_al.poses_se3)
     ape_t, ape_rot, rpe = _ape_rpe(g_ev, e_al, g_m, T_al, m, rpe_delta_frames, rpe_delta_m, notes)
+    ape_rot_line = None
     if align in ("se3", "sim3"):
-        ape_rot = _rotation_error_about_a_line(g_m.T_wc, T_al, ape_rot, notes)
+        ape_rot_line = _rotation_error_about_a_line(g_m.T_wc, T_al, notes)
     kitti = kitti_relative_errors(g_m.T_wc, T_al)
     length = g_m.path_length()
     if kitti.n_segments == 0:
@@ -256,6 +328,7 @@ def evaluate(
         align_scale=s,
         ape_trans_m=Stats.of(ape_t),
         ape_rot_deg=Stats.of(ape_rot),
+        ape_rot_line_deg=None if ape_rot_line is None else Stats.of(ape_rot_line),
         rpe_delta_frames=rpe_delta_frames,
         rpe_trans_m=rpe[0],
         rpe_rot_deg=rpe[1],
@@ -277,21 +350,20 @@ LINE_SPREAD_RATIO = 0.05
 close to a line: a rigid fit of positions leaves the rotation about that line to noise."""
 
 
-def _rotation_error_about_a_line(T_gt: np.ndarray, T_al: np.ndarray, ape_rot: np.ndarray,
-                                 notes: list[str]) -> np.ndarray:
-    """APE rotation (M,) deg when the GT positions lie close to a line (a straight drive):
-    the rigid fit of positions then leaves the rotation about that line to the position noise
-    (a roll of ``RMSE / spread`` radians, where ``spread`` is the positions' second singular
-    value), while the orientations tell it to a fraction of their residual. The aligned
-    estimate ``T_al`` (M, 4, 4) is turned about the line, through the GT centroid, by the
-    inverse-variance mean of the two: 0 (the position fit) and the angle that matches the GT
-    orientations ``T_gt`` best. Else ``ape_rot`` unchanged. Translation APE, RPE and KITTI
-    errors are not affected (the last two are relative)."""
+def _rotation_error_about_a_line(T_gt: np.ndarray, T_al: np.ndarray, notes: list[str]) -> np.ndarray | None:
+    """The line-corrected APE rotation (M,) deg when the GT positions lie close to a line (a
+    straight drive), else None. There the rigid fit of positions leaves the rotation about
+    that line to the position noise (a roll of ``RMSE / spread`` radians, where ``spread`` is
+    the positions' second singular value), while the orientations tell it to a fraction of
+    their residual. The aligned estimate ``T_al`` (M, 4, 4) is turned about the line, through
+    the GT centroid, by the inverse-variance mean of the two: 0 (the position fit) and the
+    angle that matches the GT orientations ``T_gt`` best. It is a second figure beside evo's
+    (unturned) rotation APE; translation APE, RPE and KITTI errors are not affected."""
     P = T_gt[:, :3, 3]
     c = P.mean(0)
     _, sv, vt = np.linalg.svd(P - c, full_matrices=False)
     if len(P) < 3 or sv[0] <= 0 or sv[1] >= LINE_SPREAD_RATIO * sv[0]:
-        return ape_rot
+        return None
     u = vt[0]
     K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
 
@@ -308,27 +380,35 @@ def _rotation_error_about_a_line(T_gt: np.ndarray, T_al: np.ndarray, ape_rot: np
     theta = best * sigma_pos**2 / (sigma_pos**2 + sigma_rot**2)
     known = (f"only to ~{np.degrees(sigma_pos):.2g} deg" if sigma_pos < np.pi / 2 else "not at all")
     notes.append(f"the GT positions lie close to a line (spread across it {sv[1] / sv[0]:.2g} of the length), "
-                 f"so they fix the rotation about it {known}; for the rotation APE the aligned estimate was "
-                 f"turned {np.degrees(theta):.3g} deg about it, towards the GT orientations (evo_ape reports the "
-                 "unturned value)")
+                 f"so they fix the rotation about it {known}: the APE rotation (evo's) includes that roll; "
+                 f"'APE rot, line-corr.' turns the aligned estimate {np.degrees(theta):.3g} deg about the line, "
+                 "towards the GT orientations (not an evo figure)")
     return _angles_deg(np.einsum("nji,njk->nik", turned(theta), T_gt[:, :3, :3]))
 
 
-def _check_modes(align: str, associate: str, rpe_delta_frames: int) -> None:
-    """Reject an unknown ``align`` / ``associate`` mode or an RPE delta below 1 frame."""
+def _check_modes(align: str, associate: str, rpe_delta_frames: int, max_time_diff: float = 0.01,
+                 rpe_delta_m: float | None = None, time_offset: float = 0.0) -> None:
+    """Reject an unknown ``align`` / ``associate`` mode, an RPE delta below 1 frame, a
+    ``max_time_diff`` or ``rpe_delta_m`` that is not a positive number, a non-finite offset."""
     if align not in ALIGN_MODES:
         raise UserError(f"unknown alignment '{align}' (choose from {', '.join(ALIGN_MODES)})")
     if associate not in ASSOCIATE_MODES:
         raise UserError(f"unknown association '{associate}' (choose from {', '.join(ASSOCIATE_MODES)})")
     if rpe_delta_frames < 1:
         raise UserError("the RPE delta must be at least 1 frame")
+    for name, v in (("max_time_diff", max_time_diff), ("rpe_delta_m", rpe_delta_m)):
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise UserError(f"{name} must be a positive number of {'seconds' if name[0] == 'm' else 'metres'}, "
+                            f"not {v}")
+    if not np.isfinite(time_offset):
+        raise UserError(f"time_offset must be a finite number of seconds, not {time_offset}")
 
 
 def _matched_poses(est: Trajectory, gt: Trajectory, mode: str, max_time_diff: float,
                    time_offset: float) -> tuple[Trajectory, Trajectory, list[str]]:
     """Matched rows ``(est_m, gt_m)`` (M >= 2 rows each, both with poses) and the notes on what was dropped."""
-    est_name, gt_name = est.name or "estimate", gt.name or "ground truth"
-    e_m, g_m = _associate(est, gt, mode, max_time_diff, time_offset)
+    est_name, gt_name = _label(est, "estimate"), _label(gt, "ground truth")
+    e_m, g_m, twice = _associate(est, gt, mode, max_time_diff, time_offset)
     m = len(e_m)
     n_est_bad, n_gt_bad = int((~est.valid).sum()), int((~gt.valid).sum())
     if m < 2:
@@ -336,8 +416,12 @@ def _matched_poses(est: Trajectory, gt: Trajectory, mode: str, max_time_diff: fl
         raise UserError(
             f"only {m} pose(s) of '{est_name}' ({len(est)} rows, {n_est_bad} without pose) match "
             f"'{gt_name}' ({len(gt)} rows, {n_gt_bad} without pose) {how}; need at least 2"
+            + (_unit_hint(est, gt) if mode == "timestamp" else "")
         )
     notes: list[str] = []
+    if twice:
+        notes.append(f"{twice} match(es) left out: their pose was already matched more closely (each pose is "
+                     f"matched once; max_time_diff {max_time_diff} s is more than half the frame interval)")
     if mode == "index" and len(est) != len(gt):
         notes.append(f"associated by index, but the estimate has {len(est)} rows and the GT {len(gt)}")
     if n_est_bad:

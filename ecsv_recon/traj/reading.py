@@ -27,36 +27,41 @@ _SPLIT = re.compile(r"[,\s]+")
 
 
 def detect_format(path: str | Path) -> str:
-    """Guess ``tum``/``kitti``/``euroc`` from the extension, else from the first data row."""
+    """``tum``/``kitti``/``euroc`` from the extension (``.tum``, ``.kitti``, ``.csv``), else
+    from the first data row (8 columns TUM, 12 or 13 KITTI, >= 8 comma-separated EuRoC)."""
     path = Path(path)
     ext = _EXTENSIONS.get(path.suffix.lower())
-    first = None
-    try:
-        with open(path) as fh:
-            for line in fh:
-                s = line.strip()
-                if s and not s.startswith("#"):
-                    first = s
-                    break
-    except OSError as exc:
-        raise InputError(f"cannot read trajectory ({exc.strerror or exc})", path) from None
+    if ext is not None:
+        return ext
+    first = next((s for _, s in _data_lines(path)), None)
     if first is None:
         raise InputError("no pose rows", path)
     ncols = len([c for c in _SPLIT.split(first) if c])
-    if ext == "euroc" or "," in first:
-        if ncols >= 8:
-            return "euroc"
-    elif ext is not None:
-        return ext
-    elif ncols == 8:
-        return "tum"
-    elif ncols in (12, 13):
-        return "kitti"
+    if "," in first and ncols >= 8:
+        return "euroc"
+    if "," not in first and ncols in (8, 12, 13):
+        return "tum" if ncols == 8 else "kitti"
     raise InputError(
         f"cannot tell the trajectory format from a first row of {ncols} columns "
         "(expected 8 for TUM, 12 for KITTI, >= 8 comma-separated for EuRoC); pass the format",
         path,
     )
+
+
+def _data_lines(path: Path) -> list[tuple[int, str]]:
+    """``(lineno, stripped line)`` of the non-empty, non-comment lines of a UTF-8 text file
+    (a leading byte-order mark is dropped); :class:`InputError` when it cannot be read."""
+    if path.is_dir():
+        raise InputError("is a directory, not a trajectory file", path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"is not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r}); "
+                         "a trajectory file is text", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read trajectory ({exc.strerror or exc})", path) from None
+    lines = ((i, line.strip()) for i, line in enumerate(text.splitlines(), 1))
+    return [(i, s) for i, s in lines if s and not s.startswith("#")]
 
 
 def read_trajectory(path: str | Path, fmt: str | None = None, times: str | Path | None = None) -> Trajectory:
@@ -73,6 +78,8 @@ def read_trajectory(path: str | Path, fmt: str | None = None, times: str | Path 
 def _read(path: str | Path, fmt: str | None, times: str | Path | None) -> tuple[Trajectory, list[int]]:
     """:func:`read_trajectory` and the file line of each row."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a directory, not a trajectory file", path)
     if not path.is_file():
         raise InputError("trajectory file does not exist", path)
     fmt = detect_format(path) if fmt is None else fmt.lower()
@@ -130,7 +137,7 @@ def read_timestamps(path: str | Path, expected: int | None = None) -> np.ndarray
 
     path = Path(path)
     try:
-        t = np.array([float(x) for x in read_text(path, "times file").split()], dtype=np.float64)
+        t = np.array([float(x) for x in read_text(path, "times file").lstrip("\ufeff").split()], dtype=np.float64)
     except ValueError:
         raise InputError("timestamps are not numeric", path) from None
     if expected is not None and t.size != expected:
@@ -144,16 +151,16 @@ def read_timestamps(path: str | Path, expected: int | None = None) -> np.ndarray
 
 
 def _parse_rows(path: Path, fmt: str) -> list[tuple[int, list[str]]]:
-    """Split data lines into fields, checking the column count; ``(lineno, fields)``."""
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read trajectory ({exc})", path) from None
+    """Split data lines into fields, checking the column count; ``(lineno, fields)``.
+
+    TUM and KITTI rows are space-separated: a comma in one is an error (a ``.tum`` file
+    holding EuRoC csv would otherwise be read with the wrong units and quaternion order).
+    """
     out = []
-    for lineno, line in enumerate(text.splitlines(), 1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
+    for lineno, s in _data_lines(path):
+        if fmt != "euroc" and "," in s:
+            raise InputError(f"line {lineno}: comma-separated values, but {fmt.upper()} rows are separated by "
+                             "spaces (comma-separated poses are EuRoC csv: pass that format)", path)
         fields = [f.strip() for f in s.split(",")] if fmt == "euroc" else s.split()
         if fmt == "euroc" and not out and not any(_is_number(f) for f in fields):  # a header without '#'
             continue
