@@ -15,6 +15,7 @@ ttt:
   contrastive: squared
   edge_source: d0
   lr: 4.0e-5
+  lr_warmup: 0
   epochs: 20
   pairs: consecutive
   pairs_per_step: 1

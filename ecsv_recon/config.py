@@ -143,11 +143,12 @@ class FusionConfig:
     ``scene_share`` of the pixels, capped by the 98th percentile of the consistent depths)."""
     max_rel_error: float = 0.05
     """Relative depth error accepted at depth_max for a 0.25 px disparity error (see depth_max)."""
-    scene_share: float = 0.0
+    scene_share: float = 0.75
     """The derived depth_max is never below the depth within which this share of the final
-    depth lies (0, the default: the error rule alone). 0.75 gives a short-baseline room its far
-    walls (F-score at 10 cm 0.37-0.53 -> 0.71-0.78 on three synthetic rooms, streets unchanged)
-    but lets a 160x120 clip's poor far depth in (0.55 -> 0.51); docs/pipeline.md, Fusion."""
+    depth lies, up to twice the error rule's depth (0: the rule alone, the default before
+    session 12). 0.75 gives a short-baseline room its far walls (F-score at 10 cm 0.37-0.53
+    -> 0.72-0.79 on three synthetic rooms, streets unchanged, a 160x120 clip 0.55 -> 0.57);
+    docs/pipeline.md, Fusion."""
     use_consistency: bool = True
     """Integrate only pixels kept by the consistency check."""
     weight_threshold: float = 0.5

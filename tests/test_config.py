@@ -113,6 +113,7 @@ def test_paper_preset_is_the_papers_ecsv():
     t = cfg.ttt.trainer_config()
     assert t.losses == ("lr", "t", "c") and t.contrastive == "squared"
     assert (t.lr, t.epochs, t.pairs, t.pairs_per_step, t.lam) == (4e-5, 20, "consecutive", 1, 0.1)
+    assert t.lr_warmup == 0 and t.lr_schedule == "constant"  # the paper has no warm-up
     assert (cfg.ingest.width, cfg.ingest.height) == (384, 112)
 
 

@@ -19,8 +19,10 @@ from ecsv_recon.pipeline import run_pipeline
 from ecsv_recon.ttt.evaluate import evaluate_depth_run
 
 SIZE = (104, 32)
-RUN_FLAGS = ["--poses", "gt", "--size", "104x32", "--epochs", "1", "--set", "ttt.lr=0.01"]
-SAME_CONFIG = ["poses.backend=gt", "ingest.width=104", "ingest.height=32", "ttt.epochs=1", "ttt.lr=0.01"]
+# one epoch at a high rate without warm-up: TTT moves the depth visibly in a few steps
+RUN_FLAGS = ["--poses", "gt", "--size", "104x32", "--epochs", "1", "--set", "ttt.lr=0.01", "--set", "ttt.lr_warmup=0"]
+SAME_CONFIG = ["poses.backend=gt", "ingest.width=104", "ingest.height=32", "ttt.epochs=1", "ttt.lr=0.01",
+               "ttt.lr_warmup=0"]
 
 
 @pytest.fixture(scope="module")
@@ -286,10 +288,12 @@ def test_eval_depth_gt_folder_is_matched_by_source_frame(tmp_path):
     assert given["export"]["gt_abs_rel"] == pytest.approx(own["export"]["gt_abs_rel"], rel=1e-9)
 
 
-def test_a_few_epochs_of_ttt_are_warned_about(tiny_seq, tmp_path):
-    s = run_pipeline(tiny_seq, tmp_path / "run", load_config(None, ["poses.backend=gt", "ttt.epochs=1"]),
-                     until="ttt")
-    assert any("TTT with 1 epoch(s)" in w and "--no-ttt" in w for w in s.warnings)
+def test_a_few_epochs_of_ttt_without_warm_up_are_warned_about(tiny_seq, tmp_path):
+    s = run_pipeline(tiny_seq, tmp_path / "run", load_config(None, ["poses.backend=gt", "ttt.epochs=1",
+                                                                     "ttt.lr_warmup=0"]), until="ttt")
+    assert any("TTT with 1 epoch(s) and no warm-up" in w and "--no-ttt" in w for w in s.warnings)
+    s = run_pipeline(tiny_seq, tmp_path / "warm", load_config(None, ["poses.backend=gt", "ttt.epochs=1"]), until="ttt")
+    assert not any("epoch(s)" in w for w in s.warnings)  # the default warm-up: 1 epoch no longer degrades
 
 
 def test_min_confidence_writes_holes_in_every_depth_file(short_street, tmp_path):

@@ -110,6 +110,7 @@ def test_scene_share_floor_adds_range_not_coarseness():
     assert rule.depth_max == pytest.approx(3.06) and floored.depth_max == pytest.approx(6.0)
     assert floored.voxel_size == rule.voxel_size  # the voxel still follows the rule's range
     assert default_fusion_params(f, B, scene_depth_m=1.0).depth_max == pytest.approx(3.06)  # a floor, never a cap
+    assert default_fusion_params(f, B, scene_depth_m=20.0).depth_max == pytest.approx(6.12)  # at most 2x the rule
     assert default_fusion_params(f, B, depth_percentile_98=5.0, scene_depth_m=6.0).depth_max == 5.0
 
 

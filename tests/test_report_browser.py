@@ -34,7 +34,8 @@ def report(tiny_seq, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("report") / "run"
     cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "depth.backend=sgbm",
                              "export.depth_previews=2", "export.colmap=false", "export.nerfstudio=false",
-                             "export.depth=false"])
+                             "export.depth=false",
+                             "fusion.scene_share=0"])  # the 160x120 clip's far depth is scattered fragments
     run_pipeline(tiny_seq, out, cfg)
     return out / "report.html"
 

@@ -170,7 +170,7 @@ def test_resume_equals_uninterrupted(short_street, tmp_path, schedule):
 
 
 def test_step_lr_schedules():
-    const, cos = cfg(lr=1e-3), cfg(lr=1e-3, lr_schedule="cosine")
+    const, cos = cfg(lr=1e-3, lr_warmup=0), cfg(lr=1e-3, lr_schedule="cosine", lr_warmup=0)
     assert [step_lr(const, s, 10) for s in (0, 5, 9)] == [1e-3] * 3
     assert step_lr(cos, 0, 10) == pytest.approx(1e-3)
     assert step_lr(cos, 5, 10) == pytest.approx(0.5e-3)

@@ -16,9 +16,10 @@ Default parameters from the rig (:func:`default_fusion_params`):
   ``dD = D^2 e / (f B)``, so the relative error ``dD / D = D e / (f B)`` reaches
   ``max_rel_error`` at ``D = f B max_rel_error / e``. With ``e = 0.25`` px (sub-pixel
   matching) and 5 % this is ``0.2 f B``; KITTI at 384 px width: f = 221.5 px, B = 0.537 m
-  gives 23.8 m. With ``fusion.scene_share`` > 0 it is never below ``scene_depth``, the
-  depth within which that share of the final depth lies (a 9 cm hand-held rig at 239 px
-  gets 3-4 m from the rule, short of a room's far walls). It is capped by the 98th
+  gives 23.8 m. With ``fusion.scene_share`` > 0 (0.75 by default) it is never below
+  ``scene_depth``, the depth within which that share of the final depth lies, up to twice
+  the rule's depth (a 9 cm hand-held rig at 239 px gets 3-4 m from the rule, short of a
+  room's far walls). It is capped by the 98th
   percentile of the observed depths (so a short-range scene does not allocate empty space).
 - ``voxel_size = max(0.01, depth_max / 256, median_depth / f)`` (``depth_max`` of the error
   rule, without the ``scene_depth`` floor): at least one pixel's
@@ -62,12 +63,21 @@ class FusionParams:
         return self.voxel_size * self.trunc_voxels
 
 
+SCENE_FLOOR_MAX_FACTOR = 2.0
+"""The ``scene_share`` floor reaches at most this many times the error rule's depth: there
+the relative error of 0.25 px is ``2 * max_rel_error`` (10 %), and depth beyond is too
+poor to fuse whatever share of the scene it holds."""
+
+
 def stereo_depth_max(focal: float, baseline: float, max_rel_error: float = 0.05,
                      disparity_error_px: float = DISPARITY_ERROR_PX, scene_depth: float | None = None) -> float:
     """Depth (m) at which ``disparity_error_px`` of disparity error is ``max_rel_error`` of
-    depth, or ``scene_depth`` (m) when that is farther."""
+    depth, or ``scene_depth`` (m) when that is farther, up to :data:`SCENE_FLOOR_MAX_FACTOR`
+    times the rule's depth (where that error is twice ``max_rel_error``)."""
     rule = float(focal * baseline * max_rel_error / disparity_error_px)
-    return max(rule, float(scene_depth)) if scene_depth is not None and np.isfinite(scene_depth) else rule
+    if scene_depth is None or not np.isfinite(scene_depth):
+        return rule
+    return max(rule, min(float(scene_depth), SCENE_FLOOR_MAX_FACTOR * rule))
 
 
 def scene_depth(depths: Iterable[np.ndarray], share: float, stride: int = 4) -> float | None:

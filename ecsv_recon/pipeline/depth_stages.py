@@ -206,7 +206,7 @@ def _write_camera(path: Path, rig: StereoRig, kind: str) -> Path:
 
 PNG_MAX_DEPTH_M = 65.535
 """The farthest depth a 16-bit millimetre PNG holds."""
-PNG_CLIPPED_WARN_SHARE = 0.01
+PNG_CLIPPED_WARN_SHARE = 0.1
 """A warning names the share of depth beyond :data:`PNG_MAX_DEPTH_M` above this."""
 
 

@@ -59,7 +59,8 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
     )
     if summary.beyond_max_share > BEYOND_MAX_WARN_SHARE:
         why = (f"where 0.25 px of disparity error is {100 * f.max_rel_error:g} % of depth; to fuse farther "
-               "surfaces: --set fusion.scene_share=0.75 (at least 3/4 of the depth) or --set fusion.depth_max=M"
+               f"surfaces: --set fusion.scene_share=S (at least that share of the depth; now {f.scene_share:g}) or "
+               "--set fusion.depth_max=M"
                if c.max_depth is None and f.depth_max is None else "the depth limit of the config")
         progress.warn(f"{100 * summary.beyond_max_share:.0f} % of the depth lies beyond {max_depth:.2f} m and is "
                       f"not fused ({why})")

@@ -61,9 +61,11 @@ class TTTConfig:
     lr_schedule: str = "constant"
     """``constant`` (the paper) or ``cosine``: the rate falls from ``lr`` to 0 over all steps
     of all epochs, ``lr * (1 + cos(pi * s / S)) / 2`` at step ``s`` of ``S``."""
-    lr_warmup: int = 0
+    lr_warmup: int = 12
     """Optimiser steps over which the rate rises linearly from ``lr / lr_warmup`` to ``lr``
-    (then ``lr_schedule`` applies); 0 = none (the paper)."""
+    (then ``lr_schedule`` applies); 0 = none (the paper, and the default before session 12).
+    Adam's first steps move every weight by about ``lr`` whatever its gradient, which pushed
+    the depth away from D^0 in the first epochs (docs/depth_ttt.md, "Warm-up")."""
     size: tuple[int, int] | None = None
     """Working resolution ``(W, H)``; None: the sequence's own size (the pipeline's input is
     already at the processing size)."""
