@@ -117,8 +117,6 @@ class StereoRig:
         if b > MAX_BASELINE_M:
             raise InputError(f"stereo baseline is {b:g} m, more than any video stereo rig "
                              f"({MAX_BASELINE_M:g} m): calibration takes metres; is it in millimetres?", source)
-        # The right camera sits at C_r = -R^T t in left coordinates; for a rectified rig
-        # (and for any rig the stereo network can use) it must be to the right.
         if self.rectified:
             gap = np.abs(self.K_left - self.K_right).max()
             if gap > 1e-3 * max(1.0, abs(float(self.K_left[0, 0]))):
@@ -128,6 +126,8 @@ class StereoRig:
                     "for a raw pair set 'rectified: false' to rectify it on the fly",
                     source,
                 )
+        # The right camera sits at C_r = -R^T t in left coordinates; for a rectified rig
+        # (and for any rig the stereo network can use) it must be to the right.
         c_right = self.T_lr[:3, 3]
         if self.rectified and c_right[0] <= 0:
             raise InputError(
