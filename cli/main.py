@@ -108,6 +108,8 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(exc.exit_code)
         if isinstance(exc, aborts):
             rc = 130
+        elif interrupt.received() is not None and not debug:  # a Ctrl-C that a library turned into
+            rc = 130  # its own error (Open3D's import raises ImportError): still an interruption
         else:
             raise
     finally:

@@ -71,7 +71,7 @@ def run_clip(source: str | Path, run_dir: str | Path, cfg: Config, device: str |
         summary = run_pipeline(source, run_dir, cfg, None, device=device)
     except Exception as exc:  # noqa: BLE001 - a failing clip is reported, the batch goes on
         res.seconds = time.perf_counter() - t0
-        res.stage = failed_stage(run_dir, cfg)
+        res.stage = getattr(exc, "ecsv_stage", "setup")  # raised before any stage ran: setup
         res.error = _one_line(exc)
         res.frames, res.frames_posed = _counts_so_far(run_dir)
         if not isinstance(exc, UserError):
@@ -97,7 +97,10 @@ def _counts_so_far(run_dir: Path) -> tuple[int, int]:
 
     if not (run_dir / "run.json").is_file():
         return 0, 0
-    run = RunDir(run_dir)
+    try:
+        run = RunDir(run_dir)
+    except UserError:  # the folder itself is what failed (another version, unwritable)
+        return 0, 0
     ingest, poses = run.read_record("ingest"), run.read_record("poses")
     return (int(ingest.summary.get("frames", 0)) if ingest else 0), (int(poses.summary.get("posed", 0)) if poses else 0)
 

@@ -6,6 +6,7 @@ declared per task, results collected as they finish.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import threading
 from collections.abc import Callable
@@ -136,5 +137,6 @@ def run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Progr
 
 
 def _ray_error(exc: BaseException) -> str:
-    first = next((line for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
+    text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", str(exc))  # Ray colours its worker names
+    first = next((line for line in text.splitlines() if line.strip()), type(exc).__name__)
     return f"Ray task failed ({type(exc).__name__}): {first.strip()}"

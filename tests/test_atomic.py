@@ -98,3 +98,31 @@ def test_written_file_has_the_mode_of_a_plain_open(tmp_path, umask, mode):
             f"atomic_write_text({str(target)!r}, 'x')")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
     assert stat.S_IMODE(target.stat().st_mode) == mode
+
+
+def test_a_full_disk_that_torch_reports_as_runtime_error_is_one_line(tmp_path, monkeypatch):
+    """torch.save on a full disk raises RuntimeError ("unexpected pos"), not OSError."""
+    import ecsv_recon.io.atomic as atomic
+
+    monkeypatch.setattr(atomic, "_disk_full", lambda folder, margin=1 << 20: True)
+    with pytest.raises(OutputError, match="no space left on device"):
+        with atomic_path(tmp_path / "w.pt") as tmp:
+            tmp.write_bytes(b"partial")
+            raise RuntimeError("[enforce fail at inline_container.cc:672] unexpected pos 64 vs 0")
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(atomic, "_disk_full", lambda folder, margin=1 << 20: False)
+    with pytest.raises(RuntimeError, match="unexpected pos"):  # not a full disk: the error as it is
+        with atomic_path(tmp_path / "w.pt"):
+            raise RuntimeError("unexpected pos")
+
+
+def test_a_second_writer_of_a_run_folder_is_refused(tmp_path):
+    from ecsv_recon.pipeline.rundir import RunDir
+
+    run = RunDir(tmp_path / "run", "clip")
+    with run.lock():
+        with pytest.raises(OutputError, match=r"in use by another ecsv-recon process \(pid \d+\)"):
+            with RunDir(tmp_path / "run", "clip").lock():
+                pass
+    with RunDir(tmp_path / "run", "clip").lock():  # released when the holder is done
+        pass

@@ -368,3 +368,19 @@ def test_a_clip_failing_after_ingest_reports_its_frames(tmp_path):
     res = run_clip(clip, tmp_path / "run", load_config(None, ["ttt.enabled=false"]))
     assert res.status == "failed" and res.stage == "consistency"
     assert (res.frames, res.frames_posed) == (4, 0) and "--poses gt" in res.error
+
+
+def test_a_clip_whose_run_folder_is_unusable_fails_in_setup_and_the_batch_goes_on(tiny_seq, tmp_path):
+    """A run folder of another format version: the clip fails in 'setup' with the folder's
+    one-line reason (the failure handler used to raise again and stop the whole batch)."""
+    import json
+
+    from ecsv_recon.batch_clip import run_clip
+    from ecsv_recon.config import load_config
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"format": "ecsv-recon-run", "format_version": 999}))
+    res = run_clip(tiny_seq, run, load_config(None, ["ttt.enabled=false", "poses.backend=gt"]))
+    assert res.status == "failed" and res.stage == "setup" and "incompatible version" in res.error
+    assert "\n" not in res.error and res.traceback is None  # a user error: no traceback

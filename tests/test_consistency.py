@@ -69,3 +69,17 @@ def test_run_consistency_writes_masks_scores_cloud_on_the_surface(street, tmp_pa
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(gt_mesh))
     d = scene.compute_distance(o3d.core.Tensor(pts[::10].astype(np.float32))).numpy()
     assert np.percentile(d, 99) < 0.02  # GT depth back-projects onto the GT mesh (float32 PLY)
+
+
+def test_an_interrupted_consistency_check_leaves_no_staging_file(street, tmp_path):
+    """Ctrl-C mid-way used to leave ``.cloud.raw`` behind (zero-size or partial)."""
+    def depth(i):
+        if i == 3:
+            raise KeyboardInterrupt
+        return street.gt_depth(i)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_consistency(list(range(len(street))), depth, lambda i: street.frame(i).left, street.gt_poses,
+                        street.rig.K_left, tmp_path / "cons", neighbours=2, min_views=1, rel_tol=0.03,
+                        max_depth=15.0, cloud_stride=2)
+    assert not (tmp_path / "cons" / ".cloud.raw").exists() and not (tmp_path / "cons" / "cloud.ply").exists()

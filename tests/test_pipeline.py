@@ -50,10 +50,10 @@ def test_first_run_produces_everything(first_run):
 
 def test_second_call_reuses_every_stage_and_rewrites_nothing(first_run):
     seq, run, cfg, _ = first_run
-    before = {p: p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file() and p.name != "config.yaml"}
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file() and p.name not in ("config.yaml", ".lock")}
     s = run_pipeline(seq, run, cfg)
     assert all(v in ("cached", "disabled") for v in _status(s).values())
-    after = {p: p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file() and p.name != "config.yaml"}
+    after = {p: p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file() and p.name not in ("config.yaml", ".lock")}
     assert after == before
 
 
@@ -63,6 +63,15 @@ def test_force_reruns_the_stage_and_downstream(first_run):
     st = _status(s)
     assert st["ingest"] == st["poses"] == st["depth"] == "cached"
     assert st["consistency"] == st["fusion"] == st["export"] == "ran"
+
+
+def test_a_call_that_stops_early_lists_only_its_own_outputs(first_run):
+    """``--until depth`` on a finished run: the mesh and report of the earlier call are on disk
+    but were not made by this call's settings, so they are not listed as its outputs."""
+    seq, run, cfg, _ = first_run
+    s = run_pipeline(seq, run, cfg, until="depth")
+    assert "mesh" not in s.outputs and "report" not in s.outputs and "config" in s.outputs
+    assert "mesh" in run_pipeline(seq, run, cfg).outputs
 
 
 def test_changed_key_reruns_only_dependants(first_run):

@@ -18,7 +18,6 @@ not grow with the number of frames.
 from __future__ import annotations
 
 import json
-import os
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -27,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry import backproject, invert_pose
-from ..io.atomic import atomic_path, atomic_write_text
+from ..io.atomic import as_output_error, atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
 
 CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
@@ -168,22 +167,26 @@ def run_consistency(
     totals = _Totals()
     raw_path = out / ".cloud.raw"
     progress.start("consistency", len(ids))
-    with open(raw_path, "wb") as raw:
-        for i in ids:
-            i = int(i)
-            d = depth_of(i)
-            nbs = [(depth_of(j), poses[j]) for j in neighbour_indices(i, ids, neighbours)]
-            mask, _, score = check_frame(d, poses[i], nbs, K, rel_tol, min_views, max_depth)
-            totals.add_frame(d, mask, max_depth)
-            _write_frame_maps(out, i, mask, score)
-            sel = _cloud_pixels(mask, cloud_stride)
-            if sel.any():
-                rec = _cloud_records(d, sel, poses[i], K, read_colour(i))
-                raw.write(rec.tobytes())
-                totals.points += len(rec)
-            progress.advance(1, kept=totals.kept / max(1, totals.valid))  # the running share, as the summary gives it
-    write_ply_from_raw(Path(cloud_path) if cloud_path else out / "cloud.ply", raw_path, totals.points)
-    os.unlink(raw_path)
+    try:
+        with open(raw_path, "wb") as raw:
+            for i in ids:
+                i = int(i)
+                d = depth_of(i)
+                nbs = [(depth_of(j), poses[j]) for j in neighbour_indices(i, ids, neighbours)]
+                mask, _, score = check_frame(d, poses[i], nbs, K, rel_tol, min_views, max_depth)
+                totals.add_frame(d, mask, max_depth)
+                _write_frame_maps(out, i, mask, score)
+                sel = _cloud_pixels(mask, cloud_stride)
+                if sel.any():
+                    rec = _cloud_records(d, sel, poses[i], K, read_colour(i))
+                    raw.write(rec.tobytes())
+                    totals.points += len(rec)
+                progress.advance(1, kept=totals.kept / max(1, totals.valid))  # the running share, as the summary gives it
+        write_ply_from_raw(Path(cloud_path) if cloud_path else out / "cloud.ply", raw_path, totals.points)
+    except OSError as exc:  # a full disk: one line, not a traceback
+        raise as_output_error(exc, raw_path) from None
+    finally:  # interrupted or failed: no half-written staging file is left
+        raw_path.unlink(missing_ok=True)
     progress.end()
     summary = ConsistencySummary(len(ids), totals.valid, totals.kept, totals.points, neighbours, min_views,
                                  rel_tol, max_depth, totals.kept_percentiles(), totals.beyond)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,7 +44,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
         os.close(fd)
     except OSError as exc:
-        raise _as_output_error(exc, path) from None
+        raise as_output_error(exc, path) from None
     tmp_path = Path(tmp)
     try:
         yield tmp_path
@@ -53,7 +54,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         os.chmod(tmp_path, _FILE_MODE)
         os.replace(tmp_path, path)
     except OSError as exc:
-        raise _as_output_error(exc, path) from None
+        raise as_output_error(exc, path) from None
+    except RuntimeError:  # torch.save reports a full disk as "unexpected pos" / "failed writing"
+        if _disk_full(path.parent):
+            raise as_output_error(OSError(errno.ENOSPC, "no space left on device"), path) from None
+        raise
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
@@ -68,7 +73,7 @@ def atomic_open(path: str | Path, mode: str = "w") -> Iterator[IO]:
                 yield fh
                 fh.flush()
         except OSError as exc:
-            raise _as_output_error(exc, Path(path)) from None
+            raise as_output_error(exc, Path(path)) from None
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -91,7 +96,16 @@ def _fsync_file(path: Path) -> None:
         os.close(fd)
 
 
-def _as_output_error(exc: OSError, path: Path) -> OutputError:
+def _disk_full(folder: Path, margin: int = 1 << 20) -> bool:
+    """True when the file system of ``folder`` has less than ``margin`` bytes free."""
+    try:
+        return shutil.disk_usage(folder).free < margin
+    except OSError:
+        return False
+
+
+def as_output_error(exc: OSError, path: Path) -> OutputError:
+    """The one-line :class:`OutputError` for a failed write of ``path`` (full disk, no permission, ...)."""
     if exc.errno == errno.ENOSPC:
         return OutputError("no space left on device; earlier outputs are intact", path)
     if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):

@@ -22,6 +22,7 @@ A stage is skipped when its key matches and its outputs still exist with their s
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -167,6 +168,30 @@ class RunDir:
         rec = StageRecord(stage, key, code_version, config, inputs, table, digest, seconds, time.time(), summary)
         atomic_write_text(self.record_path(stage), json.dumps(rec.to_dict(), indent=1, default=str))
         return rec
+
+    @contextlib.contextmanager
+    def lock(self):
+        """Hold an exclusive lock on ``RUN/.lock`` (``flock``, released when the process ends,
+        however it ends) while a pipeline call writes here; a second process on the same
+        folder gets :class:`OutputError` instead of mixing its stages with the first's."""
+        import fcntl
+
+        f = open(self.root / ".lock", "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            pid = f.read().strip()
+            f.close()
+            raise OutputError(f"run folder is in use by another ecsv-recon process{f' (pid {pid})' if pid else ''}; "
+                              "wait for it to end or choose another -o folder", self.root) from None
+        try:
+            f.truncate(0)
+            f.write(str(os.getpid()))
+            f.flush()
+            yield self
+        finally:
+            f.close()
 
     def remove_temporaries(self) -> list[Path]:
         """Delete the half-written temporary files (``.<stem>.<random>.tmp<suffix>``, see

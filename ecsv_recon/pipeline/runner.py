@@ -171,46 +171,47 @@ def run_pipeline(
     torch_device = "cuda" if str(device or cfg.ttt.device).startswith("cuda") else "cpu"
     size_choice = resolve_size(cfg, source, torch_device)
     run = RunDir(run_dir, str(source.resolve()))
-    run.remove_temporaries()  # what an interrupted run was writing; its stage reruns
-    atomic_write_text(run.path("config.yaml"), dump_yaml(cfg))
-    grid_device = device or cfg.fusion.device
-    en, deps = _enabled(cfg), _deps(cfg)
-    forced = set(downstream(cfg, force)) if force else set()
-    if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint or windows
-        run.path("ttt", "checkpoint.pt").unlink(missing_ok=True)
-        shutil.rmtree(run.path("ttt", "windows"), ignore_errors=True)
-    key_of: dict[str, str] = {}
-    fns: dict[str, Callable[[], S.StageOutput]] = {
-        "ingest": lambda: S.ingest(source, run, cfg.ingest, progress,
-                                   size_choice.describe() if size_choice else None),
-        "poses": lambda: S.estimate_poses_stage(run, cfg.poses, progress),
-        "flow": lambda: DS.compute_flow(run, cfg, torch_device, progress),
-        "depth": lambda: DS.initial_depth(run, cfg, torch_device, progress),
-        "ttt": lambda: test_time_training(run, cfg, torch_device, progress, key_of["ttt"], engine),
-        "depth_export": lambda: DS.export_depth_stage(run, cfg, torch_device, progress),
-        "consistency": lambda: FS.consistency_stage(run, cfg, progress),
-        "fusion": lambda: FS.fusion_stage(run, cfg, grid_device, progress),
-        "export": lambda: FS.export_stage(run, cfg, progress),
-    }
-    digests: dict[str, str] = {}
-    reports: list[StageReport] = []
-    for name in STAGES:
-        if not en[name]:
-            reports.append(StageReport(name, "disabled", 0.0))
-        else:
-            inputs = {d: digests[d] for d in deps[name]}
-            if name == "ingest":
-                inputs["source"] = str(source.resolve())
-                inputs["listing"] = listing_digest(source)
-            code = f"{__version__}+{STAGE_CODE_VERSION[name]}"
-            conf = _stage_config(cfg, name, grid_device, torch_device)
-            key_of[name] = hash_json({"stage": name, "code": code, "config": conf, "inputs": inputs})
-            report, digests[name] = _run_stage(run, name, key_of[name], code, conf, inputs, fns[name], progress,
-                                               reuse=name not in forced)
-            reports.append(report)
-        if until == name:
-            break
-    return _summary(run, reports, time.perf_counter() - t_start, progress)
+    with run.lock():  # one writer per run folder
+        run.remove_temporaries()  # what an interrupted run was writing; its stage reruns
+        atomic_write_text(run.path("config.yaml"), dump_yaml(cfg))
+        grid_device = device or cfg.fusion.device
+        en, deps = _enabled(cfg), _deps(cfg)
+        forced = set(downstream(cfg, force)) if force else set()
+        if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint or windows
+            run.path("ttt", "checkpoint.pt").unlink(missing_ok=True)
+            shutil.rmtree(run.path("ttt", "windows"), ignore_errors=True)
+        key_of: dict[str, str] = {}
+        fns: dict[str, Callable[[], S.StageOutput]] = {
+            "ingest": lambda: S.ingest(source, run, cfg.ingest, progress,
+                                       size_choice.describe() if size_choice else None),
+            "poses": lambda: S.estimate_poses_stage(run, cfg.poses, progress),
+            "flow": lambda: DS.compute_flow(run, cfg, torch_device, progress),
+            "depth": lambda: DS.initial_depth(run, cfg, torch_device, progress),
+            "ttt": lambda: test_time_training(run, cfg, torch_device, progress, key_of["ttt"], engine),
+            "depth_export": lambda: DS.export_depth_stage(run, cfg, torch_device, progress),
+            "consistency": lambda: FS.consistency_stage(run, cfg, progress),
+            "fusion": lambda: FS.fusion_stage(run, cfg, grid_device, progress),
+            "export": lambda: FS.export_stage(run, cfg, progress),
+        }
+        digests: dict[str, str] = {}
+        reports: list[StageReport] = []
+        for name in STAGES:
+            if not en[name]:
+                reports.append(StageReport(name, "disabled", 0.0))
+            else:
+                inputs = {d: digests[d] for d in deps[name]}
+                if name == "ingest":
+                    inputs["source"] = str(source.resolve())
+                    inputs["listing"] = listing_digest(source)
+                code = f"{__version__}+{STAGE_CODE_VERSION[name]}"
+                conf = _stage_config(cfg, name, grid_device, torch_device)
+                key_of[name] = hash_json({"stage": name, "code": code, "config": conf, "inputs": inputs})
+                report, digests[name] = _run_stage(run, name, key_of[name], code, conf, inputs, fns[name], progress,
+                                                   reuse=name not in forced)
+                reports.append(report)
+            if until == name:
+                break
+        return _summary(run, reports, time.perf_counter() - t_start, progress)
 
 
 def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: dict,
@@ -231,7 +232,11 @@ def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: 
     run.invalidate(name)
     progress.take()
     t0 = time.perf_counter()
-    out = fn()
+    try:
+        out = fn()
+    except Exception as exc:
+        exc.ecsv_stage = name  # which stage failed, for callers that report it (batch)
+        raise
     secs = time.perf_counter() - t0
     warnings = progress.take()
     if warnings:
@@ -247,10 +252,13 @@ def _summary(run: RunDir, reports: list[StageReport], seconds: float, progress: 
         return r.summary if r else {}
 
     poses, fusion, cons = summ("poses"), summ("fusion"), summ("consistency")
-    outputs = {k: run.path(v) for k, v in {
-        "mesh": "mesh.ply", "cloud": "cloud.ply", "report": "report.html", "poses_tum": "export/poses_tum.txt",
-        "poses_kitti": "export/poses_kitti.txt", "depth": "export/depth", "colmap": "export/colmap",
-        "transforms": "transforms.json", "config": "config.yaml"}.items() if run.path(v).exists()}
+    current = {r.name for r in reports if r.status in ("ran", "cached")} | {"config"}
+    outputs = {k: run.path(v) for k, (stage, v) in {  # only what a stage of this call stands behind
+        "mesh": ("fusion", "mesh.ply"), "cloud": ("consistency", "cloud.ply"), "report": ("export", "report.html"),
+        "poses_tum": ("export", "export/poses_tum.txt"), "poses_kitti": ("export", "export/poses_kitti.txt"),
+        "depth": ("depth_export", "export/depth"), "colmap": ("export", "export/colmap"),
+        "transforms": ("export", "transforms.json"), "config": ("config", "config.yaml")}.items()
+        if stage in current and run.path(v).exists()}
     warnings = list(getattr(progress, "warnings", []))
     return RunSummary(run.root, reports, seconds, int(summ("ingest").get("frames", 0)),
                       int(poses.get("posed", 0)), int(fusion.get("vertices", 0)), int(fusion.get("triangles", 0)),
