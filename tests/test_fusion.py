@@ -123,6 +123,26 @@ def test_cuda_device_without_gpu_is_a_clear_error():
         TSDFFusion(FusionParams(0.05, 4, 0.1, 5.0, device="tpu"))
 
 
+def test_canonical_order_makes_a_reordered_mesh_identical():
+    """Open3D hands out a mesh's vertices in a run-dependent order; the canonical order makes
+    two runs' files the same bytes and keeps every triangle's winding."""
+    from ecsv_recon.fusion.tsdf import canonical_order
+
+    mesh = o3d.geometry.TriangleMesh.create_sphere(1.0, resolution=8)
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.random.default_rng(0).random((len(mesh.vertices), 3)))
+    perm = np.random.default_rng(1).permutation(len(mesh.vertices))
+    inv = np.argsort(perm)
+    shuffled = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices)[perm]),
+                                         o3d.utility.Vector3iVector(inv[np.asarray(mesh.triangles)][::-1].copy()))
+    shuffled.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[perm])
+    a, b = canonical_order(mesh), canonical_order(shuffled)
+    for attr in ("vertices", "triangles", "vertex_colors"):
+        assert np.array_equal(np.asarray(getattr(a, attr)), np.asarray(getattr(b, attr))), attr
+    a.compute_triangle_normals()
+    mesh.compute_triangle_normals()
+    assert np.allclose(np.sort(np.asarray(a.triangle_normals), axis=0), np.sort(np.asarray(mesh.triangle_normals), axis=0))
+
+
 def test_small_pieces_are_removed():
     big = o3d.geometry.TriangleMesh.create_box(1, 1, 1).subdivide_midpoint(3)
     small = o3d.geometry.TriangleMesh.create_tetrahedron(0.1).translate((5, 0, 0))

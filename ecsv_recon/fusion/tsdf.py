@@ -200,7 +200,8 @@ class TSDFFusion:
         if self.grid.hashmap().size() == 0:
             return self._o3d.geometry.TriangleMesh()
         mesh = self.grid.extract_triangle_mesh(self.params.weight_threshold).to_legacy()
-        return remove_small_components(mesh, self.params.min_component_share, self.params.min_component_triangles)
+        mesh = remove_small_components(mesh, self.params.min_component_share, self.params.min_component_triangles)
+        return canonical_order(mesh)
 
     def extract_points(self) -> np.ndarray:
         """``(M, 3)`` surface points of the grid (for diagnostics)."""
@@ -217,6 +218,33 @@ def open3d_intrinsics(K: np.ndarray) -> np.ndarray:
     Ko[0, 2] += 0.5
     Ko[1, 2] += 0.5
     return Ko
+
+
+def canonical_order(mesh):
+    """The same legacy Open3D mesh with its vertices sorted by position (x, y, z) and its
+    triangles by vertex index (each rotated to start at its smallest index, so the winding
+    stays), so that equal surfaces give byte-identical files: Open3D's voxel hash map hands
+    the vertices out in an order that changes from run to run."""
+    import open3d as o3d
+
+    v = np.asarray(mesh.vertices)
+    if len(v) == 0:
+        return mesh
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    tri = rank[np.asarray(mesh.triangles)]
+    first = np.argmin(tri, axis=1)
+    rows = np.arange(len(tri))
+    tri = np.stack([tri[rows, (first + j) % 3] for j in range(3)], axis=1)
+    tri = tri[np.lexsort((tri[:, 2], tri[:, 1], tri[:, 0]))]
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v[order]),
+                                    o3d.utility.Vector3iVector(tri.astype(np.int32)))
+    if mesh.has_vertex_colors():
+        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
+    if mesh.has_vertex_normals():
+        out.vertex_normals = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_normals)[order])
+    return out
 
 
 def remove_small_components(mesh, min_share: float, min_triangles: int):
