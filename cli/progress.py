@@ -28,6 +28,9 @@ class RichProgress:
             self.end()
         self.bars.stop()  # interrupted or failed: the bar stays where it stopped
 
+    def begin_stage(self, name: str) -> None:
+        interrupt.note_start(name, None)  # until the stage's own bar starts
+
     def start(self, stage: str, total: int | None = None) -> None:
         interrupt.note_start(stage, total)
         if self.task is not None:

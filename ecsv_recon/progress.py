@@ -58,6 +58,13 @@ class WarningRecorder:
         self._since.append(message)
         self.inner.warn(message)
 
+    def begin_stage(self, name: str) -> None:
+        """A pipeline stage starts (before its first bar): passed on where ``inner`` has
+        ``begin_stage`` (the CLI's, so an interrupt names the stage that was running)."""
+        hook = getattr(self.inner, "begin_stage", None)
+        if hook is not None:
+            hook(name)
+
     @property
     def warnings(self) -> list[str]:
         """The inner progress's kept warnings (:class:`NullProgress` and the CLI's keep them)."""

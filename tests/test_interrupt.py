@@ -169,6 +169,21 @@ def test_keyboard_interrupt_in_process_is_not_success(monkeypatch, tmp_path, cap
                    "rerun the same command to resume"], err
 
 
+def test_an_interrupt_before_a_stage_shows_progress_names_that_stage(monkeypatch, tiny_seq, tmp_path, capsys):
+    """A signal between the poses stage's end and the flow stage's first bar used to be
+    reported as 'after stage poses finished'."""
+    import ecsv_recon.pipeline.depth_stages as DS
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(DS, "compute_flow", stop)
+    with pytest.raises(SystemExit) as exc:
+        main(["fuse", str(tiny_seq), "-o", str(tmp_path / "run"), "--poses", "gt", "--epochs", "1"])
+    assert exc.value.code == 130
+    assert "interrupted by SIGINT in stage 'flow' at its start" in capsys.readouterr().err
+
+
 def test_handlers_are_put_back_after_an_in_process_call(tmp_path, capsys):
     def mine(signum, frame):
         pass

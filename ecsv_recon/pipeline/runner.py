@@ -232,6 +232,7 @@ def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: 
     run.invalidate(name)
     progress.take()
     t0 = time.perf_counter()
+    progress.begin_stage(name)
     try:
         out = fn()
     except Exception as exc:
