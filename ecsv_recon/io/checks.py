@@ -113,15 +113,9 @@ def check_channels(seq: StereoSequence, frame, channels: int | None) -> int:
             channels = c
         elif c != channels:
             raise InputError(f"{side} view is {_kind(c)} but the first frame is {_kind(channels)}: a sequence's "
-                             "frames must all be grey or all colour", _describe(seq, frame.index, side))
+                             "frames must all be grey or all colour", seq.source.describe(frame.index, side))
     return channels
 
 
 def _kind(channels: int) -> str:
     return "grey" if channels == 1 else "colour"
-
-
-def _describe(seq: StereoSequence, index: int, side: str) -> str:
-    """The file of one view of frame ``index`` where the source has files, else its description."""
-    paths = getattr(seq.source, f"{side}_paths", None)
-    return str(paths[index]) if paths is not None else seq.source.describe(index, side)
