@@ -39,7 +39,9 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
     c = cfg.consistency
     ids = [int(i) for i in np.flatnonzero(poses.use)]
     f = cfg.fusion
-    scene = scene_depth((load_depth(run, kind, i, cfg.depth.min_depth) for i in ids), f.scene_share)
+    scene = None  # the scene floor of the derived limit: not read when fusion.depth_max fixes it
+    if f.depth_max is None:
+        scene = scene_depth((load_depth(run, kind, i, cfg.depth.min_depth) for i in ids), f.scene_share)
     max_depth = c.max_depth
     if max_depth is None:
         max_depth = f.depth_max or stereo_depth_max(seq.rig.focal, seq.rig.baseline, f.max_rel_error,
