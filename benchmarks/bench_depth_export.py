@@ -1,8 +1,11 @@
-"""Depth exported on the source grid: the joint bilateral upsampling the export uses against a
-plain bilinear upsampling of the same processing-size depth, and against running the same
+"""Depth exported on the source grid: the joint bilateral upsampling the export uses (first
+order) against its zero-order form (the export until session 13), a plain bilinear upsampling
+of the same processing-size depth, and running the same
 network (start or adapted weights) on the source frames at the source size, on synthetic clips
 with exact GT of two kinds (a 4:3 hand-held room, a wide street), scored at the source
-resolution: AbsRel and the iBims-1-style depth-boundary completeness / accuracy (px).
+resolution: AbsRel, the iBims-1-style depth-boundary completeness / accuracy (px), and the
+median angle between the surface normals of the depth and of the GT, more than 4 px from a GT
+edge (what relighting reads from a depth pass; texture printed into the depth shows there).
 
     .venv/bin/python benchmarks/bench_depth_export.py [--frames 10] [--seed 4] [--ttt-epochs 0]
 
@@ -18,12 +21,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ecsv_recon.config import load_config
 from ecsv_recon.export.upsample import bilinear_upsample, joint_bilateral_upsample
+from ecsv_recon.geometry import backproject
 from ecsv_recon.io.readers import open_sequence
-from ecsv_recon.metrics.depth import BoundaryErrorSums, DepthErrorSums
+from ecsv_recon.metrics.depth import BoundaryErrorSums, DepthErrorSums, depth_boundaries
 from ecsv_recon.pipeline import run_pipeline
 from ecsv_recon.synth import get_preset, render_sequence
 
@@ -51,12 +56,27 @@ def source_size_net(run: Path, kind: str):
     return depth
 
 
-def score(seq, run: Path, kind: str) -> dict[str, tuple[float, float, float, float]]:
-    """Per method: (AbsRel, boundary completeness, boundary accuracy, seconds per frame)."""
+def normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Unit normals ``(H - 2, W - 2, 3)`` of the camera-frame points of ``depth`` (central differences)."""
+    p = backproject(depth, K)
+    n = np.cross(p[1:-1, 2:] - p[1:-1, :-2], p[2:, 1:-1] - p[:-2, 1:-1])
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def normal_errors_deg(pred: np.ndarray, gt: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Angles (deg) between the normals of ``pred`` and ``gt`` depth, more than 4 px from a GT edge."""
+    away = cv2.distanceTransform((~depth_boundaries(gt)).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1] > 4
+    ok = away & (pred[1:-1, 1:-1] > 0) & (gt[1:-1, 1:-1] > 0)
+    cos = np.clip((normals(pred, K) * normals(gt, K)).sum(-1), -1.0, 1.0)
+    return np.degrees(np.arccos(cos[ok]))
+
+
+def score(seq, run: Path, kind: str) -> dict[str, tuple[float, float, float, float, float]]:
+    """Per method: (AbsRel, boundary completeness, boundary accuracy, median normal error deg, seconds per frame)."""
     out = {}
     net = source_size_net(run, kind)
-    for name in ("joint bilateral", "bilinear", "net at the source size"):
-        e, b, secs = DepthErrorSums(), BoundaryErrorSums(), 0.0
+    for name in ("joint bilateral", "zero-order JBU", "bilinear", "net at the source size"):
+        e, b, secs, angles = DepthErrorSums(), BoundaryErrorSums(), 0.0, []
         for i in range(len(seq)):
             d = np.load(run / "depth" / kind / f"{i:06d}.npy")
             g, frame = seq.gt_depth(i), seq.frame(i)
@@ -64,6 +84,8 @@ def score(seq, run: Path, kind: str) -> dict[str, tuple[float, float, float, flo
             t0 = time.perf_counter()
             if name == "joint bilateral":
                 up = joint_bilateral_upsample(d, img)[0]
+            elif name == "zero-order JBU":  # the parameters it had: sigma 1 low-res pixel, a 4x4 window
+                up = joint_bilateral_upsample(d, img, sigma_space=1.0, radius=2, first_order=False)[0]
             elif name == "bilinear":
                 up = bilinear_upsample(d, img.shape[1::-1])
             else:
@@ -71,8 +93,10 @@ def score(seq, run: Path, kind: str) -> dict[str, tuple[float, float, float, flo
             secs += time.perf_counter() - t0
             e.add(up, g)
             b.add(up, g)
+            angles.append(normal_errors_deg(up, g, seq.rig.K_left))
         r = b.result()
-        out[name] = (e.result().abs_rel, r["boundary_completeness_px"], r["boundary_accuracy_px"], secs / len(seq))
+        out[name] = (e.result().abs_rel, r["boundary_completeness_px"], r["boundary_accuracy_px"],
+                     float(np.median(np.concatenate(angles))), secs / len(seq))
     return out
 
 
@@ -131,9 +155,9 @@ def main() -> None:
             kinds = {"D^0": "initial", "after TTT": "ttt"} if args.ttt_epochs else {"D^0": "initial"}
             rows = {name: score(seq, run, kind) for name, kind in kinds.items()}
             for name, by_method in rows.items():
-                for method, (ar, comp, acc, secs) in by_method.items():
-                    print(f"  {name:9s} {method:16s} AbsRel {ar:.4f}  boundary completeness {comp:.2f} px  "
-                          f"accuracy {acc:.2f} px  {secs:.3f} s/frame")
+                for method, (ar, comp, acc, nerr, secs) in by_method.items():
+                    print(f"  {name:9s} {method:22s} AbsRel {ar:.4f}  boundary completeness {comp:.2f} px  "
+                          f"accuracy {acc:.2f} px  normals {nerr:.1f} deg  {secs:.3f} s/frame")
                 j, b = by_method["joint bilateral"], by_method["bilinear"]
                 print(f"  {name:9s} joint bilateral / bilinear: AbsRel {j[0] / b[0]:.3f}x, completeness "
                       f"{j[1] / b[1]:.2f}x, accuracy {j[2] / b[2]:.2f}x")

@@ -64,3 +64,29 @@ def test_upsampling_carries_holes_and_confidence():
     up, c = joint_bilateral_upsample(lo, np.full((120, 160), 128, np.uint8), confidence=conf)
     assert np.allclose(up[:, 48:], 4.0, rtol=1e-5) and (up[:, :30] == 0).all()
     assert np.allclose(c[:, 48:], 0.9, atol=1e-5) and c.min() >= 0
+
+
+def test_upsampling_keeps_a_textured_plane_flat():
+    """A slanted plane under a blocky texture: the first-order model reproduces it; the plain
+    weighted mean prints the texture into the depth (texture copying)."""
+    W, H, w, h = 320, 240, 120, 90
+    rng = np.random.default_rng(0)
+    image = cv2.resize((rng.random((24, 32)) * 255).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
+    plane = lambda x, y: 0.2 + 0.004 * x / W * w + 0.003 * y / H * h  # noqa: E731  inverse depth
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    lo = 1.0 / plane((xs + 0.5) * W / w - 0.5, (ys + 0.5) * H / h - 0.5)
+    Y, X = np.mgrid[0:H, 0:W].astype(np.float32)
+    truth = 1.0 / plane(X, Y)
+    inner = (slice(16, -16), slice(16, -16))  # the border pixels have one-sided slopes
+    err = lambda d: float(np.abs(d[inner] / truth[inner] - 1).max())  # noqa: E731
+    assert err(joint_bilateral_upsample(lo, image)[0]) < 1e-5
+    assert err(joint_bilateral_upsample(lo, image, first_order=False)[0]) > 1e-3
+
+
+def test_upsampling_gives_depth_to_a_pixel_unlike_its_neighbours():
+    """A one-pixel bright line on a dark image is averaged away at the low resolution; its
+    pixels still get the depth around them (they got none when every intensity weight underflowed)."""
+    image = np.full((120, 160), 20, np.uint8)
+    image[:, 81] = 250
+    up, _ = joint_bilateral_upsample(np.full((30, 40), 3.0, np.float32), image)
+    assert np.allclose(up, 3.0, rtol=1e-5)

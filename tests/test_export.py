@@ -168,3 +168,16 @@ def test_report_of_a_run_without_ttt_does_not_caption_a_ttt_comparison(run):
     out, _ = run  # ttt.enabled=false
     html = (out / "report.html").read_text()
     assert "Depth (without test-time training)" in html and "before / after TTT" not in html
+
+
+def test_fusion_depth_limit_is_the_one_consistency_announces(run):
+    """The fusion's cap is the 98th percentile of all the final depth: when more than 2 % of the
+    depth lies beyond the consistency stage's limit, the fusion keeps that limit (it used to cut
+    a further 2 % of the kept depth, below the limit the warning named)."""
+    out, _ = run
+    csum = json.loads((out / "consistency" / "summary.json").read_text())
+    fsum = json.loads((out / "fusion" / "summary.json").read_text())
+    rec = json.loads((out / "stages" / "consistency.json").read_text())
+    p98 = rec["summary"]["depth_p98_m"]
+    assert csum["beyond_max_share"] > 0.02 and p98 > csum["max_depth"]
+    assert fsum["params"]["depth_max"] == pytest.approx(csum["max_depth"])

@@ -151,3 +151,23 @@ def test_a_ttt_that_raised_the_temporal_inconsistency_is_flagged():
     assert ttt_regression_note({"temporal_inconsistency": {"poses": "gt", "initial": 0.10, "ttt": 0.104}}) is None
     assert ttt_regression_note({"temporal_inconsistency": {"poses": "gt", "initial": 0.10}}) is None  # no TTT
     assert ttt_regression_note({}) is None
+
+
+def test_report_gt_surface_is_read_at_the_source_resolution(tiny_seq, tmp_path):
+    """A run processed at half size: the GT points the mesh is scored against lie on the GT
+    mesh (they did not when the processing size's nearest-resized GT depth was back-projected)."""
+    import open3d as o3d
+
+    from ecsv_recon.config import load_config
+    from ecsv_recon.pipeline import run_pipeline
+    from ecsv_recon.pipeline.report_builder import observed_gt_surface
+    from ecsv_recon.pipeline.rundir import RunDir
+
+    out = tmp_path / "run"
+    run_pipeline(tiny_seq, out, load_config(None, ["ingest.width=80", "poses.backend=gt"]), until="ingest")
+    pts, median = observed_gt_surface(RunDir(out), [0, 1, 2, 3], 30.0, 0.05)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(tiny_seq / "gt_mesh.ply"))))
+    dist = scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+    assert len(pts) > 1000 and 1.0 < median < 30.0
+    assert np.percentile(dist, 99) < 2e-3

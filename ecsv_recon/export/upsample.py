@@ -1,12 +1,19 @@
 """Depth from the processing size onto the plate's own pixel grid, guided by the source image.
 
-Joint bilateral upsampling (Kopf et al. 2007): each source pixel takes a weighted mean of
-the inverse depth of the low-resolution pixels around its position, weighted by distance
-(Gaussian, ``sigma_space`` low-res pixels) and by how alike the source pixel's intensity is
-to the low-res pixel's (Gaussian, ``sigma_range`` in [0, 1] intensity), so a depth edge
-follows the image edge beside it instead of being smeared across it. Inverse depth is
-averaged (disparity is what the network measures and what blends linearly along a plane in
-image space). Missing depth (0) takes no part; a pixel with no valid neighbour stays 0.
+Joint bilateral upsampling (Kopf et al. 2007) with a first-order (planar) model: each source
+pixel takes a weighted mean of the inverse depth that the low-resolution pixels around it
+predict at its position, weighted by distance (Gaussian, ``sigma_space`` low-res pixels) and
+by how alike the source pixel's intensity is to the low-res pixel's (Gaussian,
+``sigma_range`` in [0, 1] intensity), so a depth edge follows the image edge beside it
+instead of being smeared across it. A low-res pixel predicts its inverse depth plus its
+slope times the offset; the slopes are the smaller of the forward and backward differences
+(minmod, 0 where they differ in sign or a neighbour has no depth), so a plane is reproduced
+exactly whatever the image texture, while a step gives slope 0 on its sides. With the
+plain zero-order mean (``first_order=False``, Kopf's original) the intensity weights shift
+every plane's samples towards like-coloured neighbours and print the texture into the depth
+("texture copying"). Inverse depth is used (disparity is what the network measures and what
+is linear along a plane in image space). Missing depth (0) takes no part, and a source pixel
+whose nearest low-res pixel has none stays 0 (holes keep their outline).
 
 Pixel centres: low-res pixel ``(u, v)`` sits at source coordinates ``((u + 0.5) / s - 0.5)``
 with ``s`` the low/high scale per axis, the convention of :mod:`ecsv_recon.geometry`.
@@ -14,10 +21,19 @@ with ``s`` the low/high scale per axis, the convention of :mod:`ecsv_recon.geome
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 
 from ..io.images import to_gray
+
+
+RANGE_WEIGHT_FLOOR = 1e-6
+"""Added to every intensity weight: a source pixel unlike all its low-res neighbours (a
+one-pixel highlight or wire, averaged away at the low resolution) takes their spatially
+weighted depth instead of none."""
 
 
 def _positions(n_hi: int, n_lo: int) -> np.ndarray:
@@ -25,16 +41,39 @@ def _positions(n_hi: int, n_lo: int) -> np.ndarray:
     return (np.arange(n_hi, dtype=np.float32) + 0.5) * (n_lo / n_hi) - 0.5
 
 
-def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: float = 1.0,
-                             sigma_range: float = 0.04, radius: int = 2,
-                             confidence: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+def limited_slopes(inv: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minmod slopes ``(d/dx, d/dy)`` of ``inv`` ``(h, w)`` per pixel: the smaller of the forward
+    and backward differences when both have the same sign, else 0; a difference to a pixel
+    without depth (``ok`` 0) counts as 0, and so does one beyond the border."""
+
+    def minmod(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.where(a * b > 0, np.sign(a) * np.minimum(np.abs(a), np.abs(b)), 0.0).astype(np.float32)
+
+    fwd_x = np.zeros_like(inv)
+    fwd_x[:, :-1] = (inv[:, 1:] - inv[:, :-1]) * ok[:, 1:] * ok[:, :-1]
+    fwd_y = np.zeros_like(inv)
+    fwd_y[:-1] = (inv[1:] - inv[:-1]) * ok[1:] * ok[:-1]
+    bwd_x = np.zeros_like(inv)
+    bwd_x[:, 1:] = fwd_x[:, :-1]
+    bwd_y = np.zeros_like(inv)
+    bwd_y[1:] = fwd_y[:-1]
+    return minmod(fwd_x, bwd_x), minmod(fwd_y, bwd_y)
+
+
+def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: float = 2.0,
+                             sigma_range: float = 0.04, radius: int = 4,
+                             confidence: np.ndarray | None = None, first_order: bool = True,
+                             threads: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Depth ``(h, w)`` (metres, 0 = none) onto the grid of ``guide`` ``(H, W)`` / ``(H, W, 3)`` uint8.
 
     Args:
         sigma_space: spatial Gaussian in low-res pixels; ``radius``: neighbours taken on each
             side (the window is ``2 * radius`` low-res pixels wide).
         sigma_range: intensity Gaussian (guide in [0, 1]).
-        confidence: optional ``(h, w)`` in [0, 1]; resampled with the same weights.
+        confidence: optional ``(h, w)`` in [0, 1]; resampled with the same weights (zero order).
+        first_order: each neighbour predicts along its minmod slope (default); False: the
+            plain weighted mean of the neighbours.
+        threads: bands of rows computed at once (default: the CPU count, at most 8).
     Returns:
         ``(depth (H, W) float32, confidence (H, W) float32 or None)``.
     """
@@ -44,23 +83,74 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
     g_lo = cv2.resize(gh, (w, h), interpolation=cv2.INTER_AREA)
     inv = np.where(np.isfinite(depth) & (depth > 0), 1.0 / np.maximum(depth, 1e-12), 0.0).astype(np.float32)
     ok = (inv > 0).astype(np.float32)
+    planes = [g_lo, ok, inv]
+    if first_order:
+        planes += list(limited_slopes(inv, ok))
+    if confidence is not None:
+        planes.append(np.asarray(confidence, np.float32))
     ys, xs = _positions(H, h), _positions(W, w)
+    out = np.zeros((H, W), np.float32)
+    conf = np.zeros((H, W), np.float32) if confidence is not None else None
+
+    def band(r0: int, r1: int) -> None:
+        """Rows ``[r0, r1)`` of ``out`` (and ``conf``)."""
+        o, c = _upsample_rows(planes, gh[r0:r1], ys[r0:r1], xs, sigma_space, sigma_range, radius, first_order,
+                              confidence is not None)
+        out[r0:r1] = o
+        if conf is not None:
+            conf[r0:r1] = c
+
+    rows_per_band = max(1, (1 << 16) // max(W, 1))  # ~64k pixels: a band's arrays stay in cache
+    starts = range(0, H, rows_per_band)
+    n_threads = threads or min(os.cpu_count() or 1, 8)
+    if n_threads > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(n_threads) as pool:  # numpy releases the GIL on whole-array steps
+            list(pool.map(lambda r0: band(r0, min(r0 + rows_per_band, H)), starts))
+    else:
+        for r0 in starts:
+            band(r0, min(r0 + rows_per_band, H))
+    return out, conf
+
+
+def _upsample_rows(planes: list[np.ndarray], gh: np.ndarray, ys: np.ndarray, xs: np.ndarray, sigma_space: float,
+                   sigma_range: float, radius: int, first_order: bool, with_confidence: bool,
+                   ) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`joint_bilateral_upsample` of the high-res rows at low-res positions ``ys`` (guide
+    rows ``gh``); ``planes``: low-res guide, validity, inverse depth, [slopes x, y], [confidence]."""
+    h, w = planes[0].shape
     y0, x0 = np.floor(ys).astype(np.int64), np.floor(xs).astype(np.int64)
-    num = np.zeros((H, W), np.float32)
-    den = np.zeros((H, W), np.float32)
-    cnum = np.zeros((H, W), np.float32) if confidence is not None else None
+    shape = gh.shape
+    num, den = np.zeros(shape, np.float32), np.zeros(shape, np.float32)
+    cnum = np.zeros(shape, np.float32) if with_confidence else None
+    inv_range = np.float32(-0.5 / sigma_range**2)
     for dy in range(-radius + 1, radius + 1):
         qy = np.clip(y0 + dy, 0, h - 1)
-        wy = np.exp(-0.5 * ((ys - qy) / sigma_space) ** 2).astype(np.float32)
+        off_y = (ys - qy).astype(np.float32)
+        wy = np.exp(-0.5 * (off_y / sigma_space) ** 2).astype(np.float32)
+        rows = [np.take(p, qy, axis=0) for p in planes]  # (rows, w): each row's low-res row
         for dx in range(-radius + 1, radius + 1):
             qx = np.clip(x0 + dx, 0, w - 1)
-            wx = np.exp(-0.5 * ((xs - qx) / sigma_space) ** 2).astype(np.float32)
-            q = np.ix_(qy, qx)  # the low-res neighbour of every high-res pixel
-            wgt = wy[:, None] * wx[None, :] * np.exp(-0.5 * ((gh - g_lo[q]) / sigma_range) ** 2) * ok[q]
-            num += wgt * inv[q]
+            off_x = (xs - qx).astype(np.float32)
+            wx = np.exp(-0.5 * (off_x / sigma_space) ** 2).astype(np.float32)
+            nb = [r[:, qx] for r in rows]  # (rows, W): the low-res neighbour of every high-res pixel
+            wgt = np.square(gh - nb[0])
+            wgt *= inv_range
+            np.exp(wgt, out=wgt)
+            wgt += RANGE_WEIGHT_FLOOR
+            wgt *= nb[1]
+            wgt *= wy[:, None] * wx[None, :]
+            value = nb[2]
+            if first_order:
+                value += nb[3] * off_x[None, :]
+                value += nb[4] * off_y[:, None]
+            value *= wgt
+            num += value
             den += wgt
             if cnum is not None:
-                cnum += wgt * confidence[q]
+                cnum += wgt * nb[-1]
+    nearest = np.ix_(np.clip(np.floor(ys + 0.5), 0, h - 1).astype(np.int64),
+                     np.clip(np.floor(xs + 0.5), 0, w - 1).astype(np.int64))
+    den[planes[1][nearest] == 0] = 0.0  # a hole stays a hole
     with np.errstate(invalid="ignore", divide="ignore"):
         inv_hi = np.where(den > 1e-12, num / den, 0.0)
         out = np.where(inv_hi > 0, 1.0 / inv_hi, 0.0).astype(np.float32)

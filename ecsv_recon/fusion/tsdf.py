@@ -19,8 +19,9 @@ Default parameters from the rig (:func:`default_fusion_params`):
   gives 23.8 m. With ``fusion.scene_share`` > 0 (0.75 by default) it is never below
   ``scene_depth``, the depth within which that share of the final depth lies, up to twice
   the rule's depth (a 9 cm hand-held rig at 239 px gets 3-4 m from the rule, short of a
-  room's far walls). It is capped by the 98th
-  percentile of the observed depths (so a short-range scene does not allocate empty space).
+  room's far walls). It is capped by the 98th percentile of the final depth of the fused
+  frames, all of it (so a short-range scene does not allocate empty space; a deep scene,
+  whose 98th percentile lies beyond the limit, loses nothing more to the cap).
 - ``voxel_size = max(0.01, depth_max / 256, median_depth / f)`` (``depth_max`` of the error
   rule, without the ``scene_depth`` floor): at least one pixel's
   footprint at the median consistent depth (finer voxels than pixels give a jagged
@@ -80,15 +81,20 @@ def stereo_depth_max(focal: float, baseline: float, max_rel_error: float = 0.05,
     return max(rule, min(float(scene_depth), SCENE_FLOOR_MAX_FACTOR * rule))
 
 
-def scene_depth(depths: Iterable[np.ndarray], share: float, stride: int = 4) -> float | None:
-    """The depth (m) within which ``share`` of the valid pixels of ``depths`` (``(H, W)`` maps,
-    0 = none; every ``stride``-th pixel) lie; None when ``share`` is 0 or there is no depth."""
-    if share <= 0:
-        return None
+def depth_quantiles(depths: Iterable[np.ndarray], shares: tuple[float, ...], stride: int = 4
+                    ) -> list[float] | None:
+    """The depths (m) within which each of ``shares`` of the valid pixels of ``depths``
+    (``(H, W)`` maps, 0 = none; every ``stride``-th pixel) lie; None when there is no depth."""
     samples = (d[::stride, ::stride] for d in depths)
     vals = [s[np.isfinite(s) & (s > 0)] for s in samples]
     vals = np.concatenate(vals) if vals else np.zeros(0)
-    return float(np.quantile(vals, share)) if vals.size else None
+    return [float(q) for q in np.quantile(vals, shares)] if vals.size else None
+
+
+def scene_depth(depths: Iterable[np.ndarray], share: float, stride: int = 4) -> float | None:
+    """:func:`depth_quantiles` of one ``share``; None when ``share`` is 0 or there is no depth."""
+    q = depth_quantiles(depths, (share,), stride) if share > 0 else None
+    return None if q is None else q[0]
 
 
 def default_fusion_params(

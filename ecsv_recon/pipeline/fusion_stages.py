@@ -30,7 +30,7 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
     """Multi-view consistency of the final depth (:mod:`ecsv_recon.fusion.consistency`):
     ``RUN/consistency/{masks,scores}/``, ``summary.json`` and ``RUN/cloud.ply``."""
     from ..fusion.consistency import run_consistency
-    from ..fusion.tsdf import scene_depth, stereo_depth_max
+    from ..fusion.tsdf import depth_quantiles, stereo_depth_max
 
     progress = progress or NullProgress()
     seq = load_input(run)
@@ -39,9 +39,13 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
     c = cfg.consistency
     ids = [int(i) for i in np.flatnonzero(poses.use)]
     f = cfg.fusion
-    scene = None  # the scene floor of the derived limit: not read when fusion.depth_max fixes it
+    # the scene floor of the derived limit and the fusion's cap (98th percentile of all the
+    # final depth, beyond the limit too): not read when fusion.depth_max fixes the limit
+    scene = p98 = None
     if f.depth_max is None:
-        scene = scene_depth((load_depth(run, kind, i, cfg.depth.min_depth) for i in ids), f.scene_share)
+        q = depth_quantiles((load_depth(run, kind, i, cfg.depth.min_depth) for i in ids), (f.scene_share, 0.98))
+        if q is not None:
+            scene, p98 = (q[0] if f.scene_share > 0 else None), q[1]
     max_depth = c.max_depth
     if max_depth is None:
         max_depth = f.depth_max or stereo_depth_max(seq.rig.focal, seq.rig.baseline, f.max_rel_error,
@@ -68,7 +72,7 @@ def consistency_stage(run: RunDir, cfg: Config, progress: Progress | None = None
                       f"not fused ({why})")
     files = [run.path("cloud.ply"), run.path("consistency", "summary.json")]
     files += [run.path("consistency", d, f"{i:06d}.{e}") for i in ids for d, e in (("masks", "png"), ("scores", "npy"))]
-    return StageOutput(files, {**summary.to_dict(), "depth": kind, "scene_depth_m": scene})
+    return StageOutput(files, {**summary.to_dict(), "depth": kind, "scene_depth_m": scene, "depth_p98_m": p98})
 
 
 # ----------------------------------------------------------------------------- fusion
@@ -87,9 +91,10 @@ def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: 
     kind = final_depth_kind(run, cfg.ttt.enabled)
     f = cfg.fusion
     csum = json.loads(run.path("consistency", "summary.json").read_text())
-    _, p50, p98 = csum.get("kept_depth_percentiles", [None] * 3)
+    _, p50, _ = csum.get("kept_depth_percentiles", [None] * 3)
     rec = run.read_record("consistency")
-    scene = rec.summary.get("scene_depth_m") if rec is not None else None  # the floor of its depth limit
+    summary = rec.summary if rec is not None else {}
+    scene, p98 = summary.get("scene_depth_m"), summary.get("depth_p98_m")  # the floor and cap of the depth limit
     params = default_fusion_params(
         seq.rig.focal, seq.rig.baseline, p98, f.voxel_size, f.trunc_voxels, f.depth_min, f.depth_max,
         f.max_rel_error, p50, weight_threshold=f.weight_threshold, min_component_share=f.min_component_share,

@@ -24,7 +24,7 @@ from ..metrics.depth import DepthErrorSums, edge_survival, temporal_inconsistenc
 from ..sequence import StereoSequence
 from .rundir import RunDir
 from .artifacts import (STAGES, IngestInfo, Poses, depth_path, final_depth_kind, ingest_info, load_input,
-                        load_mask, load_poses, lost_ranges)
+                        load_mask, load_poses, lost_ranges, source_sequence)
 
 
 def _fmt(x, digits: int = 4) -> str:
@@ -310,36 +310,48 @@ def _mesh_section(r: _Report):
     return mesh, viewer
 
 
-def _mesh_vs_gt_section(r: _Report, mesh) -> None:
-    """Mesh vs GT mesh at 1 and 2 voxels (precision / recall / F-score / Chamfer table and
-    ``metrics["mesh"]``), against the GT surface seen by the fused frames' GT depth; estimated
-    poses are first aligned to GT (camera frames, see ``fusion.evaluate.pose_alignment_se3``)."""
-    import open3d as o3d
+def observed_gt_surface(run: RunDir, ids: list[int], depth_max: float, voxel: float) -> tuple[np.ndarray, float]:
+    """The GT surface the fused frames ``ids`` saw: world points ``(M, 3)`` (GT frame, one per
+    ``voxel`` cell) of their GT depth within ``depth_max``, and the median of that depth (m).
 
-    from ..fusion.evaluate import observed_gt_points, pose_alignment_se3, score_mesh
+    The GT depth is read at the source resolution with the source's (rectified) left camera:
+    the processing size's nearest-resized GT misses far cells at a 2-pixel stride and puts
+    points off the surface beside every edge.
+    """
+    from ..fusion.evaluate import observed_gt_points
 
-    ids, gt, voxel, depth_max = r.ids, r.seq.gt_poses, r.voxel, r.depth_max
-    gt_mesh = o3d.io.read_triangle_mesh(r.info.gt_mesh)
-    aligned = r.poses.backend != "gt"
+    src = source_sequence(run)  # the same frames, rectified left camera and GT poses
     in_range: list[np.ndarray] = []
 
     def gt_depths():
-        """Each GT depth map, read once; keeps the in-range values for the alignment arm."""
+        """Each GT depth map, read once; keeps a sample of the in-range values."""
         for i in ids:
-            d = r.seq.gt_depth(i)
-            if aligned:
-                vals = d[(d > 0) & (d <= depth_max)]  # at most ~4096 per frame: memory flat in the length
-                in_range.append(vals[:: max(1, vals.size // 4096)])
+            d = src.gt_depth(i)
+            vals = d[(d > 0) & (d <= depth_max)]  # at most ~4096 per frame: memory flat in the length
+            in_range.append(vals[:: max(1, vals.size // 4096)])
             yield d
 
-    gt_pts = observed_gt_points(gt_depths(), gt[ids], r.seq.rig.K_left, depth_max, voxel)
+    pts = observed_gt_points(gt_depths(), src.gt_poses[ids], src.rig.K_left, depth_max, voxel)
+    d_in = np.concatenate(in_range) if in_range else np.zeros(0)
+    return pts, float(np.median(d_in)) if d_in.size else 0.0
+
+
+def _mesh_vs_gt_section(r: _Report, mesh) -> None:
+    """Mesh vs GT mesh at 1 and 2 voxels (precision / recall / F-score / Chamfer table and
+    ``metrics["mesh"]``), against :func:`observed_gt_surface`; estimated poses are first
+    aligned to GT (camera frames, see ``fusion.evaluate.pose_alignment_se3``)."""
+    import open3d as o3d
+
+    from ..fusion.evaluate import pose_alignment_se3, score_mesh
+
+    gt_pts, median_depth = observed_gt_surface(r.run, r.ids, r.depth_max, r.voxel)
+    gt_mesh = o3d.io.read_triangle_mesh(r.info.gt_mesh)
     m_al = o3d.geometry.TriangleMesh(mesh)
-    if aligned:
+    if r.poses.backend != "gt":
         # positions alone barely fix the roll about a straight drive: align camera frames,
         # with arms of the median GT depth (see fusion.evaluate.pose_alignment_se3)
-        d_in = np.concatenate(in_range)
-        arm = float(np.median(d_in)) if d_in.size else 0.0
-        m_al.transform(pose_alignment_se3(r.poses.T_wc, gt, arm, r.poses.use))
+        m_al.transform(pose_alignment_se3(r.poses.T_wc, r.seq.gt_poses, median_depth, r.poses.use))
+    voxel = r.voxel
     rows = [["threshold", "precision", "recall", "F-score", "Chamfer (m)"]]
     r.metrics["mesh"] = {}
     for mult in (1, 2):
