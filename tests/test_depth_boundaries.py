@@ -90,3 +90,12 @@ def test_upsampling_gives_depth_to_a_pixel_unlike_its_neighbours():
     image[:, 81] = 250
     up, _ = joint_bilateral_upsample(np.full((30, 40), 3.0, np.float32), image)
     assert np.allclose(up, 3.0, rtol=1e-5)
+
+
+def test_upsampling_stays_within_the_depth_around_it():
+    """Noise is no plane: the slopes' extrapolation is clipped to the neighbours' range, so
+    no pixel comes out nearer or farther than the depth around it (nor as a hole)."""
+    rng = np.random.default_rng(1)
+    lo = (2.0 + rng.random((45, 60))).astype(np.float32)
+    up, _ = joint_bilateral_upsample(lo, (rng.random((180, 240)) * 255).astype(np.uint8))
+    assert up.min() >= 2.0 - 1e-5 and up.max() <= 3.0 + 1e-5

@@ -8,7 +8,9 @@ by how alike the source pixel's intensity is to the low-res pixel's (Gaussian,
 instead of being smeared across it. A low-res pixel predicts its inverse depth plus its
 slope times the offset; the slopes are the smaller of the forward and backward differences
 (minmod, 0 where they differ in sign or a neighbour has no depth), so a plane is reproduced
-exactly whatever the image texture, while a step gives slope 0 on its sides. With the
+exactly whatever the image texture, while a step gives slope 0 on its sides; the result is
+clipped to the range of the inverse depths around it, as the slopes extrapolate several
+pixels and are exact only on a plane. With the
 plain zero-order mean (``first_order=False``, Kopf's original) the intensity weights shift
 every plane's samples towards like-coloured neighbours and print the texture into the depth
 ("texture copying"). Inverse depth is used (disparity is what the network measures and what
@@ -84,8 +86,14 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
     inv = np.where(np.isfinite(depth) & (depth > 0), 1.0 / np.maximum(depth, 1e-12), 0.0).astype(np.float32)
     ok = (inv > 0).astype(np.float32)
     planes = [g_lo, ok, inv]
+    bounds = None
     if first_order:
         planes += list(limited_slopes(inv, ok))
+        # the output stays within the inverse depths around it: the slopes extrapolate up to
+        # `radius` pixels, exact on a plane but not on noise or a curved surface
+        kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+        bounds = (cv2.erode(np.where(ok > 0, inv, np.inf).astype(np.float32), kernel, borderType=cv2.BORDER_REPLICATE),
+                  cv2.dilate(inv, kernel, borderType=cv2.BORDER_REPLICATE))
     if confidence is not None:
         planes.append(np.asarray(confidence, np.float32))
     ys, xs = _positions(H, h), _positions(W, w)
@@ -95,7 +103,7 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
     def band(r0: int, r1: int) -> None:
         """Rows ``[r0, r1)`` of ``out`` (and ``conf``)."""
         o, c = _upsample_rows(planes, gh[r0:r1], ys[r0:r1], xs, sigma_space, sigma_range, radius, first_order,
-                              confidence is not None)
+                              confidence is not None, bounds)
         out[r0:r1] = o
         if conf is not None:
             conf[r0:r1] = c
@@ -114,9 +122,11 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
 
 def _upsample_rows(planes: list[np.ndarray], gh: np.ndarray, ys: np.ndarray, xs: np.ndarray, sigma_space: float,
                    sigma_range: float, radius: int, first_order: bool, with_confidence: bool,
-                   ) -> tuple[np.ndarray, np.ndarray | None]:
+                   bounds: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """:func:`joint_bilateral_upsample` of the high-res rows at low-res positions ``ys`` (guide
-    rows ``gh``); ``planes``: low-res guide, validity, inverse depth, [slopes x, y], [confidence]."""
+    rows ``gh``); ``planes``: low-res guide, validity, inverse depth, [slopes x, y], [confidence];
+    ``bounds``: low-res ``(min, max)`` of the valid inverse depth around each pixel, which the
+    result is clipped to (at the nearest low-res pixel)."""
     h, w = planes[0].shape
     y0, x0 = np.floor(ys).astype(np.int64), np.floor(xs).astype(np.int64)
     shape = gh.shape
@@ -153,6 +163,8 @@ def _upsample_rows(planes: list[np.ndarray], gh: np.ndarray, ys: np.ndarray, xs:
     den[planes[1][nearest] == 0] = 0.0  # a hole stays a hole
     with np.errstate(invalid="ignore", divide="ignore"):
         inv_hi = np.where(den > 1e-12, num / den, 0.0)
+        if bounds is not None:
+            inv_hi = np.where(den > 1e-12, np.clip(inv_hi, bounds[0][nearest], bounds[1][nearest]), 0.0)
         out = np.where(inv_hi > 0, 1.0 / inv_hi, 0.0).astype(np.float32)
         conf = None if cnum is None else np.where(den > 1e-12, cnum / den, 0.0).astype(np.float32)
     return out, conf
