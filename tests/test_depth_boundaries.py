@@ -77,7 +77,7 @@ def test_upsampling_keeps_a_textured_plane_flat():
     lo = 1.0 / plane((xs + 0.5) * W / w - 0.5, (ys + 0.5) * H / h - 0.5)
     Y, X = np.mgrid[0:H, 0:W].astype(np.float32)
     truth = 1.0 / plane(X, Y)
-    inner = (slice(16, -16), slice(16, -16))  # the border pixels have one-sided slopes
+    inner = (slice(2, -2), slice(2, -2))  # outside the outermost low-res centres the depth is held, not extrapolated
     err = lambda d: float(np.abs(d[inner] / truth[inner] - 1).max())  # noqa: E731
     assert err(joint_bilateral_upsample(lo, image)[0]) < 1e-5
     assert err(joint_bilateral_upsample(lo, image, first_order=False)[0]) > 1e-3

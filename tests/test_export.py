@@ -181,3 +181,16 @@ def test_fusion_depth_limit_is_the_one_consistency_announces(run):
     p98 = rec["summary"]["depth_p98_m"]
     assert csum["beyond_max_share"] > 0.02 and p98 > csum["max_depth"]
     assert fsum["params"]["depth_max"] == pytest.approx(csum["max_depth"])
+
+
+def test_fusion_takes_an_explicit_consistency_limit(tiny_seq, tmp_path):
+    """``consistency.max_depth`` set, ``fusion.depth_max`` not: the fusion fuses up to the limit
+    the consistency stage checked and announced (it derived its own, 11.4 m here, and silently
+    dropped a third of the checked depth under a 60 m limit)."""
+    out = tmp_path / "run"
+    cfg = load_config(None, ["poses.backend=gt", "ttt.enabled=false", "depth.backend=sgbm", "consistency.max_depth=60",
+                             "export.depth=false"])
+    run_pipeline(tiny_seq, out, cfg, until="fusion")
+    csum = json.loads((out / "consistency" / "summary.json").read_text())
+    fsum = json.loads((out / "fusion" / "summary.json").read_text())
+    assert csum["max_depth"] == 60.0 and fsum["params"]["depth_max"] == pytest.approx(60.0)

@@ -7,7 +7,8 @@ by how alike the source pixel's intensity is to the low-res pixel's (Gaussian,
 ``sigma_range`` in [0, 1] intensity), so a depth edge follows the image edge beside it
 instead of being smeared across it. A low-res pixel predicts its inverse depth plus its
 slope times the offset; the slopes are the smaller of the forward and backward differences
-(minmod, 0 where they differ in sign or a neighbour has no depth), so a plane is reproduced
+(minmod, 0 where they differ in sign; the one difference there is at the border or beside a
+pixel without depth), so a plane is reproduced
 exactly whatever the image texture, while a step gives slope 0 on its sides; the result is
 clipped to the range of the inverse depths around it, as the slopes extrapolate several
 pixels and are exact only on a plane. With the
@@ -45,21 +46,27 @@ def _positions(n_hi: int, n_lo: int) -> np.ndarray:
 
 def limited_slopes(inv: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Minmod slopes ``(d/dx, d/dy)`` of ``inv`` ``(h, w)`` per pixel: the smaller of the forward
-    and backward differences when both have the same sign, else 0; a difference to a pixel
-    without depth (``ok`` 0) counts as 0, and so does one beyond the border."""
+    and backward differences when both have the same sign, else 0; where only one of the two
+    exists (the image border, a neighbour without depth, ``ok`` 0) that one difference."""
 
-    def minmod(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return np.where(a * b > 0, np.sign(a) * np.minimum(np.abs(a), np.abs(b)), 0.0).astype(np.float32)
+    def axis_slope(fwd: np.ndarray, has_fwd: np.ndarray, bwd: np.ndarray, has_bwd: np.ndarray) -> np.ndarray:
+        both = np.where(fwd * bwd > 0, np.sign(fwd) * np.minimum(np.abs(fwd), np.abs(bwd)), 0.0)
+        return np.where(has_fwd & has_bwd, both, np.where(has_fwd, fwd, np.where(has_bwd, bwd, 0.0))).astype(np.float32)
 
-    fwd_x = np.zeros_like(inv)
-    fwd_x[:, :-1] = (inv[:, 1:] - inv[:, :-1]) * ok[:, 1:] * ok[:, :-1]
-    fwd_y = np.zeros_like(inv)
-    fwd_y[:-1] = (inv[1:] - inv[:-1]) * ok[1:] * ok[:-1]
-    bwd_x = np.zeros_like(inv)
-    bwd_x[:, 1:] = fwd_x[:, :-1]
-    bwd_y = np.zeros_like(inv)
-    bwd_y[1:] = fwd_y[:-1]
-    return minmod(fwd_x, bwd_x), minmod(fwd_y, bwd_y)
+    valid = ok > 0
+    out = []
+    for axis in (1, 0):
+        diff = np.diff(inv, axis=axis)
+        pair = np.logical_and(np.take(valid, range(1, inv.shape[axis]), axis=axis),
+                              np.take(valid, range(0, inv.shape[axis] - 1), axis=axis))
+        pad_after = [(0, 0), (0, 0)]
+        pad_after[axis] = (0, 1)
+        pad_before = [(0, 0), (0, 0)]
+        pad_before[axis] = (1, 0)
+        fwd, has_fwd = np.pad(diff, pad_after), np.pad(pair, pad_after)
+        bwd, has_bwd = np.pad(diff, pad_before), np.pad(pair, pad_before)
+        out.append(axis_slope(fwd, has_fwd & valid, bwd, has_bwd & valid))
+    return out[0], out[1]
 
 
 def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: float = 2.0,

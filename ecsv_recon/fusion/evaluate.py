@@ -132,13 +132,12 @@ def observed_gt_points(depths, poses: np.ndarray, K: np.ndarray, depth_max: floa
 
     kept: list[np.ndarray] = []
     seen = np.zeros(0, np.int64)  # sorted keys of the cells that have their point
+    K_sub = np.asarray(K, np.float64).copy()
+    K_sub[:2] /= stride  # pixel (stride j, stride i) of the full grid is pixel (j, i) of the sampled one
     for d, T in zip(depths, poses):
-        d = np.asarray(d, np.float64)
+        d = np.asarray(d, np.float64)[::stride, ::stride]
         ok = np.isfinite(d) & (d > 0) & (d <= depth_max)
-        sub = np.zeros_like(ok)
-        sub[::stride, ::stride] = True
-        ok &= sub
-        p = backproject(np.where(ok, d, 0), K)[ok] @ T[:3, :3].T + T[:3, 3]
+        p = backproject(np.where(ok, d, 0), K_sub)[ok] @ T[:3, :3].T + T[:3, 3]
         if not len(p):
             continue
         keys = _cell_keys(np.floor(p / voxel).astype(np.int64))

@@ -95,8 +95,10 @@ def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: 
     rec = run.read_record("consistency")
     summary = rec.summary if rec is not None else {}
     scene, p98 = summary.get("scene_depth_m"), summary.get("depth_p98_m")  # the floor and cap of the depth limit
+    # an explicit consistency.max_depth is the limit of what was checked, and so of what is fused
+    depth_max = f.depth_max if f.depth_max is not None else cfg.consistency.max_depth
     params = default_fusion_params(
-        seq.rig.focal, seq.rig.baseline, p98, f.voxel_size, f.trunc_voxels, f.depth_min, f.depth_max,
+        seq.rig.focal, seq.rig.baseline, p98, f.voxel_size, f.trunc_voxels, f.depth_min, depth_max,
         f.max_rel_error, p50, weight_threshold=f.weight_threshold, min_component_share=f.min_component_share,
         min_component_triangles=f.min_component_triangles, block_count=f.block_count,
         block_resolution=f.block_resolution, device=device or f.device, scene_depth_m=scene,

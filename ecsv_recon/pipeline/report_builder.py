@@ -314,9 +314,10 @@ def observed_gt_surface(run: RunDir, ids: list[int], depth_max: float, voxel: fl
     """The GT surface the fused frames ``ids`` saw: world points ``(M, 3)`` (GT frame, one per
     ``voxel`` cell) of their GT depth within ``depth_max``, and the median of that depth (m).
 
-    The GT depth is read at the source resolution with the source's (rectified) left camera:
-    the processing size's nearest-resized GT misses far cells at a 2-pixel stride and puts
-    points off the surface beside every edge.
+    The GT depth is read at the source resolution with the source's (rectified) left camera
+    (one sample per processing pixel, at least every 2nd source pixel): the processing size's
+    nearest-resized GT, taken every 2nd pixel, missed far cells and put points off the surface
+    beside every edge.
     """
     from ..fusion.evaluate import observed_gt_points
 
@@ -331,7 +332,10 @@ def observed_gt_surface(run: RunDir, ids: list[int], depth_max: float, voxel: fl
             in_range.append(vals[:: max(1, vals.size // 4096)])
             yield d
 
-    pts = observed_gt_points(gt_depths(), src.gt_poses[ids], src.rig.K_left, depth_max, voxel)
+    # a sample per processing pixel, at least every 2nd source pixel: a 1080p plate is not read
+    # at 2 M points per frame (np.unique over them costs ~1 s a frame)
+    stride = max(2, round(src.rig.width / ingest_info(run).size[0]))
+    pts = observed_gt_points(gt_depths(), src.gt_poses[ids], src.rig.K_left, depth_max, voxel, stride)
     d_in = np.concatenate(in_range) if in_range else np.zeros(0)
     return pts, float(np.median(d_in)) if d_in.size else 0.0
 
