@@ -64,9 +64,11 @@ def normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def normal_errors_deg(pred: np.ndarray, gt: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Angles (deg) between the normals of ``pred`` and ``gt`` depth, more than 4 px from a GT edge."""
+    """Angles (deg) between the normals of ``pred`` and ``gt`` depth, more than 4 px from a GT edge
+    and where both have depth at the pixel and its four neighbours."""
     away = cv2.distanceTransform((~depth_boundaries(gt)).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1] > 4
-    ok = away & (pred[1:-1, 1:-1] > 0) & (gt[1:-1, 1:-1] > 0)
+    both = cv2.erode(((pred > 0) & (gt > 0)).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0  # the differences' pixels too
+    ok = away & both[1:-1, 1:-1]
     cos = np.clip((normals(pred, K) * normals(gt, K)).sum(-1), -1.0, 1.0)
     return np.degrees(np.arccos(cos[ok]))
 

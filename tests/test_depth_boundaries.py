@@ -99,3 +99,13 @@ def test_upsampling_stays_within_the_depth_around_it():
     lo = (2.0 + rng.random((45, 60))).astype(np.float32)
     up, _ = joint_bilateral_upsample(lo, (rng.random((180, 240)) * 255).astype(np.uint8))
     assert up.min() >= 2.0 - 1e-5 and up.max() <= 3.0 + 1e-5
+
+
+def test_upsampling_reads_a_16_bit_guide_at_its_own_scale():
+    """A 16-bit plate guides as its 8-bit version does (it was read as 257x the contrast)."""
+    rng = np.random.default_rng(2)
+    lo = (2.0 + rng.random((30, 40))).astype(np.float32)
+    image8 = (rng.random((120, 160, 3)) * 255).astype(np.uint8)
+    up8, _ = joint_bilateral_upsample(lo, image8)
+    up16, _ = joint_bilateral_upsample(lo, image8.astype(np.uint16) * 257)
+    assert np.abs(up16 / up8 - 1).max() < 0.02

@@ -39,6 +39,14 @@ one-pixel highlight or wire, averaged away at the low resolution) takes their sp
 weighted depth instead of none."""
 
 
+def _unit_gray(guide: np.ndarray) -> np.ndarray:
+    """Grey ``(H, W)`` float32 in [0, 1] of an 8- or 16-bit (or [0, 1] float) grey / RGB image."""
+    img = guide if guide.dtype in (np.uint8, np.uint16) else guide.astype(np.float32)
+    grey = to_gray(img)  # the same luma weights for every depth
+    scale = float(np.iinfo(guide.dtype).max) if np.issubdtype(guide.dtype, np.integer) else 1.0
+    return (np.asarray(grey, np.float32) / np.float32(scale)).astype(np.float32)
+
+
 def _positions(n_hi: int, n_lo: int) -> np.ndarray:
     """Low-res coordinate of each of ``n_hi`` high-res pixel centres (pixel-centre convention)."""
     return (np.arange(n_hi, dtype=np.float32) + 0.5) * (n_lo / n_hi) - 0.5
@@ -73,7 +81,8 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
                              sigma_range: float = 0.04, radius: int = 4,
                              confidence: np.ndarray | None = None, first_order: bool = True,
                              threads: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Depth ``(h, w)`` (metres, 0 = none) onto the grid of ``guide`` ``(H, W)`` / ``(H, W, 3)`` uint8.
+    """Depth ``(h, w)`` (metres, 0 = none) onto the grid of ``guide`` ``(H, W)`` / ``(H, W, 3)`` (uint8,
+    uint16, or float in [0, 1]).
 
     Args:
         sigma_space: spatial Gaussian in low-res pixels; ``radius``: neighbours taken on each
@@ -87,7 +96,7 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
         ``(depth (H, W) float32, confidence (H, W) float32 or None)``.
     """
     h, w = depth.shape
-    gh = to_gray(guide).astype(np.float32) / 255.0
+    gh = _unit_gray(guide)
     H, W = gh.shape
     g_lo = cv2.resize(gh, (w, h), interpolation=cv2.INTER_AREA)
     inv = np.where(np.isfinite(depth) & (depth > 0), 1.0 / np.maximum(depth, 1e-12), 0.0).astype(np.float32)
