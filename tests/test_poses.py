@@ -78,9 +78,11 @@ def test_orbslam3_direction_is_camera_to_world(orb_result):
     and relative rotations agree with the GT's."""
     seq, res = orb_result
     gt = invert_pose(seq.gt_poses[0]) @ seq.gt_poses
-    # unaligned: camera centre of the last frame is ~17.4 m ahead, as in the GT
+    # unaligned: camera centre of the last frame is ~17.4 m ahead, as in the GT. Unaligned, a
+    # small heading error at the start moves the end sideways (CI once saw 0.56 m of lateral
+    # drift from ORB-SLAM3's thread timing), so the bound is 1 m; T_cw is off by > 10 m (below)
     assert res.T_wc[-1, 2, 3] == pytest.approx(gt[-1, 2, 3], abs=0.4)
-    assert np.linalg.norm(res.T_wc[-1, :3, 3] - gt[-1, :3, 3]) < 0.5
+    assert np.linalg.norm(res.T_wc[-1, :3, 3] - gt[-1, :3, 3]) < 1.0
     # T_cw would put the centre at -R^T t: check that interpretation is far off
     wrong = invert_pose(res.T_wc[-1])[:3, 3]
     assert np.linalg.norm(wrong - gt[-1, :3, 3]) > 10
