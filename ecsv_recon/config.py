@@ -140,7 +140,8 @@ class FusionConfig:
     depth_max: float | None = None
     """Depths beyond this are not integrated (None: where a 0.25 px disparity error is
     ``max_rel_error`` of depth, ``f*B*max_rel_error/0.25``, at least the depth of
-    ``scene_share`` of the pixels, capped by the 98th percentile of the consistent depths)."""
+    ``scene_share`` of the pixels, capped by the 98th percentile of all the final depth; an
+    explicit ``consistency.max_depth`` is taken as it is)."""
     max_rel_error: float = 0.05
     """Relative depth error accepted at depth_max for a 0.25 px disparity error (see depth_max)."""
     scene_share: float = 0.75

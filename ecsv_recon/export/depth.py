@@ -69,9 +69,14 @@ def read_depth_exr(path: str | Path) -> dict[str, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------- PNG / npy
+PNG_MAX_MM = 65535
+PNG_MAX_DEPTH_M = PNG_MAX_MM / 1000.0
+"""The farthest depth a 16-bit millimetre PNG holds (65.535 m); farther depth is written as this."""
+
+
 def write_depth_png(path: str | Path, depth: np.ndarray) -> None:
-    """uint16 PNG in millimetres (0 = none, clipped at 65535 mm)."""
-    mm = np.clip(np.round(_clean_depth(depth).astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+    """uint16 PNG in millimetres (0 = none, clipped at :data:`PNG_MAX_DEPTH_M`)."""
+    mm = np.clip(np.round(_clean_depth(depth).astype(np.float64) * 1000.0), 0, PNG_MAX_MM).astype(np.uint16)
     _imwrite(path, mm)
 
 

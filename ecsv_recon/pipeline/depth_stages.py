@@ -204,8 +204,6 @@ def _write_camera(path: Path, rig: StereoRig, kind: str) -> Path:
     return path
 
 
-PNG_MAX_DEPTH_M = 65.535
-"""The farthest depth a 16-bit millimetre PNG holds."""
 PNG_CLIPPED_WARN_SHARE = 0.1
 """A warning names the share of depth beyond :data:`PNG_MAX_DEPTH_M` above this."""
 
@@ -221,7 +219,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     confidence are upsampled with the source left image as guide
     (:func:`ecsv_recon.export.upsample.joint_bilateral_upsample`).
     """
-    from ..export.depth import PreviewVideoWriter, export_depth_frame, inverse_depth_range
+    from ..export.depth import PNG_MAX_DEPTH_M, PreviewVideoWriter, export_depth_frame, inverse_depth_range
     from ..export.upsample import joint_bilateral_upsample
     from ..ttt.data import FrameReader
     from ..ttt.flow import precompute_flows
