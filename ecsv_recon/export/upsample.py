@@ -56,25 +56,19 @@ def limited_slopes(inv: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndar
     """Minmod slopes ``(d/dx, d/dy)`` of ``inv`` ``(h, w)`` per pixel: the smaller of the forward
     and backward differences when both have the same sign, else 0; where only one of the two
     exists (the image border, a neighbour without depth, ``ok`` 0) that one difference."""
-
-    def axis_slope(fwd: np.ndarray, has_fwd: np.ndarray, bwd: np.ndarray, has_bwd: np.ndarray) -> np.ndarray:
-        both = np.where(fwd * bwd > 0, np.sign(fwd) * np.minimum(np.abs(fwd), np.abs(bwd)), 0.0)
-        return np.where(has_fwd & has_bwd, both, np.where(has_fwd, fwd, np.where(has_bwd, bwd, 0.0))).astype(np.float32)
-
     valid = ok > 0
-    out = []
-    for axis in (1, 0):
-        diff = np.diff(inv, axis=axis)
-        pair = np.logical_and(np.take(valid, range(1, inv.shape[axis]), axis=axis),
-                              np.take(valid, range(0, inv.shape[axis] - 1), axis=axis))
-        pad_after = [(0, 0), (0, 0)]
-        pad_after[axis] = (0, 1)
-        pad_before = [(0, 0), (0, 0)]
-        pad_before[axis] = (1, 0)
-        fwd, has_fwd = np.pad(diff, pad_after), np.pad(pair, pad_after)
-        bwd, has_bwd = np.pad(diff, pad_before), np.pad(pair, pad_before)
-        out.append(axis_slope(fwd, has_fwd & valid, bwd, has_bwd & valid))
-    return out[0], out[1]
+    return _row_slopes(inv, valid), _row_slopes(inv.T, valid.T).T
+
+
+def _row_slopes(inv: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """:func:`limited_slopes` along the rows (``d/dx``)."""
+    fwd, has_fwd = np.zeros_like(inv), np.zeros_like(valid)
+    fwd[:, :-1] = inv[:, 1:] - inv[:, :-1]
+    has_fwd[:, :-1] = valid[:, 1:] & valid[:, :-1]  # both ends have depth
+    bwd, has_bwd = np.zeros_like(inv), np.zeros_like(valid)
+    bwd[:, 1:], has_bwd[:, 1:] = fwd[:, :-1], has_fwd[:, :-1]
+    both = np.where(fwd * bwd > 0, np.sign(fwd) * np.minimum(np.abs(fwd), np.abs(bwd)), 0.0)
+    return np.where(has_fwd & has_bwd, both, np.where(has_fwd, fwd, np.where(has_bwd, bwd, 0.0))).astype(np.float32)
 
 
 def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: float = 2.0,
