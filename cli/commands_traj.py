@@ -41,20 +41,20 @@ def _read_input(path: Path, fmt: str | None, times: Path | None, flag: str,
     return Trajectory(t, traj.T_wc, True, traj.name, traj.source)
 
 
+OPTION_OF = {"rpe_delta_frames": "--delta", "max_time_diff": "--max-diff", "rpe_delta_m": "--delta-m",
+             "time_offset": "--time-offset"}
+"""The option of each numeric parameter of :func:`ecsv_recon.traj.evaluate.evaluate`."""
+
+
 def _check_options(max_diff: float, time_offset: float, delta: int, delta_m: float | None) -> None:
-    """One-line :class:`UserError` for a numeric option out of its range."""
-    import math
-
+    """The library's range checks, before any file is read, worded with our option names."""
     from ecsv_recon.errors import UserError
+    from ecsv_recon.traj.evaluate import ParameterError, check_parameters
 
-    if not (math.isfinite(max_diff) and max_diff > 0):
-        raise UserError(f"--max-diff must be a positive number of seconds, not {max_diff:g}")
-    if not math.isfinite(time_offset):
-        raise UserError(f"--time-offset must be a finite number of seconds, not {time_offset:g}")
-    if delta < 1:
-        raise UserError(f"--delta must be at least 1 frame, not {delta}")
-    if delta_m is not None and not (math.isfinite(delta_m) and delta_m > 0):
-        raise UserError(f"--delta-m must be a positive number of metres, not {delta_m:g}")
+    try:
+        check_parameters(delta, max_diff, delta_m, time_offset)
+    except ParameterError as exc:
+        raise UserError(f"{OPTION_OF[exc.param]} must be {exc.requirement}, not {exc.value:g}") from None
 
 
 @app.command("eval-traj")

@@ -386,22 +386,38 @@ def _rotation_error_about_a_line(T_gt: np.ndarray, T_al: np.ndarray, notes: list
     return _angles_deg(np.einsum("nji,njk->nik", turned(theta), T_gt[:, :3, :3]))
 
 
+class ParameterError(UserError):
+    """A numeric parameter of :func:`evaluate` out of its range; ``param`` names it, for a
+    caller (the CLI) that names its own option instead."""
+
+    def __init__(self, param: str, requirement: str, value: float) -> None:
+        self.param, self.requirement, self.value = param, requirement, value
+        super().__init__(f"{param} must be {requirement}, not {value:g}")
+
+
+def check_parameters(rpe_delta_frames: int = 1, max_time_diff: float = 0.01, rpe_delta_m: float | None = None,
+                     time_offset: float = 0.0) -> None:
+    """Raise :class:`ParameterError` for an RPE delta below 1 frame, a ``max_time_diff`` or
+    ``rpe_delta_m`` that is not a positive number, or a non-finite ``time_offset``."""
+    positive = lambda v: bool(np.isfinite(v) and v > 0)  # noqa: E731
+    for param, ok, requirement, value in (
+        ("rpe_delta_frames", rpe_delta_frames >= 1, "at least 1 frame", rpe_delta_frames),
+        ("max_time_diff", positive(max_time_diff), "a positive number of seconds", max_time_diff),
+        ("rpe_delta_m", rpe_delta_m is None or positive(rpe_delta_m), "a positive number of metres", rpe_delta_m),
+        ("time_offset", bool(np.isfinite(time_offset)), "a finite number of seconds", time_offset),
+    ):
+        if not ok:
+            raise ParameterError(param, requirement, value)
+
+
 def _check_modes(align: str, associate: str, rpe_delta_frames: int, max_time_diff: float = 0.01,
                  rpe_delta_m: float | None = None, time_offset: float = 0.0) -> None:
-    """Reject an unknown ``align`` / ``associate`` mode, an RPE delta below 1 frame, a
-    ``max_time_diff`` or ``rpe_delta_m`` that is not a positive number, a non-finite offset."""
+    """Reject an unknown ``align`` / ``associate`` mode and what :func:`check_parameters` rejects."""
     if align not in ALIGN_MODES:
         raise UserError(f"unknown alignment '{align}' (choose from {', '.join(ALIGN_MODES)})")
     if associate not in ASSOCIATE_MODES:
         raise UserError(f"unknown association '{associate}' (choose from {', '.join(ASSOCIATE_MODES)})")
-    if rpe_delta_frames < 1:
-        raise UserError("the RPE delta must be at least 1 frame")
-    for name, v in (("max_time_diff", max_time_diff), ("rpe_delta_m", rpe_delta_m)):
-        if v is not None and not (np.isfinite(v) and v > 0):
-            raise UserError(f"{name} must be a positive number of {'seconds' if name[0] == 'm' else 'metres'}, "
-                            f"not {v}")
-    if not np.isfinite(time_offset):
-        raise UserError(f"time_offset must be a finite number of seconds, not {time_offset}")
+    check_parameters(rpe_delta_frames, max_time_diff, rpe_delta_m, time_offset)
 
 
 def _matched_poses(est: Trajectory, gt: Trajectory, mode: str, max_time_diff: float,
