@@ -153,6 +153,29 @@ def test_tiny_images_are_rejected(tmp_path):
         estimate_poses(seq)
 
 
+def test_portrait_clip_is_tracked(tmp_path):
+    """9:16 portrait frames: ORB-SLAM3 crashed on them with the default 8 pyramid levels."""
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    preset = get_preset("room", frames=6, width=360, height=640, supersample=1)
+    seq = open_sequence(render_sequence(tmp_path / "portrait", preset, seed=1))
+    res = estimate_poses(seq, "orbslam3")
+    assert res.n_valid == 6, "".join(s[0] for s in res.states)
+    step = np.linalg.norm(np.diff(res.T_wc[:, :3, 3], axis=0), axis=1)
+    gt_step = np.linalg.norm(np.diff(seq.gt_poses[:, :3, 3], axis=0), axis=1)
+    assert np.allclose(step, gt_step, atol=0.01)  # metric, as the GT
+
+
+def test_narrow_frames_are_a_clear_error(tmp_path):
+    from ecsv_recon.rig import StereoRig
+
+    rig = StereoRig.rectified_pair(300, 300, 149.5, 319.5, 0.1, 300, 640)
+    img = np.full((640, 300), 128, np.uint8)
+    seq = open_sequence(_write_seq(tmp_path / "narrow", rig, [(img, img)] * 3))
+    with pytest.raises(InputError, match="too narrow.*--poses colmap-rig"):
+        estimate_poses(seq)
+
+
 def test_crash_while_starting_is_a_clean_error(monkeypatch, street30):
     """A settings file missing a key makes ORB-SLAM3 abort: we get a RuntimeError with its log."""
     import ecsv_recon.poses.orbslam3 as orb
@@ -192,6 +215,11 @@ def test_pyramid_levels_follow_image_size():
     assert pyramid_levels(1226, 370) == 8
     assert pyramid_levels(208, 64) == 2
     assert pyramid_levels(40, 40) == 0
+    # portrait frames: ORB-SLAM3 crashed (signal 11) on 360x640 with 7 or 8 levels, ran with 6;
+    # 380x640 ran with 8; 300x640 crashed with any number
+    assert pyramid_levels(360, 640) == 6
+    assert pyramid_levels(380, 640) == 8
+    assert pyramid_levels(300, 640) == 0
     rig = StereoRig.rectified_pair(700, 700, 600, 180, 0.54, 1226, 370)
     text = settings_yaml(rig, 10.0)
     assert "Camera.bf: 378.000000000" in text

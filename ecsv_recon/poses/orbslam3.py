@@ -19,7 +19,6 @@ frame starts a new segment.
 
 from __future__ import annotations
 
-import math
 import sys
 import tempfile
 import time
@@ -48,17 +47,25 @@ NEW_MAP_STATES = {"LOST", "NOT_INITIALIZED", "SYSTEM_NOT_READY", "NO_IMAGES_YET"
 
 
 MIN_LEVEL_SIZE = 48  # px: ORB-SLAM3's extractor needs room for its 19 px border per level
+ORB_BORDER = 16  # px: the extractor's keypoint area is the level less 16 px on every side
 
 
 def pyramid_levels(width: int, height: int, scale: float = 1.2, max_levels: int = 8) -> int:
-    """ORB pyramid levels whose smallest image keeps >= MIN_LEVEL_SIZE px on its short side.
+    """ORB pyramid levels ORB-SLAM3 can extract features on, at most ``max_levels``.
 
-    ORB-SLAM3 aborts (``std::length_error``) when a level is smaller than its border.
+    Each level (``round(size / scale**l)``) must keep >= MIN_LEVEL_SIZE px on its short side
+    (smaller, ORB-SLAM3 aborts with ``std::length_error``), and its keypoint area, the level
+    less :data:`ORB_BORDER` px on every side, must be at least half as wide as it is tall:
+    the extractor's quadtree starts with ``round(width / height)`` nodes of that area and
+    crashes (signal 11) on none, so tall portrait frames (9:16) get fewer levels.
     """
-    short = min(width, height)
-    if short < MIN_LEVEL_SIZE:
-        return 0
-    return int(min(max_levels, 1 + math.floor(math.log(short / MIN_LEVEL_SIZE) / math.log(scale))))
+    levels = 0
+    for level in range(max_levels):
+        w, h = round(width / scale**level), round(height / scale**level)
+        if min(w, h) < MIN_LEVEL_SIZE or round((w - 2 * ORB_BORDER) / (h - 2 * ORB_BORDER)) < 1:
+            break
+        levels += 1
+    return levels
 
 
 def settings_yaml(rig: StereoRig, fps: float, n_features: int = 1200, th_depth: float = 40.0,
@@ -116,8 +123,12 @@ def _check_input(seq: StereoSequence) -> None:
     if not rig.row_aligned:
         raise InputError("orbslam3 expects a rectified rig whose right camera is a pure x shift", seq.root)
     if pyramid_levels(rig.width, rig.height) < 1:
-        raise InputError(f"images of {rig.width}x{rig.height} px are too small for ORB-SLAM3 "
-                         f"(needs at least {MIN_LEVEL_SIZE} px on the short side)", seq.root)
+        why = (f"too small for ORB-SLAM3 (needs at least {MIN_LEVEL_SIZE} px on the short side)"
+               if min(rig.width, rig.height) < MIN_LEVEL_SIZE else
+               f"too narrow for ORB-SLAM3's feature extractor (width - {2 * ORB_BORDER} px must be at least half "
+               f"of height - {2 * ORB_BORDER} px)")
+        raise InputError(f"images of {rig.width}x{rig.height} px are {why}; another pose source: --poses colmap-rig",
+                         seq.root)
 
 
 @contextmanager
