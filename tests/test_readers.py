@@ -66,6 +66,23 @@ def test_generic_layout_synthetic(tiny_seq):
     assert seq.frame(3).left.shape == (120, 160, 3)
 
 
+def test_unpadded_frame_numbers_are_read_in_numeric_order(tiny_seq, tmp_path):
+    """``2.png`` before ``10.png``: sorted as text the frames (and GT rows) would be shuffled."""
+    clip = tmp_path / "unpadded"
+    for side in ("left", "right", "depth"):
+        (clip / side).mkdir(parents=True)
+    shutil.copy(tiny_seq / "rig.yaml", clip / "rig.yaml")
+    for i in range(12):
+        for side in ("left", "right"):
+            cv2.imwrite(str(clip / side / f"{i}.png"), np.full((120, 160), 10 * i, np.uint8))
+        np.save(clip / "depth" / f"{i}.npy", np.full((120, 160), i + 1.0, np.float32))
+    seq = open_sequence(clip)
+    assert [p.name for p in seq.source.left_paths[:3]] == ["0.png", "1.png", "2.png"]
+    for i in range(12):
+        assert seq.frame(i).left.mean() == 10 * i
+        assert seq.gt_depth(i)[0, 0] == i + 1
+
+
 def _unrectified_rig(width: int, height: int) -> StereoRig:
     fx = 180.0
     K0 = np.array([[fx, 0, width / 2 - 0.5], [0, fx, height / 2 - 0.5], [0, 0, 1]])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,11 +19,19 @@ DEFAULT_FPS = 10.0
 MAX_CALIB_VALUE = 1e9
 
 
+def frame_order(path: Path) -> tuple[list[str | int], str]:
+    """Sort key of a frame file: its name with every run of digits compared as a number, so
+    ``2.png`` comes before ``10.png`` as ``000002.png`` before ``000010.png``."""
+    parts = re.split(r"(\d+)", path.name)
+    return [int(t) if i % 2 else t for i, t in enumerate(parts)], path.name
+
+
 def list_images(folder: Path) -> list[Path]:
-    """Sorted image files of ``folder`` (dot-files skipped); any other file is an error."""
+    """The image files of ``folder`` in frame order (:func:`frame_order`; dot-files skipped);
+    any other file is an error."""
     if not folder.is_dir():
         raise InputError("image folder not found", folder)
-    files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    files = sorted((p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")), key=frame_order)
     images = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES]
     others = [p for p in files if p.suffix.lower() not in IMAGE_SUFFIXES]
     if others:
