@@ -208,6 +208,33 @@ def test_crash_while_tracking_is_retried_then_reported(monkeypatch, short_street
     assert "signal 6" in str(info.value)
 
 
+def test_relative_work_folder_keeps_the_log(monkeypatch, short_street, tmp_path):
+    """A relative ``work_dir`` (``poses -o run --keep-work``) failed while loading the settings:
+    the child runs in another folder."""
+    import ecsv_recon.poses.orbslam3 as orb
+
+    seq = open_sequence(short_street)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(orb, "pyramid_levels", lambda *a, **k: 8)  # a crash while tracking, as above
+    with pytest.raises(orb.OrbSlam3Crash) as info:
+        estimate_poses(seq, work_dir=Path("rel") / "work")
+    assert info.value.phase == "tracking"
+    assert (tmp_path / "rel" / "work" / "orbslam3.log").stat().st_size > 0
+
+
+def test_pipeline_crash_message_names_the_kept_log(monkeypatch, short_street, tmp_path):
+    import ecsv_recon.poses.orbslam3 as orb
+    from ecsv_recon.config import load_config
+    from ecsv_recon.pipeline import run_pipeline
+
+    monkeypatch.setattr(orb, "pyramid_levels", lambda *a, **k: 8)
+    with pytest.raises(InputError, match="another pose source") as info:
+        run_pipeline(short_street, tmp_path / "run", load_config(None, ["ttt.enabled=false"]))
+    log = tmp_path / "run" / "poses" / "orbslam3" / "orbslam3.log"
+    assert str(log) in str(info.value) and "work_dir" not in str(info.value)
+    assert log.stat().st_size > 0
+
+
 def test_pyramid_levels_follow_image_size():
     from ecsv_recon.poses.orbslam3 import pyramid_levels, settings_yaml
     from ecsv_recon.rig import StereoRig

@@ -162,8 +162,11 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
     from ..poses.orbslam3 import OrbSlam3Crash
 
     pseq = source_sequence(run) if cfg.source_resolution else seq
+    options = dict(cfg.options)
+    if cfg.backend == "orbslam3":  # its settings and log stay in the run, for a crash's message
+        options.setdefault("work_dir", run.path("poses", "orbslam3"))
     try:
-        return estimate_poses(pseq, backend=cfg.backend, progress=progress, **dict(cfg.options))
+        return estimate_poses(pseq, backend=cfg.backend, progress=progress, **options)
     except OrbSlam3Crash as exc:  # a crash of the child on this clip's frames: the user can pick another source
         fix = "--poses gt (the clip has ground-truth poses)" if info.gt_poses else "--poses colmap-rig"
         raise InputError(f"{str(exc).splitlines()[0].rstrip(':')}; this clip needs another pose source: {fix}",

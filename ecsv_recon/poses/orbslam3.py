@@ -135,7 +135,7 @@ def _check_input(seq: StereoSequence) -> None:
 def _work_folder(work_dir: Path | None) -> Iterator[tuple[Path, bool]]:
     """``(folder, temporary)``: ``work_dir`` (created) or a temporary folder removed on exit."""
     if work_dir is not None:
-        work_dir = Path(work_dir)
+        work_dir = Path(work_dir).resolve()  # the child runs in another folder
         work_dir.mkdir(parents=True, exist_ok=True)
         yield work_dir, False
         return
