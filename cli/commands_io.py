@@ -65,6 +65,7 @@ def synth(
     """Render a synthetic stereo sequence with exact GT depth, poses and mesh."""
     from ecsv_recon.errors import UserError
     from ecsv_recon.synth import PRESETS, get_preset, render_sequence
+    from ecsv_recon.ttt.flow import parse_size
 
     if preset not in PRESETS:
         raise UserError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
@@ -72,13 +73,11 @@ def synth(
         raise UserError("--frames must be at least 1")
     if path is not None and path not in ("drive", "orbit", "static", "rotate"):
         raise UserError(f"unknown --path '{path}' (choose from drive, orbit, static, rotate)")
-    width = height = None
+    width, height = parse_size(size) if size is not None else (None, None)
     try:
-        if size is not None:
-            width, height = (int(x) for x in size.lower().split("x"))
         black = tuple(int(x) for x in blackout.split(":")) if blackout else None
     except ValueError:
-        raise UserError("--size must be WxH and --blackout A:B, with integers") from None
+        raise UserError("--blackout must be A:B, with integers") from None
     chosen = get_preset(preset, frames=frames, width=width, height=height, path=path, blackout=black)
     render_sequence(out, chosen, seed)
     typer.echo(f"wrote {out}")

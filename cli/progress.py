@@ -24,9 +24,13 @@ class RichProgress:
         return self
 
     def __exit__(self, exc_type, *exc) -> None:
+        from ecsv_recon.errors import UserError
+
         if exc_type is None:
             self.end()
-        self.bars.stop()  # interrupted or failed: the bar stays where it stopped
+        elif issubclass(exc_type, UserError) and self.task is not None:
+            self.bars.remove_task(self.task)  # the error's one line says what stopped it
+        self.bars.stop()  # interrupted or crashed: the bar stays where it stopped
 
     def begin_stage(self, name: str) -> None:
         interrupt.note_start(name, None)  # until the stage's own bar starts

@@ -160,6 +160,9 @@ class StereoRig:
         for key in ("image_size", "left", "right", "T_right_left"):
             if key not in data:
                 raise InputError(f"missing key '{key}'", source)
+        for side in ("left", "right"):
+            if isinstance(data[side], dict) and "K" not in data[side]:
+                raise InputError(f"missing key '{side}.K' (the camera matrix)", source)
         rectified = data.get("rectified", True)
         if not isinstance(rectified, bool):
             raise InputError(f"'rectified' must be true or false, not {rectified!r}", source)

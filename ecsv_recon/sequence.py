@@ -122,7 +122,16 @@ class StereoSequence:
         """Ground-truth left z-depth ``(H, W)`` float32 in metres (0 = none), or None."""
         if self.gt_depth_paths is None:
             return None
-        depth = np.load(self.gt_depth_paths[index]).astype(np.float32)
+        path = self.gt_depth_paths[index]
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError):
+            raise InputError("not a readable .npy depth map (corrupt, truncated or not a numpy file)", path) from None
+        size = (self.rig.height, self.rig.width)
+        if depth.shape != size or not np.issubdtype(depth.dtype, np.number):
+            raise InputError(f"ground-truth depth is {depth.dtype} {depth.shape}, the frames need numbers of "
+                             f"{size[0]}x{size[1]} (rows x columns)", path)
+        depth = depth.astype(np.float32)
         return self.depth_transform(depth) if self.depth_transform is not None else depth
 
     @property

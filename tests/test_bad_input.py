@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 from ecsv_recon_cli.main import main
 
@@ -187,11 +188,33 @@ def test_bad_gt_poses(plain_copy, capsys):
     _expect_error(["info", str(plain_copy)], "line 3: not a rigid pose", capsys)
 
 
+@pytest.mark.parametrize("bad, needle", [
+    (lambda p: np.save(p, np.ones((60, 80), np.float32)), "float32 (60, 80), the frames need numbers of 120x160"),
+    (lambda p: p.write_bytes(b"not a numpy file"), "not a readable .npy depth map"),
+])
+def test_bad_gt_depth_file(tiny_seq, tmp_path, capsys, bad, needle):
+    """A GT depth map of the wrong size was resized to the frames without a word (the report
+    then scored against it: AbsRel 1.64 instead of 0.08)."""
+    clip = tmp_path / "clip"
+    shutil.copytree(tiny_seq, clip)
+    bad(clip / "depth" / "000001.npy")
+    line = _expect_error(["depth", str(clip), "-o", str(tmp_path / "run"), "--no-ttt", "--poses", "gt"], needle, capsys)
+    assert "000001.npy" in line
+
+
+def test_synth_size_must_be_positive(tmp_path, capsys):
+    _expect_error(["synth", str(tmp_path / "s"), "--preset", "tiny", "--size", "0x10"], "too small", capsys)
+
+
 def test_malformed_rig_yaml(tiny_seq, tmp_path, capsys):
     root = tmp_path / "g"
     shutil.copytree(tiny_seq, root)
     (root / "rig.yaml").write_text("image_size: [160, 120]\nleft: {K: 3}\n")
     _expect_error(["info", str(root)], "rig.yaml: missing key 'right'", capsys)
+    rig = yaml.safe_load((tiny_seq / "rig.yaml").read_text())
+    del rig["right"]["K"]
+    (root / "rig.yaml").write_text(yaml.safe_dump(rig))
+    _expect_error(["info", str(root)], "rig.yaml: missing key 'right.K'", capsys)
     (root / "rig.yaml").write_text("image_size: [160, 120\n")
     _expect_error(["info", str(root)], "rig.yaml: not valid YAML", capsys)
 
