@@ -43,10 +43,10 @@ def source_size_net(run: Path, kind: str):
 
     from ecsv_recon.depth import load_backbone, predict_disparity
 
-    model = load_backbone("compact")
+    cfg = load_config(run / "config.yaml")
+    model = load_backbone("compact", weights=Path(cfg.depth.weights) if cfg.depth.weights else None)
     if kind == "ttt":
         model.load_state_dict(torch.load(run / "ttt" / "weights_final.pt"))
-    cfg = load_config(run / "config.yaml")
 
     def depth(frame, rig) -> np.ndarray:
         with torch.no_grad():

@@ -61,6 +61,7 @@ def train_backbone_cmd(
     real_smooth_weight: float = typer.Option(0.0, help="compact-sgbm only: weight of the edge-aware smoothness of the correction on --real pairs."),
     corr_weight: float = typer.Option(0.0, help="compact-sgbm only: weight of the mean |correction| (px) penalty, a prior to stay at SGBM."),
     gate: str | None = typer.Option(None, "--gate", help="compact-sgbm only: where the correction acts, 'none' (everywhere) or 'valid' (only where SGBM matched). Default: the architecture's default."),
+    upsample: str = typer.Option("bilinear", "--upsample", help="compact only: how the quarter-resolution disparity is upsampled, 'bilinear' or 'convex' (learned weights)."),
 ) -> None:
     """Pretrain the compact (or compact-sgbm) stereo backbone on synthetic street/room pairs (reproduces the shipped weights).
 
@@ -84,7 +85,7 @@ def train_backbone_cmd(
     cfg = TrainConfig(steps=steps, seed=seed, batch=batch, pairs=pairs, photo_weight=photo_weight,
                       num_threads=threads, arch=backbone, refine=refine, command=cmd,
                       real_dir=str(real) if real is not None else None, real_weight=real_weight if real is not None else 0.0,
-                      corr_weight=corr_weight, real_smooth_weight=real_smooth_weight)
+                      corr_weight=corr_weight, real_smooth_weight=real_smooth_weight, upsample=upsample)
     rec = train_backbone(out, cfg, data, progress=_LogProgress())
     typer.echo(f"wrote {out} (best val EPE {rec['val_epe_px']:.3f} px at step {rec['best_step']})")
 

@@ -17,7 +17,15 @@ from ecsv_recon.depth import (
     right_view_disparity,
     save_weights,
 )
-from ecsv_recon.depth.compact import CompactStereoNet, correlation_volume, warp_right_to_left
+from ecsv_recon.depth.compact import (
+    UP,
+    CompactConfig,
+    CompactStereoNet,
+    bilinear_prior_logits,
+    convex_upsample,
+    correlation_volume,
+    warp_right_to_left,
+)
 from ecsv_recon.depth.evaluate import read_pfm
 from ecsv_recon.depth.synthdata import SynthStereoSource
 from ecsv_recon.depth.train import disparity_errors
@@ -137,6 +145,43 @@ def test_warp_with_constant_disparity_recovers_left():
     warped, inside = warp_right_to_left(right, torch.full((1, 1, 6, 30), 4.0))
     assert torch.allclose(warped[..., 4:], left[..., 4:], atol=1e-6)
     assert inside[..., :3].sum() == 0 and inside[..., 4:].min() == 1
+
+
+def test_convex_upsample_with_the_prior_is_bilinear():
+    coarse = torch.rand(2, 1, 5, 7) * 30
+    logits = bilinear_prior_logits().expand(2, -1, 5, 7)
+    expected = torch.nn.functional.interpolate(coarse, scale_factor=UP, mode="bilinear", align_corners=False)
+    assert torch.allclose(convex_upsample(coarse, logits), expected, atol=1e-5)
+
+
+def test_convex_upsample_can_place_a_step_between_two_fine_pixels():
+    # a disparity step 10 -> 40 between coarse columns 1 and 2; bilinear ramps over UP fine pixels
+    coarse = torch.tensor([10.0, 10.0, 40.0, 40.0]).view(1, 1, 1, 4).expand(1, 1, 3, 4).contiguous()
+    ramp = torch.nn.functional.interpolate(coarse, scale_factor=UP, mode="bilinear", align_corners=False)[0, 0, 4]
+    assert ((ramp > 10.5) & (ramp < 39.5)).sum() >= UP  # the blur the option exists for
+    logits = torch.full((1, 9, UP, UP, 3, 4), -30.0)
+    logits[:, 4] = 0.0  # every fine pixel takes its own coarse pixel: a step at the coarse boundary
+    fine = convex_upsample(coarse, logits.view(1, 9 * UP * UP, 3, 4))[0, 0, 4]
+    assert torch.allclose(fine, torch.tensor([10.0] * (2 * UP) + [40.0] * (2 * UP)), atol=1e-4)
+
+
+def test_convex_net_starts_as_the_bilinear_one_and_roundtrips(tmp_path, net):
+    convex = CompactStereoNet(CompactConfig(upsample="convex")).eval()
+    missing = convex.load_state_dict(net.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("up_mask.") for k in missing)
+    left, right = torch.rand(1, 3, 40, 72), torch.rand(1, 3, 40, 72)
+    with torch.no_grad():
+        assert torch.allclose(convex(left, right), net(left, right), atol=1e-4)
+        convex.up_mask[-1].bias.normal_()  # a trained head: no longer bilinear
+        moved = convex(left, right)
+    assert (moved - net(left, right)).abs().max() > 1e-3
+    save_weights(convex, tmp_path / "c.pt", half=False)
+    back = load_backbone("compact", weights=tmp_path / "c.pt")
+    assert back.config.upsample == "convex"
+    with torch.no_grad():
+        assert torch.allclose(back(left, right), moved, atol=1e-5)
+    with pytest.raises(ValueError, match="upsample"):
+        CompactStereoNet(CompactConfig(upsample="nearest"))
 
 
 def test_save_and_load_roundtrip(tmp_path, net):

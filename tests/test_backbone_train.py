@@ -83,3 +83,16 @@ def test_training_resumes_to_identical_weights(tmp_path):
     ck_a = torch.load(tmp_path / "a" / "w.pt.ckpt", weights_only=False)
     ck_b = torch.load(tmp_path / "b" / "w.pt.ckpt", weights_only=False)
     assert all(torch.equal(ck_a["model"][k], ck_b["model"][k]) for k in ck_a["model"])
+
+
+def test_convex_upsampling_trains_into_a_loadable_weights_file(tmp_path):
+    from ecsv_recon.depth import load_backbone
+    from ecsv_recon.errors import UserError
+
+    out = tmp_path / "c.pt"
+    train_backbone(out, _cfg(upsample="convex"), tmp_path / "data")
+    net = load_backbone("compact", weights=out)
+    assert net.config.upsample == "convex"
+    assert net.up_mask[-1].weight.abs().sum() > 0  # the head was trained, not left at bilinear
+    with pytest.raises(UserError, match="upsample"):
+        train_backbone(tmp_path / "d.pt", _cfg(upsample="convex", arch="compact-sgbm"), tmp_path / "data")

@@ -1,5 +1,6 @@
 """The project's compact stereo network: 2D correlation at 1/4, 2D aggregation, soft-argmin,
-16-channel refinement at full resolution. Small enough (~0.4M parameters) that test-time
+upsampling to full resolution (bilinear, or convex with learned weights), 16-channel
+refinement at full resolution. Small enough (~0.4M parameters) that test-time
 training runs on a CPU.
 
 Convention
@@ -34,6 +35,43 @@ class CompactConfig:
     agg_channels: int = 64
     agg_low_channels: int = 96
     refine_channels: int = 16
+    upsample: str = "bilinear"
+    """How the 1/4-resolution disparity reaches full resolution before the refinement:
+    ``bilinear``, or ``convex`` (each full-resolution pixel a learned convex combination of
+    its 3x3 coarse neighbours, as RAFT upsamples flow; :func:`convex_upsample`), which can
+    place a depth step anywhere inside a coarse pixel instead of ramping across 8 pixels."""
+
+
+UPSAMPLE_MODES = ("bilinear", "convex")
+UP = 4  # full resolution / the resolution of the cost volume
+
+
+def bilinear_prior_logits() -> torch.Tensor:
+    """``(1, 9 * UP * UP, 1, 1)`` logits whose softmax over the 9 neighbours is bilinear
+    interpolation (``align_corners=False``, edges replicated): index ``n * UP * UP + sy * UP + sx``,
+    neighbour ``n = 3 (dy + 1) + (dx + 1)``, sub-pixel ``(sy, sx)``. With them, zero extra
+    logits make :func:`convex_upsample` equal ``F.interpolate(..., mode="bilinear")``."""
+    w1 = torch.zeros(3, UP)  # [neighbour offset + 1, sub-pixel]
+    for k in range(UP):
+        o = (k + 0.5) / UP - 0.5  # sub-pixel centre relative to its coarse pixel's centre
+        if o < 0:
+            w1[0, k], w1[1, k] = -o, 1 + o
+        else:
+            w1[1, k], w1[2, k] = 1 - o, o
+    w = w1[:, None, :, None] * w1[None, :, None, :]  # (dy, dx, sy, sx)
+    return torch.log(w.clamp(min=1e-30)).reshape(1, 9 * UP * UP, 1, 1)
+
+
+def convex_upsample(coarse: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, h, w)`` coarse field -> ``(B, 1, UP h, UP w)``: each fine pixel the softmax-weighted
+    mean of its coarse pixel's 3x3 neighbourhood (edges replicated), ``logits``
+    ``(B, 9 * UP * UP, h, w)`` indexed as in :func:`bilinear_prior_logits`. The values are not
+    rescaled (multiply a disparity by ``UP`` for fine pixels)."""
+    b, _, h, w = coarse.shape
+    weights = torch.softmax(logits.view(b, 9, UP, UP, h, w), dim=1)
+    nb = F.unfold(F.pad(coarse, (1, 1, 1, 1), mode="replicate"), 3).view(b, 9, 1, 1, h, w)
+    fine = (weights * nb).sum(1)  # (B, UP, UP, h, w)
+    return fine.permute(0, 3, 1, 4, 2).reshape(b, 1, UP * h, UP * w)
 
 
 def _conv(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1, act: bool = True) -> nn.Module:
@@ -154,6 +192,14 @@ class CompactStereoNet(nn.Module):
         self.agg_up = _conv(al, a)
         self.agg_out = nn.Sequential(_conv(a, a), _conv(a, nd, act=False))
         self.cost_gain = nn.Parameter(torch.tensor(10.0))
+        if cfg.upsample not in UPSAMPLE_MODES:
+            raise ValueError(f"upsample must be one of {UPSAMPLE_MODES}, not {cfg.upsample!r}")
+        if cfg.upsample == "convex":
+            # starts as bilinear: the last layer's weights and bias are zero on top of the prior
+            self.up_mask = nn.Sequential(_conv(a, a), nn.Conv2d(a, 9 * UP * UP, 1))
+            nn.init.zeros_(self.up_mask[-1].weight)
+            nn.init.zeros_(self.up_mask[-1].bias)
+            self.register_buffer("_up_prior", bilinear_prior_logits(), persistent=False)
         self.refine = nn.Sequential(
             _conv(3 + 1 + 1, r),
             _conv(r, r, dilation=1),
@@ -175,11 +221,6 @@ class CompactStereoNet(nn.Module):
         h, w = left.shape[-2:]
         disp, up = self._forward_padded(*self.pad_pair(left, right))
         return disp[..., :h, :w], up[..., :h, :w]
-
-    def coarse_disparity(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        """Soft-argmin disparity at 1/4 resolution in quarter-resolution pixels ``(B,1,H/4,W/4)``
-        (inputs must already be multiples of 8)."""
-        return self.coarse_from_features(*self.pair_features(left, right))
 
     def pair_features(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The feature maps ``(fl, fr)``, each ``(B, C, H/4, W/4)``, of a pair already padded to
@@ -204,8 +245,7 @@ class CompactStereoNet(nn.Module):
         """The soft-argmin disparity from the features ``fl``, ``fr`` of the padded pair,
         upsampled to the padded input size in input pixels ``(B, 1, H', W')`` (the refinement's
         input; ``left``, ``right``: the padded pair, for the size only)."""
-        coarse = self.coarse_from_features(fl, fr)
-        return 4.0 * F.interpolate(coarse, size=left.shape[-2:], mode="bilinear", align_corners=False)
+        return self._upsample(*self._coarse_and_context(fl, fr), left.shape[-2:])
 
     def refine_from_coarse(self, left: torch.Tensor, right: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
         """The refined disparity ``(B, 1, H, W)`` of the (unpadded) pair from the upsampled coarse
@@ -226,6 +266,11 @@ class CompactStereoNet(nn.Module):
 
     def coarse_from_features(self, fl: torch.Tensor, fr: torch.Tensor) -> torch.Tensor:
         """Soft-argmin disparity at 1/4 resolution from the features of the padded pair."""
+        return self._coarse_and_context(fl, fr)[0]
+
+    def _coarse_and_context(self, fl: torch.Tensor, fr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The soft-argmin disparity ``(B, 1, h, w)`` and the aggregated features ``(B, A, h, w)``
+        it came from (what the convex upsampling's weights are computed from)."""
         cost = correlation_volume(fl, fr, self.config.disparities)
         a0 = self.agg_in(torch.cat([cost, fl], 1))
         a1 = self.agg_down(a0)
@@ -233,11 +278,16 @@ class CompactStereoNet(nn.Module):
         a = a0 + self.agg_up(a1)
         logits = self.agg_out(a) + self.cost_gain * cost
         prob = torch.softmax(logits, 1)
-        return (prob * self._candidates).sum(1, keepdim=True)
+        return (prob * self._candidates).sum(1, keepdim=True), a
+
+    def _upsample(self, coarse: torch.Tensor, context: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        """The coarse disparity at the padded input ``size`` in input pixels ``(B, 1, H', W')``."""
+        if self.config.upsample == "convex":
+            return UP * convex_upsample(coarse, self.up_mask(context) + self._up_prior)
+        return UP * F.interpolate(coarse, size=size, mode="bilinear", align_corners=False)
 
     def _forward_padded(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        coarse = self.coarse_disparity(left, right)
-        up = 4.0 * F.interpolate(coarse, size=left.shape[-2:], mode="bilinear", align_corners=False)
+        up = self._upsample(*self._coarse_and_context(*self.pair_features(left, right)), left.shape[-2:])
         return self._refine(left, right, up), up
 
     def _refine(self, left: torch.Tensor, right: torch.Tensor, up: torch.Tensor) -> torch.Tensor:

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
 from . import save_weights
-from .compact import CompactStereoNet, edge_weighted_gradients, warp_right_to_left
+from .compact import UPSAMPLE_MODES, CompactConfig, CompactStereoNet, edge_weighted_gradients, warp_right_to_left
 from .synthdata import StereoSample, SynthStereoSource
 
 
@@ -64,6 +64,7 @@ class TrainConfig:
     num_threads: int | None = 1
     arch: str = "compact"  # "compact" or "compact-sgbm" (SGBM + learned refinement)
     refine: dict = field(default_factory=dict)  # compact-sgbm: RefineConfig overrides, e.g. {"gate": "valid"}
+    upsample: str = "bilinear"  # compact: CompactConfig.upsample, "bilinear" or "convex"
     # Self-supervised term on real unlabelled rectified pairs (folder with image_l/ and image_r/,
     # e.g. KITTI odometry frames; never pairs with GT): real_weight * photometric loss of
     # real_batch random crops per step, at a random scale real_scale of the full frame.
@@ -225,7 +226,7 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    model = _new_model(cfg.arch, cfg.refine)
+    model = _new_model(cfg.arch, cfg.refine, cfg.upsample)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng([cfg.seed, 12345])
     start, best, history = _resume(ckpt_path, cfg, model, opt, rng, progress)
@@ -274,16 +275,20 @@ def train_backbone(out: Path, cfg: TrainConfig, data_dir: Path | None = None,
     return record
 
 
-def _new_model(arch: str, refine: dict | None = None) -> torch.nn.Module:
-    """A freshly initialised network of ``arch`` (``compact`` or ``compact-sgbm``, the latter with
-    :class:`~ecsv_recon.depth.refine.RefineConfig` overrides ``refine``; anything else is a
+def _new_model(arch: str, refine: dict | None = None, upsample: str = "bilinear") -> torch.nn.Module:
+    """A freshly initialised network of ``arch`` (``compact`` with ``upsample``, or ``compact-sgbm``
+    with :class:`~ecsv_recon.depth.refine.RefineConfig` overrides ``refine``; anything else is a
     :class:`~ecsv_recon.errors.UserError`); initialisation draws from torch's global RNG."""
     from ..errors import UserError
 
     if arch == "compact":
         if refine:
             raise UserError("refinement options (--gate) apply to compact-sgbm only")
-        return CompactStereoNet()
+        if upsample not in UPSAMPLE_MODES:
+            raise UserError(f"--upsample must be one of {', '.join(UPSAMPLE_MODES)}, not '{upsample}'")
+        return CompactStereoNet(CompactConfig(upsample=upsample))
+    if upsample != "bilinear":
+        raise UserError("--upsample applies to the compact backbone only")
     if arch == "compact-sgbm":
         from .refine import RefineConfig, SGBMRefineNet
 
@@ -308,6 +313,7 @@ def _resume(ckpt_path: Path, cfg: TrainConfig, model: torch.nn.Module, opt: torc
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     c = ck["config"]
     if not (c.get("arch", "compact") == cfg.arch and c["seed"] == cfg.seed and c.get("refine", {}) == cfg.refine
+            and c.get("upsample", "bilinear") == cfg.upsample
             and (ck["step"] < cfg.steps or c["steps"] == cfg.steps)):
         progress.warn(f"{ckpt_path}: checkpoint is for another seed, architecture or a longer run; starting afresh")
         return 0, float("inf"), []
