@@ -128,17 +128,21 @@ def test_depth_range_is_robust_and_ticks_are_metres_inside_it():
     assert (np.abs(np.diff(inv)) >= 0.1 * (1 / near - 1 / far) - 1e-12).all()  # labels do not collide
 
 
-def test_edge_map_agrees_with_the_edge_score():
-    from ecsv_recon.metrics.depth import edge_survival, edge_survival_map
+def test_edge_map_agrees_with_the_boundary_score():
+    from ecsv_recon.metrics.depth import boundary_errors, boundary_match_map
 
-    gt = np.full((20, 30), 10.0)
-    gt[:, 15:] = 20.0  # one vertical edge between columns 14 and 15
+    gt = np.full((40, 60), 10.0)
+    gt[:, 30:] = 20.0  # one vertical depth edge
     pred = gt.copy()
-    pred[:10, 15:] = 10.5  # the top half loses it
-    edge, kept = edge_survival_map(pred, gt)
-    assert edge[:, 14].all() and edge.sum() == 20
-    assert kept[10:, 14].all() and not kept[:10, 14].any()
-    assert edge_survival(pred, gt) == pytest.approx(kept.sum() / edge.sum())
+    pred[:20, 30:] = 10.5  # the top half loses it
+    gt_edges, found, pred_edges = boundary_match_map(pred, gt)
+    top, bottom = gt_edges[:15].any(axis=0), gt_edges[25:].any(axis=0)  # away from where the edge ends
+    assert top.any() and bottom.any()
+    assert found[25:].sum() == gt_edges[25:].sum() and not found[:15].any()
+    assert not pred_edges[:15].any()
+    # the top half's GT edge pixels are 10 px (the truncation) from any predicted edge
+    e = boundary_errors(pred, gt)
+    assert 3.0 < e["boundary_completeness_px"] < 7.0
 
 
 def test_a_ttt_that_raised_the_temporal_inconsistency_is_flagged():

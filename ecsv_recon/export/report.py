@@ -184,12 +184,13 @@ def depth_preview_figure(rows: list[dict], depth_range: tuple[float, float]) -> 
     return _png(fig)
 
 
-def edge_figure(rows: list[dict], depth_range: tuple[float, float], ratio: float = 1.1, keep: float = 0.5) -> bytes:
+def edge_figure(rows: list[dict], depth_range: tuple[float, float], tol: float = 2.0) -> bytes:
     """Depth boundaries against GT, one row per frame: the GT depth, then per depth kind
-    (``initial``, ``ttt``) the GT edge pixels (:func:`ecsv_recon.metrics.depth.edge_survival_map`)
-    over the dimmed image, green where the prediction keeps the edge, red where it is lost;
-    the title gives the frame's share kept (:func:`~ecsv_recon.metrics.depth.edge_survival`)."""
-    from ..metrics.depth import edge_survival, edge_survival_map
+    (``initial``, ``ttt``) over the dimmed image (:func:`ecsv_recon.metrics.depth.boundary_match_map`):
+    its own boundaries in blue, the GT boundaries in green where one of its boundaries lies
+    within ``tol`` px and in red where none does; the title gives the frame's boundary
+    completeness and accuracy (:func:`~ecsv_recon.metrics.depth.boundary_errors`)."""
+    from ..metrics.depth import boundary_errors, boundary_match_map
 
     plt = _plt()
     near, far = depth_range
@@ -215,13 +216,15 @@ def edge_figure(rows: list[dict], depth_range: tuple[float, float], ratio: float
             if name not in row:
                 ax.axis("off")
                 continue
-            edge, kept = edge_survival_map(row[name], row["gt"], ratio, keep)
+            gt_edges, found, pred_edges = boundary_match_map(row[name], row["gt"], tol)
             img = base.copy()
-            img[edge & ~kept] = (0.95, 0.2, 0.15)
-            img[kept] = (0.2, 0.9, 0.3)
+            img[pred_edges] = (0.3, 0.55, 1.0)
+            img[gt_edges & ~found] = (0.95, 0.2, 0.15)
+            img[found] = (0.2, 0.9, 0.3)
             ax.imshow(img, interpolation="nearest")
-            share = edge_survival(row[name], row["gt"], ratio, keep)
-            ax.set_title(f"{names[name]}: {share * 100:.0f} % of GT edges kept", fontsize=8)
+            e = boundary_errors(row[name], row["gt"])
+            ax.set_title(f"{names[name]}: edge completeness {e['boundary_completeness_px']:.2f} px,\n"
+                         f"accuracy {e['boundary_accuracy_px']:.2f} px (GT edges found / missed)", fontsize=7)
     if im is not None:
         _metre_colorbar(fig, im, [axes[r][0] for r in range(len(rows))], near, far, "GT depth (m)")
     return _png(fig)
@@ -333,7 +336,7 @@ def _img_png(img: np.ndarray) -> bytes:
 CAPTIONS = {
     "trajectory": "Trajectory (top view)",
     "depth_previews": "Depth before / after TTT, the change, the multi-view consistency",
-    "depth_edges": "Depth boundaries against GT (GT edge pixels: green kept, red lost)",
+    "depth_edges": "Depth boundaries against GT (iBims-1 style: green GT edges with a predicted edge within 2 px, red without, blue the predicted edges)",
     "depth_per_frame": "Depth per frame (consecutive fused frames)",
     "mesh_thumbnail": "Mesh (static view from behind the camera path)",
 }

@@ -254,30 +254,6 @@ def consecutive_temporal_inconsistency(
             yield i, m, n
 
 
-def edge_survival_map(pred: np.ndarray, gt: np.ndarray, ratio: float = 1.1, keep: float = 0.5
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel form of :func:`edge_survival`: ``(edge, kept)``, both ``(H, W)`` bool.
-
-    ``edge``: the pixel is a GT depth-edge pixel towards its right or lower neighbour (same
-    rule as :func:`edge_survival`); ``kept``: every edge of that pixel survives in ``pred``.
-    (The score counts each horizontal and vertical edge once; the map marks pixels.)
-    """
-    lg = np.log(np.where(_valid_depth(gt), gt, np.nan))
-    lp = np.log(np.where(_valid_depth(pred), pred, np.nan))
-    edge = np.zeros(gt.shape, bool)
-    lost = np.zeros(gt.shape, bool)
-    for sl_a, sl_b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
-                       ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
-        g = lg[sl_a] - lg[sl_b]
-        p = lp[sl_a] - lp[sl_b]
-        with np.errstate(invalid="ignore"):
-            e = np.isfinite(g) & (np.abs(g) >= np.log(ratio))
-            ok = e & np.isfinite(p) & (p * np.sign(g) >= keep * np.abs(g))
-        edge[sl_b] |= e
-        lost[sl_b] |= e & ~ok
-    return edge, edge & ~lost
-
-
 def edge_survival(pred: np.ndarray, gt: np.ndarray, ratio: float = 1.1, keep: float = 0.5) -> float:
     """Share of GT depth-edge pixels whose edge survives in ``pred``.
 
@@ -327,6 +303,22 @@ def depth_boundaries(depth: np.ndarray, sigma: float = 1.0, high: float = 0.015,
     return edges & ~near_hole
 
 
+def _distance_to(edges: np.ndarray) -> np.ndarray:
+    """``(H, W)`` float32 distance (px) of every pixel to the nearest True pixel of ``edges``
+    (inf everywhere when there is none)."""
+    if not edges.any():
+        return np.full(edges.shape, np.inf, np.float32)
+    return cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def boundary_match_map(pred: np.ndarray, gt: np.ndarray, tol: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pixel view of :class:`BoundaryErrorSums`: ``(gt_edges, found, pred_edges)``, each
+    ``(H, W)`` bool: the GT boundary pixels, those of them with a predicted boundary within
+    ``tol`` px, and the predicted boundary pixels (:func:`depth_boundaries` of each)."""
+    eg, ep = depth_boundaries(gt), depth_boundaries(pred)
+    return eg, eg & (_distance_to(ep) <= tol), ep
+
+
 @dataclass
 class BoundaryErrorSums:
     """Depth-boundary errors in the style of iBims-1 (Koch et al. 2018), pixel-weighted over frames.
@@ -349,14 +341,19 @@ class BoundaryErrorSums:
         eg, ep = depth_boundaries(gt), depth_boundaries(pred)
         if not eg.any():
             return
-        to_gt = cv2.distanceTransform((~eg).astype(np.uint8), cv2.DIST_L2, 5)
-        to_pred = (cv2.distanceTransform((~ep).astype(np.uint8), cv2.DIST_L2, 5) if ep.any()
-                   else np.full(gt.shape, np.inf, np.float32))
+        to_gt, to_pred = _distance_to(eg), _distance_to(ep)
         self.comp_sum += float(np.minimum(to_pred[eg], self.max_dist).sum())
         self.comp_n += int(eg.sum())
         near = ep & (to_gt <= self.max_dist)
         self.acc_sum += float(to_gt[near].sum())
         self.acc_n += int(near.sum())
+
+    def merge(self, other: "BoundaryErrorSums") -> None:
+        """Add the frames of ``other`` (same ``max_dist``)."""
+        self.comp_sum += other.comp_sum
+        self.comp_n += other.comp_n
+        self.acc_sum += other.acc_sum
+        self.acc_n += other.acc_n
 
     def result(self) -> dict[str, float]:
         """``{"boundary_completeness_px", "boundary_accuracy_px"}`` (NaN without edges)."""

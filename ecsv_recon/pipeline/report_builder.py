@@ -20,7 +20,7 @@ from ..export.report import (
     trajectory_figure,
     write_report,
 )
-from ..metrics.depth import DepthErrorSums, edge_survival, temporal_inconsistency
+from ..metrics.depth import BoundaryErrorSums, DepthErrorSums, temporal_inconsistency
 from ..sequence import StereoSequence
 from .rundir import RunDir
 from .artifacts import (STAGES, IngestInfo, Poses, depth_path, final_depth_kind, ingest_info, load_input,
@@ -186,36 +186,43 @@ def _pose_section(r: _Report) -> None:
 
 
 def _depth_vs_gt_section(r: _Report) -> dict[str, dict[str, list[float]]]:
-    """Depth vs GT table and ``metrics["depth"]`` per kind (every frame, GT <= ``depth_max``).
+    """Depth vs GT table and ``metrics["depth"]`` per kind (every frame, GT <= ``depth_max``;
+    depth boundaries in the style of iBims-1 over all GT, :class:`BoundaryErrorSums`).
 
     Returns:
         Per-frame values of the fused frames (``ids`` order): ``{"abs_rel" | "edges":
-        {label: [value per frame]}}``, labels as in :data:`_LABELS`.
+        {label: [value per frame]}}`` (``edges``: boundary completeness, px), labels as in
+        :data:`_LABELS`.
     """
     id_set = set(r.ids)
-    rows = [["depth", "AbsRel", "RMSE (m)", "delta<1.25", "delta>1.25 (paper)", "edges kept", "pixels"]]
+    rows = [["depth", "AbsRel", "RMSE (m)", "delta<1.25", "delta>1.25 (paper)", "edge completeness (px)",
+             "edge accuracy (px)", "pixels"]]
     r.metrics["depth"] = {}
     per_frame: dict[str, dict[str, list[float]]] = {"abs_rel": {}, "edges": {}}
     for k in r.kinds:
         total = DepthErrorSums(r.depth_max, min_depth=0.0)
+        edges_total = BoundaryErrorSums()
         abs_rel, edges = [], []
         for i in range(len(r.seq)):  # the table counts every frame, the per-frame plots the fused ones
             d, g = np.load(depth_path(r.run, k, i)), r.seq.gt_depth(i)
             total.add(d, g)
+            frame_edges = BoundaryErrorSums()
+            frame_edges.add(d, g)
+            edges_total.merge(frame_edges)
             if i in id_set:
                 frame = DepthErrorSums(r.depth_max, min_depth=0.0)
                 frame.add(d, g)
                 abs_rel.append(frame.result().abs_rel)
-                edges.append(edge_survival(d, g))
+                edges.append(frame_edges.result()["boundary_completeness_px"])
         e = total.result()
         per_frame["abs_rel"][_LABELS[k]], per_frame["edges"][_LABELS[k]] = abs_rel, edges
         res = {}
         if e.n:
             res = {"abs_rel": e.abs_rel, "rmse_m": e.rmse, "delta_lt_1.25": e.delta_acc_1,
                    "delta_gt_1.25 (paper)": e.delta_exceed_1, "pixels": e.n, "sq_rel": e.sq_rel,
-                   "rmse_log": e.rmse_log, "edge_survival_frame_mean": float(np.nanmean(edges))}
+                   "rmse_log": e.rmse_log, **edges_total.result()}
             rows.append([k, _fmt(e.abs_rel), _fmt(e.rmse), _fmt(e.delta_acc_1), _fmt(e.delta_exceed_1),
-                         _fmt(res["edge_survival_frame_mean"]), str(e.n)])
+                         _fmt(res["boundary_completeness_px"]), _fmt(res["boundary_accuracy_px"]), str(e.n)])
         r.metrics["depth"][k] = res
     r.tables[f"Depth vs ground truth (pixels with GT <= {r.depth_max:.1f} m)"] = rows
     return per_frame
@@ -281,7 +288,8 @@ def _temporal_section(r: _Report, per_frame: dict[str, dict[str, list[float]]] |
     if per_frame is not None:
         idx = [ids.index(j) for j in pair_frames]
         panels = [("AbsRel vs GT", {lab: [v[x] for x in idx] for lab, v in per_frame["abs_rel"].items()})] + panels
-        panels.append(("GT edges kept", {lab: [v[x] for x in idx] for lab, v in per_frame["edges"].items()}))
+        panels.append(("edge completeness (px, lower is better)",
+                       {lab: [v[x] for x in idx] for lab, v in per_frame["edges"].items()}))
     r.figures["depth_per_frame"] = per_frame_figure(pair_frames, panels)
 
 
