@@ -116,6 +116,12 @@ def test_report_is_self_contained(run):
     # SGBM depth on the tiny street: a mesh that is mostly right, depth close to GT
     assert metrics["mesh"]["tau_2_voxel"]["fscore"] > 0.4
     assert metrics["depth"]["initial"]["abs_rel"] < 0.1 and metrics["depth"]["initial"]["pixels"] > 10_000
+    # the exported files scored on their own grid (here the processing size is the source's)
+    exported = metrics["depth"]["export"]
+    assert exported["size"] == [160, 120] and "| exported, 160x120 |" in md
+    assert exported["gt_abs_rel"] == pytest.approx(metrics["depth"]["initial"]["abs_rel"], rel=0.02)
+    assert exported["gt_boundary_completeness_px"] == pytest.approx(
+        metrics["depth"]["initial"]["boundary_completeness_px"], rel=0.05)
     near, far = metrics["depth_preview_range_m"]
     assert 0 < near < far
 

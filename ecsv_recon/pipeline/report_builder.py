@@ -224,6 +224,15 @@ def _depth_vs_gt_section(r: _Report) -> dict[str, dict[str, list[float]]]:
             rows.append([k, _fmt(e.abs_rel), _fmt(e.rmse), _fmt(e.delta_acc_1), _fmt(e.delta_exceed_1),
                          _fmt(res["boundary_completeness_px"]), _fmt(res["boundary_accuracy_px"]), str(e.n)])
         r.metrics["depth"][k] = res
+    from ..ttt.evaluate import evaluate_export
+
+    exported = evaluate_export(r.run, len(r.seq), r.depth_max)
+    if exported:  # the files a user takes away, on their own (the source's) grid and its GT
+        r.metrics["depth"]["export"] = exported
+        w, h = exported["size"]
+        rows.append([f"exported, {w}x{h}"] + [_fmt(exported[f"gt_{m}"]) for m in (
+            "abs_rel", "rmse", "delta_acc_1", "delta_exceed_1", "boundary_completeness_px", "boundary_accuracy_px")]
+            + [str(exported["gt_n"])])
     r.tables[f"Depth vs ground truth (pixels with GT <= {r.depth_max:.1f} m)"] = rows
     return per_frame
 

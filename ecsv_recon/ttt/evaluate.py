@@ -179,7 +179,7 @@ def evaluate_depth_run(
     if before is not None:
         res["before"] = evaluate_depth_series(seq, before, size, T_wc, cache, **kw)
     res["after"] = evaluate_depth_series(seq, after, size, T_wc, cache, **kw)
-    exported = _evaluate_export(run, n, max_depth, gt_depths if gt is not None else None)
+    exported = evaluate_export(run, n, max_depth, gt_depths if gt is not None else None)
     if exported:
         res["export"] = exported
     if before is not None:
@@ -192,7 +192,7 @@ def evaluate_depth_run(
     return res
 
 
-def _evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.ndarray | None] | None = None
+def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.ndarray | None] | None = None
                      ) -> dict | None:
     """GT depth errors and boundary errors of ``export/depth/SSSSSS.exr`` on its own grid
     (the source's, by default) against ``gt_maps`` (per ingested frame) or the source
