@@ -63,7 +63,7 @@ def synth(
     blackout: Optional[str] = typer.Option(None, help="Render frames A..B (inclusive) black, as A:B."),
 ) -> None:
     """Render a synthetic stereo sequence with exact GT depth, poses and mesh."""
-    from ecsv_recon.errors import UserError
+    from ecsv_recon.errors import ConfigError, UserError
     from ecsv_recon.synth import PRESETS, get_preset, render_sequence
     from ecsv_recon.ttt.flow import parse_size
 
@@ -73,7 +73,10 @@ def synth(
         raise UserError("--frames must be at least 1")
     if path is not None and path not in ("drive", "orbit", "static", "rotate"):
         raise UserError(f"unknown --path '{path}' (choose from drive, orbit, static, rotate)")
-    width, height = parse_size(size) if size is not None else (None, None)
+    try:
+        width, height = parse_size(size) if size is not None else (None, None)
+    except ConfigError as exc:
+        raise ConfigError(str(exc), "--size") from None
     try:
         black = tuple(int(x) for x in blackout.split(":")) if blackout else None
     except ValueError:

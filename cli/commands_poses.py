@@ -45,13 +45,13 @@ def poses(
     if vocab is not None and backend != "orbslam3":
         raise ConfigError(f"applies to --backend orbslam3, not {backend}", "--vocab")
     sequence = open_sequence(seq, layout)
-    try:
-        with RichProgress() as progress:
+    with RichProgress() as progress:  # a crash becomes a user error inside it, so its bar goes
+        try:
             res = estimate_poses(sequence, backend, vocab=vocab, progress=progress,
                                  work_dir=out / "work" / backend if keep_work else None)
-    except RuntimeError as exc:
-        _crash_as_user_error(exc)
-        raise
+        except RuntimeError as exc:
+            _crash_as_user_error(exc)
+            raise
     paths = write_pose_result(res, out, sequence.timestamps)
     if res.n_valid == 0:
         from collections import Counter
@@ -85,11 +85,11 @@ def compare_poses_cmd(
 
     sequence = open_sequence(seq, layout)
     backends = ("orbslam3", "colmap-rig") + (("colmap",) if mono else ())
-    try:
-        with RichProgress() as progress:
+    with RichProgress() as progress:
+        try:
             rows = compare_poses(sequence, out, backends, vocab=vocab, progress=progress, keep_work=keep_work)
-    except RuntimeError as exc:
-        _crash_as_user_error(exc)
-        raise
+        except RuntimeError as exc:
+            _crash_as_user_error(exc)
+            raise
     typer.echo(comparison_markdown(rows, sequence))
     typer.echo(f"wrote {out / 'compare_poses.md'} and {out / 'compare_poses.json'}")

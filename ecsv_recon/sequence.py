@@ -13,7 +13,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from .errors import InputError
-from .io.images import read_image, sensor_bits
+from .io.images import read_depth_npy, read_image, sensor_bits
 from .rig import StereoRig
 
 
@@ -119,19 +119,11 @@ class StereoSequence:
             yield self.frame(i)
 
     def gt_depth(self, index: int) -> np.ndarray | None:
-        """Ground-truth left z-depth ``(H, W)`` float32 in metres (0 = none), or None."""
+        """Ground-truth left z-depth ``(H, W)`` float32 in metres (0 = none), or None; an
+        :class:`InputError` naming the file when it is not a map of the frames' size."""
         if self.gt_depth_paths is None:
             return None
-        path = self.gt_depth_paths[index]
-        try:
-            depth = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError):
-            raise InputError("not a readable .npy depth map (corrupt, truncated or not a numpy file)", path) from None
-        size = (self.rig.height, self.rig.width)
-        if depth.shape != size or not np.issubdtype(depth.dtype, np.number):
-            raise InputError(f"ground-truth depth is {depth.dtype} {depth.shape}, the frames need numbers of "
-                             f"{size[0]}x{size[1]} (rows x columns)", path)
-        depth = depth.astype(np.float32)
+        depth = read_depth_npy(self.gt_depth_paths[index], (self.rig.height, self.rig.width))
         return self.depth_transform(depth) if self.depth_transform is not None else depth
 
     @property

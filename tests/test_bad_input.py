@@ -188,9 +188,19 @@ def test_bad_gt_poses(plain_copy, capsys):
     _expect_error(["info", str(plain_copy)], "line 3: not a rigid pose", capsys)
 
 
+def _npz_bytes() -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, depth=np.ones((120, 160), np.float32))
+    return buf.getvalue()
+
+
 @pytest.mark.parametrize("bad, needle", [
-    (lambda p: np.save(p, np.ones((60, 80), np.float32)), "float32 (60, 80), the frames need numbers of 120x160"),
+    (lambda p: np.save(p, np.ones((60, 80), np.float32)), "float32 (60, 80), it must be real numbers of 120x160"),
     (lambda p: p.write_bytes(b"not a numpy file"), "not a readable .npy depth map"),
+    (lambda p: np.save(p, np.ones((120, 160), np.complex64)), "complex64 (120, 160)"),
+    (lambda p: p.write_bytes(_npz_bytes()), "a zip of arrays, .npz"),
 ])
 def test_bad_gt_depth_file(tiny_seq, tmp_path, capsys, bad, needle):
     """A GT depth map of the wrong size was resized to the frames without a word (the report
@@ -203,7 +213,7 @@ def test_bad_gt_depth_file(tiny_seq, tmp_path, capsys, bad, needle):
 
 
 def test_synth_size_must_be_positive(tmp_path, capsys):
-    _expect_error(["synth", str(tmp_path / "s"), "--preset", "tiny", "--size", "0x10"], "too small", capsys)
+    _expect_error(["synth", str(tmp_path / "s"), "--preset", "tiny", "--size", "0x10"], "--size: size '0x10' is too small", capsys)
 
 
 def test_malformed_rig_yaml(tiny_seq, tmp_path, capsys):

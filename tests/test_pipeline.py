@@ -227,6 +227,9 @@ def test_pipeline_with_gt_depth_and_poses_is_accurate(tiny_seq, tmp_path):
     # recall counts every GT pixel the cameras saw; the masks keep only multi-view-consistent ones
     assert s2["recall"] >= 0.9 * m["consistency"]["kept_share"]
     assert m["depth"]["initial"]["abs_rel"] < 1e-6
+    # GT depth as the depth: every GT edge is found where it is
+    assert m["depth"]["initial"]["boundary_completeness_px"] == 0.0
+    assert m["depth"]["initial"]["boundary_accuracy_px"] == 0.0
 
 
 def test_a_reused_stage_gives_its_warnings_again(tmp_path):

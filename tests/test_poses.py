@@ -172,7 +172,7 @@ def test_narrow_frames_are_a_clear_error(tmp_path):
     rig = StereoRig.rectified_pair(300, 300, 149.5, 319.5, 0.1, 300, 640)
     img = np.full((640, 300), 128, np.uint8)
     seq = open_sequence(_write_seq(tmp_path / "narrow", rig, [(img, img)] * 3))
-    with pytest.raises(InputError, match="too narrow.*--poses colmap-rig"):
+    with pytest.raises(InputError, match="too narrow.*another pose source"):
         estimate_poses(seq)
 
 
@@ -209,15 +209,19 @@ def test_crash_while_tracking_is_retried_then_reported(monkeypatch, short_street
 
 
 def test_relative_work_folder_keeps_the_log(monkeypatch, short_street, tmp_path):
-    """A relative ``work_dir`` (``poses -o run --keep-work``) failed while loading the settings:
-    the child runs in another folder."""
+    """A relative ``work_dir`` (``poses -o run --keep-work``) or vocabulary failed while loading
+    the settings: the child runs in another folder."""
     import ecsv_recon.poses.orbslam3 as orb
 
+    from ecsv_recon.poses.vocab import resolve_vocabulary
+
     seq = open_sequence(short_street)
+    (tmp_path / "v").mkdir()
+    (tmp_path / "v" / "voc.txt").symlink_to(resolve_vocabulary())
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(orb, "pyramid_levels", lambda *a, **k: 8)  # a crash while tracking, as above
-    with pytest.raises(orb.OrbSlam3Crash) as info:
-        estimate_poses(seq, work_dir=Path("rel") / "work")
+    with pytest.raises(orb.OrbSlam3Crash) as info:  # a relative vocabulary too
+        estimate_poses(seq, work_dir=Path("rel") / "work", vocab=Path("v") / "voc.txt")
     assert info.value.phase == "tracking"
     assert (tmp_path / "rel" / "work" / "orbslam3.log").stat().st_size > 0
 
@@ -243,10 +247,14 @@ def test_pyramid_levels_follow_image_size():
     assert pyramid_levels(208, 64) == 2
     assert pyramid_levels(40, 40) == 0
     # portrait frames: ORB-SLAM3 crashed (signal 11) on 360x640 with 7 or 8 levels, ran with 6;
-    # 380x640 ran with 8; 300x640 crashed with any number
+    # 380x640 ran with 8; 300x640 crashed with any number; 324x592 crashed with 4 (level 3 is
+    # 187 px wide in ORB-SLAM3's float32, 188 in float64), ran with 3; 332x632 ran with 1 (an
+    # area ratio of exactly 0.5 at level 0), crashed with 2
     assert pyramid_levels(360, 640) == 6
     assert pyramid_levels(380, 640) == 8
     assert pyramid_levels(300, 640) == 0
+    assert pyramid_levels(324, 592) == 3
+    assert pyramid_levels(332, 632) == 1
     rig = StereoRig.rectified_pair(700, 700, 600, 180, 0.54, 1226, 370)
     text = settings_yaml(rig, 10.0)
     assert "Camera.bf: 378.000000000" in text

@@ -83,6 +83,14 @@ def test_unpadded_frame_numbers_are_read_in_numeric_order(tiny_seq, tmp_path):
         assert seq.gt_depth(i)[0, 0] == i + 1
 
 
+def test_frame_order_compares_numbers_by_value():
+    from ecsv_recon.io.layout_common import frame_order
+
+    names = ["10.png", "2.png", "1403636579.2.png", "1403636579.15.png", "1403636579.1.png", "f_9.png", "f_10.png"]
+    assert sorted(names, key=lambda n: frame_order(Path(n))) == [
+        "2.png", "10.png", "1403636579.1.png", "1403636579.15.png", "1403636579.2.png", "f_9.png", "f_10.png"]
+
+
 def _unrectified_rig(width: int, height: int) -> StereoRig:
     fx = 180.0
     K0 = np.array([[fx, 0, width / 2 - 0.5], [0, fx, height / 2 - 0.5], [0, 0, 1]])

@@ -140,7 +140,7 @@ def test_edge_map_agrees_with_the_boundary_score():
     assert top.any() and bottom.any()
     assert found[25:].sum() == gt_edges[25:].sum() and not found[:15].any()
     assert not pred_edges[:15].any()
-    # the top half's GT edge pixels are 10 px (the truncation) from any predicted edge
+    # the top half's GT edge pixels are up to 10 px (the truncation) from the nearest predicted edge
     e = boundary_errors(pred, gt)
     assert 3.0 < e["boundary_completeness_px"] < 7.0
 

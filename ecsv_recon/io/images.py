@@ -48,6 +48,28 @@ def read_image(path: str | Path, bits: int = 16) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+def read_depth_npy(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """A ``.npy`` depth map (metres) as ``(H, W)`` float32; ``shape``: the ``(H, W)`` it must have.
+
+    Raises:
+        InputError: naming ``path``, for a file numpy cannot read as one plain array, a
+            non-real dtype, not two dimensions, or another shape than ``shape``.
+    """
+    path = Path(path)
+    try:
+        depth = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError):
+        raise InputError("not a readable .npy depth map (corrupt, truncated or not a numpy file)", path) from None
+    if not isinstance(depth, np.ndarray):  # an .npz archive under an .npy name
+        depth.close()
+        raise InputError("not a .npy depth map (a zip of arrays, .npz)", path)
+    real = np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)
+    if not real or depth.ndim != 2 or (shape is not None and depth.shape != tuple(shape)):
+        need = f"{shape[0]}x{shape[1]} (rows x columns)" if shape is not None else "two dimensions"
+        raise InputError(f"depth map is {depth.dtype} {depth.shape}, it must be real numbers of {need}", path)
+    return depth.astype(np.float32)
+
+
 def _decode(path: Path) -> np.ndarray:
     data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
     if data is None:

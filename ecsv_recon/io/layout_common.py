@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from decimal import Decimal
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +20,12 @@ DEFAULT_FPS = 10.0
 MAX_CALIB_VALUE = 1e9
 
 
-def frame_order(path: Path) -> tuple[list[str | int], str]:
-    """Sort key of a frame file: its name with every run of digits compared as a number, so
-    ``2.png`` comes before ``10.png`` as ``000002.png`` before ``000010.png``."""
-    parts = re.split(r"(\d+)", path.name)
-    return [int(t) if i % 2 else t for i, t in enumerate(parts)], path.name
+def frame_order(path: Path) -> tuple[list[str | Decimal], str]:
+    """Sort key of a frame file: its name with every number (digits, with a decimal fraction if
+    one follows) compared by value, so ``2.png`` comes before ``10.png`` as ``000002.png`` before
+    ``000010.png``, and ``1403636579.2.png`` before ``1403636579.15.png``."""
+    parts = re.split(r"(\d+(?:\.\d+)?)", path.name)
+    return [Decimal(t) if i % 2 else t for i, t in enumerate(parts)], path.name
 
 
 def list_images(folder: Path) -> list[Path]:

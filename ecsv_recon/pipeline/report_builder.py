@@ -233,7 +233,7 @@ def _depth_vs_gt_section(r: _Report) -> dict[str, dict[str, list[float]]]:
         rows.append([f"exported, {w}x{h}"] + [_fmt(exported[f"gt_{m}"]) for m in (
             "abs_rel", "rmse", "delta_acc_1", "delta_exceed_1", "boundary_completeness_px", "boundary_accuracy_px")]
             + [str(exported["gt_n"])])
-    r.tables[f"Depth vs ground truth (pixels with GT <= {r.depth_max:.1f} m)"] = rows
+    r.tables[f"Depth vs ground truth (pixels with GT <= {r.depth_max:.1f} m; edges over all GT)"] = rows
     return per_frame
 
 

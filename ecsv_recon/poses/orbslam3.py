@@ -53,16 +53,22 @@ ORB_BORDER = 16  # px: the extractor's keypoint area is the level less 16 px on 
 def pyramid_levels(width: int, height: int, scale: float = 1.2, max_levels: int = 8) -> int:
     """ORB pyramid levels ORB-SLAM3 can extract features on, at most ``max_levels``.
 
-    Each level (``round(size / scale**l)``) must keep >= MIN_LEVEL_SIZE px on its short side
-    (smaller, ORB-SLAM3 aborts with ``std::length_error``), and its keypoint area, the level
-    less :data:`ORB_BORDER` px on every side, must be at least half as wide as it is tall:
-    the extractor's quadtree starts with ``round(width / height)`` nodes of that area and
-    crashes (signal 11) on none, so tall portrait frames (9:16) get fewer levels.
+    Each level must keep >= MIN_LEVEL_SIZE px on its short side (smaller, ORB-SLAM3 aborts with
+    ``std::length_error``), and its keypoint area, the level less :data:`ORB_BORDER` px on
+    every side, must be at least half as wide as it is tall: the extractor's quadtree starts
+    with ``round(width / height)`` nodes of that area and crashes (signal 11) on none, so tall
+    portrait frames (9:16) get fewer levels. The level sizes are computed as ORBextractor
+    computes them (float32 scale factors, ``cvRound``), since one pixel decides.
     """
     levels = 0
+    factor = np.float32(1.0)
     for level in range(max_levels):
-        w, h = round(width / scale**level), round(height / scale**level)
-        if min(w, h) < MIN_LEVEL_SIZE or round((w - 2 * ORB_BORDER) / (h - 2 * ORB_BORDER)) < 1:
+        if level:
+            factor = np.float32(factor * np.float32(scale))
+        inv = np.float32(1.0) / factor
+        w, h = (int(np.rint(np.float32(n) * inv)) for n in (width, height))
+        # C's round(x) >= 1 is x >= 0.5 (halves away from zero)
+        if min(w, h) < MIN_LEVEL_SIZE or 2 * (w - 2 * ORB_BORDER) < h - 2 * ORB_BORDER:
             break
         levels += 1
     return levels
@@ -127,7 +133,7 @@ def _check_input(seq: StereoSequence) -> None:
                if min(rig.width, rig.height) < MIN_LEVEL_SIZE else
                f"too narrow for ORB-SLAM3's feature extractor (width - {2 * ORB_BORDER} px must be at least half "
                f"of height - {2 * ORB_BORDER} px)")
-        raise InputError(f"images of {rig.width}x{rig.height} px are {why}; another pose source: --poses colmap-rig",
+        raise InputError(f"images of {rig.width}x{rig.height} px are {why}; use another pose source (colmap-rig)",
                          seq.root)
 
 

@@ -192,7 +192,7 @@ def _cache_dir() -> Path:
     base = os.environ.get("ECSV_RECON_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "ecsv-recon"
     )
-    return Path(base)
+    return Path(base).resolve()
 
 
 def resolve_vocabulary(vocab: Path | None = None) -> Path:
@@ -201,8 +201,9 @@ def resolve_vocabulary(vocab: Path | None = None) -> Path:
     ``vocab``: a user's file (e.g. the official ``ORBvoc.txt``; ``.gz`` is decompressed to
     the cache). None: the shipped vocabulary, decompressed once into
     ``$ECSV_RECON_CACHE`` (default ``~/.cache/ecsv-recon``), named by its content hash.
+    The path is absolute (ORB-SLAM3 runs in another folder).
     """
-    src = Path(vocab) if vocab is not None else SHIPPED_VOCAB
+    src = (Path(vocab) if vocab is not None else SHIPPED_VOCAB).resolve()
     if not src.is_file():
         raise InputError("ORB vocabulary not found", src)
     read_vocab_header(src)

@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..export.depth import read_depth_exr, read_depth_png, read_pfm
 from ..geometry import depth_to_disparity, resize_nearest
 from ..io.atomic import atomic_write_text
+from ..io.images import read_depth_npy
 from ..metrics.depth import BoundaryErrorSums, DepthErrorSums, disparity_errors, photometric_error, sequence_temporal_inconsistency
 from ..sequence import StereoSequence
 from .data import FrameReader, MapSequence
@@ -30,7 +31,7 @@ def _read_depth_file(path: Path) -> np.ndarray:
     if path.suffix == ".png":
         return read_depth_png(path)
     if path.suffix == ".npy":
-        return np.load(path).astype(np.float32)
+        return read_depth_npy(path)
     if path.suffix == ".pfm":
         return read_pfm(path)
     raise InputError("unknown depth file type", path)

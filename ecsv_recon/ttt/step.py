@@ -31,8 +31,9 @@ from .infer import D0_BATCH, disparity_to_depth_t
 
 
 FROZEN_MODULES = {"features": ("features",),
-                  "coarse": ("features", "agg_in", "agg_down", "agg_up", "agg_out", "cost_gain")}
-"""The parts of :class:`ecsv_recon.depth.compact.CompactStereoNet` each ``freeze`` mode keeps at the start weights."""
+                  "coarse": ("features", "agg_in", "agg_down", "agg_up", "agg_out", "cost_gain", "up_mask")}
+"""The parts of :class:`ecsv_recon.depth.compact.CompactStereoNet` each ``freeze`` mode keeps at the start
+weights (``up_mask`` only where the net upsamples convexly)."""
 
 
 @dataclass
@@ -55,8 +56,9 @@ def frozen_parameters(model: torch.nn.Module, mode: str) -> list[torch.nn.Parame
     """The parameters ``freeze=mode`` keeps fixed (ConfigError-free: the caller checked the model)."""
     out: list[torch.nn.Parameter] = []
     for name in FROZEN_MODULES.get(mode, ()):
-        part = getattr(model, name)
-        out += [part] if isinstance(part, torch.nn.Parameter) else list(part.parameters())
+        part = getattr(model, name, None)
+        if part is not None:
+            out += [part] if isinstance(part, torch.nn.Parameter) else list(part.parameters())
     return out
 
 
