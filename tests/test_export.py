@@ -124,6 +124,12 @@ def test_report_is_self_contained(run):
         metrics["depth"]["initial"]["boundary_completeness_px"], rel=0.05)
     near, far = metrics["depth_preview_range_m"]
     assert 0 < near < far
+    # the GT-free table: the same photometric error eval-depth computes (all 4 frames are fused)
+    from ecsv_recon.ttt.evaluate import evaluate_depth_run
+
+    assert "Depth self-consistency" in md
+    photo = evaluate_depth_run(out)["after"]["photometric_l1"]
+    assert metrics["photometric_l1"]["initial"] == pytest.approx(photo, rel=1e-6)
 
 
 def test_depth_files_read_back(run):

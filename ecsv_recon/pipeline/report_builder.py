@@ -137,6 +137,7 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     per_frame = _depth_vs_gt_section(r) if r.seq.gt_depth_paths is not None else None
     _depth_preview_section(r)
     _temporal_section(r, per_frame)
+    _self_consistency_section(r)
     note = ttt_regression_note(r.metrics)
     if note:
         r.notes.append(note)
@@ -300,6 +301,36 @@ def _temporal_section(r: _Report, per_frame: dict[str, dict[str, list[float]]] |
         panels.append(("edge completeness (px, lower is better)",
                        {lab: [v[x] for x in idx] for lab, v in per_frame["edges"].items()}))
     r.figures["depth_per_frame"] = per_frame_figure(pair_frames, panels)
+
+
+def _self_consistency_section(r: _Report) -> None:
+    """What a clip without GT says about its depth, per kind (lower is better for both): the
+    photometric L1 of the right view warped into the left by the depth (images in [0, 1], over
+    the fused frames, pixels weighted; :func:`ecsv_recon.metrics.depth.photometric_error`, as
+    ``eval-depth`` computes it) and the temporal inconsistency of :func:`_temporal_section`.
+    Adds ``metrics["photometric_l1"]`` and the table."""
+    from ..io.images import to_rgb
+    from ..metrics.depth import photometric_error
+
+    sums = {k: [0.0, 0.0] for k in r.kinds}
+    for i in r.ids:
+        f = r.seq.frame(i)
+        left, right = to_rgb(f.left), to_rgb(f.right)
+        for k in r.kinds:
+            pe = photometric_error(left, right, np.load(depth_path(r.run, k, i)), r.seq.rig)
+            if pe.coverage:
+                sums[k][0] += pe.l1 * pe.coverage
+                sums[k][1] += pe.coverage
+    photo = {k: (a / c if c else float("nan")) for k, (a, c) in sums.items()}
+    r.metrics["photometric_l1"] = photo
+    temporal = r.metrics.get("temporal_inconsistency", {})
+    rows = [["depth", "photometric L1 (left vs warped right)",
+             f"temporal inconsistency ({temporal.get('poses', 'no')} poses)"]]
+    rows += [[_LABELS[k], _fmt(photo[k]), _fmt(temporal.get(k, float("nan")))] for k in r.kinds]
+    if len(r.kinds) == 2:
+        ratio = lambda d: d["ttt"] / d["initial"] if d.get("initial") else float("nan")  # noqa: E731
+        rows.append(["after / before TTT", _fmt(ratio(photo)), _fmt(ratio(temporal)) if temporal else "nan"])
+    r.tables["Depth self-consistency (no ground truth needed; lower is better)"] = rows
 
 
 def _mesh_section(r: _Report):
