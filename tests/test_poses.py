@@ -143,13 +143,14 @@ def test_two_identical_frames_give_zero_motion(street30, tmp_path):
         assert res.n_valid == 0
 
 
-def test_tiny_images_are_rejected(tmp_path):
+@pytest.mark.parametrize("w, h, needle", [(40, 32, "too small"), (300, 640, "too narrow.*another pose source")])
+def test_frames_orbslam3_cannot_take_are_rejected(tmp_path, w, h, needle):
     from ecsv_recon.rig import StereoRig
 
-    rig = StereoRig.rectified_pair(30, 30, 19.5, 15.5, 0.5, 40, 32)
-    img = np.full((32, 40), 128, np.uint8)
-    seq = open_sequence(_write_seq(tmp_path / "tiny", rig, [(img, img)] * 3))
-    with pytest.raises(InputError, match="too small"):
+    rig = StereoRig.rectified_pair(w, w, (w - 1) / 2, (h - 1) / 2, 0.2, w, h)
+    img = np.full((h, w), 128, np.uint8)
+    seq = open_sequence(_write_seq(tmp_path / "clip", rig, [(img, img)] * 3))
+    with pytest.raises(InputError, match=needle):
         estimate_poses(seq)
 
 
@@ -164,16 +165,6 @@ def test_portrait_clip_is_tracked(tmp_path):
     step = np.linalg.norm(np.diff(res.T_wc[:, :3, 3], axis=0), axis=1)
     gt_step = np.linalg.norm(np.diff(seq.gt_poses[:, :3, 3], axis=0), axis=1)
     assert np.allclose(step, gt_step, atol=0.01)  # metric, as the GT
-
-
-def test_narrow_frames_are_a_clear_error(tmp_path):
-    from ecsv_recon.rig import StereoRig
-
-    rig = StereoRig.rectified_pair(300, 300, 149.5, 319.5, 0.1, 300, 640)
-    img = np.full((640, 300), 128, np.uint8)
-    seq = open_sequence(_write_seq(tmp_path / "narrow", rig, [(img, img)] * 3))
-    with pytest.raises(InputError, match="too narrow.*another pose source"):
-        estimate_poses(seq)
 
 
 def test_crash_while_starting_is_a_clean_error(monkeypatch, street30):
