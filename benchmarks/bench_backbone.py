@@ -2,6 +2,10 @@
 forward only, against OpenCV SGBM forward, at 384x112 and 640x192, batch 1, same process.
 
     .venv/bin/python benchmarks/bench_backbone.py [--threads 1] [--repeats 5] [--backbone compact --backbone compact-sgbm]
+    .venv/bin/python benchmarks/bench_backbone.py --threads 2 --backbone compact --backbone compact-convex
+
+``compact-convex`` is the compact net with ``CompactConfig.upsample="convex"`` (the shipped
+weights and a zero, i.e. bilinear, upsampling head: its cost, not a trained one).
 
 Prints median wall times, CPU times and ratios against SGBM at the same size. Timings on
 a shared machine are noisy: compare the ratios, and the CPU-time column, which is less
@@ -34,14 +38,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--backbone", action="append", choices=["compact", "compact-sgbm"],
+    ap.add_argument("--backbone", action="append", choices=["compact", "compact-sgbm", "compact-convex"],
                     help="learned backbone(s) to time (repeatable; default compact)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     nets = {}
     for name in args.backbone or ["compact"]:
-        shipped = BACKBONES[name].shipped_weights
-        net = load_backbone(name) if shipped is not None and shipped.is_file() else build_backbone(name)
+        if name == "compact-convex":
+            net = build_backbone("compact", config={"upsample": "convex"})
+            net.load_state_dict(load_backbone("compact").state_dict(), strict=False)
+        else:
+            shipped = BACKBONES[name].shipped_weights
+            net = load_backbone(name) if shipped is not None and shipped.is_file() else build_backbone(name)
         net.train()
         nets[name] = (net, torch.optim.Adam(net.parameters(), lr=4e-5))
         print(f"{name}: {sum(p.numel() for p in net.parameters())} parameters")
