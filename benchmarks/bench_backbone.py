@@ -3,6 +3,10 @@ forward only, against OpenCV SGBM forward, at 384x112 and 640x192, batch 1, same
 
     .venv/bin/python benchmarks/bench_backbone.py [--threads 1] [--repeats 5] [--backbone compact --backbone compact-sgbm]
     .venv/bin/python benchmarks/bench_backbone.py --threads 2 --backbone compact --backbone compact-convex
+    .venv/bin/python benchmarks/bench_backbone.py --threads 2 --sizes 239x179,357x268,478x358
+
+The last line also prints each size's step against the first size's (what a larger
+``ingest.max_pixels`` costs TTT).
 
 ``compact-convex`` is the compact net with ``CompactConfig.upsample="convex"`` (the shipped
 weights and a zero, i.e. bilinear, upsampling head: its cost, not a trained one).
@@ -40,7 +44,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--backbone", action="append", choices=["compact", "compact-sgbm", "compact-convex"],
                     help="learned backbone(s) to time (repeatable; default compact)")
+    ap.add_argument("--sizes", default="384x112,640x192", help="comma-separated WxH (default: %(default)s)")
     args = ap.parse_args()
+    sizes = [tuple(int(v) for v in t.split("x")) for t in args.sizes.split(",")]
     torch.set_num_threads(args.threads)
     nets = {}
     for name in args.backbone or ["compact"]:
@@ -56,7 +62,8 @@ def main() -> None:
     sgbm = load_backbone("sgbm")
     print(f"torch threads {args.threads}; median of {args.repeats}")
     print(f"{'size':>8s} {'what':34s} {'wall ms':>9s} {'cpu ms':>9s} {'x SGBM wall':>12s}")
-    for w, h in ((384, 112), (640, 192)):
+    first_step: dict[str, float] = {}
+    for w, h in sizes:
         g = torch.Generator().manual_seed(0)
         left, right = torch.rand(1, 3, h, w, generator=g), torch.rand(1, 3, h, w, generator=g)
         rows = [("SGBM forward", _time(lambda left=left, right=right: sgbm(left, right), args.repeats))]
@@ -76,6 +83,10 @@ def main() -> None:
         base = rows[0][1]
         for what, (wall, cpu) in rows:
             print(f"{w}x{h:<4d} {what:34s} {1e3 * wall:9.1f} {1e3 * cpu:9.1f} {wall / base[0]:12.2f}")
+        for what, (wall, _) in rows:
+            if what.endswith("step"):
+                first = first_step.setdefault(what, wall)
+                print(f"{w}x{h:<4d} {what:34s} {wall / first:.2f}x the first size's ({w * h / (sizes[0][0] * sizes[0][1]):.2f}x the pixels)")
 
 
 if __name__ == "__main__":
