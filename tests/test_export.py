@@ -39,12 +39,23 @@ def test_mesh_reads_back_in_open3d_and_trimesh(run, fmt):
     assert len(tm.faces) == len(ref.triangles)
     expected = np.asarray(ref.vertices) * ([1, -1, -1] if fmt == "glb" else 1)  # glTF: +Y up, -Z forward
     assert np.allclose(np.sort(tm.vertices, axis=0), np.sort(expected, axis=0), atol=1e-4)
-    if fmt in ("ply", "obj"):
+    if fmt in ("ply", "obj"):  # the same vertices and colours (an OBJ at 6 digits had some merged)
         m = o3d.io.read_triangle_mesh(str(path))
-        assert len(m.triangles) == len(ref.triangles)
+        assert len(m.triangles) == len(ref.triangles) and len(m.vertices) == len(ref.vertices)
+
+        def by_position(mesh):  # Open3D's OBJ reader reorders the vertices
+            v, c = np.asarray(mesh.vertices), np.asarray(mesh.vertex_colors)
+            order = np.lexsort(v.T[::-1])
+            return v[order], c[order]
+
+        (v1, c1), (v0, c0) = by_position(m), by_position(ref)
+        assert np.allclose(v1, v0, atol=1e-6) and np.allclose(c1, c0, atol=0.5 / 255 + 1e-6)
     if fmt in ("ply", "glb"):
+        from ecsv_recon.export.mesh import srgb_to_linear
+
         c = np.asarray(tm.visual.vertex_colors)[:, :3] / 255.0
-        assert np.allclose(np.sort(c.mean(0)), np.sort(np.asarray(ref.vertex_colors).mean(0)), atol=0.01)
+        want = np.asarray(ref.vertex_colors) if fmt == "ply" else srgb_to_linear(np.asarray(ref.vertex_colors))
+        assert np.allclose(np.sort(c.mean(0)), np.sort(want.mean(0)), atol=0.01)  # glTF's COLOR_0 is linear
 
 
 def test_colmap_model_reads_back_with_camera_centres_equal_to_T_wc(run):

@@ -5,7 +5,8 @@ metres in the run's world frame (the first camera's frame for SLAM poses: OpenCV
 right, y down, z forward). GLB follows glTF's axes instead (+Y up, the camera looking
 along -Z): its vertices are the world's turned 180 degrees about x, ``(x, -y, -z)``
 (:data:`GLTF_FROM_WORLD`), so viewers (Blender, three.js, AR Quick Look) show it upright;
-PLY and OBJ keep the run's frame, as the poses do.
+PLY and OBJ keep the run's frame, as the poses do. Vertex colours are the images' (sRGB);
+GLB stores them linear, as glTF defines ``COLOR_0``.
 """
 
 from __future__ import annotations
@@ -21,27 +22,33 @@ GLTF_FROM_WORLD = np.diag([1.0, -1.0, -1.0])
 
 def save_mesh(mesh, path: str | Path) -> None:
     """Write a legacy Open3D mesh atomically (format from the suffix: .ply, .obj, .glb)."""
-    import open3d as o3d
-
     from ..errors import OutputError
     from ..io.atomic import atomic_path
 
     path = Path(path)
+    writers = {".glb": _write_glb, ".ply": _write_ply, ".obj": _write_obj}
+    write = writers.get(path.suffix.lower())
+    if write is None:
+        raise OutputError(f"unknown mesh format (choose from {', '.join(writers)})", path)
     with atomic_path(path) as tmp:
-        if path.suffix.lower() == ".glb":
-            _write_glb(mesh, tmp)
-        elif path.suffix.lower() == ".ply":
-            _write_ply(mesh, tmp)
-        elif len(mesh.vertices) == 0:
-            tmp.write_text("# ecsv-recon: empty mesh\n")
-        else:
-            ok = o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
-                                            write_vertex_normals=False, write_vertex_colors=True)
-            if not ok:
-                raise OutputError("Open3D could not write the mesh", path)
-        if path.suffix.lower() == ".obj":  # Open3D writes a .mtl beside the temporary name
-            for side in tmp.parent.glob(tmp.stem + ".mtl"):
-                side.unlink()
+        write(mesh, tmp)
+
+
+def _write_obj(mesh, path: Path) -> None:
+    """Wavefront OBJ: ``v x y z [r g b]`` (float32 precision, colours in [0, 1], the common
+    extension Open3D, trimesh, MeshLab and Blender read) and 1-based ``f a b c``."""
+    v = np.asarray(mesh.vertices, np.float64)
+    f = np.asarray(mesh.triangles, np.int64) + 1
+    cols = [v]
+    fmt = "v %.9g %.9g %.9g"
+    if mesh.has_vertex_colors() and len(v):
+        cols.append(np.asarray(mesh.vertex_colors, np.float64))
+        fmt += " %.6g %.6g %.6g"
+    with open(path, "w", encoding="ascii") as fh:
+        fh.write("# ecsv-recon fused mesh (world frame, metres)\n")
+        if len(v):
+            np.savetxt(fh, np.hstack(cols), fmt=fmt)
+            np.savetxt(fh, f, fmt="f %d %d %d")
 
 
 def _write_ply(mesh, path: Path) -> None:
@@ -69,6 +76,12 @@ def _write_ply(mesh, path: Path) -> None:
         fh.write(face.tobytes())
 
 
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] -> linear (the sRGB transfer function, IEC 61966-2-1)."""
+    c = np.clip(c, 0.0, 1.0)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
 def _write_glb(mesh, path: Path) -> None:
     """Minimal binary glTF 2.0: positions (glTF axes), RGB vertex colours (float), uint32 indices."""
     import json
@@ -76,7 +89,7 @@ def _write_glb(mesh, path: Path) -> None:
 
     v = (np.asarray(mesh.vertices, np.float64) @ GLTF_FROM_WORLD.T).astype(np.float32)
     f = np.asarray(mesh.triangles, np.uint32).reshape(-1)  # a rotation: the winding stays
-    c = np.asarray(mesh.vertex_colors, np.float32) if mesh.has_vertex_colors() else None
+    c = srgb_to_linear(np.asarray(mesh.vertex_colors, np.float32)) if mesh.has_vertex_colors() else None
     blobs = [v.tobytes(), f.tobytes()] + ([c.tobytes()] if c is not None else [])
     offsets, buf = [], b""
     for b in blobs:
