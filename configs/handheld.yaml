@@ -8,6 +8,7 @@ depth:
   num_disparities: 96
 ttt:
   enabled: true
+  flow_scale: 3.0       # finer left-right target: better depth and edges on 4 of 4 rooms (docs/depth_ttt.md)
 consistency:
   neighbours: 6         # slow motion: neighbours overlap a lot, ask for more agreement
   min_views: 3
