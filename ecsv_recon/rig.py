@@ -178,8 +178,6 @@ class StereoRig:
                 np.asarray(data["right"].get("dist", []) or [], dtype=np.float64),
                 rectified,
             )
-        except KeyError as exc:
-            raise InputError(f"missing key {exc}", source) from None
         except (TypeError, ValueError, AttributeError) as exc:
             raise InputError(f"malformed rig file ({type(exc).__name__}: {exc})", source) from None
         if rig.T_rl.shape != (4, 4):

@@ -224,7 +224,7 @@ class CompactStereoNet(nn.Module):
 
     def pair_features(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The feature maps ``(fl, fr)``, each ``(B, C, H/4, W/4)``, of a pair already padded to
-        a multiple of 8 (:meth:`pad_pair`): the input of :meth:`coarse_from_features`."""
+        a multiple of 8 (:meth:`pad_pair`): the input of :meth:`upsampled_coarse`."""
         x = left - 0.45
         y = right - 0.45
         f = self.features(torch.cat([x, y], 0))
@@ -263,10 +263,6 @@ class CompactStereoNet(nn.Module):
         h, w = left.shape[-2:]
         lp, rp = self.pad_pair(left, right)
         return self._refine(lp, rp, self.upsampled_coarse(lp, rp, fl, fr))[..., :h, :w]
-
-    def coarse_from_features(self, fl: torch.Tensor, fr: torch.Tensor) -> torch.Tensor:
-        """Soft-argmin disparity at 1/4 resolution from the features of the padded pair."""
-        return self._coarse_and_context(fl, fr)[0]
 
     def _coarse_and_context(self, fl: torch.Tensor, fr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The soft-argmin disparity ``(B, 1, h, w)`` and the aggregated features ``(B, A, h, w)``

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
 from . import save_weights
-from .compact import UPSAMPLE_MODES, CompactConfig, CompactStereoNet, edge_weighted_gradients, warp_right_to_left
+from .compact import CompactConfig, CompactStereoNet, edge_weighted_gradients, warp_right_to_left
 from .synthdata import StereoSample, SynthStereoSource
 
 
@@ -284,9 +284,10 @@ def _new_model(arch: str, refine: dict | None = None, upsample: str = "bilinear"
     if arch == "compact":
         if refine:
             raise UserError("refinement options (--gate) apply to compact-sgbm only")
-        if upsample not in UPSAMPLE_MODES:
-            raise UserError(f"--upsample must be one of {', '.join(UPSAMPLE_MODES)}, not '{upsample}'")
-        return CompactStereoNet(CompactConfig(upsample=upsample))
+        try:
+            return CompactStereoNet(CompactConfig(upsample=upsample))
+        except ValueError as exc:
+            raise UserError(f"bad --upsample: {exc}") from exc
     if upsample != "bilinear":
         raise UserError("--upsample applies to the compact backbone only")
     if arch == "compact-sgbm":
