@@ -90,6 +90,28 @@ def photometric_error(left: np.ndarray, right: np.ndarray, depth_left: np.ndarra
     return PhotometricError(float(np.abs(diff).mean()), float((diff**2).mean()), float(valid.mean()))
 
 
+class PhotometricErrorSums:
+    """:func:`photometric_error` over many frames, each weighted by its coverage (so the result
+    is the mean over all scored pixels of the frames); ``l1`` / ``l2`` NaN with none."""
+
+    def __init__(self) -> None:
+        self.l1 = self.l2 = self.coverage = 0.0
+
+    def add(self, left: np.ndarray, right: np.ndarray, depth_left: np.ndarray, rig: StereoRig) -> None:
+        """One frame, as :func:`photometric_error` takes it."""
+        pe = photometric_error(left, right, depth_left, rig)
+        if pe.coverage:
+            self.l1 += pe.l1 * pe.coverage
+            self.l2 += pe.l2 * pe.coverage
+            self.coverage += pe.coverage
+
+    def result(self) -> tuple[float, float]:
+        """``(l1, l2)`` over all frames added."""
+        if not self.coverage:
+            return float("nan"), float("nan")
+        return self.l1 / self.coverage, self.l2 / self.coverage
+
+
 @dataclass(frozen=True)
 class DepthErrors:
     """Errors against GT depth over pixels where both are valid (and within ``max_depth``)."""

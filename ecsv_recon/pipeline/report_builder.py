@@ -306,22 +306,19 @@ def _temporal_section(r: _Report, per_frame: dict[str, dict[str, list[float]]] |
 def _self_consistency_section(r: _Report) -> None:
     """What a clip without GT says about its depth, per kind (lower is better for both): the
     photometric L1 of the right view warped into the left by the depth (images in [0, 1], over
-    the fused frames, pixels weighted; :func:`ecsv_recon.metrics.depth.photometric_error`, as
+    the fused frames, pixels weighted; :class:`ecsv_recon.metrics.depth.PhotometricErrorSums`, as
     ``eval-depth`` computes it) and the temporal inconsistency of :func:`_temporal_section`.
     Adds ``metrics["photometric_l1"]`` and the table."""
     from ..io.images import to_rgb
-    from ..metrics.depth import photometric_error
+    from ..metrics.depth import PhotometricErrorSums
 
-    sums = {k: [0.0, 0.0] for k in r.kinds}
+    sums = {k: PhotometricErrorSums() for k in r.kinds}
     for i in r.ids:
         f = r.seq.frame(i)
         left, right = to_rgb(f.left), to_rgb(f.right)
         for k in r.kinds:
-            pe = photometric_error(left, right, np.load(depth_path(r.run, k, i)), r.seq.rig)
-            if pe.coverage:
-                sums[k][0] += pe.l1 * pe.coverage
-                sums[k][1] += pe.coverage
-    photo = {k: (a / c if c else float("nan")) for k, (a, c) in sums.items()}
+            sums[k].add(left, right, np.load(depth_path(r.run, k, i)), r.seq.rig)
+    photo = {k: s.result()[0] for k, s in sums.items()}
     r.metrics["photometric_l1"] = photo
     temporal = r.metrics.get("temporal_inconsistency", {})
     rows = [["depth", "photometric L1 (left vs warped right)",

@@ -19,7 +19,8 @@ from ..export.depth import read_depth_exr, read_depth_png, read_pfm
 from ..geometry import depth_to_disparity, resize_nearest
 from ..io.atomic import atomic_write_text
 from ..io.images import read_depth_npy
-from ..metrics.depth import BoundaryErrorSums, DepthErrorSums, disparity_errors, photometric_error, sequence_temporal_inconsistency
+from ..metrics.depth import (BoundaryErrorSums, DepthErrorSums, PhotometricErrorSums, disparity_errors,
+                             sequence_temporal_inconsistency)
 from ..sequence import StereoSequence
 from .data import FrameReader, MapSequence
 from .flow import FlowCache
@@ -82,16 +83,13 @@ def evaluate_depth_series(
     frames = FrameReader(seq, size, capacity=2)
     depth_sums = DepthErrorSums(max_depth) if gt_depths is not None else None
     boundary = BoundaryErrorSums()
-    l1 = l2 = cov = epe = d1 = 0.0
+    photo = PhotometricErrorSums()
+    epe = d1 = 0.0
     n_disp = 0
     seen_gt = seen_disp = False
     for i in range(len(depths)):
         d = depths[i]
-        pe = photometric_error(*frames.pair(i), d, rig)
-        if pe.coverage:
-            l1 += pe.l1 * pe.coverage
-            l2 += pe.l2 * pe.coverage
-            cov += pe.coverage
+        photo.add(*frames.pair(i), d, rig)
         g = gt_depths[i] if gt_depths is not None else None
         if g is not None:
             seen_gt = True
@@ -105,7 +103,8 @@ def evaluate_depth_series(
             e = disparity_errors(depth_to_disparity(d, rig.focal, rig.baseline), gt_d)
             if e.n:
                 epe, d1, n_disp = epe + e.epe * e.n, d1 + e.d1 * e.n, n_disp + e.n
-    out: dict = {"photometric_l1": l1 / cov if cov else float("nan"), "photometric_l2": l2 / cov if cov else float("nan")}
+    l1, l2 = photo.result()
+    out: dict = {"photometric_l1": l1, "photometric_l2": l2}
     if T_wc is not None:
 
         def mask_of(k: int) -> np.ndarray:
