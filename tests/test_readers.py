@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import os
 import shutil
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
+from ecsv_recon.errors import InputError
 from ecsv_recon.geometry import invert_pose, make_pose
 from ecsv_recon.io.checks import check_pair
 from ecsv_recon.io.readers import detect_layout, open_sequence
@@ -89,6 +91,36 @@ def test_frame_order_compares_numbers_by_value():
     names = ["10.png", "2.png", "1403636579.2.png", "1403636579.15.png", "1403636579.1.png", "f_9.png", "f_10.png"]
     assert sorted(names, key=lambda n: frame_order(Path(n))) == [
         "2.png", "10.png", "1403636579.1.png", "1403636579.15.png", "1403636579.2.png", "f_9.png", "f_10.png"]
+
+
+@pytest.mark.parametrize("extra", ["000003.jpg", "3.png"])
+def test_one_frame_under_two_names_is_refused(tiny_seq, tmp_path, extra):
+    """``000003.jpg`` (or ``3.png``) beside ``000003.png`` was read as a fifth frame (both with the
+    same GT depth), and a times.txt of 4 rows was then blamed for the count."""
+    clip = tmp_path / "dup"
+    shutil.copytree(tiny_seq, clip)
+    shutil.copy(clip / "left" / "000003.png", clip / "left" / extra)
+    with pytest.raises(InputError, match=rf"000003.png and {re.escape(extra)} are the same frame|"
+                                         rf"{re.escape(extra)} and 000003.png are the same frame") as exc:
+        open_sequence(clip)
+    assert exc.value.path == clip / "left"
+
+
+def test_sixteen_bit_depth_is_found_over_every_frame(tiny_seq, tmp_path):
+    """A 12-bit clip whose first, middle and last frames are dim: the bit depth used to be found
+    from those three (10 bits here), and the bright frames were clipped to white."""
+    clip = tmp_path / "bits"
+    shutil.copytree(tiny_seq, clip)
+    seq = open_sequence(clip)
+    frames = [seq.frame(i) for i in range(len(seq))]
+    for i, f in enumerate(frames):  # frames 0, 2, 3 at a quarter of the range (< 1024), frame 1 full 12 bits
+        gain = 4095 / 255 if i == 1 else 1023 / 255 / 4
+        for side, img in (("left", f.left), ("right", f.right)):
+            cv2.imwrite(str(clip / side / f"{i:06d}.png"),
+                        cv2.cvtColor(np.round(img * gain).astype(np.uint16), cv2.COLOR_RGB2BGR))
+    seq12 = open_sequence(clip)
+    assert np.array_equal(seq12.frame(1).left, frames[1].left)
+    assert seq12.source.bits == 12
 
 
 def _unrectified_rig(width: int, height: int) -> StereoRig:

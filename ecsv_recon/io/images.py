@@ -82,14 +82,17 @@ def _decode(path: Path) -> np.ndarray:
 
 def sensor_bits(paths: list[Path]) -> int:
     """The bit depth of a clip's 16-bit frames: the smallest of :data:`SENSOR_BITS` that holds
-    the largest value of the first, middle and last of ``paths`` (one decision for the whole
-    clip, so brightness does not jump between frames); 16 for 8-bit files or no paths."""
+    the largest value of every one of ``paths`` (one decision for the whole clip, so brightness
+    does not jump between frames, and none is clipped: a clip that starts and ends in dim light
+    keeps its bright middle); 16 as soon as a file is 8-bit, or for no paths."""
     peak = 0
-    for p in {paths[0], paths[len(paths) // 2], paths[-1]} if paths else ():
+    for p in paths:
         img = _decode(Path(p))
         if img.dtype != np.uint16:
             return 16
         peak = max(peak, int(img.max()))
+        if peak >= 2 ** SENSOR_BITS[-2]:
+            break  # only 16 holds it
     return next(b for b in SENSOR_BITS if peak < 2**b)
 
 

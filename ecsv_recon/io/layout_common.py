@@ -40,6 +40,12 @@ def list_images(folder: Path) -> list[Path]:
         raise InputError("not an image file among the frames (remove it or move it away)", others[0])
     if not images:
         raise InputError("no image files", folder)
+    seen: dict[tuple, Path] = {}
+    for p in images:  # 3.jpg beside 3.png, or 3.png beside 003.png: one frame twice
+        number = tuple(frame_order(Path(p.stem))[0])
+        if number in seen:
+            raise InputError(f"{seen[number].name} and {p.name} are the same frame (keep one of them)", folder)
+        seen[number] = p
     return images
 
 
