@@ -16,6 +16,7 @@ where. The exit status is ``128 + signal`` (130 for SIGINT, 143 for SIGTERM).
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 
@@ -46,6 +47,7 @@ class _State:
 
     def reset(self) -> None:
         self.signum: int | None = None
+        self.repeats = 0  # signals after the first
         self.stage: str | None = None
         self.total: int | None = None
         self.done = 0
@@ -57,9 +59,17 @@ _state = _State()
 
 
 def _handler(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
+    """The first signal raises :class:`Interrupted`. A second one, while that unwinds, is
+    ignored: raised inside a ``finally`` it would cut the clean-up short (the TTT threads
+    still inside torch when the interpreter exits abort it, status 134). A third one exits
+    at once, without the clean-up."""
     if _state.signum is None:
         _state.signum = signum
-    raise Interrupted(signum)
+        raise Interrupted(signum)
+    _state.repeats += 1
+    if _state.repeats >= 2:
+        os.write(2, b"ecsv-recon: interrupted again; exiting without clean-up\n")
+        os._exit(exit_code(_state.signum))
 
 
 _previous: dict[int, object] = {}

@@ -255,3 +255,23 @@ def test_sigint_in_every_stage_of_fuse(seq, tmp_path, stage):
     order = ["ingest", "poses", "flow", "depth", "ttt", "consistency", "fusion", "export"]
     for before in order[: order.index(stage)]:
         assert re.search(rf"\b{before}\W+cached", again.stdout), (before, again.stdout[-3000:])
+
+
+def test_a_second_signal_lets_the_clean_up_finish():
+    """The first SIGINT raises; a second one while it unwinds does not (raised inside the
+    TTT loop's ``finally`` it aborted the process with status 134)."""
+    from ecsv_recon_cli import interrupt
+
+    interrupt.install()
+    try:
+        with pytest.raises(interrupt.Interrupted):
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1.0)
+            finally:  # the clean-up, hit by the second signal
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)
+                cleaned = True
+        assert cleaned and interrupt.received() == signal.SIGINT
+    finally:
+        interrupt.uninstall()
