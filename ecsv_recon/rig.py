@@ -27,6 +27,18 @@ MAX_BASELINE_M = 5.0
 baseline in millimetres (120 for 12 cm) would make every depth 1000x too far."""
 
 
+OFF_CENTRE = 0.25
+"""A principal point further than this share of the image size from its centre is refused:
+an intrinsic matrix calibrated at another resolution than the frames (the common mistake)."""
+MAX_RECTIFIED_ROTATION_DEG = 0.06
+"""A rectified rig's views may turn against each other by at most this (about 1e-3 rad, a
+rounding residue): more means the frames are not rectified."""
+MAX_OFF_AXIS = 0.01
+"""A rectified rig's right camera may sit off the x axis by at most this share of the baseline
+(KITTI's colour pair: 0.6 %, from the projection matrices' y and z offsets): a vertical
+disparity of 1 % of the horizontal one."""
+
+
 def _check_keys(data: dict, known: tuple[str, ...], prefix: str, source: str | Path) -> None:
     """Raise :class:`InputError` for a key of ``data`` not in ``known``, with the nearest known one."""
     import difflib
@@ -61,12 +73,19 @@ class StereoRig:
     rectified: bool = True
 
     @property
+    def rectification_residue(self) -> tuple[float, float]:
+        """``(rotation between the views in degrees, distance of the right camera from the left
+        one's x axis in metres)``: both 0 for a row-aligned pair."""
+        angle = math.degrees(math.acos(np.clip((np.trace(self.T_rl[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        return angle, float(np.abs(self.T_lr[1:3, 3]).max())
+
+    @property
     def row_aligned(self) -> bool:
         """True when matches lie on the same image row: ``rectified``, no rotation between
-        the views and the right camera shifted along x only."""
-        R, t = self.T_rl[:3, :3], self.T_rl[:3, 3]
-        tol = 1e-6 * max(1.0, abs(float(t[0])))
-        return bool(self.rectified and np.abs(R - np.eye(3)).max() <= 1e-6 and abs(t[1]) <= tol and abs(t[2]) <= tol)
+        the views and the right camera shifted along x (within :data:`MAX_RECTIFIED_ROTATION_DEG`
+        and :data:`MAX_OFF_AXIS`; :meth:`validate` refuses a rectified rig beyond them)."""
+        angle, off_axis = self.rectification_residue
+        return bool(self.rectified and angle <= MAX_RECTIFIED_ROTATION_DEG and off_axis <= MAX_OFF_AXIS * self.baseline)
 
     @property
     def baseline(self) -> float:
@@ -109,6 +128,20 @@ class StereoRig:
                 )
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"image size {self.width}x{self.height} is not positive", source)
+        for name, K in (("left", self.K_left), ("right", self.K_right)):
+            cx, cy = float(K[0, 2]), float(K[1, 2])
+            if abs(cx + 0.5 - self.width / 2) > OFF_CENTRE * self.width or \
+                    abs(cy + 0.5 - self.height / 2) > OFF_CENTRE * self.height:
+                raise InputError(
+                    f"{name} principal point ({cx:g}, {cy:g}) is far from the centre of the {self.width}x"
+                    f"{self.height} images: K (or image_size) is for another resolution? It is the centre of "
+                    f"{2 * cx + 1:.0f}x{2 * cy + 1:.0f} images (scale K by the ratio of the sizes)", source)
+        if self.rectified:
+            for name, dist in (("left", self.dist_left), ("right", self.dist_right)):
+                if np.any(dist != 0):
+                    raise InputError(f"rectified: true, but {name}.dist is not zero: rectified frames have no "
+                                     "distortion; remove dist, or set 'rectified: false' if the frames are the "
+                                     "cameras' own (they are then undistorted and rectified on the fly)", source)
         if not is_rigid(self.T_rl, tol=1e-3):
             raise InputError("right-from-left extrinsic is not a finite rigid transform", source)
         b = self.baseline
@@ -129,6 +162,16 @@ class StereoRig:
         # The right camera sits at C_r = -R^T t in left coordinates; for a rectified rig
         # (and for any rig the stereo network can use) it must be to the right.
         c_right = self.T_lr[:3, 3]
+        if abs(c_right[0]) < np.abs(c_right[1:]).max():
+            raise InputError(f"the right camera is not beside the left one (it sits at x, y, z = "
+                             f"{c_right[0] + 0:.3f}, {c_right[1] + 0:.3f}, {c_right[2] + 0:.3f} m): only side-by-side "
+                             "stereo is supported, not a vertical or forward pair", source)
+        if self.rectified and not self.row_aligned:
+            angle, off_axis = self.rectification_residue
+            raise InputError(
+                f"rectified: true, but T_right_left is not a pure x shift (rotation {angle:.3g} deg, right "
+                f"camera {off_axis:.3g} m off the x axis): rectified frames need one; set 'rectified: false' "
+                "to rectify the pair on the fly", source)
         if self.rectified and c_right[0] <= 0:
             raise InputError(
                 "the right camera is to the left of the left camera "

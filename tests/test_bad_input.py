@@ -236,6 +236,22 @@ def test_malformed_rig_yaml(tiny_seq, tmp_path, capsys):
     (lambda d: d.update(baseline_m=0.065), "baseline_m 0.065 contradicts T_right_left"),
     (lambda d: (d["T_right_left"][0].__setitem__(3, -1000 * d["T_right_left"][0][3]),
                 d.update(baseline_m=-d["T_right_left"][0][3])), "is it in millimetres?"),
+    # K of a 320x240 calibration for 160x120 frames: depth came out 2x too far, without a word
+    (lambda d: [d[s].update(K=[[2 * k for k in r[:2]] + [r[2] * 2 + 0.5 * (i < 2)] if i < 2 else r
+                                for i, r in enumerate(d[s]["K"])]) for s in ("left", "right")],
+     "principal point (159.5, 119.5) is far from the centre of the 160x120 images: K (or image_size) is for "
+     "another resolution? It is the centre of 320x240 images"),
+    # distortion on a rectified rig was ignored
+    (lambda d: [d[s].update(dist=[0.2, 0.05, 0, 0, 0]) for s in ("left", "right")],
+     "rectified: true, but left.dist is not zero"),
+    # a rotated "rectified" rig: depth ignored the rotation, ORB-SLAM3 failed naming the run folder
+    (lambda d: d.update(T_right_left=[[1, 0, 0, -0.12], [0, 0.9998477, -0.0174524, 0], [0, 0.0174524, 0.9998477, 0],
+                                      [0, 0, 0, 1]]),
+     "rectified: true, but T_right_left is not a pure x shift (rotation 1 deg"),
+    # a vertical pair was refused as "baseline 0 m" once rectified
+    (lambda d: d.update(rectified=False, T_right_left=[[1, 0, 0, 0], [0, 1, 0, -0.12], [0, 0, 1, 0], [0, 0, 0, 1]],
+                        baseline_m=0.12),
+     "the right camera is not beside the left one (it sits at x, y, z = 0.000, 0.120, 0.000 m)"),
 ])
 def test_rig_yaml_mistakes_are_named_not_ignored(tiny_seq, tmp_path, capsys, edit, needle):
     """A typo in a key used to be dropped silently (a raw rig read as rectified, distortion

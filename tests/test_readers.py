@@ -206,6 +206,23 @@ def test_video_layout(tiny_seq, tmp_path, side_by_side):
         assert np.abs(f.right.astype(int) - pairs[i][1]).mean() < 8
 
 
+def test_side_by_side_video_with_the_whole_frame_as_image_size(tiny_seq, tmp_path):
+    """image_size of the whole 320x120 side-by-side frame: the error said the frames were 160x120
+    without saying that image_size (and K) are per view."""
+    src = open_sequence(tiny_seq)
+    root = tmp_path / "video"
+    root.mkdir()
+    rig = yaml.safe_load((tiny_seq / "rig.yaml").read_text())
+    rig["image_size"] = [320, 120]
+    for side in ("left", "right"):  # K of the whole frame too, so only the size is wrong
+        rig[side]["K"][0][2] = 159.5
+    (root / "rig.yaml").write_text(yaml.safe_dump(rig))
+    _write_video(root / "stereo.avi", [np.hstack(src.source.read(i)) for i in range(2)])
+    with pytest.raises(InputError, match=r"image_size 320x120 is the whole side-by-side frame of stereo.avi; "
+                                         r"image_size and K are those of one view \(160x120, the left half\)"):
+        open_sequence(root)
+
+
 def test_unrectified_generic_clip_gt_is_moved_into_the_rectified_camera(tmp_path, capsys):
     """Rectifying on the fly rotates the left camera too (R1): the GT poses and depth must be
     those of the rectified left camera, or every metric against them is off. Checked by ray
@@ -234,6 +251,19 @@ def test_unrectified_generic_clip_gt_is_moved_into_the_rectified_camera(tmp_path
     both = (gt > 0) & np.isfinite(cast)
     assert both.mean() > 0.8
     assert np.median(np.abs(gt[both] - cast[both]) / cast[both]) < 0.005
+
+
+def test_kitti_colour_projections_are_a_row_aligned_rig():
+    """KITTI odometry 06's colour pair (P2, P3 of its calib.txt): the right camera sits 3.3 mm
+    (0.6 % of the baseline) off the x axis. It must count as row-aligned, or ORB-SLAM3 (the
+    default poses) refuses the colour images and the stereo check of the left-right flow is off."""
+    from ecsv_recon.io.layout_kitti import rig_from_projections
+
+    p2 = np.array([707.0912, 0, 601.8873, 46.88783, 0, 707.0912, 183.1104, 0.1178601, 0, 0, 1, 0.006203223])
+    p3 = np.array([707.0912, 0, 601.8873, -333.4597, 0, 707.0912, 183.1104, 1.930130, 0, 0, 1, 0.003318498])
+    rig = rig_from_projections(p2, p3, (1226, 370), Path("calib.txt"))
+    assert rig.row_aligned and rig.baseline == pytest.approx(0.5355, abs=1e-4)
+    assert rig.rectification_residue[1] == pytest.approx(0.0033, abs=1e-4)
 
 
 def test_kitti_colour_pair_gt_is_that_of_camera_2(kitti_clip, tmp_path):

@@ -85,6 +85,13 @@ def open_video(root: Path) -> StereoSequence:
     elif len(videos) == 1:
         left, right = videos[0], None
         n_l, fps = count_frames(left)
+        cap = cv2.VideoCapture(str(left))
+        full = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        cap.release()
+        if full == (rig.width, rig.height):
+            raise InputError(f"image_size {rig.width}x{rig.height} is the whole side-by-side frame of {left.name}; "
+                             f"image_size and K are those of one view ({rig.width // 2}x{rig.height}, the left "
+                             "half)", root / "rig.yaml")
     else:
         raise InputError(
             "expected left.<ext> and right.<ext>, or a single side-by-side video", root
