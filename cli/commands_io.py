@@ -34,7 +34,7 @@ def info(
         sequence.frame(0)  # one pair: catches unreadable images and size mismatches of frame 0
     s = sequence.summary()
     s["frames_checked"] = len(sequence) if check_frames else 1
-    s["notes"] += validate_stereo_order(sequence)
+    s["notes"] += validate_stereo_order(sequence) + sequence.rig.calibration_warnings()
     if as_json:
         typer.echo(json.dumps(s, indent=2))
         return

@@ -27,9 +27,10 @@ MAX_BASELINE_M = 5.0
 baseline in millimetres (120 for 12 cm) would make every depth 1000x too far."""
 
 
-OFF_CENTRE = 0.25
-"""A principal point further than this share of the image size from its centre is refused:
-an intrinsic matrix calibrated at another resolution than the frames (the common mistake)."""
+OFF_CENTRE = 0.2
+"""A principal point further than this share of the image size from its centre gets a warning:
+the sign of intrinsics calibrated at another resolution than the frames (the common mistake:
+at half or 1.5x the frames' size it lies at 25 % or more)."""
 MAX_RECTIFIED_ROTATION_DEG = 0.06
 """A rectified rig's views may turn against each other by at most this (about 1e-3 rad, a
 rounding residue): more means the frames are not rectified."""
@@ -128,14 +129,6 @@ class StereoRig:
                 )
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"image size {self.width}x{self.height} is not positive", source)
-        for name, K in (("left", self.K_left), ("right", self.K_right)):
-            cx, cy = float(K[0, 2]), float(K[1, 2])
-            if abs(cx + 0.5 - self.width / 2) > OFF_CENTRE * self.width or \
-                    abs(cy + 0.5 - self.height / 2) > OFF_CENTRE * self.height:
-                raise InputError(
-                    f"{name} principal point ({cx:g}, {cy:g}) is far from the centre of the {self.width}x"
-                    f"{self.height} images: K (or image_size) is for another resolution? It is the centre of "
-                    f"{2 * cx + 1:.0f}x{2 * cy + 1:.0f} images (scale K by the ratio of the sizes)", source)
         if self.rectified:
             for name, dist in (("left", self.dist_left), ("right", self.dist_right)):
                 if np.any(dist != 0):
@@ -170,8 +163,9 @@ class StereoRig:
             angle, off_axis = self.rectification_residue
             raise InputError(
                 f"rectified: true, but T_right_left is not a pure x shift (rotation {angle:.3g} deg, right "
-                f"camera {off_axis:.3g} m off the x axis): rectified frames need one; set 'rectified: false' "
-                "to rectify the pair on the fly", source)
+                f"camera {off_axis:.3g} m off the x axis): rectified frames need one; for raw frames set "
+                f"'rectified: false' (rectified on the fly), for frames already rectified the x shift alone "
+                f"(translation [{-b:g}, 0, 0], no rotation)", source)
         if self.rectified and c_right[0] <= 0:
             raise InputError(
                 "the right camera is to the left of the left camera "
@@ -179,6 +173,23 @@ class StereoRig:
                 source,
             )
         return self
+
+    def calibration_warnings(self) -> list[str]:
+        """Doubts about the intrinsics that do not make the rig unusable: a principal point further
+        than :data:`OFF_CENTRE` of the image from its centre, the sign of intrinsics calibrated
+        at another resolution than the frames' (depth then off by the ratio) unless the frames are
+        a crop."""
+        out = []
+        for name, K in (("left", self.K_left), ("right", self.K_right)):
+            cx, cy = float(K[0, 2]), float(K[1, 2])
+            if abs(cx + 0.5 - self.width / 2) > OFF_CENTRE * self.width or \
+                    abs(cy + 0.5 - self.height / 2) > OFF_CENTRE * self.height:
+                w, h = 2 * cx + 1, 2 * cy + 1
+                other = f" (it is the centre of {w:.0f}x{h:.0f} frames)" if min(w, h) >= 1 else ""
+                out.append(f"the {name} principal point ({cx:g}, {cy:g}) is far from the centre of the "
+                           f"{self.width}x{self.height} frames{other}: K and image_size must be those of the frames' "
+                           "own resolution (scale K by the ratio of the sizes); for a crop this is expected")
+        return out
 
     def to_dict(self) -> dict:
         """Plain-data form written to ``rig.yaml``."""

@@ -236,11 +236,6 @@ def test_malformed_rig_yaml(tiny_seq, tmp_path, capsys):
     (lambda d: d.update(baseline_m=0.065), "baseline_m 0.065 contradicts T_right_left"),
     (lambda d: (d["T_right_left"][0].__setitem__(3, -1000 * d["T_right_left"][0][3]),
                 d.update(baseline_m=-d["T_right_left"][0][3])), "is it in millimetres?"),
-    # K of a 320x240 calibration for 160x120 frames: depth came out 2x too far, without a word
-    (lambda d: [d[s].update(K=[[2 * k for k in r[:2]] + [r[2] * 2 + 0.5 * (i < 2)] if i < 2 else r
-                                for i, r in enumerate(d[s]["K"])]) for s in ("left", "right")],
-     "principal point (159.5, 119.5) is far from the centre of the 160x120 images: K (or image_size) is for "
-     "another resolution? It is the centre of 320x240 images"),
     # distortion on a rectified rig was ignored
     (lambda d: [d[s].update(dist=[0.2, 0.05, 0, 0, 0]) for s in ("left", "right")],
      "rectified: true, but left.dist is not zero"),
@@ -264,6 +259,36 @@ def test_rig_yaml_mistakes_are_named_not_ignored(tiny_seq, tmp_path, capsys, edi
     edit(data)
     (root / "rig.yaml").write_text(yaml.safe_dump(data))
     _expect_error(["info", str(root)], needle, capsys)
+
+
+def test_intrinsics_of_another_resolution_are_doubted_aloud(tiny_seq, tmp_path, capsys):
+    """K of a 320x240 calibration for 160x120 frames made every depth 2x too far, without a word:
+    info notes it and the pipeline warns (a crop has an off-centre principal point too, so it is
+    not refused)."""
+    from ecsv_recon.config import load_config
+    from ecsv_recon.pipeline import run_pipeline
+    from ecsv_recon.rig import StereoRig
+
+    root = tmp_path / "g"
+    shutil.copytree(tiny_seq, root)
+    data = yaml.safe_load((root / "rig.yaml").read_text())
+    for side in ("left", "right"):
+        K = np.array(data[side]["K"])
+        K[:2] *= 2
+        K[:2, 2] += 0.5  # the pixel-centre convention: cx = (W - 1) / 2 of the 320 px calibration
+        data[side]["K"] = K.tolist()
+    (root / "rig.yaml").write_text(yaml.safe_dump(data))
+    needle = ("the left principal point (159.5, 119.5) is far from the centre of the 160x120 frames (it is the "
+              "centre of 320x240 frames): K and image_size must be those of the frames' own resolution")
+    main(["info", str(root)])
+    assert needle in capsys.readouterr().out
+    res = run_pipeline(root, tmp_path / "run", load_config(None, ["poses.backend=gt"]), until="ingest")
+    assert any(needle in w for w in res.warnings)
+    # K at half the frames' size puts it at 25 % off: also doubted; a centred one is not
+    K = np.array([[250.0, 0, 159.5], [0, 250, 119.5], [0, 0, 1]])
+    rig = StereoRig.rectified_pair(250, 250, 159.5, 119.5, 0.1, 640, 480)
+    assert len(rig.calibration_warnings()) == 2
+    assert StereoRig(K, K, 320, 240, rig.T_rl).calibration_warnings() == []
 
 
 def test_a_layout_missing_one_part_names_it(tiny_seq, tmp_path, capsys):

@@ -82,6 +82,8 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     progress = progress or NullProgress()
     source = Path(source)
     seq = open_sequence(source, cfg.layout)
+    for doubt in seq.rig.calibration_warnings():
+        progress.warn(doubt)
     idx = frame_indices(len(seq), cfg, source)
     sw, sh = seq.rig.width, seq.rig.height
     w, h = processing_size((sw, sh), cfg)
