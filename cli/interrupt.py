@@ -67,7 +67,9 @@ def _handler(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
         _state.signum = signum
         raise Interrupted(signum)
     _state.repeats += 1
-    if _state.repeats >= 2:
+    if _state.repeats == 1:
+        os.write(2, b"\necsv-recon: cleaning up; interrupt again to exit without clean-up\n")
+    else:
         os.write(2, b"ecsv-recon: interrupted again; exiting without clean-up\n")
         os._exit(exit_code(_state.signum))
 
