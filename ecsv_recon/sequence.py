@@ -42,8 +42,7 @@ class FrameSource(Protocol):
 @dataclass
 class ImagePairSource:
     """Stereo pairs from two lists of image files (16-bit files scaled by the clip's bit
-    depth, :func:`ecsv_recon.io.images.sensor_bits` of every frame of both views, found on
-    first read)."""
+    depth, :func:`ecsv_recon.io.images.sensor_bits` of both views, found on first read)."""
 
     left_paths: list[Path]
     right_paths: list[Path]
@@ -54,7 +53,7 @@ class ImagePairSource:
 
     def read(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         if self.bits is None:
-            self.bits = sensor_bits(self.left_paths + self.right_paths)
+            self.bits = sensor_bits([self.left_paths, self.right_paths])
         return read_image(self.left_paths[index], self.bits), read_image(self.right_paths[index], self.bits)
 
     def describe(self, index: int, side: str = "left") -> str:

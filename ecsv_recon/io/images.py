@@ -80,20 +80,26 @@ def _decode(path: Path) -> np.ndarray:
     return img
 
 
-def sensor_bits(paths: list[Path]) -> int:
+SENSOR_BITS_SAMPLES = 64
+"""Frames per view :func:`sensor_bits` decodes at most (evenly spaced, first and last among them)."""
+
+
+def sensor_bits(views: list[list[Path]]) -> int:
     """The bit depth of a clip's 16-bit frames: the smallest of :data:`SENSOR_BITS` that holds
-    the largest value of every one of ``paths`` (one decision for the whole clip, so brightness
-    does not jump between frames, and none is clipped: a clip that starts and ends in dim light
-    keeps its bright middle); 16 as soon as a file is 8-bit, or for no paths."""
-    peak = 0
-    for p in paths:
-        img = _decode(Path(p))
-        if img.dtype != np.uint16:
-            return 16
-        peak = max(peak, int(img.max()))
-        if peak >= 2 ** SENSOR_BITS[-2]:
-            break  # only 16 holds it
-    return next(b for b in SENSOR_BITS if peak < 2**b)
+    the largest value of up to :data:`SENSOR_BITS_SAMPLES` evenly spaced frames of each view
+    (one decision for the whole clip, so brightness does not jump between frames, and one
+    that a clip starting and ending in dim light does not get from its dim frames). A view
+    whose first file is 8-bit is not 16-bit (it is not read further); 16 if no view is."""
+    peak, any16 = 0, False
+    for paths in views:
+        if not paths or _decode(Path(paths[0])).dtype != np.uint16:
+            continue
+        any16 = True
+        for k in np.unique(np.linspace(0, len(paths) - 1, min(len(paths), SENSOR_BITS_SAMPLES)).round().astype(int)):
+            img = _decode(Path(paths[k]))
+            if img.dtype == np.uint16:
+                peak = max(peak, int(img.max()))
+    return next(b for b in SENSOR_BITS if peak < 2**b) if any16 else 16
 
 
 def to_gray(img: np.ndarray) -> np.ndarray:
