@@ -111,7 +111,7 @@ def kitti_part(args, tmp: Path) -> None:
     from ecsv_recon.ttt.plan import ttt_flow_cache
 
     run = tmp / "kitti_run"
-    cfg = load_config(None, ["poses.backend=gt", "export.depth=false", f"ttt.epochs={args.ttt_epochs}", *args.sets])
+    cfg = load_config(None, ["poses.backend=gt", "export.depth=false", epochs_setting(args.ttt_epochs), *args.sets])
     run_pipeline(KITTI, run, cfg, until="ttt")
     src = open_sequence(KITTI)
     n, size = len(src), (src.rig.width, src.rig.height)
@@ -130,11 +130,22 @@ def kitti_part(args, tmp: Path) -> None:
           f"temporal {a['temporal_inconsistency'] / b['temporal_inconsistency']:.3f}x (target < 1)")
 
 
+def epochs_arg(text: str) -> int | str:
+    """``--ttt-epochs``: a number of epochs, or ``auto`` (``ttt.epochs`` null, the default)."""
+    return text if text == "auto" else int(text)
+
+
+def epochs_setting(epochs: int | str) -> str:
+    """The config override of ``--ttt-epochs``."""
+    return f"ttt.epochs={'null' if epochs == 'auto' else epochs}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--seed", type=int, default=4)
-    ap.add_argument("--ttt-epochs", type=int, default=0, help="0: the backbone's depth; N: after N TTT epochs")
+    ap.add_argument("--ttt-epochs", type=epochs_arg, default=0,
+                    help="0: the backbone's depth; N: after N TTT epochs; auto: the default's (20, more on short clips)")
     ap.add_argument("--clip", choices=[v[0] for v in CLIPS.values()], action="append", default=None,
                     help="only these clips (default: both)")
     ap.add_argument("--kitti", action="store_true", help="also the shared KITTI clip (needs --ttt-epochs)")
@@ -149,7 +160,7 @@ def main() -> None:
             path = render_sequence(Path(tmp) / preset, get_preset(preset, frames=args.frames, width=w, height=h,
                                                                     supersample=1), seed=args.seed)
             run = Path(tmp) / f"{preset}_run"
-            ttt = [f"ttt.epochs={args.ttt_epochs}"] if args.ttt_epochs else ["ttt.enabled=false", "depth.backend=compact"]
+            ttt = [epochs_setting(args.ttt_epochs)] if args.ttt_epochs else ["ttt.enabled=false", "depth.backend=compact"]
             run_pipeline(path, run, load_config(None, ["poses.backend=gt", "export.depth=false", *ttt, *args.sets]), until="ttt")
             seq = open_sequence(path)
             lo = open_sequence(run / "input").rig

@@ -115,20 +115,37 @@ def test_step_budget_cuts_the_steps(short_street, tmp_path):
     assert budget_plans([[1, 2], [3]], 10) == [[1, 2], [3]]
 
 
+def test_default_epochs_give_short_clips_min_steps(short_street, tmp_path):
+    """``epochs`` None: the paper's 20, raised on a short clip to ``min_steps`` optimiser steps
+    (the fit of a 12-frame room still improved from 20 to 60 epochs); a number is exact."""
+    assert TTTConfig().epoch_count(11) == 60 and TTTConfig().epoch_count(50) == 20  # 12 and 51 frames
+    assert TTTConfig(epochs=3).epoch_count(11) == 3 and TTTConfig(epochs=0).epoch_count(11) == 0
+    assert TTTConfig(min_steps=0).epoch_count(4) == 20 and TTTConfig().epoch_count(0) == 20
+    seq = _seq(short_street)  # 12 frames, 11 pairs, 2 per step: 6 steps per epoch
+    res = run_ttt(seq, seq.gt_poses, _net(), _cfg(epochs=None, min_steps=130, freeze="coarse"), tmp_path)
+    assert len(res.epochs) == 22 and sum(e["steps"] for e in res.epochs) == 132
+    with pytest.raises(ConfigError, match="min_steps"):
+        TTTConfig(min_steps=-1).validate()
+    # min_steps acts on the default epochs only: runs with a number keep the key they had before it
+    assert TTTConfig(epochs=20, min_steps=1).key() == TTTConfig(epochs=20, min_steps=999).key()
+    assert TTTConfig(min_steps=1).key() != TTTConfig(min_steps=999).key() != TTTConfig(epochs=20).key()
+
+
 def test_new_settings_validated_and_off_by_default_keep_the_key():
     for bad in (dict(freeze="all"), dict(autocast="fp16"), dict(step_budget=-1.0), dict(row_crop=0.0),
                 dict(row_crop=1.5), dict(row_crop=0.5, freeze="features")):
         with pytest.raises(ConfigError):
             TTTConfig(**bad).validate()
     c = TTTConfig(freeze="none", autocast="none", step_budget=0.0, channels_last=False, parallel_halves=False,
-                  edge_source="d0")
+                  edge_source="d0", epochs=20)
     # the key of a run with the levers off is the key of the same settings before they existed
     import hashlib
     from dataclasses import fields
 
     d = {f.name: getattr(c, f.name) for f in fields(TTTConfig)
          if f.name not in ("device", "threads", "freeze", "autocast", "step_budget", "channels_last", "window",
-                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride", "row_crop", "parallel_halves", "edge_source", "memory_cache_mb")}
+                           "window_overlap", "w_s", "s_edge_gain", "keyframe_stride", "row_crop", "parallel_halves", "edge_source", "memory_cache_mb",
+                           "min_steps")}
     old = hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
     assert c.key() == old
     assert TTTConfig(freeze="features", autocast="none").key() != old

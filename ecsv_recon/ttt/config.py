@@ -31,6 +31,8 @@ at that value a setting is left out of the run key and the flow stage's key, so 
 before it keep their keys (:func:`without_later_settings_off`)."""
 DEFAULT_SCALES: tuple[int, ...] = (1, 2, 4, 6, 8)
 """Gradient spacings ``h`` (pixels) of L^MS and L^C."""
+EPOCHS = 20
+"""The paper's epochs: what ``epochs`` None starts from."""
 
 
 @dataclass
@@ -54,7 +56,15 @@ class TTTConfig:
     """How sharply image edges release L^S's smoothing (``g``)."""
     lam: float = 0.1
     """lambda: weight of the disparity term inside L^LR and L^T."""
-    epochs: int = 20
+    epochs: int | None = None
+    """Epochs over the clip. None (the default): the paper's 20, raised on a clip too short
+    to give ``min_steps`` optimiser steps in them (one step per temporal pair: fewer than
+    ``min_steps / 20 + 1`` frames) to the fewest epochs that do (:meth:`epoch_count`). A
+    number: exactly that many (the paper: 20)."""
+    min_steps: int = 660
+    """Optimiser steps a run with ``epochs`` None takes at least: 60 epochs of a 12-frame
+    clip. The fit still improves with every step, and on a short clip 20 epochs are few
+    (``docs/depth_ttt.md``, "Steps on short clips")."""
     lr: float = 1.28e-3
     """Adam learning rate. The paper's 4e-5 moves our compact net little; see
     ``docs/depth_ttt.md`` for the sweep (4e-5 .. 2.56e-3) on KITTI and synthetic GT."""
@@ -181,8 +191,10 @@ class TTTConfig:
         bad = [x for x in self.losses if x not in LOSS_NAMES]
         if bad:
             raise ConfigError(f"unknown loss(es) {', '.join(bad)}; choose from {', '.join(LOSS_NAMES)}")
-        if self.epochs < 0:
-            raise ConfigError(f"epochs must be >= 0, not {self.epochs}")
+        if self.epochs is not None and self.epochs < 0:
+            raise ConfigError(f"epochs must be >= 0 (or null: {EPOCHS}, more on short clips), not {self.epochs}")
+        if self.min_steps < 0:
+            raise ConfigError(f"min_steps must be >= 0, not {self.min_steps}")
         if self.lr <= 0 or not np.isfinite(self.lr):
             raise ConfigError(f"learning rate must be positive, not {self.lr}")
         if self.rigid_tol < 0 or self.stereo_tol < 0:
@@ -226,6 +238,13 @@ class TTTConfig:
             raise ConfigError(f"pairs must be 'consecutive' or 'hierarchical', not {self.pairs!r}")
         return self
 
+    def epoch_count(self, steps_per_epoch: int) -> int:
+        """Epochs a run takes at ``steps_per_epoch`` optimiser steps per epoch: ``epochs``, or
+        for None the paper's 20 raised to reach ``min_steps`` steps."""
+        if self.epochs is not None:
+            return self.epochs
+        return max(EPOCHS, -(-self.min_steps // steps_per_epoch)) if steps_per_epoch > 0 else EPOCHS
+
     def at_size_of(self, seq) -> "TTTConfig":
         """This config with ``size`` set to the sequence's own size where it is None."""
         if self.size is not None:
@@ -238,6 +257,8 @@ class TTTConfig:
         for same_result in ("device", "threads", "memory_cache_mb"):
             d.pop(same_result)
         d = without_later_settings_off(d)
+        if d["epochs"] is not None:  # min_steps only acts on the default epochs (runs with a number keep their keys)
+            d.pop("min_steps")
         if d["keyframe_stride"] == 1:
             d.pop("keyframe_stride")
         if not d["window"]:

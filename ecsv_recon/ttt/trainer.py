@@ -298,8 +298,11 @@ class _TTTRun:
         optim = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         resumed = ckpt.resume(model, optim, self.device)
         start_epoch, history, skipped_total = resumed if resumed else (0, [], 0)
-        plans = [plan_epoch(self.plan.frames, self.plan.temporal_pairs, cfg, np.random.default_rng([cfg.seed, e]))
-                 for e in range(cfg.epochs)]
+
+        def plan(e: int) -> list:
+            return plan_epoch(self.plan.frames, self.plan.temporal_pairs, cfg, np.random.default_rng([cfg.seed, e]))
+
+        plans = [plan(e) for e in range(cfg.epoch_count(len(plan(0))))]  # epochs None: at least min_steps steps
         if cfg.step_budget > 0:
             plans = budget_plans(plans, max(1, round(cfg.step_budget * len(self.window))))
         all_steps = sum(len(p) for p in plans)
