@@ -47,8 +47,8 @@ def depth(
                                          "ms (multi-scale gradient), c (contrastive edge), a (hold D^0 where no "
                                          "left-right match supervises; not in the paper), s (edge-aware "
                                          "smoothness; not in the paper). Default: lr,t,ms,c,a."),
-    epochs: Optional[int] = typer.Option(None, help="TTT epochs, exactly (default: 20, more on a short clip, to reach "
-                                   "ttt.min_steps optimiser steps; as ttt.epochs)."),
+    epochs: Optional[int] = typer.Option(None, help="TTT epochs, exactly (default: 20, more on a short clip, to "
+                                         "reach ttt.min_steps optimiser steps; as ttt.epochs)."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (see docs/depth_ttt.md)."),
     pairs_per_step: Optional[int] = typer.Option(None, "--pairs-per-step", help="Temporal pairs per Adam step "
                                                  "(default 1, the paper's)."),

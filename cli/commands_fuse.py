@@ -30,8 +30,8 @@ def fuse(
     poses: Optional[str] = typer.Option(None, "--poses", help="Pose source: gt, orbslam3, colmap-rig, colmap, or a "
                                         "TUM/KITTI/EuRoC trajectory file."),
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Skip test-time training (fuse the initial depth; default backbone then: compact-sgbm)."),
-    epochs: Optional[int] = typer.Option(None, help="TTT epochs, exactly (default: 20, more on a short clip, to reach "
-                                   "ttt.min_steps optimiser steps; as ttt.epochs)."),
+    epochs: Optional[int] = typer.Option(None, help="TTT epochs, exactly (default: 20, more on a short clip, to "
+                                         "reach ttt.min_steps optimiser steps; as ttt.epochs)."),
     size: Optional[str] = SIZE_OPTION,
     force: Optional[List[str]] = typer.Option(None, "--force",
                                               help="Rerun this stage (and those after it); repeatable; 'all'."),

@@ -64,7 +64,7 @@ class TTTConfig:
     min_steps: int = 660
     """Optimiser steps a run with ``epochs`` None takes at least: 60 epochs of a 12-frame
     clip. The fit still improves with every step, and on a short clip 20 epochs are few
-    (``docs/depth_ttt.md``, "Steps on short clips")."""
+    (``docs/depth_ttt.md``, "More steps on short clips")."""
     lr: float = 1.28e-3
     """Adam learning rate. The paper's 4e-5 moves our compact net little; see
     ``docs/depth_ttt.md`` for the sweep (4e-5 .. 2.56e-3) on KITTI and synthetic GT."""
