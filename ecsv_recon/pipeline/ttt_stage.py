@@ -227,7 +227,8 @@ def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     if tcfg.epochs is not None and 0 < tcfg.epochs < FEW_EPOCHS and tcfg.step_budget == 0 and tcfg.lr_warmup == 0:
         progress.warn(f"TTT with {tcfg.epochs} epoch(s) and no warm-up: the first epochs move the depth away from D^0 "
                       "before later ones improve it (a 12-frame room: AbsRel 0.093 -> 0.113 after 1 epoch, 0.094 after "
-                      "3); use the default 20, --set ttt.lr_warmup=12, or --no-ttt for depth without it")
+                      "3); leave the epochs at the default (20, more on a short clip), --set ttt.lr_warmup=12, "
+                      "or --no-ttt for depth without it")
     n = len(seq)
     windows = plan_windows(n, tcfg.window, tcfg.window_overlap)
     if len(windows) == 1:
