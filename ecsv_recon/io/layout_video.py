@@ -56,19 +56,21 @@ class VideoPairSource:
         return f"{path} (frame {index})"
 
 
-def count_frames(path: Path) -> tuple[int, float]:
-    """Decodable frames of a video (counted by grabbing each) and its fps (default if unknown)."""
+def count_frames(path: Path) -> tuple[int, float, tuple[int, int]]:
+    """Decodable frames of a video (counted by grabbing each), its fps (default if unknown) and
+    its frame size ``(W, H)``."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise InputError("cannot open video", path)
     fps = cap.get(cv2.CAP_PROP_FPS) or DEFAULT_FPS
+    size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
     n = 0
     while cap.grab():
         n += 1
     cap.release()
     if n == 0:
         raise InputError("video has no decodable frames", path)
-    return n, float(fps)
+    return n, float(fps), size
 
 
 def open_video(root: Path) -> StereoSequence:
@@ -78,16 +80,13 @@ def open_video(root: Path) -> StereoSequence:
     by_stem = {p.stem.lower(): p for p in videos}
     if "left" in by_stem and "right" in by_stem:
         left, right = by_stem["left"], by_stem["right"]
-        n_l, fps = count_frames(left)
-        n_r, _ = count_frames(right)
+        n_l, fps, _ = count_frames(left)
+        n_r, _, _ = count_frames(right)
         if n_l != n_r:
             raise InputError(f"{n_l} left frames but {n_r} right frames", right)
     elif len(videos) == 1:
         left, right = videos[0], None
-        n_l, fps = count_frames(left)
-        cap = cv2.VideoCapture(str(left))
-        full = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-        cap.release()
+        n_l, fps, full = count_frames(left)
         if full == (rig.width, rig.height):
             raise InputError(f"image_size {rig.width}x{rig.height} is the whole side-by-side frame of {left.name}; "
                              f"image_size and K are those of one view ({rig.width // 2}x{rig.height}, the left "
