@@ -92,11 +92,12 @@ def sensor_bits(views: list[list[Path]]) -> int:
     whose first file is 8-bit is not 16-bit (it is not read further); 16 if no view is."""
     peak, any16 = 0, False
     for paths in views:
-        if not paths or _decode(Path(paths[0])).dtype != np.uint16:
+        first = _decode(Path(paths[0])) if paths else None
+        if first is None or first.dtype != np.uint16:
             continue
-        any16 = True
-        for k in np.unique(np.linspace(0, len(paths) - 1, min(len(paths), SENSOR_BITS_SAMPLES)).round().astype(int)):
-            img = _decode(Path(paths[k]))
+        any16, peak = True, max(peak, int(first.max()))
+        for k in np.unique(np.linspace(0, len(paths) - 1, min(len(paths), SENSOR_BITS_SAMPLES)).round().astype(int))[1:]:
+            img = _decode(Path(paths[k]))  # the samples after the first
             if img.dtype == np.uint16:
                 peak = max(peak, int(img.max()))
     return next(b for b in SENSOR_BITS if peak < 2**b) if any16 else 16
