@@ -244,3 +244,22 @@ def test_a_reused_stage_gives_its_warnings_again(tmp_path):
     assert any("blank" in w for w in first.warnings)
     assert all(s.status in ("cached", "disabled") for s in again.stages)
     assert again.warnings == first.warnings
+
+
+def test_pose_file_with_a_missing_row_keeps_the_frames_on_both_sides(tiny_seq, tmp_path):
+    """A trajectory file is one world frame: a frame without a pose is left out alone, not
+    taken for a new map that cuts off the frames before it (they were dropped from fusion
+    and every export)."""
+    from ecsv_recon.traj.io import read_trajectory
+
+    gt = read_trajectory(tiny_seq / "poses.txt")
+    rows = [" ".join(f"{v:.9g}" for v in T[:3].ravel()) for T in gt.T_wc]
+    rows[1] = " ".join(["nan"] * 12)
+    (tmp_path / "est.kitti").write_text("\n".join(rows) + "\n")
+    run = tmp_path / "r"
+    cfg = load_config(None, FAST + ["poses.backend=file", f"poses.file={tmp_path / 'est.kitti'}"])
+    s = run_pipeline(tiny_seq, run, cfg, until="poses")
+    assert s.frames_posed == 3
+    poses = np.load(run / "poses" / "poses.npz")
+    assert poses["use"].tolist() == [True, False, True, True]
+    assert poses["segments"].tolist() == [[0, 3]]

@@ -154,8 +154,10 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
             T, note = _poses_from_file(seq, info, cfg.file)
         progress.advance(n)
         ok = np.all(np.isfinite(T.reshape(n, -1)), axis=1)
-        return PoseResult(cfg.backend, T, ok, ["OK" if v else "NO_POSE" for v in ok],
-                          [(a, b) for a, b in _true_ranges(ok)], {"total": 0.0}, [note])
+        posed = np.flatnonzero(ok)
+        # one world frame for the whole file: frames without a pose leave a gap, not a new map
+        segments = [(int(posed[0]), int(posed[-1]))] if len(posed) else []
+        return PoseResult(cfg.backend, T, ok, ["OK" if v else "NO_POSE" for v in ok], segments, {"total": 0.0}, [note])
     if n == 1:  # a single stereo pair: nothing moves, so no backend is needed
         progress.advance(1)
         return PoseResult(cfg.backend, np.eye(4)[None], np.ones(1, bool), ["OK"], [(0, 0)], {"total": 0.0},
@@ -208,11 +210,6 @@ def size_notes(source: tuple[int, int], size: tuple[int, int]) -> list[str]:
         notes.append(f"processing size {w}x{h} changes the source's aspect ({sw}x{sh}): the network sees "
                      "stretched frames; pick a size of the source's aspect")
     return notes
-
-
-def _true_ranges(ok: np.ndarray) -> list[tuple[int, int]]:
-    """Inclusive ``(first, last)`` ranges where ``ok (N,)`` is True."""
-    return [(a, b) for a, b in lost_ranges(~np.asarray(ok, bool))]
 
 
 def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | None = None) -> StageOutput:
