@@ -135,6 +135,10 @@ def test_report_is_self_contained(run):
         metrics["depth"]["initial"]["boundary_completeness_px"], rel=0.05)
     near, far = metrics["depth_preview_range_m"]
     assert 0 < near < far
+    summary = metrics["run"]  # the summary table's numbers, readable without parsing the Markdown
+    assert summary["frames"] == 4 and summary["size"] == summary["source_size"] == [160, 120]
+    assert summary["posed"] == summary["fused"] == 4 and summary["poses_backend"] == "gt"
+    assert set(summary["stage_seconds"]) >= {"ingest", "poses", "depth", "fusion"}
     # the GT-free table: the same photometric error eval-depth computes (all 4 frames are fused)
     from ecsv_recon.ttt.evaluate import evaluate_depth_run
 

@@ -146,9 +146,13 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
             and r.seq.gt_poses is not None):
         _mesh_vs_gt_section(r, mesh)
     stages = []
-    for s in STAGES[:-1]:
+    for s in STAGES[:-1]:  # not export: the report is written inside it
         rec = records.get(s)
         stages.append({"stage": s, "status": "done" if rec else "disabled", "seconds": rec.seconds if rec else 0.0})
+    r.metrics["run"] = {  # the summary table's numbers, for scripts
+        "source": str(info.source), "frames": len(seq), "size": list(info.size), "source_size": list(info.source_size),
+        "poses_backend": poses.backend, "posed": int(poses.valid.sum()), "fused": int(poses.use.sum()),
+        "depth_backend": cfg.depth.backend, "depth": r.kind, "stage_seconds": {d["stage"]: d["seconds"] for d in stages}}
     data = ReportData(f"ecsv-recon run: {Path(r.info.source).name}", _summary_rows(r), stages, r.tables, r.figures,
                       r.notes, r.metrics, viewer, r.captions)
     return write_report(run.root, data), r.metrics
