@@ -109,3 +109,17 @@ def test_upsampling_reads_a_16_bit_guide_at_its_own_scale():
     up8, _ = joint_bilateral_upsample(lo, image8)
     up16, _ = joint_bilateral_upsample(lo, image8.astype(np.uint16) * 257)
     assert np.abs(up16 / up8 - 1).max() < 0.02
+
+
+def test_upsampling_puts_no_second_edge_at_an_image_edge_beside_the_depth_edge():
+    """A foreground whose first 8 px have another colour (a rim along its silhouette): the depth
+    edge stays one edge at the silhouette, and the rim's inner image edge, 2 low-res pixels
+    away, does not pull part of the step to itself (it did with a spatial sigma of 2)."""
+    W, H, col, rim = 160, 120, 82, 8
+    gt = _step(W, H, col)
+    image = np.full((H, W), 60, np.uint8)
+    image[:, col:col + rim] = 200  # the foreground's rim; beyond it the foreground has the background's colour
+    lo = cv2.resize(gt, (W // 4, H // 4), interpolation=cv2.INTER_AREA)
+    up, _ = joint_bilateral_upsample(lo, image)
+    assert boundary_errors(up, gt)["boundary_accuracy_px"] <= 1.0
+    assert np.allclose(up[:, col:col + rim + 4], 5.0, rtol=0.05)  # the rim and just beyond keep the foreground's depth

@@ -71,7 +71,7 @@ def _row_slopes(inv: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(has_fwd & has_bwd, both, np.where(has_fwd, fwd, np.where(has_bwd, bwd, 0.0))).astype(np.float32)
 
 
-def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: float = 2.0,
+def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: float = 1.5,
                              sigma_range: float = 0.04, radius: int = 4,
                              confidence: np.ndarray | None = None, first_order: bool = True,
                              threads: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -80,7 +80,11 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
 
     Args:
         sigma_space: spatial Gaussian in low-res pixels; ``radius``: neighbours taken on each
-            side (the window is ``2 * radius`` low-res pixels wide).
+            side (the window is ``2 * radius`` low-res pixels wide). The wider the Gaussian,
+            the farther an image edge beside a depth edge (a rim of another colour along a
+            silhouette) can pull part of the step to itself, a second edge; 1.5 is the widest
+            of those measured that beat bilinear on boundary accuracy on every clip
+            (docs/depth_ttt.md).
         sigma_range: intensity Gaussian (guide in [0, 1]).
         confidence: optional ``(h, w)`` in [0, 1]; resampled with the same weights (zero order).
         first_order: each neighbour predicts along its minmod slope (default); False: the
