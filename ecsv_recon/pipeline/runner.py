@@ -35,7 +35,7 @@ from .ttt_stage import TTTEngine, test_time_training
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
 STAGE_CODE_VERSION = {"ingest": 3, "poses": 4, "flow": 6, "depth": 3, "ttt": 5, "depth_export": 8,
-                      "consistency": 5, "fusion": 9, "export": 7}
+                      "consistency": 5, "fusion": 9, "export": 8}
 
 
 @dataclass
