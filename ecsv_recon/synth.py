@@ -12,12 +12,15 @@ nothing), and ``gt_mesh.ply`` (the scene, world frame). Deterministic for a give
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 
+from .errors import OutputError
 from .geometry import make_pose, pixel_grid
 from .io.atomic import atomic_path
 from .io.generic import write_generic_sequence
@@ -272,7 +275,12 @@ def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0, rig: St
 
     ``rig``: render with this rig instead of the preset's (e.g. an unrectified one: the
     right view is rendered through ``rig.K_right`` at ``T_wc @ rig.T_lr``; no distortion).
+    An existing ``out`` must be empty or an earlier clip of this function, which is replaced
+    whole: the clip is written to a folder beside it and renamed, so an interrupted render
+    leaves no clip that mixes old and new frames.
     """
+    out = Path(out)
+    _check_clip_target(out)
     rng = np.random.default_rng(seed)
     rig = rig or preset_rig(preset)
     poses = camera_path(preset, rng)
@@ -292,12 +300,40 @@ def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0, rig: St
         rights.append(right)
         depths.append(d_l)
         depths_r.append(d_r)
-    out = Path(out)
     times = np.arange(preset.frames) / preset.fps
-    (out / "depth_right").mkdir(parents=True, exist_ok=True)
-    for i, d in enumerate(depths_r):
-        with atomic_path(out / "depth_right" / f"{i:06d}.npy") as tmp:
-            np.save(tmp, d)
-    with atomic_path(out / "gt_mesh.ply") as tmp:
-        o3d.io.write_triangle_mesh(str(tmp), scene.merged_mesh())
-    return write_generic_sequence(out, rig, zip(lefts, rights), times, poses, depths)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    part = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        (part / "depth_right").mkdir()
+        for i, d in enumerate(depths_r):
+            np.save(part / "depth_right" / f"{i:06d}.npy", d)
+        o3d.io.write_triangle_mesh(str(part / "gt_mesh.ply"), scene.merged_mesh())
+        write_generic_sequence(part, rig, zip(lefts, rights), times, poses, depths)
+        if out.exists():  # checked above: empty, or an earlier synthetic clip
+            old = out.with_name(f".{out.name}.old-{part.name[-8:]}")
+            out.rename(old)
+            part.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            part.rename(out)
+    finally:
+        shutil.rmtree(part, ignore_errors=True)
+    return out
+
+
+SYNTH_CLIP_NAMES = {"left", "right", "depth", "depth_right", "rig.yaml", "times.txt", "poses.txt", "gt_mesh.ply"}
+"""What a clip of :func:`render_sequence` holds (the generic layout plus its GT)."""
+
+
+def _check_clip_target(out: Path) -> None:
+    """Refuse an ``out`` that is a file, or a folder holding anything but an earlier synthetic clip."""
+    if out.is_file():
+        raise OutputError("is a file, not a folder", out)
+    if out.is_dir() and any(out.iterdir()) and not _is_synthetic_clip(out):
+        raise OutputError("exists and is not a synthetic clip: choose a new or empty folder", out)
+
+
+def _is_synthetic_clip(folder: Path) -> bool:
+    """Whether ``folder`` holds what :func:`render_sequence` writes, and nothing else."""
+    names = {p.name for p in folder.iterdir()}
+    return {"left", "right", "rig.yaml", "gt_mesh.ply", "depth_right"} <= names and names <= SYNTH_CLIP_NAMES

@@ -80,3 +80,23 @@ def test_degenerate_paths_and_blackout(tmp_path):
     np.testing.assert_allclose(rot.gt_poses[:, :3, 3], 0, atol=1e-12)
     yaw = np.degrees(np.arctan2(rot.gt_poses[3][0, 2], rot.gt_poses[3][0, 0]))
     assert yaw == pytest.approx(30.0)
+
+
+def test_rendering_again_replaces_the_clip_and_refuses_other_folders(tmp_path):
+    """A shorter clip rendered over a longer one leaves none of its frames (the two used to mix:
+    8 images beside 3 poses); a folder of the user's own files, or a file, is refused."""
+    from ecsv_recon.errors import OutputError
+
+    out = tmp_path / "clip"
+    render_sequence(out, get_preset("tiny", frames=5), seed=0)
+    render_sequence(out, get_preset("tiny", frames=3), seed=1)
+    seq = open_sequence(out)
+    assert len(seq) == 3 and len(list((out / "depth_right").iterdir())) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip"]  # no partial or old folder left
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match="not a synthetic clip"):
+        render_sequence(out, get_preset("tiny", frames=2), seed=0)
+    assert (out / "notes.txt").is_file() and len(open_sequence(out)) == 3
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(OutputError, match="is a file"):
+        render_sequence(tmp_path / "f", get_preset("tiny", frames=2), seed=0)
