@@ -117,15 +117,22 @@ def eval_depth(
 
     res = evaluate_depth_run(run, gt, gt_disparity, max_depth)
     if as_json:
-        typer.echo(json.dumps(res, indent=2, default=float))
+        typer.echo(json.dumps(res, indent=2))
         return
     cols = [c for c in ("before", "after") if c in res]
+    labels = {"before": "before TTT", "after": "after TTT" if res["ttt"] else "depth"}
     keys = [k for k in res["after"] if k not in ("gt_n",)]
-    typer.echo(f"{'metric':28s}" + "".join(f"{c:>14s}" for c in cols) + ("   after/before" if len(cols) == 2 else ""))
+    num = lambda v, spec: "n/a" if v is None else format(v, spec)  # noqa: E731
+    typer.echo(f"{'metric':28s}" + "".join(f"{labels[c]:>14s}" for c in cols)
+               + ("   after/before" if len(cols) == 2 else ""))
     for k in keys:
-        row = f"{k:28s}" + "".join(f"{res[c][k]:14.5f}" for c in cols)
+        row = f"{k:28s}" + "".join(f"{num(res[c][k], '14.5f'):>14s}" for c in cols)
         if len(cols) == 2 and k in res.get("ratio_after_before", {}):
-            row += f"   {res['ratio_after_before'][k]:.3f}"
+            row += f"   {num(res['ratio_after_before'][k], '.3f')}"
         typer.echo(row)
     typer.echo("delta_exceed_k = share with ratio error > 1.25^k (paper tables); delta_acc_k = 1 - that")
-    typer.echo(f"wrote {Path(run) / 'depth_metrics.json'}")
+    if res["gt_depth_frames"]:
+        typer.echo(f"GT depth for {res['gt_depth_frames']} of {res['frames']} frames"
+                   + ("" if res["after"].get("gt_n") else "; no GT pixel within the depth range (--max-depth)"))
+    typer.echo(f"wrote {res['metrics_file']}" if res["metrics_file"] else
+               f"the run folder is read-only: {Path(run) / 'depth_metrics.json'} not written")

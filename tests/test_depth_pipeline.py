@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 
 import numpy as np
 import pytest
@@ -286,6 +287,38 @@ def test_eval_depth_gt_folder_is_matched_by_source_frame(tmp_path):
     assert own["frames"] == 3
     assert given["after"]["gt_abs_rel"] == pytest.approx(own["after"]["gt_abs_rel"], rel=1e-9)
     assert given["export"]["gt_abs_rel"] == pytest.approx(own["export"]["gt_abs_rel"], rel=1e-9)
+
+
+def test_eval_depth_bad_inputs_and_a_read_only_run(tiny_seq, tmp_path, monkeypatch):
+    """A depth map of another size and GT of another aspect are errors naming the file; a depth
+    range with no GT pixel gives null metrics (valid JSON, not NaN); a read-only run is scored
+    without writing depth_metrics.json; a missing exported frame is counted."""
+    from ecsv_recon.errors import ConfigError, InputError
+
+    run = tmp_path / "run"
+    run_pipeline(tiny_seq, run, load_config(None, ["poses.backend=gt", "ttt.enabled=false"]), until="depth_export")
+    with pytest.raises(ConfigError, match="positive"):
+        evaluate_depth_run(run, max_depth=-5)
+    none_in_range = evaluate_depth_run(run, max_depth=0.01)
+    assert none_in_range["after"]["gt_abs_rel"] is None and none_in_range["gt_depth_frames"] == 4
+    json.loads((run / "depth_metrics.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    (run / "export" / "depth" / "000003.exr").unlink()
+    m = evaluate_depth_run(run)
+    assert m["export"]["frames_scored"] == 3 and m["export"]["frames_missing"] == [3]
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    np.save(gt / "000001.npy", np.full((100, 100), 5.0, np.float32))
+    with pytest.raises(InputError, match=r"000001.npy: GT depth: 100x100 has another aspect"):
+        evaluate_depth_run(run, gt=gt)
+    good = np.load(run / "depth" / "initial" / "000002.npy")
+    np.save(run / "depth" / "initial" / "000002.npy", good[::2, ::2])
+    with pytest.raises(InputError, match=r"000002.npy: depth: 80x60, expected 160x120"):
+        evaluate_depth_run(run)
+    np.save(run / "depth" / "initial" / "000002.npy", good)
+    (run / "depth_metrics.json").unlink()
+    monkeypatch.setattr(os, "access", lambda path, mode: mode != os.W_OK)  # a read-only folder (root ignores chmod)
+    m = evaluate_depth_run(run)
+    assert m["metrics_file"] is None and not (run / "depth_metrics.json").exists() and m["after"]["gt_abs_rel"] > 0
 
 
 def test_a_few_epochs_of_ttt_without_warm_up_are_warned_about(tiny_seq, tmp_path):

@@ -79,11 +79,15 @@ class RunDir:
             was written by an incompatible run-format version.
     """
 
-    def __init__(self, root: str | Path, source: str | None = None) -> None:
+    def __init__(self, root: str | Path, source: str | None = None, read_only: bool = False) -> None:
+        """``read_only``: open an existing run to read it (``eval-depth`` of an archived run):
+        it must hold ``run.json``; nothing is created and the folder need not be writable."""
         self.root = Path(root)
         meta_path = self.root / "run.json"
         if self.root.exists() and not self.root.is_dir():
             raise OutputError("output path exists and is not a folder", self.root)
+        if read_only and not meta_path.is_file():
+            raise OutputError("not an ecsv-recon run folder (no run.json)", self.root)
         if meta_path.is_file():
             try:
                 meta = json.loads(meta_path.read_text())
@@ -114,6 +118,8 @@ class RunDir:
                 raise OutputError(f"cannot create the run folder ({exc.strerror})", self.root) from None
             self.meta = {"format": RUN_FORMAT, "format_version": RUN_FORMAT_VERSION,
                          "created_by": __version__, "source": source, "created_at": time.time()}
+        if read_only:
+            return
         if not os.access(self.root, os.W_OK):
             raise OutputError("run folder is not writable", self.root)
         if not meta_path.is_file():

@@ -9,12 +9,14 @@ stage and the TTT flow cache (forward-backward masks of consecutive frames).
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import math
+import os
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..export.depth import read_depth_exr, read_depth_png, read_pfm
 from ..geometry import depth_to_disparity, resize_nearest
 from ..io.atomic import atomic_write_text
@@ -39,16 +41,69 @@ def _read_depth_file(path: Path) -> np.ndarray:
 
 
 def _frame_maps(folder: Path, n: int, suffixes: tuple[str, ...], what: str, required: bool = False,
-                names: Sequence[int] | None = None) -> MapSequence:
+                names: Sequence[int] | None = None,
+                check: Callable[[np.ndarray], str | None] | None = None) -> "_FrameFiles":
     """Per-frame maps ``NNNNNN<suffix>`` of ``folder`` for frames ``0..n-1`` (file numbers
     ``names[i]``, default ``i``), read on access (None where absent; with ``required`` a
-    missing frame is an error, found up front)."""
+    missing frame is an error, found up front). ``check(map)`` returns what is wrong with a
+    map read (an error naming its file), or None."""
     if not folder.is_dir():
         raise InputError(f"{what} folder not found", folder)
     paths = [_find_frame_file(folder, int(names[i]) if names is not None else i, suffixes) for i in range(n)]
     if required and None in paths:
         raise InputError(f"{what} of frame {paths.index(None)} missing", folder)
-    return MapSequence(n, lambda i: _read_depth_file(paths[i]) if paths[i] else None)
+
+    def read(i: int) -> np.ndarray | None:
+        if paths[i] is None:
+            return None
+        m = _read_depth_file(paths[i])
+        problem = check(m) if check is not None else None
+        if problem:
+            raise InputError(f"{what}: {problem}", paths[i])
+        return m
+
+    return _FrameFiles(paths, read)
+
+
+class _FrameFiles(MapSequence):
+    """Per-frame files read on access; ``count``: how many frames have one."""
+
+    def __init__(self, paths: list[Path | None], read: Callable[[int], np.ndarray | None]) -> None:
+        super().__init__(len(paths), read)
+        self.count = sum(p is not None for p in paths)
+
+
+def _size_is(size: tuple[int, int]) -> Callable[[np.ndarray], str | None]:
+    """A :func:`_frame_maps` check: the map is ``size = (W, H)``."""
+    W, H = size
+    return lambda m: None if m.shape[:2] == (H, W) else f"{m.shape[1]}x{m.shape[0]}, expected {W}x{H}"
+
+
+def _aspect_is(size: tuple[int, int], tol: float = 0.02) -> Callable[[np.ndarray], str | None]:
+    """A :func:`_frame_maps` check: the map has the aspect of ``size = (W, H)`` (GT of any
+    resolution is resized to the frames', never stretched)."""
+    W, H = size
+
+    def check(m: np.ndarray) -> str | None:
+        h, w = m.shape[:2]
+        if abs((w / h) / (W / H) - 1) <= tol:
+            return None
+        return f"{w}x{h} has another aspect than the {W}x{H} frames (GT must cover the same view)"
+
+    return check
+
+
+def _json_safe(x):
+    """``x`` with NaN / inf floats as None, so the JSON is valid for strict readers (jq)."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
 
 
 def _find_frame_file(folder: Path, i: int, exts: tuple[str, ...]) -> Path | None:
@@ -145,12 +200,14 @@ def evaluate_depth_run(
     from .plan import ttt_flow_cache
 
     run_dir = Path(run_dir)
+    if max_depth is not None and not max_depth > 0:
+        raise ConfigError(f"max_depth must be a positive depth in metres, not {max_depth:g}")
     if not (run_dir / "config.yaml").is_file() or not (run_dir / "stages" / "depth.json").is_file():
         raise InputError("not a run folder with depth (no stages/depth.json); run `ecsv-recon depth` first", run_dir)
     import yaml
 
     cfg = from_dict(yaml.safe_load((run_dir / "config.yaml").read_text()), str(run_dir / "config.yaml"))
-    run = RunDir(run_dir)
+    run = RunDir(run_dir, read_only=True)  # an archived, read-only run can be scored too
     seq = load_input(run)
     n = len(seq)
     size = (seq.rig.width, seq.rig.height)
@@ -158,23 +215,30 @@ def evaluate_depth_run(
     T_wc = None if poses is None else np.where(poses.use[:, None, None], poses.T_wc, np.nan)
     kind = final_depth_kind(run, cfg.ttt.enabled)
     folder = lambda k: run_dir / "depth" / k  # noqa: E731
-    after = _frame_maps(folder(kind), n, (".npy",), "depth", required=True)
-    before = _frame_maps(folder("initial"), n, (".npy",), "depth before TTT", required=True) if kind == "ttt" else None
+    after = _frame_maps(folder(kind), n, (".npy",), "depth", required=True, check=_size_is(size))
+    before = (_frame_maps(folder("initial"), n, (".npy",), "depth before TTT", required=True, check=_size_is(size))
+              if kind == "ttt" else None)
     gt_depths = None
+    gt_frames = 0
     source_index = ingest_info(run).indices[:n]  # GT folders are numbered as the source's frames
     if gt is not None:
-        gt_depths = _frame_maps(Path(gt), n, (".npy", ".exr", ".png"), "GT depth", names=source_index)
-        if all(p is None for p in gt_depths):
+        gt_depths = _frame_maps(Path(gt), n, (".npy", ".exr", ".png"), "GT depth", names=source_index,
+                                check=_aspect_is(size))
+        if gt_depths.count == 0:
             raise InputError(f"no GT depth file for any of the {n} frames (named by source frame, e.g. "
                              f"{source_index[0]:06d}.npy)", Path(gt))
+        gt_frames = gt_depths.count
     elif seq.gt_depth_paths is not None:
         gt_depths = MapSequence(n, seq.gt_depth)
+        gt_frames = sum(p is not None for p in seq.gt_depth_paths)
     gt_disp = (None if gt_disparity is None else
-               _frame_maps(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity", names=source_index))
+               _frame_maps(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity", names=source_index,
+                           check=_aspect_is(size)))
     tcfg = cfg.ttt.trainer_config()
     cache = ttt_flow_cache(run_dir, seq, tcfg)
     res: dict = {"run": str(run_dir), "frames": n, "size": list(size), "ttt": kind == "ttt",
-                 "poses": None if poses is None else poses.backend}
+                 "poses": None if poses is None else poses.backend, "gt_depth_frames": gt_frames,
+                 "gt_disparity_frames": 0 if gt_disp is None else gt_disp.count}
     kw = dict(gt_depths=gt_depths, gt_disp=gt_disp, max_depth=max_depth)
     if before is not None:
         res["before"] = evaluate_depth_series(seq, before, size, T_wc, cache, **kw)
@@ -188,7 +252,11 @@ def evaluate_depth_run(
             for k in res["after"]
             if isinstance(res["after"][k], float) and res["before"].get(k) not in (None, 0.0) and np.isfinite(res["before"][k])
         }
-    atomic_write_text(run_dir / "depth_metrics.json", json.dumps(res, indent=2, default=float))
+    res = _json_safe(res)
+    out = run_dir / "depth_metrics.json"
+    res["metrics_file"] = str(out) if os.access(run_dir, os.W_OK) else None
+    if res["metrics_file"]:
+        atomic_write_text(out, json.dumps(res, indent=2))
     return res
 
 
@@ -207,10 +275,11 @@ def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.n
     if src is not None and src.gt_depth_paths is None:
         return None
     sums, boundary = DepthErrorSums(max_depth), BoundaryErrorSums()
-    size = None
+    size, scored, missing = None, 0, []
     for i, s_idx in enumerate(ingest_info(run).indices[:n]):
         path = folder / f"{s_idx:06d}.exr"
         if not path.is_file():
+            missing.append(s_idx)
             continue
         z, g = read_depth_exr(path)["Z"], (src.gt_depth(i) if src is not None else gt_maps[i])
         if g is None:
@@ -220,8 +289,10 @@ def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.n
         size = [z.shape[1], z.shape[0]]
         sums.add(z, g)
         boundary.add(z, g)
+        scored += 1
     if size is None:
         return None
-    out = {"size": size, **{f"gt_{k}": v for k, v in sums.result().as_dict().items()}}
+    out = {"size": size, "frames_scored": scored, "frames_missing": missing,
+           **{f"gt_{k}": v for k, v in sums.result().as_dict().items()}}
     out.update({f"gt_{k}": v for k, v in boundary.result().items()})
     return out
