@@ -156,6 +156,9 @@ def test_rpe_per_metres_and_to_dict_is_json() -> None:
     assert r.rpe_trans_m.mean == pytest.approx(0.02 * 5 * 100.0 / 199, rel=0.02)
     d = json.loads(json.dumps(r.to_dict()))
     assert d["counts"]["matched"] == 200 and d["rpe"]["delta_m"] == 10.0
+    # a distance longer than the whole path: no RPE and a note (evo's FilterException escaped)
+    far = evaluate(est, gt, align="none", rpe_delta_m=150.0)
+    assert far.rpe_trans_m_per_delta_m is None and any("150.0 m apart" in n for n in far.notes)
 
 
 # ------------------------------------------------------------------ against the evo CLI

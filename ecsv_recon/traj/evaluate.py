@@ -468,12 +468,12 @@ def _align(e_m: Trajectory, g_m: Trajectory, align: str, est_name: str):
 
 def _rpe_stats(g_ev, e_al, delta, unit) -> tuple[Stats | None, Stats | None]:
     """RPE translation (m) and rotation (deg) statistics over ``delta`` (evo units), or ``(None, None)``."""
-    from evo.core import metrics
+    from evo.core import filters, metrics
 
     r = metrics.RPE(metrics.PoseRelation.translation_part, delta=delta, delta_unit=unit, all_pairs=False)
     try:
         r.process_data((g_ev, e_al))
-    except metrics.MetricsException:
+    except (metrics.MetricsException, filters.FilterException):  # e.g. a delta in metres beyond the path
         return None, None
     if not len(r.error):
         return None, None
