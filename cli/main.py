@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     libraries (numpy's overflow, ...) are not printed: they are turned into our own
     messages where they matter (:mod:`ecsv_recon_cli.quiet`).
     """
-    from ecsv_recon.errors import UserError
+    from ecsv_recon.errors import UserError, from_permission_error
 
     from . import interrupt
     from .quiet import quiet_third_party
@@ -98,6 +98,11 @@ def main(argv: list[str] | None = None) -> None:
             print(f"ecsv-recon: {interrupt.message(_command_name(args), interrupt.received())}", file=sys.stderr)
             sys.exit(interrupt.exit_code(interrupt.received()))
         print(f"ecsv-recon: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except PermissionError as exc:  # a file or folder the user may not read or write
+        if debug:
+            raise
+        print(f"ecsv-recon: error: {from_permission_error(exc)}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:  # typer turns most into a returned 130 (below); this catches the rest
         rc = 130

@@ -28,3 +28,9 @@ class ConfigError(UserError):
 
 class OutputError(UserError):
     """An output location that cannot be written (permissions, full disk, old run dir)."""
+
+
+def from_permission_error(exc: PermissionError) -> UserError:
+    """A file or folder the user may not read or write (a ``chmod``, another user's files),
+    as the one-line error it is: the path and the reason."""
+    return UserError("permission denied (check the owner and mode of the file or folder)", exc.filename)

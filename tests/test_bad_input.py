@@ -481,3 +481,18 @@ def test_usage_errors_are_click_messages_with_exit_2(args, needle, capsys):
 def test_bad_fusion_setting_is_refused_before_the_run_folder_is_made(plain_copy, tmp_path, capsys, setting, needle):
     _expect_error(["fuse", str(plain_copy), "-o", str(tmp_path / "run"), "--set", setting], needle, capsys)
     assert not (tmp_path / "run").exists()
+
+
+def test_unreadable_input_is_one_line_not_a_traceback(tiny_seq, tmp_path, monkeypatch, capsys):
+    """A folder the user may not read (chmod 000; simulated, as root reads it anyway) ended in a
+    PermissionError traceback in info and fuse."""
+    left = tiny_seq / "left"
+    real = Path.iterdir
+
+    def iterdir(self):
+        if self == left:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real(self)
+
+    monkeypatch.setattr(Path, "iterdir", iterdir)
+    _expect_error(["info", str(tiny_seq)], f"{left}: permission denied (check the owner", capsys)
