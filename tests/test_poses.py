@@ -490,3 +490,20 @@ def test_cli_shows_a_crash_as_a_message(monkeypatch, street30, tmp_path, capsys)
     err = capsys.readouterr().err
     assert "ORB-SLAM3 process ended while loading" in err
     assert "its log (removed with the temporary work folder; rerun with --keep-work to keep it)" in err
+
+
+def test_compare_of_a_static_camera_keeps_the_rpe(tiny_seq):
+    """A camera that does not move gives no SE3 / Sim3 fit, but the RPE needs none: it was
+    dropped with the ATE, every column n/a."""
+    from ecsv_recon.poses.compare import evaluate_result
+    from ecsv_recon.poses.result import PoseResult
+
+    seq = open_sequence(tiny_seq)
+    n = len(seq)
+    seq.gt_poses = np.tile(np.eye(4), (n, 1, 1))
+    est = seq.gt_poses.copy()
+    est[:, 0, 3] = 0.01 * np.arange(n)  # drifts 1 cm per frame
+    res = PoseResult("orbslam3", est, np.ones(n, bool), ["OK"] * n, [(0, n - 1)], {"total": 0.0}, [])
+    ev = evaluate_result(res, seq)
+    assert ev["rpe_trans_m"] == pytest.approx(0.01, rel=1e-6) and "ate_se3_m" not in ev
+    assert any("RPE only" in note for note in ev["notes"])

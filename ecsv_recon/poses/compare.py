@@ -50,6 +50,7 @@ class BackendRow:
 def evaluate_result(result: PoseResult, seq: StereoSequence) -> dict:
     """Accuracy of ``result`` against ``seq.gt_poses``: dict of the table's metric fields."""
     from ..traj import Trajectory, evaluate
+    from ..traj.evaluate import DegenerateAlignmentError
 
     if seq.gt_poses is None:
         return {}
@@ -67,6 +68,17 @@ def evaluate_result(result: PoseResult, seq: StereoSequence) -> dict:
     try:
         se3 = evaluate(est, gt, align="se3")
         sim3 = evaluate(est, gt, align="sim3")
+    except DegenerateAlignmentError as exc:  # a static camera, two frames: no fit, but RPE needs none
+        try:
+            origin = evaluate(est, gt, align="origin")
+        except UserError as exc2:
+            out["notes"].append(f"not evaluated: {exc2}")
+            return out
+        out["notes"].append(f"{exc.reason}: no ATE or scale, RPE only (it needs no alignment); ATE after "
+                            f"aligning the first poses {origin.ape_trans_m.rmse:.4g} m")
+        out.update(rpe_trans_m=origin.rpe_trans_m.rmse if origin.rpe_trans_m else None,
+                   rpe_rot_deg=origin.rpe_rot_deg.rmse if origin.rpe_rot_deg else None)
+        return out
     except UserError as exc:
         out["notes"].append(f"not evaluated: {exc}")
         return out
