@@ -78,7 +78,7 @@ def eval_traj(
     baseline_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for a KITTI baseline, one per line "
                                                   "(default: the times.txt beside it)."),
     baseline_align: Optional[str] = typer.Option(None, help="Alignment of the baseline (default: --align; sim3 for mono COLMAP)."),
-    plot: Optional[Path] = typer.Option(None, help="Write a trajectory figure (PNG)."),
+    plot: Optional[Path] = typer.Option(None, help="Write a trajectory figure (format from the suffix: .png, .pdf, .svg, .jpg)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON."),
 ) -> None:
     """Compare an estimated trajectory with ground truth: APE, RPE and KITTI relative errors."""

@@ -128,6 +128,8 @@ def run_batch(
     out = _absolute(out)
     if engine == "ray":
         address = address or os.environ.get("RAY_ADDRESS") or None  # as ray.init does (e.g. `ray job submit`)
+    if out.exists() and not out.is_dir():
+        raise OutputError("is a file, not a folder", out)
     if (out / "run.json").is_file():
         raise OutputError("is a run folder; batch's -o is a folder that holds one run folder per clip", out)
     try:

@@ -384,3 +384,10 @@ def test_a_clip_whose_run_folder_is_unusable_fails_in_setup_and_the_batch_goes_o
     res = run_clip(tiny_seq, run, load_config(None, ["ttt.enabled=false", "poses.backend=gt"]))
     assert res.status == "failed" and res.stage == "setup" and "incompatible version" in res.error
     assert "\n" not in res.error and res.traceback is None  # a user error: no traceback
+
+
+def test_batch_into_a_file_is_one_line(clips, tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    assert _cli(["batch", str(clips[0]), "-o", str(tmp_path / "afile"), *SMALL]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"ecsv-recon: error: {tmp_path / 'afile'}: is a file, not a folder"], err

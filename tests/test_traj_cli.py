@@ -80,6 +80,13 @@ def test_plot_several_estimates(tmp_path: Path) -> None:
     img = mpimg.imread(p)
     assert img.shape[0] > 500 and img.shape[1] > 1000
     assert not list(tmp_path.glob(".*tmp*"))  # atomic: no temporary left behind
+    # the format the name says (a .jpg held PNG bytes); one that matplotlib cannot write is refused
+    assert plot_trajectories(tmp_path / "t.jpg", gt, ests).read_bytes()[:3] == b"\xff\xd8\xff"
+    assert plot_trajectories(tmp_path / "t.pdf", gt, ests).read_bytes()[:5] == b"%PDF-"
+    from ecsv_recon.errors import OutputError
+
+    with pytest.raises(OutputError, match=r"cannot write a .xyz figure"):
+        plot_trajectories(tmp_path / "t.xyz", gt, ests)
 
 
 def test_eval_traj_cli_baseline_with_its_own_alignment(tmp_path: Path, capsys) -> None:

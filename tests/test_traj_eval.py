@@ -50,6 +50,8 @@ def test_sim3_recovered(scale: float) -> None:
     assert r.ape_trans_m.rmse < 1e-8
     # KITTI-type errors are computed on the scale-corrected estimate
     assert r.kitti_short.t_rel_pct < 1e-6
+    # a scale of 100x or more either way is most likely a unit mix-up (mm against m), and said so
+    assert any("different units" in n for n in r.notes) == (scale == 0.01)
     # SE3 alone cannot fix the scale: the error is large
     if abs(scale - 1.0) > 0.1:
         assert evaluate(est, gt, align="se3").ape_trans_m.rmse > 1.0
@@ -328,6 +330,7 @@ def test_nanosecond_timestamps_get_a_hint() -> None:
     with pytest.raises(UserError) as ei:
         evaluate(shifted, gt)
     assert "nanoseconds" not in str(ei.value)
+    assert "do not overlap" in str(ei.value) and "time_offset" in str(ei.value)  # the fix, named
 
 
 def test_match_error_names_the_paths(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 
+from ..errors import OutputError
 from ..io.atomic import atomic_path
 from .evaluate import TrajectoryReport, evaluate
 from .io import Trajectory
@@ -84,7 +85,11 @@ def plot_trajectories(
     ax_ape.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"  # the format the name says (.png, .pdf, .svg, .jpg)
+    if fmt not in fig.canvas.get_supported_filetypes():
+        plt.close(fig)
+        raise OutputError(f"cannot write a .{fmt} figure (use .png, .pdf, .svg or .jpg)", path)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
+        fig.savefig(tmp, dpi=dpi, format=fmt)
     plt.close(fig)
     return Path(path)
