@@ -123,6 +123,7 @@ GOOD_TUM = "0.0 0 0 0 0 0 0 1\n0.1 1 0 0 0 0 0 1\n"
         ("1 0 0 0 0 1 0 0 0 0 1 0\n-1 0 0 0 0 1 0 0 0 0 1 0\n", "kitti", "line 2: not a rigid pose"),
         ("#h\n1,0,0,0,1,0,0,0\n2,0,0,0,0.5,0,0,0\n", "euroc", "line 3: quaternion is not unit"),
         ("# only comments\n\n", "tum", "no pose rows"),
+        ("0.0 0 0 0 0 0 0 1\n0.1 1 0 0 0 0 0 1\n", "euroc", "line 2: space-separated values"),  # was "no pose rows"
     ],
 )
 def test_bad_files_name_file_and_line(tmp_path: Path, text: str, fmt: str, match: str) -> None:
@@ -136,6 +137,8 @@ def test_bad_files_name_file_and_line(tmp_path: Path, text: str, fmt: str, match
 def test_missing_and_undetectable_files(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="does not exist"):
         read_trajectory(tmp_path / "nope.tum")
+    with pytest.raises(InputError, match="is not a regular file"):
+        read_trajectory("/dev/null")
     (tmp_path / "x.txt").write_text("1 2 3\n")
     with pytest.raises(InputError, match="cannot tell the trajectory format"):
         read_trajectory(tmp_path / "x.txt")

@@ -81,7 +81,7 @@ def _read(path: str | Path, fmt: str | None, times: str | Path | None) -> tuple[
     if path.is_dir():
         raise InputError("is a directory, not a trajectory file", path)
     if not path.is_file():
-        raise InputError("trajectory file does not exist", path)
+        raise InputError("is not a regular file" if path.exists() else "trajectory file does not exist", path)
     fmt = detect_format(path) if fmt is None else fmt.lower()
     if fmt not in FORMATS:
         raise UserError(f"unknown trajectory format '{fmt}' (choose from {', '.join(FORMATS)})")
@@ -156,14 +156,18 @@ def _parse_rows(path: Path, fmt: str) -> list[tuple[int, list[str]]]:
     TUM and KITTI rows are space-separated: a comma in one is an error (a ``.tum`` file
     holding EuRoC csv would otherwise be read with the wrong units and quaternion order).
     """
-    out = []
+    out, header_seen = [], False
     for lineno, s in _data_lines(path):
         if fmt != "euroc" and "," in s:
             raise InputError(f"line {lineno}: comma-separated values, but {fmt.upper()} rows are separated by "
                              "spaces (comma-separated poses are EuRoC csv: pass that format)", path)
         fields = [f.strip() for f in s.split(",")] if fmt == "euroc" else s.split()
-        if fmt == "euroc" and not out and not any(_is_number(f) for f in fields):  # a header without '#'
+        if fmt == "euroc" and not out and not header_seen and not any(_is_number(f) for f in fields):
+            header_seen = True  # one header line without '#'
             continue
+        if fmt == "euroc" and len(fields) == 1 and len(s.split()) > 1:
+            raise InputError(f"line {lineno}: space-separated values, but EuRoC rows are separated by commas "
+                             "(space-separated poses are TUM or KITTI: pass that format)", path)
         n = len(fields)
         ok = {"tum": n == 8, "kitti": n in (12, 13), "euroc": n >= 8}[fmt]
         if not ok:
