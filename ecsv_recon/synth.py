@@ -22,7 +22,6 @@ import open3d as o3d
 
 from .errors import OutputError
 from .geometry import make_pose, pixel_grid
-from .io.atomic import atomic_path
 from .io.generic import write_generic_sequence
 from .rig import StereoRig
 
