@@ -133,6 +133,7 @@ def eval_depth(
     typer.echo("delta_exceed_k = share with ratio error > 1.25^k (paper tables); delta_acc_k = 1 - that")
     if res["gt_depth_frames"]:
         typer.echo(f"GT depth for {res['gt_depth_frames']} of {res['frames']} frames"
-                   + ("" if res["after"].get("gt_n") else "; no GT pixel within the depth range (--max-depth)"))
+                   + ("" if res["after"].get("gt_n") else
+                      "; no valid GT pixel" + (f" within --max-depth {max_depth:g} m" if max_depth else "")))
     typer.echo(f"wrote {res['metrics_file']}" if res["metrics_file"] else
                f"the run folder is read-only: {Path(run) / 'depth_metrics.json'} not written")

@@ -275,8 +275,9 @@ def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0, rig: St
     ``rig``: render with this rig instead of the preset's (e.g. an unrectified one: the
     right view is rendered through ``rig.K_right`` at ``T_wc @ rig.T_lr``; no distortion).
     An existing ``out`` must be empty or an earlier clip of this function, which is replaced
-    whole: the clip is written to a folder beside it and renamed, so an interrupted render
-    leaves no clip that mixes old and new frames.
+    whole: the clip is rendered into a folder beside it, then the old clip's ``rig.yaml`` (the
+    mark of a sequence) is removed, its entries are replaced, and ``rig.yaml`` comes last, so
+    an interrupted render never leaves a clip that mixes old and new frames.
     """
     out = Path(out)
     _check_clip_target(out)
@@ -300,21 +301,20 @@ def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0, rig: St
         depths.append(d_l)
         depths_r.append(d_r)
     times = np.arange(preset.frames) / preset.fps
-    out.parent.mkdir(parents=True, exist_ok=True)
-    part = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    out.mkdir(parents=True, exist_ok=True)
+    part = Path(tempfile.mkdtemp(prefix=".synth-partial-", dir=out.resolve().parent))
     try:
         (part / "depth_right").mkdir()
         for i, d in enumerate(depths_r):
             np.save(part / "depth_right" / f"{i:06d}.npy", d)
         o3d.io.write_triangle_mesh(str(part / "gt_mesh.ply"), scene.merged_mesh())
         write_generic_sequence(part, rig, zip(lefts, rights), times, poses, depths)
-        if out.exists():  # checked above: empty, or an earlier synthetic clip
-            old = out.with_name(f".{out.name}.old-{part.name[-8:]}")
-            out.rename(old)
-            part.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            part.rename(out)
+        (out / "rig.yaml").unlink(missing_ok=True)  # from here on OUT is no sequence until the new rig.yaml
+        for entry in sorted(part.iterdir(), key=lambda p: p.name == "rig.yaml"):  # rig.yaml last
+            target = out / entry.name
+            if target.is_dir():
+                shutil.rmtree(target)
+            entry.replace(target)
     finally:
         shutil.rmtree(part, ignore_errors=True)
     return out
@@ -326,8 +326,8 @@ SYNTH_CLIP_NAMES = {"left", "right", "depth", "depth_right", "rig.yaml", "times.
 
 def _check_clip_target(out: Path) -> None:
     """Refuse an ``out`` that is a file, or a folder holding anything but an earlier synthetic clip."""
-    if out.is_file():
-        raise OutputError("is a file, not a folder", out)
+    if out.exists() and not out.is_dir() or out.is_symlink() and not out.exists():
+        raise OutputError("is a file, not a folder" if out.exists() else "is a broken symbolic link", out)
     if out.is_dir() and any(out.iterdir()) and not _is_synthetic_clip(out):
         raise OutputError("exists and is not a synthetic clip: choose a new or empty folder", out)
 

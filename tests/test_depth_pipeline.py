@@ -316,9 +316,22 @@ def test_eval_depth_bad_inputs_and_a_read_only_run(tiny_seq, tmp_path, monkeypat
         evaluate_depth_run(run)
     np.save(run / "depth" / "initial" / "000002.npy", good)
     (run / "depth_metrics.json").unlink()
+    for f in (run / "flow").rglob("t_*.npz"):  # flows the temporal metric must compute again
+        f.unlink()
+    before = sorted((str(p), p.stat().st_mtime_ns) for p in run.rglob("*"))
     monkeypatch.setattr(os, "access", lambda path, mode: mode != os.W_OK)  # a read-only folder (root ignores chmod)
     m = evaluate_depth_run(run)
-    assert m["metrics_file"] is None and not (run / "depth_metrics.json").exists() and m["after"]["gt_abs_rel"] > 0
+    assert m["metrics_file"] is None and m["after"]["gt_abs_rel"] > 0 and m["after"]["temporal_inconsistency"] > 0
+    assert sorted((str(p), p.stat().st_mtime_ns) for p in run.rglob("*")) == before  # nothing written in the run
+    monkeypatch.undo()
+    gt_src = tmp_path / "gt_src"  # GT at the source size of a run processed at another aspect is the same view
+    gt_src.mkdir()
+    for i in range(4):
+        np.save(gt_src / f"{i:06d}.npy", np.load(tiny_seq / "depth" / f"{i:06d}.npy"))
+    stretched = tmp_path / "stretched"
+    run_pipeline(tiny_seq, stretched, load_config(None, ["poses.backend=gt", "ttt.enabled=false", "ingest.width=160",
+                                                         "ingest.height=112"]), until="depth_export")
+    assert evaluate_depth_run(stretched, gt=gt_src)["gt_depth_frames"] == 4
 
 
 def test_a_few_epochs_of_ttt_without_warm_up_are_warned_about(tiny_seq, tmp_path):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -79,16 +80,17 @@ def _size_is(size: tuple[int, int]) -> Callable[[np.ndarray], str | None]:
     return lambda m: None if m.shape[:2] == (H, W) else f"{m.shape[1]}x{m.shape[0]}, expected {W}x{H}"
 
 
-def _aspect_is(size: tuple[int, int], tol: float = 0.02) -> Callable[[np.ndarray], str | None]:
-    """A :func:`_frame_maps` check: the map has the aspect of ``size = (W, H)`` (GT of any
-    resolution is resized to the frames', never stretched)."""
-    W, H = size
+def _aspect_is(sizes: list[tuple[int, int]], tol: float = 0.02) -> Callable[[np.ndarray], str | None]:
+    """A :func:`_frame_maps` check: the map has the aspect of one of ``sizes`` ``(W, H)`` (the
+    source's or the processing size's: GT of any resolution is resized to the frames', but GT
+    of another aspect shows another view)."""
 
     def check(m: np.ndarray) -> str | None:
         h, w = m.shape[:2]
-        if abs((w / h) / (W / H) - 1) <= tol:
+        if any(abs((w / h) / (W / H) - 1) <= tol for W, H in sizes):
             return None
-        return f"{w}x{h} has another aspect than the {W}x{H} frames (GT must cover the same view)"
+        W, H = sizes[0]
+        return f"{w}x{h} has another aspect than the {W}x{H} source frames (GT must cover the same view)"
 
     return check
 
@@ -220,10 +222,12 @@ def evaluate_depth_run(
               if kind == "ttt" else None)
     gt_depths = None
     gt_frames = 0
-    source_index = ingest_info(run).indices[:n]  # GT folders are numbered as the source's frames
+    info = ingest_info(run)
+    source_index = info.indices[:n]  # GT folders are numbered as the source's frames
+    views = [tuple(info.source_size), size]
     if gt is not None:
         gt_depths = _frame_maps(Path(gt), n, (".npy", ".exr", ".png"), "GT depth", names=source_index,
-                                check=_aspect_is(size))
+                                check=_aspect_is(views))
         if gt_depths.count == 0:
             raise InputError(f"no GT depth file for any of the {n} frames (named by source frame, e.g. "
                              f"{source_index[0]:06d}.npy)", Path(gt))
@@ -233,9 +237,11 @@ def evaluate_depth_run(
         gt_frames = sum(p is not None for p in seq.gt_depth_paths)
     gt_disp = (None if gt_disparity is None else
                _frame_maps(Path(gt_disparity), n, (".pfm", ".npy"), "GT disparity", names=source_index,
-                           check=_aspect_is(size)))
+                           check=_aspect_is(views)))
     tcfg = cfg.ttt.trainer_config()
-    cache = ttt_flow_cache(run_dir, seq, tcfg)
+    writable = os.access(run_dir, os.W_OK)
+    scratch = None if writable else tempfile.TemporaryDirectory(prefix="ecsv-eval-flow-")
+    cache = ttt_flow_cache(run_dir, seq, tcfg) if writable else _scratch_flow_cache(run_dir, seq, tcfg, Path(scratch.name))
     res: dict = {"run": str(run_dir), "frames": n, "size": list(size), "ttt": kind == "ttt",
                  "poses": None if poses is None else poses.backend, "gt_depth_frames": gt_frames,
                  "gt_disparity_frames": 0 if gt_disp is None else gt_disp.count}
@@ -252,12 +258,28 @@ def evaluate_depth_run(
             for k in res["after"]
             if isinstance(res["after"][k], float) and res["before"].get(k) not in (None, 0.0) and np.isfinite(res["before"][k])
         }
+    if scratch is not None:
+        scratch.cleanup()
     res = _json_safe(res)
     out = run_dir / "depth_metrics.json"
-    res["metrics_file"] = str(out) if os.access(run_dir, os.W_OK) else None
-    if res["metrics_file"]:
+    res["metrics_file"] = str(out) if writable else None
+    if writable:
         atomic_write_text(out, json.dumps(res, indent=2))
     return res
+
+
+def _scratch_flow_cache(run_dir: Path, seq: StereoSequence, cfg, scratch: Path) -> FlowCache:
+    """The flow cache of a read-only run: in ``scratch``, holding links to the run's own
+    cached flows of the same settings; the flows it lacks are computed there."""
+    from .plan import ttt_flow_cache
+
+    cache = ttt_flow_cache(scratch, seq, cfg)
+    own = run_dir / cache.root.relative_to(scratch)
+    meta = own / "source.json"
+    if meta.is_file() and meta.read_text() == (cache.root / "source.json").read_text():
+        for f in own.glob("*.npz"):
+            (cache.root / f.name).symlink_to(f.resolve())
+    return cache
 
 
 def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.ndarray | None] | None = None
