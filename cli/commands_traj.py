@@ -87,6 +87,10 @@ def eval_traj(
     from ecsv_recon.traj.evaluate import AssociationError, DegenerateAlignmentError, evaluate
 
     _check_options(max_diff, time_offset, delta, delta_m)
+    if plot is not None:  # before any work: a name matplotlib cannot write
+        from ecsv_recon.traj.plot import figure_format
+
+        figure_format(plot)
     beside = associate != "index"  # times are not needed to match row i with row i
     g = _read_input(gt, gt_format, gt_times, "--gt-times", beside)
     inputs = [_read_input(est, est_format, est_times, "--est-times", beside)]

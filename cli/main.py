@@ -100,8 +100,11 @@ def main(argv: list[str] | None = None) -> None:
         print(f"ecsv-recon: error: {exc}", file=sys.stderr)
         sys.exit(2)
     except PermissionError as exc:  # a file or folder the user may not read or write
-        if debug:
+        if debug or exc.filename is None:  # no path to name: not the user's to fix
             raise
+        if interrupt.received() is not None:
+            print(f"ecsv-recon: {interrupt.message(_command_name(args), interrupt.received())}", file=sys.stderr)
+            sys.exit(interrupt.exit_code(interrupt.received()))
         print(f"ecsv-recon: error: {from_permission_error(exc)}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:  # typer turns most into a returned 130 (below); this catches the rest

@@ -110,7 +110,7 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 def _one_line(exc: BaseException) -> str:
     """The message of ``exc`` on one line (terminal colour codes of Open3D's errors removed)."""
-    if isinstance(exc, PermissionError):
+    if isinstance(exc, PermissionError) and exc.filename is not None:
         exc = from_permission_error(exc)
     text = str(exc) if isinstance(exc, UserError) else f"{type(exc).__name__}: {exc}"
     return " ".join(_ANSI.sub("", text).split()) or type(exc).__name__

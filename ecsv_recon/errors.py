@@ -1,7 +1,9 @@
 """Exceptions for errors the user can fix (bad input, bad config, unwritable output).
 
 Anything raised as :class:`UserError` is shown by the CLI as one line, exit code 2,
-with no traceback. Every other exception is a bug and keeps its traceback.
+with no traceback, and so is a :class:`PermissionError` that names a path (a file or folder
+the user may not read or write; ``--debug`` shows its traceback). Every other exception is a
+bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -33,4 +35,6 @@ class OutputError(UserError):
 def from_permission_error(exc: PermissionError) -> UserError:
     """A file or folder the user may not read or write (a ``chmod``, another user's files),
     as the one-line error it is: the path and the reason."""
-    return UserError("permission denied (check the owner and mode of the file or folder)", exc.filename)
+    other = f" (and {exc.filename2})" if exc.filename2 else ""
+    return UserError(f"{exc.strerror or 'permission denied'}{other}: check the owner and mode of the file or folder "
+                     "(--debug for the traceback)", exc.filename)

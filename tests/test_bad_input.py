@@ -495,4 +495,4 @@ def test_unreadable_input_is_one_line_not_a_traceback(tiny_seq, tmp_path, monkey
         return real(self)
 
     monkeypatch.setattr(Path, "iterdir", iterdir)
-    _expect_error(["info", str(tiny_seq)], f"{left}: permission denied (check the owner", capsys)
+    _expect_error(["info", str(tiny_seq)], f"{left}: Permission denied: check the owner and mode", capsys)

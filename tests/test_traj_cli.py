@@ -87,6 +87,13 @@ def test_plot_several_estimates(tmp_path: Path) -> None:
 
     with pytest.raises(OutputError, match=r"cannot write a .xyz figure"):
         plot_trajectories(tmp_path / "t.xyz", gt, ests)
+    # the CLI refuses it before any work: no --json written by a command that then fails
+    write_trajectory(tmp_path / "gt.tum", gt)
+    write_trajectory(tmp_path / "ours.tum", ests["ours"])
+    with pytest.raises(SystemExit) as exc:
+        main(["eval-traj", str(tmp_path / "ours.tum"), str(tmp_path / "gt.tum"), "--json", str(tmp_path / "r.json"),
+              "--plot", str(tmp_path / "t.xyz")])
+    assert exc.value.code == 2 and not (tmp_path / "r.json").exists()
 
 
 def test_eval_traj_cli_baseline_with_its_own_alignment(tmp_path: Path, capsys) -> None:

@@ -123,7 +123,7 @@ GOOD_TUM = "0.0 0 0 0 0 0 0 1\n0.1 1 0 0 0 0 0 1\n"
         ("1 0 0 0 0 1 0 0 0 0 1 0\n-1 0 0 0 0 1 0 0 0 0 1 0\n", "kitti", "line 2: not a rigid pose"),
         ("#h\n1,0,0,0,1,0,0,0\n2,0,0,0,0.5,0,0,0\n", "euroc", "line 3: quaternion is not unit"),
         ("# only comments\n\n", "tum", "no pose rows"),
-        ("0.0 0 0 0 0 0 0 1\n0.1 1 0 0 0 0 0 1\n", "euroc", "line 2: space-separated values"),  # was "no pose rows"
+        ("0.0 0 0 0 0 0 0 1\n0.1 1 0 0 0 0 0 1\n", "euroc", "line 1: space-separated values"),  # was "no pose rows"
     ],
 )
 def test_bad_files_name_file_and_line(tmp_path: Path, text: str, fmt: str, match: str) -> None:

@@ -34,8 +34,11 @@ from .ttt_stage import TTTEngine, test_time_training
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
-STAGE_CODE_VERSION = {"ingest": 3, "poses": 4, "flow": 6, "depth": 3, "ttt": 5, "depth_export": 8,
+STAGE_CODE_VERSION = {"ingest": 3, "poses": 3, "flow": 6, "depth": 3, "ttt": 5, "depth_export": 8,
                       "consistency": 5, "fusion": 9, "export": 8}
+POSE_BACKEND_CODE_VERSION = {"gt": 4, "file": 4}
+"""The poses stage's number for backends whose code changed alone (a pose file's gaps: one
+segment since 4), so cached SLAM runs, whose rerun would give other poses, stay cached."""
 
 
 @dataclass
@@ -203,7 +206,9 @@ def run_pipeline(
                 if name == "ingest":
                     inputs["source"] = str(source.resolve())
                     inputs["listing"] = listing_digest(source)
-                code = f"{__version__}+{STAGE_CODE_VERSION[name]}"
+                version = (POSE_BACKEND_CODE_VERSION.get(cfg.poses.backend, STAGE_CODE_VERSION[name])
+                           if name == "poses" else STAGE_CODE_VERSION[name])
+                code = f"{__version__}+{version}"
                 conf = _stage_config(cfg, name, grid_device, torch_device)
                 key_of[name] = hash_json({"stage": name, "code": code, "config": conf, "inputs": inputs})
                 report, digests[name] = _run_stage(run, name, key_of[name], code, conf, inputs, fns[name], progress,

@@ -74,6 +74,10 @@ def evaluate_result(result: PoseResult, seq: StereoSequence) -> dict:
         except UserError as exc2:
             out["notes"].append(f"not evaluated: {exc2}")
             return out
+        if result.backend == "colmap":  # scale-free: its translations are in no unit
+            out["notes"].append(f"{exc.reason}: no ATE, scale or RPE translation, RPE rotation only")
+            out.update(rpe_rot_deg=origin.rpe_rot_deg.rmse if origin.rpe_rot_deg else None)
+            return out
         out["notes"].append(f"{exc.reason}: no ATE or scale, RPE only (it needs no alignment); ATE after "
                             f"aligning the first poses {origin.ape_trans_m.rmse:.4g} m")
         out.update(rpe_trans_m=origin.rpe_trans_m.rmse if origin.rpe_trans_m else None,

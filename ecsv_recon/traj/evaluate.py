@@ -258,8 +258,8 @@ def _unit_hint(est: Trajectory, gt: Trajectory) -> str:
     ratio = spans[0] / spans[1] if min(spans) > 0 else 1.0
     if big[0] == big[1] and not (1e8 < ratio < 1e10 or 1e8 < 1 / ratio < 1e10):
         if e[-1] < g[0] or g[-1] < e[0]:  # both in seconds, but the spans do not overlap
-            return (f"; their times do not overlap ({e[0]:.6g}-{e[-1]:.6g} s against {g[0]:.6g}-{g[-1]:.6g} s): "
-                    "shift the estimate's by the offset between them (time_offset; eval-traj --time-offset)")
+            return (f"; their times do not overlap ({e[0]:.3f}-{e[-1]:.3f} s against {g[0]:.3f}-{g[-1]:.3f} s, "
+                    f"{g[0] - e[0]:+.3f} s apart at the start): give the offset between the clocks (time_offset)")
         return ""
     ns, s = ((est, gt) if (big[0] and not big[1]) or (big[0] == big[1] and ratio > 1) else (gt, est))
     return (f"; the timestamps of '{_label(ns, 'trajectory')}' look like nanoseconds and those of "
@@ -300,7 +300,8 @@ def evaluate(
     m = len(e_m)
     g_ev, e_al, (R, t, s) = _align(e_m, g_m, align, est_name)
     if align == "sim3" and not 1e-2 < s < 1e2:
-        notes.append(f"Sim3 scale {s:.4g}: the estimate and the GT may be in different units (mm and m: 1000)")
+        notes.append(f"Sim3 scale {s:.4g}: expected of a monocular (scale-free) estimate; otherwise the estimate "
+                     "and the GT may be in different units (mm and m: 1000)")
     T_al = np.stack(e_al.poses_se3)
     ape_t, ape_rot, rpe = _ape_rpe(g_ev, e_al, g_m, T_al, m, rpe_delta_frames, rpe_delta_m, notes)
     ape_rot_line = None

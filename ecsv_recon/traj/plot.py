@@ -85,11 +85,24 @@ def plot_trajectories(
     ax_ape.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
-    fmt = Path(path).suffix.lstrip(".").lower() or "png"  # the format the name says (.png, .pdf, .svg, .jpg)
-    if fmt not in fig.canvas.get_supported_filetypes():
+    try:
+        fmt = figure_format(path)
+    except OutputError:
         plt.close(fig)
-        raise OutputError(f"cannot write a .{fmt} figure (use .png, .pdf, .svg or .jpg)", path)
+        raise
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format=fmt)
     plt.close(fig)
     return Path(path)
+
+
+def figure_format(path: str | Path) -> str:
+    """The figure format that ``path``'s suffix names (``png`` without one); an
+    :class:`~ecsv_recon.errors.OutputError` for one that matplotlib cannot write."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    if fmt not in FigureCanvasAgg(Figure()).get_supported_filetypes():
+        raise OutputError(f"cannot write a .{fmt} figure (use .png, .pdf, .svg or .jpg)", path)
+    return fmt

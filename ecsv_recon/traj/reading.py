@@ -162,12 +162,12 @@ def _parse_rows(path: Path, fmt: str) -> list[tuple[int, list[str]]]:
             raise InputError(f"line {lineno}: comma-separated values, but {fmt.upper()} rows are separated by "
                              "spaces (comma-separated poses are EuRoC csv: pass that format)", path)
         fields = [f.strip() for f in s.split(",")] if fmt == "euroc" else s.split()
+        if fmt == "euroc" and len(fields) == 1 and len(s.split()) > 1 and all(_is_number(f) for f in s.split()):
+            raise InputError(f"line {lineno}: space-separated values, but EuRoC rows are separated by commas "
+                             "(space-separated poses are TUM or KITTI: pass that format)", path)
         if fmt == "euroc" and not out and not header_seen and not any(_is_number(f) for f in fields):
             header_seen = True  # one header line without '#'
             continue
-        if fmt == "euroc" and len(fields) == 1 and len(s.split()) > 1:
-            raise InputError(f"line {lineno}: space-separated values, but EuRoC rows are separated by commas "
-                             "(space-separated poses are TUM or KITTI: pass that format)", path)
         n = len(fields)
         ok = {"tum": n == 8, "kitti": n in (12, 13), "euroc": n >= 8}[fmt]
         if not ok:
