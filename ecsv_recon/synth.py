@@ -333,6 +333,7 @@ def _check_clip_target(out: Path) -> None:
 
 
 def _is_synthetic_clip(folder: Path) -> bool:
-    """Whether ``folder`` holds what :func:`render_sequence` writes, and nothing else."""
+    """Whether ``folder`` holds only what :func:`render_sequence` writes, with its own GT files
+    among it (an interrupted replacement, without ``rig.yaml``, counts too)."""
     names = {p.name for p in folder.iterdir()}
-    return {"left", "right", "rig.yaml", "gt_mesh.ply", "depth_right"} <= names and names <= SYNTH_CLIP_NAMES
+    return names <= SYNTH_CLIP_NAMES and bool(names & {"gt_mesh.ply", "depth_right"})
