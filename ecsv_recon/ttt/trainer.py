@@ -302,7 +302,9 @@ class _TTTRun:
         def plan(e: int) -> list:
             return plan_epoch(self.plan.frames, self.plan.temporal_pairs, cfg, np.random.default_rng([cfg.seed, e]))
 
-        plans = [plan(e) for e in range(cfg.epoch_count(len(plan(0))))]  # epochs None: at least min_steps steps
+        first = plan(0)  # its length sets the epochs when they are None (at least min_steps steps)
+        n_epochs = cfg.epoch_count(len(first))
+        plans = [first, *(plan(e) for e in range(1, n_epochs))][:n_epochs]
         if cfg.step_budget > 0:
             plans = budget_plans(plans, max(1, round(cfg.step_budget * len(self.window))))
         all_steps = sum(len(p) for p in plans)
