@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     libraries (numpy's overflow, ...) are not printed: they are turned into our own
     messages where they matter (:mod:`ecsv_recon_cli.quiet`).
     """
-    from ecsv_recon.errors import UserError, from_permission_error
+    from ecsv_recon.errors import UserError, as_user_error
 
     from . import interrupt
     from .quiet import quiet_third_party
@@ -91,21 +91,14 @@ def main(argv: list[str] | None = None) -> None:
     try:
         with quiet_third_party(enabled=not debug):
             rc = app(args=args, prog_name="ecsv-recon", standalone_mode=False)
-    except UserError as exc:
-        if debug:
+    except (UserError, PermissionError) as exc:  # PermissionError: a file the user may not read or write
+        user = as_user_error(exc)
+        if debug or user is None:  # a PermissionError without a path to name: not the user's to fix
             raise
         if interrupt.received() is not None:  # e.g. a child process that died of the same Ctrl-C
             print(f"ecsv-recon: {interrupt.message(_command_name(args), interrupt.received())}", file=sys.stderr)
             sys.exit(interrupt.exit_code(interrupt.received()))
-        print(f"ecsv-recon: error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    except PermissionError as exc:  # a file or folder the user may not read or write
-        if debug or exc.filename is None:  # no path to name: not the user's to fix
-            raise
-        if interrupt.received() is not None:
-            print(f"ecsv-recon: {interrupt.message(_command_name(args), interrupt.received())}", file=sys.stderr)
-            sys.exit(interrupt.exit_code(interrupt.received()))
-        print(f"ecsv-recon: error: {from_permission_error(exc)}", file=sys.stderr)
+        print(f"ecsv-recon: error: {user}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:  # typer turns most into a returned 130 (below); this catches the rest
         rc = 130

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import Config
-from .errors import UserError, from_permission_error
+from .errors import UserError, as_user_error
 
 
 @dataclass
@@ -110,9 +110,8 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 def _one_line(exc: BaseException) -> str:
     """The message of ``exc`` on one line (terminal colour codes of Open3D's errors removed)."""
-    if isinstance(exc, PermissionError) and exc.filename is not None:
-        exc = from_permission_error(exc)
-    text = str(exc) if isinstance(exc, UserError) else f"{type(exc).__name__}: {exc}"
+    user = as_user_error(exc)
+    text = str(user) if user is not None else f"{type(exc).__name__}: {exc}"
     return " ".join(_ANSI.sub("", text).split()) or type(exc).__name__
 
 

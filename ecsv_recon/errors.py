@@ -32,9 +32,14 @@ class OutputError(UserError):
     """An output location that cannot be written (permissions, full disk, old run dir)."""
 
 
-def from_permission_error(exc: PermissionError) -> UserError:
-    """A file or folder the user may not read or write (a ``chmod``, another user's files),
-    as the one-line error it is: the path and the reason."""
-    other = f" (and {exc.filename2})" if exc.filename2 else ""
-    return UserError(f"{exc.strerror or 'permission denied'}{other}: check the owner and mode of the file or folder "
-                     "(--debug for the traceback)", exc.filename)
+def as_user_error(exc: BaseException) -> UserError | None:
+    """``exc`` as the one-line error the user can fix, or None for a bug: a :class:`UserError`
+    itself, or a :class:`PermissionError` that names a path (a file or folder the user may not
+    read or write: a ``chmod``, another user's files); one without a path is a bug."""
+    if isinstance(exc, UserError):
+        return exc
+    if isinstance(exc, PermissionError) and exc.filename is not None:
+        other = f" (and {exc.filename2})" if exc.filename2 else ""
+        return UserError(f"{exc.strerror or 'permission denied'}{other}: check the owner and mode of the file or "
+                         "folder (--debug for the traceback)", exc.filename)
+    return None
