@@ -61,10 +61,12 @@ def synth(
     size: Optional[str] = typer.Option(None, help="Override the image size, WxH (e.g. 320x240)."),
     path: Optional[str] = typer.Option(None, help="Camera path: drive, orbit, static or rotate."),
     blackout: Optional[str] = typer.Option(None, help="Render frames A..B (inclusive) black, as A:B."),
+    raw: bool = typer.Option(False, "--raw", help="An unrectified rig with lens distortion (rectified on the fly "
+                             "when read; GT depth and poses of the raw left camera)."),
 ) -> None:
     """Render a synthetic stereo sequence with exact GT depth, poses and mesh."""
     from ecsv_recon.errors import ConfigError, UserError
-    from ecsv_recon.synth import PRESETS, get_preset, render_sequence
+    from ecsv_recon.synth import PRESETS, get_preset, raw_rig, render_sequence
     from ecsv_recon.ttt.flow import parse_size
 
     if preset not in PRESETS:
@@ -82,5 +84,5 @@ def synth(
     except ValueError:
         raise UserError("--blackout must be A:B, with integers") from None
     chosen = get_preset(preset, frames=frames, width=width, height=height, path=path, blackout=black)
-    render_sequence(out, chosen, seed)
+    render_sequence(out, chosen, seed, rig=raw_rig(chosen) if raw else None)
     typer.echo(f"wrote {out}")

@@ -180,7 +180,9 @@ class ExportConfig:
     confidence, 16-bit mm PNG, PFM disparity, preview; named by source frame index)."""
     depth_resolution: str = "source"
     """Grid of the exported depth: ``source`` (the plate's own pixels; upsampled from the
-    processing size with the source image as guide) or ``processing``."""
+    processing size with the source image as guide, and for a rig rectified on the fly
+    brought back onto the raw, distorted left camera), ``rectified`` (the rectified left
+    camera at the source size) or ``processing``."""
     depth_npy: bool = False
     """Also write ``export/depth/SSSSSS.npy`` (float32 metres)."""
     min_confidence: float = 0.0
@@ -188,7 +190,7 @@ class ExportConfig:
     so no PFM disparity) in every depth file; 0 (default) keeps the depth dense, occlusions
     and sky included, with their low confidence in the EXR only."""
     images: bool = True
-    """Write ``export/images/SSSSSS.png``: the rectified left frames on the exported depth's grid,
+    """Write ``export/images/SSSSSS.png``: the left frames on the exported depth's grid,
     the images that ``transforms.json`` and the COLMAP model then name (with ``export.depth``)."""
     colmap: bool = True
     colmap_max_points: int = 500_000

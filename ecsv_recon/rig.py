@@ -22,6 +22,8 @@ RIG_KEYS = ("format", "image_size", "rectified", "left", "right", "T_right_left"
 """The keys of ``rig.yaml`` (:meth:`StereoRig.to_dict`); ``baseline_m`` is informative and
 must agree with ``T_right_left``."""
 CAMERA_KEYS = ("K", "dist")
+DIST_SIZES = (0, 4, 5, 8, 12, 14)
+"""Lengths of an OpenCV distortion vector (0: none)."""
 MAX_BASELINE_M = 5.0
 """Baselines beyond this (metres) are refused: wide driving rigs are ~0.5-1.5 m, and a
 baseline in millimetres (120 for 12 cm) would make every depth 1000x too far."""
@@ -129,6 +131,10 @@ class StereoRig:
                 )
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"image size {self.width}x{self.height} is not positive", source)
+        for name, dist in (("left", self.dist_left), ("right", self.dist_right)):
+            if dist.size not in DIST_SIZES or not np.all(np.isfinite(dist)):
+                raise InputError(f"{name}.dist must be 4, 5, 8, 12 or 14 finite numbers (OpenCV's k1, k2, p1, p2"
+                                 f"[, k3[, k4, k5, k6[, s1, s2, s3, s4[, tx, ty]]]]), not {dist.size}", source)
         if self.rectified:
             for name, dist in (("left", self.dist_left), ("right", self.dist_right)):
                 if np.any(dist != 0):

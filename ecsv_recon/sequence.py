@@ -8,13 +8,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
 from .errors import InputError
 from .io.images import read_depth_npy, read_image, sensor_bits
 from .rig import StereoRig
+
+if TYPE_CHECKING:
+    from .io.rectify import Rectification
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,8 @@ class StereoSequence:
         transform: optional per-pair transform applied after reading (rectification).
         depth_transform: optional transform of the GT depth read from ``gt_depth_paths`` (the
             same rectification: depth of the raw left camera -> of the rectified one).
+        rectification: the raw left camera of a rig rectified on the fly
+            (:class:`ecsv_recon.io.rectify.Rectification`), or None.
     """
 
     root: Path
@@ -87,6 +92,7 @@ class StereoSequence:
     transform: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
     notes: list[str] = field(default_factory=list)
     depth_transform: Callable[[np.ndarray], np.ndarray] | None = None
+    rectification: Rectification | None = None
 
     def __len__(self) -> int:
         return len(self.source)
@@ -118,13 +124,18 @@ class StereoSequence:
         for i in range(len(self)):
             yield self.frame(i)
 
-    def gt_depth(self, index: int) -> np.ndarray | None:
-        """Ground-truth left z-depth ``(H, W)`` float32 in metres (0 = none), or None; an
+    def raw_left(self, index: int) -> np.ndarray:
+        """Left image of frame ``index`` as read, before any rectification (the plate itself)."""
+        return self.source.read(index)[0]
+
+    def gt_depth(self, index: int, rectified: bool = True) -> np.ndarray | None:
+        """Ground-truth left z-depth ``(H, W)`` float32 in metres (0 = none) of the rectified
+        left camera (``rectified=False``: of the raw one, as stored), or None; an
         :class:`InputError` naming the file when it is not a map of the frames' size."""
         if self.gt_depth_paths is None:
             return None
         depth = read_depth_npy(self.gt_depth_paths[index], (self.rig.height, self.rig.width))
-        return self.depth_transform(depth) if self.depth_transform is not None else depth
+        return self.depth_transform(depth) if self.depth_transform is not None and rectified else depth
 
     @property
     def has_gt_poses(self) -> bool:

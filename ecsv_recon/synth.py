@@ -21,8 +21,9 @@ import numpy as np
 import open3d as o3d
 
 from .errors import OutputError
-from .geometry import make_pose, pixel_grid
+from .geometry import invert_pose, make_pose, pixel_grid
 from .io.generic import write_generic_sequence
+from .io.rectify import undistort_to_normalised
 from .rig import StereoRig
 
 
@@ -207,25 +208,33 @@ class Renderer:
         self._scales = np.array([p.texture_scale for p in scene.primitives])
         self._light = np.array([0.4, -0.8, -0.45]) / np.linalg.norm([0.4, -0.8, -0.45])
 
-    def cast(self, K: np.ndarray, T_wc: np.ndarray, width: int, height: int, ss: int = 1):
-        """Render one view.
+    def cast(self, K: np.ndarray, T_wc: np.ndarray, width: int, height: int, ss: int = 1,
+             dist: np.ndarray | None = None):
+        """Render one view; ``dist``: OpenCV distortion coefficients of the lens (rays through
+        each pixel are undistorted first), None or empty for a pinhole.
 
         Returns:
             ``(H, W, 3)`` uint8 RGB (``ss x ss`` supersampled) and ``(H, W)`` float32 z-depth
             (metres, at pixel centres, 0 where nothing is hit).
         """
         u, v = pixel_grid(height, width)
-        depth = self._depth_and_colour(K, T_wc, u, v)[0].astype(np.float32)
+        dist = None if dist is None or not np.any(dist) else np.asarray(dist, np.float64)
+        depth = self._depth_and_colour(K, T_wc, u, v, dist)[0].astype(np.float32)
         colour = np.zeros((height, width, 3))
         offsets = (np.arange(ss) + 0.5) / ss - 0.5
         for du in offsets:
             for dv in offsets:
-                colour += self._depth_and_colour(K, T_wc, u + du, v + dv)[1]
+                colour += self._depth_and_colour(K, T_wc, u + du, v + dv, dist)[1]
         colour /= ss * ss
         return (np.clip(colour, 0, 1) * 255 + 0.5).astype(np.uint8), depth
 
-    def _depth_and_colour(self, K, T_wc, u, v):
-        dirs_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    def _depth_and_colour(self, K, T_wc, u, v, dist=None):
+        if dist is None:
+            xy = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], -1)
+        else:
+            pix = np.stack([u, v], -1).reshape(-1, 1, 2).astype(np.float64)
+            xy = undistort_to_normalised(pix, K, dist).reshape(*u.shape, 2)
+        dirs_c = np.concatenate([xy, np.ones((*u.shape, 1))], -1)
         dirs_w = dirs_c @ T_wc[:3, :3].T  # z-component 1 in camera: t_hit is z-depth
         origins = np.broadcast_to(T_wc[:3, 3], dirs_w.shape)
         rays = np.concatenate([origins, dirs_w], -1).reshape(-1, 6).astype(np.float32)
@@ -269,11 +278,28 @@ def preset_rig(preset: SynthPreset) -> StereoRig:
                                     preset.baseline, preset.width, preset.height)
 
 
+def raw_rig(preset: SynthPreset) -> StereoRig:
+    """An unrectified rig like a calibrated hand-held pair: the preset's field of view and
+    baseline, views turned by about a degree against each other, slightly different
+    intrinsics and a mild barrel distortion (OpenCV ``k1, k2, p1, p2, k3``) per lens."""
+    from scipy.spatial.transform import Rotation
+
+    base = preset_rig(preset)
+    K_right = base.K_left.copy()
+    K_right[:2, :2] *= 1.012
+    K_right[:2, 2] += [2.0, -1.5]
+    R = Rotation.from_euler("xyz", [0.6, -0.9, 0.4], degrees=True).as_matrix()
+    T_rl = invert_pose(make_pose(R, [preset.baseline, 0.004 * preset.baseline, -0.01 * preset.baseline]))
+    return StereoRig(base.K_left, K_right, base.width, base.height, T_rl, np.array([-0.12, 0.03, 4e-4, -3e-4, 0.0]),
+                     np.array([-0.11, 0.025, -3e-4, 2e-4, 0.0]), rectified=False)
+
+
 def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0, rig: StereoRig | None = None) -> Path:
     """Render ``preset`` with ``seed`` into ``out`` (generic layout plus GT). Returns ``out``.
 
     ``rig``: render with this rig instead of the preset's (e.g. an unrectified one: the
-    right view is rendered through ``rig.K_right`` at ``T_wc @ rig.T_lr``; no distortion).
+    right view is rendered through ``rig.K_right`` and ``rig.dist_right`` at ``T_wc @ rig.T_lr``,
+    each view through its lens distortion; the GT depth is the raw left camera's, on its grid).
     An existing ``out`` must be empty or an earlier clip of this function, which is replaced
     whole: the clip is rendered into a folder beside it, then the old clip's ``rig.yaml`` (the
     mark of a sequence) is removed, its entries are replaced, and ``rig.yaml`` comes last, so
@@ -292,8 +318,8 @@ def render_sequence(out: str | Path, preset: SynthPreset, seed: int = 0, rig: St
     lefts, rights, depths, depths_r = [], [], [], []
     for i, T_wc in enumerate(poses):
         T_wr = T_wc @ rig.T_lr
-        left, d_l = renderer.cast(rig.K_left, T_wc, rig.width, rig.height, preset.supersample)
-        right, d_r = renderer.cast(rig.K_right, T_wr, rig.width, rig.height, preset.supersample)
+        left, d_l = renderer.cast(rig.K_left, T_wc, rig.width, rig.height, preset.supersample, rig.dist_left)
+        right, d_r = renderer.cast(rig.K_right, T_wr, rig.width, rig.height, preset.supersample, rig.dist_right)
         if preset.blackout is not None and preset.blackout[0] <= i <= preset.blackout[1]:
             left, right = np.zeros_like(left), np.zeros_like(right)
         lefts.append(left)

@@ -35,3 +35,13 @@ def short_street(tmp_path_factory) -> Path:
 
     preset = get_preset("street", frames=12, width=208, height=64, supersample=1)
     return render_sequence(tmp_path_factory.mktemp("street") / "seq", preset, seed=1)
+
+
+@pytest.fixture(scope="session")
+def raw_clip(tmp_path_factory) -> Path:
+    """A 320x240 room through :func:`ecsv_recon.synth.raw_rig` (3 frames): views turned by
+    about a degree, barrel distortion, exact GT depth and poses of the raw left camera."""
+    from ecsv_recon.synth import get_preset, raw_rig, render_sequence
+
+    preset = get_preset("room", frames=3, width=320, height=240, supersample=1)
+    return render_sequence(tmp_path_factory.mktemp("raw") / "clip", preset, seed=2, rig=raw_rig(preset))

@@ -221,3 +221,76 @@ def test_fusion_takes_an_explicit_consistency_limit(tiny_seq, tmp_path):
     csum = json.loads((out / "consistency" / "summary.json").read_text())
     fsum = json.loads((out / "fusion" / "summary.json").read_text())
     assert csum["max_depth"] == 60.0 and fsum["params"]["depth_max"] == pytest.approx(60.0)
+
+
+def test_a_raw_rig_is_exported_on_the_plates_own_distorted_grid(raw_clip, tmp_path):
+    """A rig rectified on the fly: depth, images, poses, transforms.json and the COLMAP model
+    describe the raw left camera (its K, lens distortion and orientation), so a compositor can
+    lay the depth over the plate as shot. COLMAP's own lens model projects the exported depth's
+    points back onto their pixels, and the depth agrees with the raw GT where the rectified
+    crop saw the scene."""
+    import cv2
+    import pycolmap
+
+    from ecsv_recon.export.depth import read_depth_exr
+    from ecsv_recon.export.nerfstudio import read_transforms_json
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.io.rectify import undistort_to_normalised
+
+    seq = open_sequence(raw_clip)
+    raw = seq.rectification.raw
+    out = tmp_path / "run"
+    run_pipeline(raw_clip, out, load_config(None, ["poses.backend=gt", "ttt.enabled=false"]))
+    cam = json.loads((out / "export" / "depth" / "camera.json").read_text())
+    assert cam["grid"] == "raw" and (cam["width"], cam["height"]) == (320, 240)
+    assert np.allclose(cam["K"], raw.K_left) and np.allclose(cam["dist"], raw.dist_left)
+    raw_T = np.loadtxt(raw_clip / "poses.txt").reshape(-1, 3, 4)
+    data, T = read_transforms_json(out / "transforms.json")
+    assert np.allclose(T[:, :3], raw_T, atol=1e-9)  # the raw camera's poses, not the rectified one's
+    assert [data[k] for k in ("k1", "k2", "p1", "p2", "k3")] == pytest.approx(list(raw.dist_left))
+    tum = np.loadtxt(out / "export" / "poses_tum.txt")
+    assert np.allclose(tum[:, 1:4], raw_T[:, :, 3], atol=1e-9)
+    plate = cv2.imread(str(out / "export" / "images" / "000001.png"), cv2.IMREAD_UNCHANGED)[..., ::-1]
+    assert np.array_equal(plate, seq.raw_left(1))
+    rec = pycolmap.Reconstruction(str(out / "export" / "colmap"))
+    camera = rec.cameras[1]
+    assert camera.model.name == "OPENCV"
+    image = next(im for im in rec.images.values() if im.name == "000001.png")
+    z = read_depth_exr(out / "export" / "depth" / "000001.exr")
+    depth, conf = z["Z"], z["confidence"]
+    v, u = np.mgrid[0:240, 0:320]
+    pix = np.stack([u, v], -1).reshape(-1, 2).astype(float)
+    xn = undistort_to_normalised(pix.reshape(-1, 1, 2), raw.K_left, raw.dist_left).reshape(-1, 2)
+    pts_cam = np.concatenate([xn, np.ones((len(xn), 1))], 1) * depth.reshape(-1, 1)
+    pts_w = pts_cam @ T[1][:3, :3].T + T[1][:3, 3]
+    pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+    back = np.asarray(camera.img_from_cam(pts_w @ pose.rotation.matrix().T + pose.translation))[:, :2] - 0.5
+    assert np.abs(back - pix).max() < 1e-3
+    gt = seq.gt_depth(1, rectified=False)
+    seen = (conf > 0) & (gt > 0)
+    assert seen.mean() > 0.8 and (conf[~seen & (gt > 0)] == 0).all()
+    assert np.median(np.abs(depth[seen] - gt[seen]) / gt[seen]) < 0.05
+    scored = json.loads((out / "report.json").read_text())["depth"]["export"]  # against the raw GT
+    assert scored["size"] == [320, 240] and scored["frames_scored"] == 3 and scored["gt_abs_rel"] < 0.15
+
+
+def test_lens_models_of_colmap_and_nerfstudio_carry_opencvs_coefficients(tmp_path):
+    """OpenCV's k1, k2, p1, p2 -> COLMAP OPENCV; with k3..k6 -> FULL_OPENCV (same order);
+    nerfstudio has no rational terms, COLMAP no thin-prism ones: those are refused, not dropped."""
+    from ecsv_recon.export.colmap_text import colmap_camera
+    from ecsv_recon.export.nerfstudio import write_transforms_json
+
+    K = np.array([[500.0, 0, 319.5], [0, 498.0, 239.5], [0, 0, 1]])
+    assert colmap_camera(K, np.zeros(0)) == ("PINHOLE", [500.0, 498.0, 320.0, 240.0])
+    assert colmap_camera(K, np.array([-0.2, 0.05, 1e-3, -2e-3]))[0] == "OPENCV"
+    model, params = colmap_camera(K, np.array([-0.2, 0.05, 1e-3, -2e-3, 0.01, 0.1, 0.0, 0.0]))
+    assert model == "FULL_OPENCV" and params[4:] == pytest.approx([-0.2, 0.05, 1e-3, -2e-3, 0.01, 0.1, 0, 0])
+    with pytest.raises(ValueError, match="thin-prism"):
+        colmap_camera(K, np.r_[np.zeros(8), 1e-3, 0, 0, 0])
+    path = write_transforms_json(tmp_path / "t.json", K, 640, 480, np.eye(4)[None], ["a.png"],
+                                 dist=np.array([-0.2, 0.05, 1e-3, -2e-3, 0.01]))
+    data = json.loads(path.read_text())
+    assert [data[k] for k in ("k1", "k2", "p1", "p2", "k3", "k4")] == pytest.approx([-0.2, 0.05, 1e-3, -2e-3, 0.01, 0])
+    with pytest.raises(ValueError, match="rational"):
+        write_transforms_json(tmp_path / "u.json", K, 640, 480, np.eye(4)[None], ["a.png"],
+                              dist=np.array([-0.2, 0.05, 0, 0, 0, 0.1, 0, 0]))

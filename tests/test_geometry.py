@@ -114,3 +114,13 @@ def test_resize_nearest_samples_at_pixel_centres():
     np.testing.assert_array_equal(resize_nearest(src, (12, 9)), src)
     up = resize_nearest(src[:2, :2], (4, 4))  # factor 0.5: each source pixel covers 2x2
     np.testing.assert_array_equal(up, np.kron(src[:2, :2], np.ones((2, 2), np.float32)))
+
+
+def test_a_distortion_vector_of_a_length_opencv_does_not_know_is_refused():
+    """OpenCV takes 4, 5, 8, 12 or 14 coefficients; 3 (k1, k2, k3 without the tangential pair,
+    a common slip) would otherwise fail deep inside the rectification with an OpenCV assertion."""
+    rig = StereoRig.rectified_pair(500.0, 500.0, 100.0, 80.0, 0.3, 200, 160)
+    raw = replace(rig, dist_left=np.array([-0.1, 0.01, 0.0]), rectified=False)
+    with pytest.raises(InputError, match=r"left.dist must be 4, 5, 8, 12 or 14 finite numbers .*not 3"):
+        raw.validate("rig.yaml")
+    replace(rig, dist_left=np.array([-0.1, 0.01, 0.0, 0.0]), rectified=False).validate("rig.yaml")

@@ -286,3 +286,58 @@ def test_kitti_colour_pair_gt_is_that_of_camera_2(kitti_clip, tmp_path):
     assert np.allclose(colour.gt_poses[:, :3, 3], expected, atol=1e-9)
     assert np.allclose(colour.gt_poses[:, :3, :3], grey.gt_poses[:, :3, :3])
     assert colour.rig.baseline == pytest.approx(379.81 / p0[0, 0], rel=1e-6)
+
+
+def test_distorted_synthetic_lens_matches_opencvs_projection(raw_clip):
+    """Each raw pixel's GT depth is that of the point OpenCV's lens model projects onto it:
+    the renderer's rays are checked against cv2.projectPoints, not against our own inverse."""
+    seq = open_sequence(raw_clip)
+    rig = seq.rectification.raw
+    depth = seq.gt_depth(1, rectified=False)
+    T = np.loadtxt(raw_clip / "poses.txt").reshape(-1, 3, 4)[1]
+    import open3d as o3d
+
+    mesh = o3d.t.geometry.RaycastingScene()
+    mesh.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(raw_clip / "gt_mesh.ply"))))
+    v, u = np.mgrid[5:240:23, 7:320:29]
+    from ecsv_recon.io.rectify import undistort_to_normalised
+
+    xn = undistort_to_normalised(np.stack([u, v], -1).reshape(-1, 1, 2).astype(float), rig.K_left, rig.dist_left)
+    rays_c = np.concatenate([xn.reshape(-1, 2), np.ones((xn.shape[0], 1))], 1)
+    back = cv2.projectPoints(rays_c, np.zeros(3), np.zeros(3), rig.K_left, rig.dist_left)[0].reshape(-1, 2)
+    assert np.abs(back - np.stack([u.ravel(), v.ravel()], -1)).max() < 1e-3
+    dirs = rays_c @ T[:3, :3].T
+    rays = np.concatenate([np.broadcast_to(T[:3, 3], dirs.shape), dirs], -1).astype(np.float32)
+    cast = mesh.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    assert np.allclose(depth[v.ravel(), u.ravel()], cast, rtol=1e-4)
+    assert not np.allclose(seq.rig.K_left, rig.K_left)  # the rectified camera is another one
+
+
+def test_rectified_depth_goes_back_to_the_raw_grid(raw_clip):
+    """The rectified GT depth warped back by Rectification.to_raw_grid is the raw GT depth
+    (a step stays a step: no ramp of mixed depths at edges), with z on the raw camera's axis;
+    raw pixels outside the rectified crop get confidence 0. Read as raw without the warp, the
+    rectified depth is wrong on ~9 % of the plate."""
+    seq = open_sequence(raw_clip)
+    rect = seq.rectification
+    raw_gt, rect_gt = seq.gt_depth(1, rectified=False), seq.gt_depth(1)
+    back, conf = rect.to_raw_grid(rect_gt, np.ones_like(rect_gt))
+    unknown = rect.raw_pixels_in_rectified[3]
+    assert 0.02 < unknown.mean() < 0.2  # the corners of a barrel-distorted plate, cropped by alpha=0
+    assert (conf[unknown] == 0).all() and (conf[~unknown] > 0.99).all()
+    ok = ~unknown & (raw_gt > 0) & (back > 0)
+    rel = np.abs(back[ok] - raw_gt[ok]) / raw_gt[ok]
+    assert np.median(rel) < 2e-3 and (rel > 0.05).mean() < 1e-3
+    naive = np.abs(rect_gt[ok] - raw_gt[ok]) / raw_gt[ok]
+    assert (naive > 0.05).mean() > 0.03
+    scale = rect.raw_pixels_in_rectified[2]
+    assert 1e-3 < np.abs(scale - 1).max() < 0.05  # the z axes differ by R1's small turn
+
+
+def test_synth_raw_renders_a_distorted_unrectified_rig_that_is_read_rectified(tmp_path):
+    out = tmp_path / "raw"
+    main(["synth", str(out), "--preset", "tiny", "--frames", "2", "--raw"])
+    data = yaml.safe_load((out / "rig.yaml").read_text())
+    assert data["rectified"] is False and data["left"]["dist"][0] < 0
+    seq = open_sequence(out)
+    assert seq.rig.rectified and seq.rectification is not None

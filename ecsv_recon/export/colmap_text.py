@@ -5,8 +5,9 @@ Conventions COLMAP differs from ours on:
   ``R_cw = R_wc^T`` and ``t_cw = -R_wc^T C`` (Hamilton quaternion, scalar first).
 - COLMAP puts the *corner* of the top-left pixel at ``(0, 0)`` (pixel centres at ``+0.5``),
   we put its centre there: ``cx_colmap = cx + 0.5``, ``cy_colmap = cy + 0.5``.
-- One ``PINHOLE`` camera (the rectified left camera at the processing size). Image names
-  are the left frames' file names; pass ``RUN/input/left`` as COLMAP's image path.
+- One camera, that of the exported images (:func:`colmap_camera`): ``PINHOLE`` for a rectified
+  grid, ``OPENCV`` / ``FULL_OPENCV`` for the raw plate of a rig rectified on the fly (COLMAP's
+  parameters are OpenCV's, in OpenCV's order). Image names are the frames' file names.
 - ``points3D.txt`` holds the consistent cloud (subsampled), colour, error 0 and an empty
   track (no 2D observations are stored); ``images.txt`` has an empty points line.
 
@@ -25,6 +26,21 @@ from ..geometry import invert_pose, orthonormalize
 from ..io.atomic import atomic_write_text
 
 
+def colmap_camera(K: np.ndarray, dist: np.ndarray | None = None) -> tuple[str, list[float]]:
+    """COLMAP model name and parameters of intrinsics ``K`` (our pixel-centre convention) and
+    OpenCV distortion ``dist``. ValueError for thin-prism or tilt terms, which COLMAP lacks."""
+    params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
+    d = np.zeros(8) if dist is None else np.asarray(dist, float)
+    if d.size > 8 and np.any(d[8:]):
+        raise ValueError("COLMAP has no camera model for OpenCV's thin-prism or tilt distortion terms")
+    d = np.concatenate([d[:8], np.zeros(8 - min(d.size, 8))])
+    if not np.any(d):
+        return "PINHOLE", [float(p) for p in params]
+    if not np.any(d[4:]):
+        return "OPENCV", [float(p) for p in params + list(d[:4])]
+    return "FULL_OPENCV", [float(p) for p in params + list(d)]
+
+
 def write_colmap_text(
     out_dir: str | Path,
     K: np.ndarray,
@@ -37,20 +53,21 @@ def write_colmap_text(
     colours: np.ndarray | None = None,
     max_points: int = 200_000,
     seed: int = 0,
+    dist: np.ndarray | None = None,
 ) -> list[Path]:
     """Write the three text files into ``out_dir``; returns their paths.
 
     Args:
-        K: ``(3, 3)`` intrinsics (our pixel-centre convention).
+        K: ``(3, 3)`` intrinsics (our pixel-centre convention); ``dist``: OpenCV distortion.
         T_wc: ``(N, 4, 4)`` camera-to-world; frames with ``valid`` False are left out.
         names: ``N`` image names.
         points, colours: ``(M, 3)`` world points and uint8 colours for ``points3D.txt``.
     """
     out = Path(out_dir)
     valid = np.ones(len(T_wc), bool) if valid is None else np.asarray(valid, bool)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5
+    model, params = colmap_camera(K, dist)
     cams = ("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
-            f"# Number of cameras: 1\n1 PINHOLE {int(width)} {int(height)} {fx:.10g} {fy:.10g} {cx:.10g} {cy:.10g}\n")
+            f"# Number of cameras: 1\n1 {model} {int(width)} {int(height)} {' '.join(f'{p:.10g}' for p in params)}\n")
     lines = ["# Image list with two lines of data per image:\n",
              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n",
              "#   POINTS2D[] as (X, Y, POINT3D_ID)\n",

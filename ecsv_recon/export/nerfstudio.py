@@ -3,9 +3,10 @@
 - ``transform_matrix`` is camera-to-world in the **OpenGL / Blender** camera convention
   nerfstudio uses (x right, y up, z backward): ``T_wc @ diag(1, -1, -1, 1)``, i.e. our
   OpenCV camera's y and z axes flipped. The world frame is unchanged (ours, metres).
-- Intrinsics: ``fl_x, fl_y, cx, cy, w, h`` with ``camera_model: OPENCV`` and zero
-  distortion (the frames are rectified). nerfstudio, like COLMAP, puts pixel centres at
-  ``+0.5``: ``cx_ns = cx + 0.5``.
+- Intrinsics: ``fl_x, fl_y, cx, cy, w, h`` with ``camera_model: OPENCV`` and the lens's
+  ``k1, k2, k3, k4, p1, p2`` (nerfstudio's Brown model, ``k4`` its r^8 term): zero for rectified
+  frames, OpenCV's ``k1, k2, p1, p2, k3`` for the raw plate of a rig rectified on the fly.
+  nerfstudio, like COLMAP, puts pixel centres at ``+0.5``: ``cx_ns = cx + 0.5``.
 - ``file_path`` (and ``depth_file_path``, millimetres in a 16-bit PNG) are relative to the
   folder holding ``transforms.json``; ``ply_file_path`` points at the consistent cloud
   (nerfstudio uses it to initialise splats).
@@ -33,10 +34,16 @@ def write_transforms_json(
     valid: np.ndarray | None = None,
     ply_file_path: str | None = None,
     depth_file_paths: list[str] | None = None,
+    dist: np.ndarray | None = None,
 ) -> Path:
     """Write ``transforms.json`` (frames with ``valid`` False are left out). ``depth_file_paths``:
     per frame a 16-bit PNG of depth in millimetres (nerfstudio's default
-    ``depth_unit_scale_factor`` 1e-3), 0 = no depth."""
+    ``depth_unit_scale_factor`` 1e-3), 0 = no depth. ``dist``: OpenCV distortion; ValueError
+    for terms beyond ``k3`` (OpenCV's rational ``k4..k6`` are not nerfstudio's ``k4``)."""
+    d = np.zeros(5) if dist is None else np.asarray(dist, float)
+    if np.any(d[5:]):
+        raise ValueError("nerfstudio's camera model has no OpenCV rational, thin-prism or tilt distortion terms")
+    k1, k2, p1, p2, k3 = np.concatenate([d[:5], np.zeros(5 - min(d.size, 5))])
     valid = np.ones(len(T_wc), bool) if valid is None else np.asarray(valid, bool)
     depths = depth_file_paths if depth_file_paths is not None else [None] * len(T_wc)
     frames = []
@@ -49,7 +56,7 @@ def write_transforms_json(
         "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]),
         "cx": float(K[0, 2] + 0.5), "cy": float(K[1, 2] + 0.5),
         "w": int(width), "h": int(height),
-        "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "k1": float(k1), "k2": float(k2), "k3": float(k3), "k4": 0.0, "p1": float(p1), "p2": float(p2),
         "frames": frames,
     }
     if ply_file_path:

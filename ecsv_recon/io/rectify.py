@@ -1,7 +1,15 @@
-"""On-the-fly rectification of a sequence whose rig is not rectified (EuRoC, an unrectified ``rig.yaml``)."""
+"""On-the-fly rectification of a sequence whose rig is not rectified (EuRoC, an unrectified ``rig.yaml``).
+
+The pipeline works in the rectified left camera; :class:`Rectification` keeps what is needed
+to bring its depth and poses back to the raw left camera, the plate's own pixel grid (its
+``K_left`` and OpenCV distortion ``dist_left``). Both cameras share the centre; the rectified
+one is turned by ``R1``: ``x_rect = R1 x_raw`` (camera coordinates, metres).
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -11,12 +19,98 @@ from ..rig import StereoRig
 from ..sequence import StereoSequence
 
 
-def attach_rectification(seq: StereoSequence, source: Path) -> np.ndarray:
-    """Make ``seq`` yield rectified frames; its rig becomes the rectified rig. Returns R1.
+def undistort_to_normalised(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Distorted pixel positions ``(N, 1, 2)`` -> undistorted normalised coordinates ``(N, 1, 2)``
+    (``z = 1``), iterated to convergence (OpenCV's default stops after 5 iterations, which
+    leaves visible errors in the corners of strongly distorted lenses)."""
+    dist = dist if dist.size else np.zeros(5)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-6)
+    eye = np.eye(3)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x: the criteria are a separate function's
+        return cv2.undistortPointsIter(pixels, K, dist, eye, eye, criteria)
+    return cv2.undistortPoints(pixels, K, dist, None, eye, eye, criteria)
 
-    ``R1`` (3, 3) rotates raw left-camera coordinates into the rectified left camera's
-    (``x_rect = R1 x_raw``); frames keep their size, ``alpha=0`` crops to valid pixels.
-    ``source`` names the calibration file in errors.
+
+@dataclass(frozen=True)
+class Rectification:
+    """The raw left camera of a rig rectified on the fly, against the rectified one.
+
+    Attributes:
+        raw: the rig as calibrated (``K_left``, ``dist_left``, ``width`` x ``height``).
+        R1: ``(3, 3)`` raw left -> rectified left camera coordinates (``x_rect = R1 x_raw``).
+        K_rect: ``(3, 3)`` intrinsics of the rectified left camera (same image size).
+    """
+
+    raw: StereoRig
+    R1: np.ndarray
+    K_rect: np.ndarray
+
+    @property
+    def T_rect_raw(self) -> np.ndarray:
+        """``(4, 4)`` rectified-from-raw left camera: ``T_w_raw = T_w_rect @ T_rect_raw``."""
+        T = np.eye(4)
+        T[:3, :3] = self.R1
+        return T
+
+    @cached_property
+    def raw_pixels_in_rectified(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per raw pixel ``(H, W)``: its position ``x, y`` in the rectified image (float32
+        pixels, centres at integers), ``z_raw / z_rect`` of the point it sees (float32), and
+        whether that position is unknown (bool: outside the rectified image, or where the lens
+        model cannot be inverted, 0.05 px or more off when projected back)."""
+        w, h = self.raw.width, self.raw.height
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        pix = np.stack([u.ravel(), v.ravel()], -1)
+        K, dist = self.raw.K_left, self.raw.dist_left if self.raw.dist_left.size else np.zeros(5)
+        xn = undistort_to_normalised(pix.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+        rays = np.concatenate([xn, np.ones((len(xn), 1))], 1)
+        back = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+        rays = rays @ self.R1.T  # R1 [xn, yn, 1]
+        proj = (rays / rays[:, 2:]) @ self.K_rect.T
+        x, y, scale = (a.reshape(h, w).astype(np.float32) for a in (proj[:, 0], proj[:, 1], 1.0 / rays[:, 2]))
+        unknown = (np.linalg.norm(back - pix, axis=1).reshape(h, w) >= 0.05) | (rays[:, 2].reshape(h, w) <= 0)
+        unknown |= (x < -0.5) | (x > w - 0.5) | (y < -0.5) | (y > h - 0.5)
+        return x, y, scale, unknown
+
+    def to_raw_grid(self, depth: np.ndarray, confidence: np.ndarray | None = None,
+                    max_rel_step: float = 0.05) -> tuple[np.ndarray, np.ndarray | None]:
+        """Rectified left z-depth ``(H, W)`` (metres, 0 = none) and its confidence -> those of
+        the raw left camera on its own (distorted) pixel grid, same size.
+
+        Each raw pixel reads the depth where its ray meets the rectified image: bilinear where
+        the four pixels around it agree within ``max_rel_step`` (relative), else the nearest
+        one, so a depth edge stays a step instead of a ramp of depths between both sides. Its z
+        is then rescaled to the raw camera's axis. Raw pixels whose ray leaves the rectified
+        image (its ``alpha=0`` crop) take the depth of the nearest border pixel, confidence 0.
+        """
+        x, y, scale, unknown = self.raw_pixels_in_rectified
+        h, w = depth.shape
+        x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+        x0 = np.minimum(x.astype(np.int64), w - 2)  # floor: x >= 0
+        y0 = np.minimum(y.astype(np.int64), h - 2)
+        fx, fy = x - x0, y - y0
+        taps = [depth[y0, x0], depth[y0, x0 + 1], depth[y0 + 1, x0], depth[y0 + 1, x0 + 1]]
+        lo, hi = np.minimum.reduce(taps), np.maximum.reduce(taps)
+        smooth = (lo > 0) & (hi <= lo * (1 + max_rel_step))
+        near_x, near_y = x0 + (fx >= 0.5), y0 + (fy >= 0.5)
+
+        def sample(img: np.ndarray) -> np.ndarray:
+            bil = ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x0 + 1])
+                   + fy * ((1 - fx) * img[y0 + 1, x0] + fx * img[y0 + 1, x0 + 1]))
+            return np.where(smooth, bil, img[near_y, near_x]).astype(np.float32)
+
+        out = (sample(depth) * scale).astype(np.float32)
+        if confidence is None:
+            return out, None
+        return out, np.where(unknown, 0.0, sample(confidence)).astype(np.float32)
+
+
+def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
+    """Make ``seq`` yield rectified frames; its rig becomes the rectified rig and
+    ``seq.rectification`` (returned) keeps the raw left camera.
+
+    Frames keep their size; ``alpha=0`` crops to valid pixels. ``source`` names the
+    calibration file in errors.
     """
     raw = seq.rig
     size = (raw.width, raw.height)
@@ -40,13 +134,12 @@ def attach_rectification(seq: StereoSequence, source: Path) -> np.ndarray:
 
     seq.transform = rectify
     seq.notes.append("rectified on the fly (OpenCV stereoRectify)")
-    R1_4 = np.eye(4)
-    R1_4[:3, :3] = R1
+    seq.rectification = Rectification(raw, R1, P1[:3, :3].copy())
     if seq.gt_poses is not None:  # world-from-raw-left -> world-from-rectified-left
-        seq.gt_poses = seq.gt_poses @ R1_4.T
+        seq.gt_poses = seq.gt_poses @ np.linalg.inv(seq.rectification.T_rect_raw)
     if seq.gt_depth_paths is not None:
         seq.depth_transform = _depth_rectifier(maps_l, R1, P1[:3, :3], size)
-    return R1
+    return seq.rectification
 
 
 def _depth_rectifier(maps: tuple[np.ndarray, np.ndarray], R1: np.ndarray, K_rect: np.ndarray,

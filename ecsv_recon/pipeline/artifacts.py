@@ -124,6 +124,18 @@ def source_sequence(run: RunDir) -> StereoSequence:
     return subset_sequence(open_sequence(info.source, info.layout), info.indices)
 
 
+def plate_sequence(run: RunDir) -> StereoSequence | None:
+    """The source clip itself (same frame selection), opened again even when ingest did not
+    resize, so that a rig rectified on the fly keeps its raw camera (``rectification``); None
+    when the source is no longer there."""
+    info = ingest_info(run)
+    if not Path(info.source).exists():
+        return None
+    from ..io.readers import open_sequence
+
+    return subset_sequence(open_sequence(info.source, info.layout), info.indices)
+
+
 def lost_ranges(valid: np.ndarray) -> list[list[int]]:
     """Inclusive ``[first, last]`` frame ranges where ``valid (N,)`` is False."""
     out, start = [], None

@@ -42,6 +42,7 @@ from .artifacts import (
     load_depth,
     load_input,
     load_poses,
+    plate_sequence,
     save_npy,
     source_sequence,
 )
@@ -179,27 +180,65 @@ def lr_confidence(depth: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, r
     return conf.astype(np.float32)
 
 
-def _export_grid(run: RunDir, cfg: Config, seq) -> tuple[StereoRig, object | None, list[str]]:
-    """(rig of the exported grid, the sequence whose left frames guide the upsampling or None
-    at the processing size, notes). ``export.depth_resolution``: ``source`` (default) or ``processing``."""
+EXPORT_GRIDS = ("source", "rectified", "processing")
+"""``export.depth_resolution``: the plate's own pixels (for a rig rectified on the fly, the raw,
+distorted left camera's), the rectified left camera at the source size, or the processing grid."""
+
+
+@dataclasses.dataclass
+class ExportGrid:
+    """The grid the depth export writes on.
+
+    Attributes:
+        rig: the rectified rig at that grid's size (its ``K_left`` is the grid's unless ``raw``).
+        guide: the source-size sequence whose left frames guide the upsampling (and, with
+            ``raw``, give the plate's frames), or None on the processing grid.
+        raw: the raw left camera the depth is warped to, or None for a rectified grid.
+        notes: why the grid is not the one asked for.
+    """
+
+    rig: StereoRig
+    guide: object | None = None
+    raw: object | None = None
+    notes: list[str] = dataclasses.field(default_factory=list)
+
+
+def _export_grid(run: RunDir, cfg: Config, seq) -> ExportGrid:
+    """The grid ``export.depth_resolution`` asks for (``source`` by default), or the nearest one
+    that the run can still give (its source clip gone: the processing grid, with a note)."""
     res = cfg.export.depth_resolution
-    if res not in ("source", "processing"):
-        raise ConfigError(f"export.depth_resolution must be source or processing, not {res!r}")
+    if res not in EXPORT_GRIDS:
+        raise ConfigError(f"export.depth_resolution must be one of {', '.join(EXPORT_GRIDS)}, not {res!r}")
     info = ingest_info(run)
-    if res == "processing" or tuple(info.size) == tuple(info.source_size):
-        return seq.rig, None, []
+    if res == "processing":
+        return ExportGrid(seq.rig)
     if not Path(info.source).exists():
-        return seq.rig, None, [f"the source clip {info.source} is gone: depth exported at the processing size"]
-    src = source_sequence(run)
-    return src.rig, src, []
+        return ExportGrid(seq.rig, notes=[f"the source clip {info.source} is gone: depth exported at the processing size"])
+    plate = plate_sequence(run)
+    raw = plate.rectification if res == "source" else None
+    if raw is None and tuple(info.size) == tuple(info.source_size):
+        return ExportGrid(seq.rig)
+    return ExportGrid(plate.rig, plate, raw)
 
 
-def _write_camera(path: Path, rig: StereoRig, kind: str) -> Path:
-    """``export/depth/camera.json``: the intrinsics of the exported grid (left camera)."""
-    data = {"width": rig.width, "height": rig.height, "K": np.asarray(rig.K_left).tolist(), "baseline_m": rig.baseline,
+def _write_camera(path: Path, grid: ExportGrid, kind: str) -> Path:
+    """``export/depth/camera.json``: the camera of the exported grid (left camera)."""
+    rig = grid.rig
+    data = {"width": rig.width, "height": rig.height, "K": np.asarray(rig.K_left).tolist(), "dist": [],
+            "T_rectified_camera": np.eye(4).tolist(), "baseline_m": rig.baseline,
             "depth": "z in the left camera, metres; 0 = no depth", "disparity": "pixels of this grid, f*B/z",
             "pixel_centres": "pixel (u, v) has its centre at image coordinates (u, v)", "frames": "SSSSSS = source index",
-            "source": kind}
+            "source": kind, "grid": "rectified"}
+    if grid.raw is not None:
+        raw = grid.raw.raw
+        data.update({
+            "K": np.asarray(raw.K_left).tolist(), "dist": np.asarray(raw.dist_left).tolist(),
+            "T_rectified_camera": grid.raw.T_rect_raw.tolist(), "grid": "raw",
+            "disparity": "fx*B/z with this grid's fx: an inverse depth, not a match offset on this unrectified grid",
+            "raw": "the plate's own pixels: the calibrated left camera, OpenCV distortion 'dist' "
+                   "(k1, k2, p1, p2[, k3[, k4, k5, k6]]); the pipeline's rectified camera is turned by "
+                   "T_rectified_camera (poses of this camera: T_wc = T_w_rectified @ T_rectified_camera)",
+        })
     atomic_write_text(path, json.dumps(data, indent=1))
     return path
 
@@ -231,12 +270,20 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     flow_frames = FrameReader(flow_seq, None, capacity=2)
     kind = final_depth_kind(run, cfg.ttt.enabled)
     src_index = ingest_info(run).indices
-    out_rig, guide, notes = _export_grid(run, cfg, seq)
+    grid = _export_grid(run, cfg, seq)
+    notes = list(grid.notes)
+    if grid.raw is not None:
+        outside = float(grid.raw.raw_pixels_in_rectified[3].mean())
+        if outside > 0.001:
+            notes.append(f"{100 * outside:.1f} % of the plate (its corners) lies outside the rectified frames the depth "
+                         "was computed on: there it is the nearest rectified pixel's, with confidence 0")
+            progress.warn(notes[-1])
     out = run.path("export", "depth")
     labels = ["before TTT", "after TTT"] if kind == "ttt" else ["depth"]
     files: list[Path] = []
     # the left-right flow of the confidence: TTT's cached flow, else computed here on two threads
     precompute_flows(cache, flow_frames.pair, len(seq), True, [])
+    focal = grid.raw.raw.K_left[0, 0] if grid.raw is not None else grid.rig.focal
     progress.start("depth export", len(seq))
     blank: list[int] = []
     clipped = counted = 0  # pixels beyond the mm PNG's 65.535 m, pixels with depth
@@ -257,9 +304,13 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
             shown = [load_depth(run, "initial", i, cfg.depth.min_depth), depth] if kind == "ttt" else [depth]
             video.write(shown, frame.left)
             image = frame.left
-            if guide is not None:
-                image = guide.frame(i).left
-                depth, conf = joint_bilateral_upsample(depth, image, confidence=conf)
+            if grid.guide is not None:
+                image = grid.guide.frame(i).left
+                if depth.shape != image.shape[:2]:
+                    depth, conf = joint_bilateral_upsample(depth, image, confidence=conf)
+            if grid.raw is not None:  # the rectified source grid -> the plate's own
+                depth, conf = grid.raw.to_raw_grid(depth, conf)
+                image = grid.guide.raw_left(i)
             if cfg.export.min_confidence > 0:
                 depth = np.where(conf >= cfg.export.min_confidence, depth, 0).astype(np.float32)
             clipped += int(np.count_nonzero(depth > PNG_MAX_DEPTH_M))
@@ -268,11 +319,11 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
                 files.append(run.path("export", "images", f"{src_index[i]:06d}.png"))
                 write_image(files[-1], image)
             files += export_depth_frame(out, src_index[i], depth,
-                                        depth_to_disparity(depth, out_rig.focal, out_rig.baseline), conf,
+                                        depth_to_disparity(depth, focal, grid.rig.baseline), conf,
                                         npy=cfg.export.depth_npy, preview_range=pr)
             progress.advance(1)
     files.append(out / "preview.mp4")
-    files.append(_write_camera(out / "camera.json", out_rig, cfg.export.depth_resolution))  # last: the folder is complete
+    files.append(_write_camera(out / "camera.json", grid, cfg.export.depth_resolution))  # last: the folder is complete
     progress.end()
     if blank:
         notes.append(f"{len(blank)} frame(s) with a blank (uniform) view exported without depth (0, confidence 0): "
@@ -282,8 +333,9 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
         notes.append(f"{100 * clipped / counted:.0f} % of the depth lies beyond {PNG_MAX_DEPTH_M} m, where the "
                      "16-bit mm PNG saturates; read the EXR or PFM for it")
         progress.warn(notes[-1])
-    return StageOutput(files, {"frames": len(seq), "depth": kind, "size": [out_rig.width, out_rig.height],
-                               "notes": notes, "blank_frames": blank})
+    return StageOutput(files, {"frames": len(seq), "depth": kind, "size": [grid.rig.width, grid.rig.height],
+                               "grid": "raw" if grid.raw is not None else "rectified", "notes": notes,
+                               "blank_frames": blank})
 
 
 BLANK_GREY_RANGE = 4

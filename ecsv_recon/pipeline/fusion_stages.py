@@ -162,14 +162,18 @@ def mesh_cloud_agreement(mesh, cloud_path: Path, voxel: float, max_points: int =
 @dataclasses.dataclass
 class CameraGrid:
     """The pixel grid the camera exports describe: intrinsics ``K`` (3, 3) of a ``width`` x
-    ``height`` left image, and per processed frame its image and depth (paths relative to the
-    run folder; ``depths`` None when there are none on this grid)."""
+    ``height`` left image, its OpenCV distortion ``dist`` (empty: a pinhole, the rectified
+    camera), ``T_rect_cam`` (4, 4) the pipeline's rectified camera from this one (exported poses
+    are ``T_wc @ T_rect_cam``), and per processed frame its image and depth (paths relative to
+    the run folder; ``depths`` None when there are none on this grid)."""
 
     K: np.ndarray
     width: int
     height: int
     images: list[str]
     depths: list[str] | None
+    dist: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    T_rect_cam: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
 
 
 def camera_grid(run: RunDir, cfg: Config, n: int) -> CameraGrid:
@@ -180,7 +184,8 @@ def camera_grid(run: RunDir, cfg: Config, n: int) -> CameraGrid:
         cam = json.loads(camera.read_text())
         names = [f"{i:06d}" for i in ingest_info(run).indices]
         return CameraGrid(np.asarray(cam["K"], float), int(cam["width"]), int(cam["height"]),
-                          [f"export/images/{nm}.png" for nm in names], [f"export/depth/{nm}.png" for nm in names])
+                          [f"export/images/{nm}.png" for nm in names], [f"export/depth/{nm}.png" for nm in names],
+                          np.asarray(cam.get("dist", []), float), np.asarray(cam.get("T_rectified_camera", np.eye(4)), float))
     rig = load_input(run).rig
     return CameraGrid(rig.K_left, rig.width, rig.height, [f"input/left/{i:06d}.png" for i in range(n)], None)
 
@@ -198,21 +203,31 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     seq = load_input(run)
     poses = load_poses(run)
     progress.start("export", 4)
-    # the main tracked segment only (poses.use): another segment is another map, in its own frame
-    files = write_pose_exports(run.path("export"), poses.T_wc, seq.timestamps, poses.use)
-    progress.advance(1)
     grid = camera_grid(run, cfg, len(seq))
-    if cfg.export.colmap:
-        pts, cols = read_cloud_ply(run.path("cloud.ply"), max_points=cfg.export.colmap_max_points)
-        files += write_colmap_text(run.path("export", "colmap"), grid.K, grid.width, grid.height,
-                                   poses.T_wc, [Path(p).name for p in grid.images], poses.use, pts, cols,
-                                   max_points=cfg.export.colmap_max_points)
+    T_wc = poses.T_wc @ grid.T_rect_cam  # the camera of the exported grid (the raw plate's, for a raw rig)
+    # the main tracked segment only (poses.use): another segment is another map, in its own frame
+    files = write_pose_exports(run.path("export"), T_wc, seq.timestamps, poses.use)
     progress.advance(1)
-    if cfg.export.nerfstudio:
-        files.append(write_transforms_json(run.path("transforms.json"), grid.K, grid.width, grid.height, poses.T_wc,
-                                           grid.images, poses.use, "cloud.ply", grid.depths))
+    notes: list[str] = []
+    try:  # a lens model the format lacks (thin prism, tilt, rational): that file is left out, with a note
+        if cfg.export.colmap:
+            pts, cols = read_cloud_ply(run.path("cloud.ply"), max_points=cfg.export.colmap_max_points)
+            files += write_colmap_text(run.path("export", "colmap"), grid.K, grid.width, grid.height,
+                                       T_wc, [Path(p).name for p in grid.images], poses.use, pts, cols,
+                                       max_points=cfg.export.colmap_max_points, dist=grid.dist)
+    except ValueError as exc:
+        notes.append(f"export/colmap left out: {exc}")
     progress.advance(1)
-    summary: dict = {}
+    try:
+        if cfg.export.nerfstudio:
+            files.append(write_transforms_json(run.path("transforms.json"), grid.K, grid.width, grid.height, T_wc,
+                                               grid.images, poses.use, "cloud.ply", grid.depths, dist=grid.dist))
+    except ValueError as exc:
+        notes.append(f"transforms.json left out: {exc}")
+    for note in notes:
+        progress.warn(note)
+    progress.advance(1)
+    summary: dict = {"notes": notes}
     if cfg.export.report:
         from .report_builder import build_report, ttt_regression_note
 

@@ -286,15 +286,19 @@ def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.n
                      ) -> dict | None:
     """GT depth errors and boundary errors of ``export/depth/SSSSSS.exr`` on its own grid
     (the source's, by default) against ``gt_maps`` (per ingested frame) or the source
-    sequence's GT depth at that grid; None when there is no export or no GT at its size."""
+    sequence's GT depth at that grid (the raw camera's on a raw plate grid); None when there
+    is no export or no GT at its size."""
     from ..export.depth import read_depth_exr
-    from ..pipeline.artifacts import ingest_info, source_sequence
+    from ..pipeline.artifacts import ingest_info, plate_sequence, source_sequence
 
     folder = run.path("export", "depth")
     if not (folder / "camera.json").is_file():
         return None
-    src = source_sequence(run) if gt_maps is None else None
-    if src is not None and src.gt_depth_paths is None:
+    raw = json.loads((folder / "camera.json").read_text()).get("grid") == "raw"
+    src = None
+    if gt_maps is None:
+        src = plate_sequence(run) if raw else source_sequence(run)
+    if gt_maps is None and (src is None or src.gt_depth_paths is None):
         return None
     sums, boundary = DepthErrorSums(max_depth), BoundaryErrorSums()
     size, scored, missing = None, 0, []
@@ -303,7 +307,7 @@ def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.n
         if not path.is_file():
             missing.append(s_idx)
             continue
-        z, g = read_depth_exr(path)["Z"], (src.gt_depth(i) if src is not None else gt_maps[i])
+        z, g = read_depth_exr(path)["Z"], (src.gt_depth(i, rectified=not raw) if src is not None else gt_maps[i])
         if g is None:
             continue
         if z.shape != g.shape:  # exported at the processing size: its GT is the ingested one
