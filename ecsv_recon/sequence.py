@@ -142,7 +142,8 @@ class StereoSequence:
         return self.gt_poses is not None
 
     def summary(self) -> dict:
-        """Plain-data description for ``ecsv-recon info``."""
+        """Plain-data description for ``ecsv-recon info`` (for a rig rectified on the fly also
+        the share of the raw left plate outside the rectified frames: its depth is unknown)."""
         K = self.rig.K_left
         return {
             "root": str(self.root),
@@ -159,4 +160,6 @@ class StereoSequence:
             "gt_poses": self.gt_poses is not None,
             "gt_depth": self.gt_depth_paths is not None,
             "notes": list(self.notes),
+            **({"raw_plate_outside_rectified": round(float(self.rectification.raw_pixels_in_rectified[3].mean()), 4)}
+               if self.rectification is not None else {}),
         }

@@ -334,10 +334,12 @@ def test_rectified_depth_goes_back_to_the_raw_grid(raw_clip):
     assert 1e-3 < np.abs(scale - 1).max() < 0.05  # the z axes differ by R1's small turn
 
 
-def test_synth_raw_renders_a_distorted_unrectified_rig_that_is_read_rectified(tmp_path):
+def test_synth_raw_renders_a_distorted_unrectified_rig_that_is_read_rectified(tmp_path, capsys):
     out = tmp_path / "raw"
     main(["synth", str(out), "--preset", "tiny", "--frames", "2", "--raw"])
     data = yaml.safe_load((out / "rig.yaml").read_text())
     assert data["rectified"] is False and data["left"]["dist"][0] < 0
     seq = open_sequence(out)
     assert seq.rig.rectified and seq.rectification is not None
+    main(["info", str(out)])
+    assert re.search(r"raw plate  \d+\.\d % of it \(the corners\) lies outside the rectified frames", capsys.readouterr().out)
