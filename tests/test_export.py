@@ -189,6 +189,7 @@ def test_camera_exports_are_on_the_plates_grid_with_its_images_and_depth(tmp_pat
     cam = next(iter(rec.cameras.values()))
     assert (cam.width, cam.height) == (640, 480) and np.isclose(cam.focal_length_x, K[0, 0])
     assert {img.name for img in rec.images.values()} == {f"{k:06d}.png" for k in range(3)}
+    assert not list((tmp_path / "run" / "export" / "depth").glob("stmap_*"))  # a pinhole plate has no lens maps
 
 
 def test_report_of_a_run_without_ttt_does_not_caption_a_ttt_comparison(run):
@@ -243,6 +244,7 @@ def test_a_raw_rig_is_exported_on_the_plates_own_distorted_grid(raw_clip, tmp_pa
     run_pipeline(raw_clip, out, load_config(None, ["poses.backend=gt", "ttt.enabled=false"]))
     cam = json.loads((out / "export" / "depth" / "camera.json").read_text())
     assert cam["grid"] == "raw" and (cam["width"], cam["height"]) == (320, 240)
+    assert all((out / "export" / "depth" / f"stmap_{k}.exr").is_file() for k in ("undistort", "redistort"))
     assert np.allclose(cam["K"], raw.K_left) and np.allclose(cam["dist"], raw.dist_left)
     raw_T = np.loadtxt(raw_clip / "poses.txt").reshape(-1, 3, 4)
     data, T = read_transforms_json(out / "transforms.json")
@@ -294,3 +296,39 @@ def test_lens_models_of_colmap_and_nerfstudio_carry_opencvs_coefficients(tmp_pat
     with pytest.raises(ValueError, match="rational"):
         write_transforms_json(tmp_path / "u.json", K, 640, 480, np.eye(4)[None], ["a.png"],
                               dist=np.array([-0.2, 0.05, 0, 0, 0, 0.1, 0, 0]))
+
+
+def test_lens_st_maps_undo_each_other_and_follow_opencvs_lens_model(tmp_path):
+    """stmap_redistort on the plate's grid points at where OpenCV's projection without the lens
+    lands (checked with cv2.projectPoints, not with our own inverse); stmap_undistort read at
+    those positions gives back the plate's pixel; an identity lens gives Nuke's s, t of pixel
+    centres ((x + 0.5) / W from the left, (y + 0.5) / H from the bottom)."""
+    import cv2
+
+    from ecsv_recon.export.stmap import read_stmap, write_lens_stmaps
+
+    K = np.array([[300.0, 0, 199.5], [0, 300.0, 149.5], [0, 0, 1]])
+    dist = np.array([-0.2, 0.05, 5e-4, -3e-4, 0.0])
+    size = (400, 300)
+    und, red = write_lens_stmaps(tmp_path, K, dist, size)
+    rx, ry = read_stmap(red, size)
+    ux, uy = read_stmap(und, size)
+    pts = np.array([[0.3, -0.2, 1.0], [-0.4, 0.25, 1.0], [0.05, 0.1, 1.0]])
+    raw = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    pinhole = pts[:, :2] @ np.diag([300.0, 300.0]) + [199.5, 149.5]
+    for (xr, yr), (xp, yp) in zip(raw, pinhole):
+        sample = lambda m: cv2.remap(m, np.float32([[xr]]), np.float32([[yr]]), cv2.INTER_LINEAR)[0, 0]  # noqa: E731
+        assert sample(rx) == pytest.approx(xp, abs=2e-3) and sample(ry) == pytest.approx(yp, abs=2e-3)
+    back_x = cv2.remap(ux, rx, ry, cv2.INTER_LINEAR)
+    back_y = cv2.remap(uy, rx, ry, cv2.INTER_LINEAR)
+    inside = (rx > 1) & (rx < 398) & (ry > 1) & (ry < 298)  # the barrel plate's corners leave the pinhole frame
+    v, u = np.mgrid[0:300, 0:400]
+    assert inside.mean() > 0.8
+    assert np.abs(back_x - u)[inside].max() < 0.02 and np.abs(back_y - v)[inside].max() < 0.02
+    import OpenEXR
+
+    write_lens_stmaps(tmp_path / "id", K, np.zeros(0), size)
+    with OpenEXR.File(str(tmp_path / "id" / "stmap_undistort.exr")) as f:
+        st = f.channels()["RGB"].pixels  # the R, G, B channels Nuke reads
+    assert st[0, 0, :2] == pytest.approx([0.5 / 400, 1 - 0.5 / 300]) and st[0, 0, 2] == 0
+    assert st[-1, -1, :2] == pytest.approx([1 - 0.5 / 400, 0.5 / 300])

@@ -323,6 +323,11 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
                                         npy=cfg.export.depth_npy, preview_range=pr)
             progress.advance(1)
     files.append(out / "preview.mp4")
+    if grid.raw is not None:  # compositing a pinhole render over the raw plate needs its lens
+        from ..export.stmap import write_lens_stmaps
+
+        raw = grid.raw.raw
+        files += write_lens_stmaps(out, raw.K_left, raw.dist_left, (raw.width, raw.height))
     files.append(_write_camera(out / "camera.json", grid, cfg.export.depth_resolution))  # last: the folder is complete
     progress.end()
     if blank:
