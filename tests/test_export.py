@@ -272,7 +272,9 @@ def test_a_raw_rig_is_exported_on_the_plates_own_distorted_grid(raw_clip, tmp_pa
     seen = (conf > 0) & (gt > 0)
     assert seen.mean() > 0.8 and (conf[~seen & (gt > 0)] == 0).all()
     assert np.median(np.abs(depth[seen] - gt[seen]) / gt[seen]) < 0.05
-    scored = json.loads((out / "report.json").read_text())["depth"]["export"]  # against the raw GT
+    report = json.loads((out / "report.json").read_text())
+    assert report["run"]["export_grid"] == {"size": [320, 240], "grid": "raw"}
+    scored = report["depth"]["export"]  # against the raw GT
     assert scored["size"] == [320, 240] and scored["frames_scored"] == 3 and scored["gt_abs_rel"] < 0.15
 
 

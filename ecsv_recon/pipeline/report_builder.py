@@ -152,7 +152,8 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     r.metrics["run"] = {  # the summary table's numbers, for scripts
         "source": str(info.source), "frames": len(seq), "size": list(info.size), "source_size": list(info.source_size),
         "poses_backend": poses.backend, "posed": int(poses.valid.sum()), "fused": int(poses.use.sum()),
-        "depth_backend": cfg.depth.backend, "depth": r.kind, "stage_seconds": {d["stage"]: d["seconds"] for d in stages}}
+        "depth_backend": cfg.depth.backend, "depth": r.kind, "stage_seconds": {d["stage"]: d["seconds"] for d in stages},
+        "export_grid": _export_grid_summary(run)}
     data = ReportData(f"ecsv-recon run: {Path(r.info.source).name}", _summary_rows(r), stages, r.tables, r.figures,
                       r.notes, r.metrics, viewer, r.captions)
     return write_report(run.root, data), r.metrics
@@ -357,6 +358,15 @@ def _mesh_section(r: _Report):
     r.metrics["viewer"] = {"triangles": viewer["mesh"]["triangles"], "points": viewer["cloud"]["points"],
                            "view": view.to_dict()}
     return mesh, viewer
+
+
+def _export_grid_summary(run: RunDir) -> dict | None:
+    """``{"size": [W, H], "grid": "rectified" | "raw"}`` of the exported depth, or None."""
+    path = run.path("export", "depth", "camera.json")
+    if not path.is_file():
+        return None
+    cam = json.loads(path.read_text())
+    return {"size": [cam["width"], cam["height"]], "grid": cam.get("grid", "rectified")}
 
 
 def observed_gt_surface(run: RunDir, ids: list[int], depth_max: float, voxel: float) -> tuple[np.ndarray, float]:
