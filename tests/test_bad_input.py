@@ -247,6 +247,13 @@ def test_malformed_rig_yaml(tiny_seq, tmp_path, capsys):
     (lambda d: d.update(rectified=False, T_right_left=[[1, 0, 0, 0], [0, 1, 0, -0.12], [0, 0, 1, 0], [0, 0, 0, 1]],
                         baseline_m=0.12),
      "the right camera is not beside the left one (it sits at x, y, z = 0.000, 0.120, 0.000 m)"),
+    # three distortion numbers (k1, k2, k3): OpenCV failed deep inside the rectification
+    (lambda d: d.update(rectified=False) or d["left"].update(dist=[-0.1, 0.01, 0.0]),
+     "left.dist must be 4, 5, 8, 12 or 14 finite numbers"),
+    # a raw rig whose right principal point is off by a focal length: the rectified frames were
+    # a sliver of the plate, processed without a word
+    (lambda d: d.update(rectified=False) or d["right"]["K"][0].__setitem__(2, d["right"]["K"][0][2] + d["right"]["K"][0][0]),
+     "rectifying this rig keeps"),
 ])
 def test_rig_yaml_mistakes_are_named_not_ignored(tiny_seq, tmp_path, capsys, edit, needle):
     """A typo in a key used to be dropped silently (a raw rig read as rectified, distortion

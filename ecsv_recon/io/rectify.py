@@ -15,8 +15,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from ..rig import StereoRig
 from ..sequence import StereoSequence
+
+
+MIN_PLATE_KEPT = 0.5
+"""A rectification that keeps less of the left plate than this is refused: rigs whose views
+are a degree or two apart keep 80-95 % (EuRoC 79 %); a K_right in other units, or a rotation
+in degrees read as radians, keeps a few percent."""
 
 
 def undistort_to_normalised(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -52,25 +59,37 @@ class Rectification:
         T[:3, :3] = self.R1
         return T
 
-    @cached_property
-    def raw_pixels_in_rectified(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per raw pixel ``(H, W)``: its position ``x, y`` in the rectified image (float32
-        pixels, centres at integers), ``z_raw / z_rect`` of the point it sees (float32), and
-        whether that position is unknown (bool: outside the rectified image, or where the lens
-        model cannot be inverted, 0.05 px or more off when projected back)."""
+    def rectified_positions(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Raw left pixels ``u, v`` (any shape) -> their position ``x, y`` in the rectified image
+        (float32 pixels, centres at integers), ``z_raw / z_rect`` of the point each sees
+        (float32), and whether that position is unknown (bool: outside the rectified image, or
+        where the lens model cannot be inverted, 0.05 px or more off when projected back)."""
         w, h = self.raw.width, self.raw.height
-        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        pix = np.stack([u.ravel(), v.ravel()], -1)
+        pix = np.stack([np.ravel(u), np.ravel(v)], -1).astype(np.float64)
         K, dist = self.raw.K_left, self.raw.dist_left if self.raw.dist_left.size else np.zeros(5)
         xn = undistort_to_normalised(pix.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
         rays = np.concatenate([xn, np.ones((len(xn), 1))], 1)
         back = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
         rays = rays @ self.R1.T  # R1 [xn, yn, 1]
         proj = (rays / rays[:, 2:]) @ self.K_rect.T
-        x, y, scale = (a.reshape(h, w).astype(np.float32) for a in (proj[:, 0], proj[:, 1], 1.0 / rays[:, 2]))
-        unknown = (np.linalg.norm(back - pix, axis=1).reshape(h, w) >= 0.05) | (rays[:, 2].reshape(h, w) <= 0)
+        shape = np.shape(u)
+        x, y, scale = (a.reshape(shape).astype(np.float32) for a in (proj[:, 0], proj[:, 1], 1.0 / rays[:, 2]))
+        unknown = (np.linalg.norm(back - pix, axis=1) >= 0.05).reshape(shape) | (rays[:, 2].reshape(shape) <= 0)
         unknown |= (x < -0.5) | (x > w - 0.5) | (y < -0.5) | (y > h - 0.5)
         return x, y, scale, unknown
+
+    @cached_property
+    def raw_pixels_in_rectified(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`rectified_positions` of every raw pixel, ``(H, W)`` each."""
+        u, v = np.meshgrid(np.arange(self.raw.width, dtype=np.float64), np.arange(self.raw.height, dtype=np.float64))
+        return self.rectified_positions(u, v)
+
+    def plate_kept_share(self, samples: int = 2048) -> float:
+        """Share of the raw left plate inside the rectified frames, from a grid of about
+        ``samples`` pixels (cheap, for a check at opening)."""
+        step = max(1.0, float(np.sqrt(self.raw.width * self.raw.height / samples)))
+        u, v = np.meshgrid(np.arange(step / 2, self.raw.width, step), np.arange(step / 2, self.raw.height, step))
+        return float(1.0 - self.rectified_positions(u, v)[3].mean())
 
     def to_raw_grid(self, depth: np.ndarray, confidence: np.ndarray | None = None,
                     max_rel_step: float = 0.05) -> tuple[np.ndarray, np.ndarray | None]:
@@ -124,6 +143,12 @@ def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
     maps_l = cv2.initUndistortRectifyMap(raw.K_left, d_l, R1, P1, size, cv2.CV_32FC1)
     maps_r = cv2.initUndistortRectifyMap(raw.K_right, d_r, R2, P2, size, cv2.CV_32FC1)
     baseline = -P2[0, 3] / P2[0, 0]
+    rect = Rectification(raw, R1, P1[:3, :3].copy())
+    kept = rect.plate_kept_share()
+    if kept < MIN_PLATE_KEPT:
+        raise InputError(f"rectifying this rig keeps {100 * kept:.0f} % of the left plate: the calibration does not "
+                         "describe these views (check K_right against K_left, dist, and T_right_left's rotation "
+                         "and units)", source)
     seq.rig = StereoRig.rectified_pair(P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2], baseline, *size).validate(source)
 
     def rectify(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +159,7 @@ def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
 
     seq.transform = rectify
     seq.notes.append("rectified on the fly (OpenCV stereoRectify)")
-    seq.rectification = Rectification(raw, R1, P1[:3, :3].copy())
+    seq.rectification = rect
     if seq.gt_poses is not None:  # world-from-raw-left -> world-from-rectified-left
         seq.gt_poses = seq.gt_poses @ np.linalg.inv(seq.rectification.T_rect_raw)
     if seq.gt_depth_paths is not None:
