@@ -334,3 +334,24 @@ def test_lens_st_maps_undo_each_other_and_follow_opencvs_lens_model(tmp_path):
         st = f.channels()["RGB"].pixels  # the R, G, B channels Nuke reads
     assert st[0, 0, :2] == pytest.approx([0.5 / 400, 1 - 0.5 / 300]) and st[0, 0, 2] == 0
     assert st[-1, -1, :2] == pytest.approx([1 - 0.5 / 400, 0.5 / 300])
+
+
+def test_a_raw_rigs_exported_poses_read_back_as_a_pose_file_round_trip(raw_clip, tmp_path):
+    """export/poses_*.txt hold the plate's own (raw) left camera whatever grid the images are
+    on; given back as --poses FILE they are read as that camera (turned into the rectified
+    one), or every export of the second run is turned by R1 twice (0.6 degrees on this rig).
+    Without the depth export, transforms.json names the rectified processing frames, so it
+    holds the rectified camera's poses."""
+    from ecsv_recon.export.nerfstudio import read_transforms_json
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.traj.io import read_trajectory
+
+    cfg = ["ttt.enabled=false", "export.report=false", "export.colmap=false", "export.depth=false"]
+    run_pipeline(raw_clip, tmp_path / "a", load_config(None, ["poses.backend=gt", *cfg]))
+    tum = tmp_path / "a" / "export" / "poses_tum.txt"
+    run_pipeline(raw_clip, tmp_path / "b", load_config(None, ["poses.backend=file", f"poses.file={tum}", *cfg]))
+    raw_T = np.loadtxt(raw_clip / "poses.txt").reshape(-1, 3, 4)
+    for run in ("a", "b"):
+        assert np.allclose(read_trajectory(tmp_path / run / "export" / "poses_tum.txt").T_wc[:, :3], raw_T, atol=1e-6)
+    _, T = read_transforms_json(tmp_path / "b" / "transforms.json")
+    assert np.allclose(T, open_sequence(raw_clip).gt_poses, atol=1e-6)

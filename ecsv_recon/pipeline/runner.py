@@ -36,9 +36,10 @@ from .ttt_stage import TTTEngine, test_time_training
 #: (not for changed defaults: every config value, default or not, is in the stage key).
 STAGE_CODE_VERSION = {"ingest": 3, "poses": 3, "flow": 6, "depth": 3, "ttt": 5, "depth_export": 9,
                       "consistency": 5, "fusion": 9, "export": 9}
-POSE_BACKEND_CODE_VERSION = {"gt": 4, "file": 4}
+POSE_BACKEND_CODE_VERSION = {"gt": 4, "file": 5}
 """The poses stage's number for backends whose code changed alone (a pose file's gaps: one
-segment since 4), so cached SLAM runs, whose rerun would give other poses, stay cached."""
+segment since 4; a file of a rig rectified on the fly describes its raw camera since 5), so
+cached SLAM runs, whose rerun would give other poses, stay cached."""
 
 
 @dataclass

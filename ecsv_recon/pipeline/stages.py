@@ -23,7 +23,7 @@ from ..errors import ConfigError, InputError
 from ..geometry import resize_nearest
 from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
-from .artifacts import IngestInfo, ingest_info, load_input, lost_ranges, source_sequence
+from .artifacts import IngestInfo, ingest_info, load_input, lost_ranges, plate_sequence, source_sequence
 from .rundir import RunDir
 
 
@@ -152,6 +152,8 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
             T, note = seq.gt_poses.copy(), "ground-truth poses from the sequence"
         else:
             T, note = _poses_from_file(seq, info, cfg.file)
+            T, raw_note = _file_poses_of_the_rectified_camera(run, T)
+            note += raw_note
         progress.advance(n)
         ok = np.all(np.isfinite(T.reshape(n, -1)), axis=1)
         posed = np.flatnonzero(ok)
@@ -193,6 +195,16 @@ def _poses_from_file(seq, info: IngestInfo, path: str | None) -> tuple[np.ndarra
         return traj.T_wc[np.asarray(info.indices)].copy(), f"poses from {p} (rows of the selected frames)"
     T, _ = load_sequence_poses(seq, p)
     return T, f"poses from {p}"
+
+
+def _file_poses_of_the_rectified_camera(run: RunDir, T_wc: np.ndarray) -> tuple[np.ndarray, str]:
+    """A pose file describes the plate's own left camera, as the exports do: for a rig rectified
+    on the fly, the raw one, turned into the rectified camera the pipeline works in
+    (``T_w_rect = T_w_raw @ T_rect_raw^-1``, as the sequence's GT poses are). ``(T, note)``."""
+    plate = plate_sequence(run)
+    if plate is None or plate.rectification is None:
+        return T_wc, ""
+    return T_wc @ np.linalg.inv(plate.rectification.T_rect_raw), " (the raw left camera's, turned into the rectified one)"
 
 
 ASPECT_TOLERANCE = 0.01
