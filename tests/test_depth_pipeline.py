@@ -377,3 +377,16 @@ def test_the_report_repeats_the_warnings_of_the_run(short_street, tmp_path):
         text = (tmp_path / "run" / name).read_text()
         assert "warning (ingest): processing size 104x40 changes the source&#x27;s aspect".replace(
             "&#x27;", "'" if name == "report.md" else "&#x27;") in text, name
+
+
+def test_eval_depth_with_a_gt_folder_of_a_raw_rig_reads_it_as_the_raw_cameras(raw_clip, tmp_path):
+    """--gt CLIP/depth on a rig rectified on the fly: the files are the raw camera's (as the
+    export), so the processing-grid metrics must rectify them first; scored as they are they
+    gave AbsRel 0.054 for 0.020. With or without --gt, the same numbers."""
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["depth", str(raw_clip), "-o", str(run), "--no-ttt", "--poses", "gt"])
+    assert r.exit_code == 0, r.output
+    own = evaluate_depth_run(run)
+    given = evaluate_depth_run(run, gt=raw_clip / "depth")
+    assert given["after"]["gt_abs_rel"] == pytest.approx(own["after"]["gt_abs_rel"], rel=0.03)
+    assert given["export"]["gt_abs_rel"] == pytest.approx(own["export"]["gt_abs_rel"], rel=1e-6)

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..geometry import resize_nearest
 from ..rig import StereoRig
 from ..sequence import StereoSequence
 
@@ -91,6 +92,27 @@ class Rectification:
         u, v = np.meshgrid(np.arange(step / 2, self.raw.width, step), np.arange(step / 2, self.raw.height, step))
         return float(1.0 - self.rectified_positions(u, v)[3].mean())
 
+    @cached_property
+    def _rectified_from_raw(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per rectified pixel its raw position ``x, y`` and ``z_rect / z_raw`` (float32 ``(H, W)``)."""
+        w, h = self.raw.width, self.raw.height
+        dist = self.raw.dist_left if self.raw.dist_left.size else np.zeros(5)
+        x, y = cv2.initUndistortRectifyMap(self.raw.K_left, dist, self.R1, self.K_rect, (w, h), cv2.CV_32FC1)
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(self.K_rect).T @ self.R1  # R1^T K^-1 [u v 1]
+        return x, y, (1.0 / rays[..., 2]).astype(np.float32)
+
+    def rectify_depth(self, depth: np.ndarray) -> np.ndarray:
+        """z-depth of the raw left camera ``(H, W)`` (metres, 0 = none; any size of the plate's
+        aspect, read at the plate's size) -> that of the rectified left camera: each rectified
+        pixel takes the depth of the raw pixel on its ray (nearest, so edges stay edges),
+        rescaled from the raw camera's z axis to the rectified one's."""
+        x, y, scale = self._rectified_from_raw
+        if depth.shape != x.shape:
+            depth = resize_nearest(depth, (self.raw.width, self.raw.height))
+        z = cv2.remap(depth.astype(np.float32), x, y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        return np.where(z > 0, z * scale, 0.0).astype(np.float32)
+
     def to_raw_grid(self, depth: np.ndarray, confidence: np.ndarray | None = None,
                     max_rel_step: float = 0.05) -> tuple[np.ndarray, np.ndarray | None]:
         """Rectified left z-depth ``(H, W)`` (metres, 0 = none) and its confidence -> those of
@@ -163,24 +185,5 @@ def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
     if seq.gt_poses is not None:  # world-from-raw-left -> world-from-rectified-left
         seq.gt_poses = seq.gt_poses @ np.linalg.inv(seq.rectification.T_rect_raw)
     if seq.gt_depth_paths is not None:
-        seq.depth_transform = _depth_rectifier(maps_l, R1, P1[:3, :3], size)
+        seq.depth_transform = rect.rectify_depth
     return seq.rectification
-
-
-def _depth_rectifier(maps: tuple[np.ndarray, np.ndarray], R1: np.ndarray, K_rect: np.ndarray,
-                     size: tuple[int, int]):
-    """GT z-depth of the raw left camera ``(H, W)`` -> that of the rectified left camera: each
-    rectified pixel takes the depth of the raw pixel on its ray (nearest, so edges stay edges)
-    and rescales it from the raw camera's z axis to the rectified one's (same centre, rotated:
-    ``z_rect = z_raw / (R1^T K_rect^-1 [u, v, 1])_z``)."""
-    w, h = size
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K_rect).T @ R1  # rows: R1^T K^-1 [u v 1]
-    scale = (1.0 / rays[..., 2]).astype(np.float32)
-
-    def rectify_depth(depth: np.ndarray) -> np.ndarray:
-        z = cv2.remap(depth.astype(np.float32), maps[0], maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                      borderValue=0.0)
-        return np.where(z > 0, z * scale, 0.0).astype(np.float32)
-
-    return rectify_depth

@@ -188,7 +188,8 @@ def evaluate_depth_run(
 
     Args:
         gt: folder of GT depth named by **source** frame index, as ``export/depth/``
-            (``SSSSSS.npy``/``.exr``/``.png``, metres or mm PNG, any resolution); default: the
+            (``SSSSSS.npy``/``.exr``/``.png``, metres or mm PNG, any resolution; of the plate's
+            own left camera, the raw one for a rig rectified on the fly); default: the
             sequence's own GT depth if it has one.
         gt_disparity: folder of GT left disparity (``SSSSSS.pfm``/``.npy``, source frame index,
             pixels of that file's resolution).
@@ -197,7 +198,7 @@ def evaluate_depth_run(
         ``RUN/depth_metrics.json``.
     """
     from ..config import from_dict
-    from ..pipeline.artifacts import final_depth_kind, ingest_info, load_input, load_poses
+    from ..pipeline.artifacts import final_depth_kind, ingest_info, load_input, load_poses, plate_sequence
     from ..pipeline.rundir import RunDir
     from .plan import ttt_flow_cache
 
@@ -225,6 +226,7 @@ def evaluate_depth_run(
     info = ingest_info(run)
     source_index = info.indices[:n]  # GT folders are numbered as the source's frames
     views = [tuple(info.source_size), size]
+    export_gt = None
     if gt is not None:
         gt_depths = _frame_maps(Path(gt), n, (".npy", ".exr", ".png"), "GT depth", names=source_index,
                                 check=_aspect_is(views))
@@ -232,6 +234,13 @@ def evaluate_depth_run(
             raise InputError(f"no GT depth file for any of the {n} frames (named by source frame, e.g. "
                              f"{source_index[0]:06d}.npy)", Path(gt))
         gt_frames = gt_depths.count
+        export_gt = gt_depths
+        plate = plate_sequence(run)
+        if plate is not None and plate.rectification is not None:  # the GT of the plate's own, raw camera
+            raw_maps, rect = gt_depths, plate.rectification
+            gt_depths = MapSequence(n, lambda i: None if raw_maps[i] is None else rect.rectify_depth(raw_maps[i]))
+            if not _exported_on_raw_grid(run):
+                export_gt = gt_depths
     elif seq.gt_depth_paths is not None:
         gt_depths = MapSequence(n, seq.gt_depth)
         gt_frames = sum(p is not None for p in seq.gt_depth_paths)
@@ -249,7 +258,7 @@ def evaluate_depth_run(
     if before is not None:
         res["before"] = evaluate_depth_series(seq, before, size, T_wc, cache, **kw)
     res["after"] = evaluate_depth_series(seq, after, size, T_wc, cache, **kw)
-    exported = evaluate_export(run, n, max_depth, gt_depths if gt is not None else None)
+    exported = evaluate_export(run, n, max_depth, export_gt)
     if exported:
         res["export"] = exported
     if before is not None:
@@ -282,6 +291,12 @@ def _scratch_flow_cache(run_dir: Path, seq: StereoSequence, cfg, scratch: Path) 
     return cache
 
 
+def _exported_on_raw_grid(run) -> bool:
+    """Whether ``RUN/export/depth/`` is on the raw plate of a rig rectified on the fly."""
+    camera = run.path("export", "depth", "camera.json")
+    return camera.is_file() and json.loads(camera.read_text()).get("grid") == "raw"
+
+
 def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.ndarray | None] | None = None
                      ) -> dict | None:
     """GT depth errors and boundary errors of ``export/depth/SSSSSS.exr`` on its own grid
@@ -294,7 +309,7 @@ def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.n
     folder = run.path("export", "depth")
     if not (folder / "camera.json").is_file():
         return None
-    raw = json.loads((folder / "camera.json").read_text()).get("grid") == "raw"
+    raw = _exported_on_raw_grid(run)
     src = None
     if gt_maps is None:
         src = plate_sequence(run) if raw else source_sequence(run)
