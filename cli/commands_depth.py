@@ -135,5 +135,7 @@ def eval_depth(
         typer.echo(f"GT depth for {res['gt_depth_frames']} of {res['frames']} frames"
                    + ("" if res["after"].get("gt_n") else
                       "; no valid GT pixel" + (f" within --max-depth {max_depth:g} m" if max_depth else "")))
+    for note in res.get("notes", []):
+        typer.echo(f"note: {note}")
     typer.echo(f"wrote {res['metrics_file']}" if res["metrics_file"] else
                f"the run folder is read-only: {Path(run) / 'depth_metrics.json'} not written")

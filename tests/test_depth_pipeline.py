@@ -390,3 +390,17 @@ def test_eval_depth_with_a_gt_folder_of_a_raw_rig_reads_it_as_the_raw_cameras(ra
     given = evaluate_depth_run(run, gt=raw_clip / "depth")
     assert given["after"]["gt_abs_rel"] == pytest.approx(own["after"]["gt_abs_rel"], rel=0.03)
     assert given["export"]["gt_abs_rel"] == pytest.approx(own["export"]["gt_abs_rel"], rel=1e-6)
+
+
+def test_eval_depth_says_why_the_export_is_not_scored_when_the_clip_is_gone(tiny_seq, tmp_path):
+    import shutil
+
+    clip = tmp_path / "clip"
+    shutil.copytree(tiny_seq, clip)
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["depth", str(clip), "-o", str(run), "--no-ttt", "--poses", "gt", "--size", "80x60"])
+    assert r.exit_code == 0, r.output
+    assert "export" in evaluate_depth_run(run)
+    clip.rename(tmp_path / "moved")
+    res = evaluate_depth_run(run)
+    assert "export" not in res and any("export/depth not scored" in n and "is gone" in n for n in res["notes"])

@@ -259,8 +259,12 @@ def evaluate_depth_run(
         res["before"] = evaluate_depth_series(seq, before, size, T_wc, cache, **kw)
     res["after"] = evaluate_depth_series(seq, after, size, T_wc, cache, **kw)
     exported = evaluate_export(run, n, max_depth, export_gt)
+    res["notes"] = []
     if exported:
         res["export"] = exported
+    elif gt_frames and export_gt is None and run.path("export", "depth", "camera.json").is_file() \
+            and not Path(info.source).exists():
+        res["notes"].append(f"export/depth not scored: its GT is the source clip's, and {info.source} is gone")
     if before is not None:
         res["ratio_after_before"] = {
             k: res["after"][k] / res["before"][k]
