@@ -93,8 +93,9 @@ class Rectification:
         return float(1.0 - self.rectified_positions(u, v)[3].mean())
 
     @cached_property
-    def _rectified_from_raw(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per rectified pixel its raw position ``x, y`` and ``z_rect / z_raw`` (float32 ``(H, W)``)."""
+    def rectified_from_raw(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per rectified pixel its raw position ``x, y`` (the left image's rectification maps)
+        and ``z_rect / z_raw`` of the point it sees (float32 ``(H, W)`` each)."""
         w, h = self.raw.width, self.raw.height
         dist = self.raw.dist_left if self.raw.dist_left.size else np.zeros(5)
         x, y = cv2.initUndistortRectifyMap(self.raw.K_left, dist, self.R1, self.K_rect, (w, h), cv2.CV_32FC1)
@@ -107,7 +108,7 @@ class Rectification:
         aspect, read at the plate's size) -> that of the rectified left camera: each rectified
         pixel takes the depth of the raw pixel on its ray (nearest, so edges stay edges),
         rescaled from the raw camera's z axis to the rectified one's."""
-        x, y, scale = self._rectified_from_raw
+        x, y, scale = self.rectified_from_raw
         if depth.shape != x.shape:
             depth = resize_nearest(depth, (self.raw.width, self.raw.height))
         z = cv2.remap(depth.astype(np.float32), x, y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
@@ -162,15 +163,15 @@ def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
     R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(
         raw.K_left, d_l, raw.K_right, d_r, size, R, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0
     )
-    maps_l = cv2.initUndistortRectifyMap(raw.K_left, d_l, R1, P1, size, cv2.CV_32FC1)
-    maps_r = cv2.initUndistortRectifyMap(raw.K_right, d_r, R2, P2, size, cv2.CV_32FC1)
-    baseline = -P2[0, 3] / P2[0, 0]
     rect = Rectification(raw, R1, P1[:3, :3].copy())
     kept = rect.plate_kept_share()
     if kept < MIN_PLATE_KEPT:
         raise InputError(f"rectifying this rig keeps {100 * kept:.0f} % of the left plate: the calibration does not "
                          "describe these views (check K_right against K_left, dist, and T_right_left's rotation "
                          "and units)", source)
+    maps_l = rect.rectified_from_raw[:2]
+    maps_r = cv2.initUndistortRectifyMap(raw.K_right, d_r, R2, P2, size, cv2.CV_32FC1)
+    baseline = -P2[0, 3] / P2[0, 0]
     seq.rig = StereoRig.rectified_pair(P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2], baseline, *size).validate(source)
 
     def rectify(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
