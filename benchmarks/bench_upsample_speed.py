@@ -1,6 +1,8 @@
 """Speed of the export's depth upsampling (processing size -> source grid), as ratios against
 the zero-order joint bilateral upsampling (the export until session 13) and bilinear, timed in
 the same process on a synthetic frame (random texture; the cost does not depend on content).
+Also the warp of a raw rig's export onto its distorted plate (``Rectification.to_raw_grid``,
+per frame, its maps computed once per run and timed apart).
 
     .venv/bin/python benchmarks/bench_upsample_speed.py [--repeats 3]
 """
@@ -14,6 +16,8 @@ import time
 import numpy as np
 
 from ecsv_recon.export.upsample import bilinear_upsample, joint_bilateral_upsample
+from ecsv_recon.io.rectify import Rectification
+from ecsv_recon.synth import get_preset, raw_rig
 
 # (source size, processing size): a 4:3 hand-held plate at the default pixel budget, a
 # KITTI-like drive, a 1080p plate
@@ -48,7 +52,15 @@ def main() -> None:
             f"first order, {n_cpu} threads (default)": lambda: joint_bilateral_upsample(depth, guide, confidence=conf),
             "bilinear": lambda: bilinear_upsample(depth, (W, H)),
         }
+        rig = raw_rig(get_preset("room", width=W, height=H))
+        R1 = np.eye(3)
+        rect = Rectification(rig, R1, rig.K_left)
+        up, conf_up = joint_bilateral_upsample(depth, guide, confidence=conf)
         secs = {name: best_of(fn, args.repeats) for name, fn in runs.items()}
+        t0 = time.perf_counter()
+        rect.raw_pixels_in_rectified  # noqa: B018 (the maps, once per run)
+        secs["raw plate: maps, once per run"] = time.perf_counter() - t0
+        secs["raw plate: warp per frame"] = best_of(lambda: rect.to_raw_grid(up, conf_up), args.repeats)
         base = secs["zero order (sigma 1, 4x4)"]
         print(label)
         for name, s in secs.items():

@@ -160,6 +160,6 @@ class StereoSequence:
             "gt_poses": self.gt_poses is not None,
             "gt_depth": self.gt_depth_paths is not None,
             "notes": list(self.notes),
-            **({"raw_plate_outside_rectified": round(float(self.rectification.raw_pixels_in_rectified[3].mean()), 4)}
+            **({"raw_plate_outside_rectified": round(1.0 - self.rectification.plate_kept_share(), 4)}
                if self.rectification is not None else {}),
         }
