@@ -85,11 +85,13 @@ class Rectification:
         u, v = np.meshgrid(np.arange(self.raw.width, dtype=np.float64), np.arange(self.raw.height, dtype=np.float64))
         return self.rectified_positions(u, v)
 
-    def plate_kept_share(self, samples: int = 2048) -> float:
-        """Share of the raw left plate inside the rectified frames, from a grid of about
-        ``samples`` pixels (cheap, for a check at opening)."""
-        step = max(1.0, float(np.sqrt(self.raw.width * self.raw.height / samples)))
-        u, v = np.meshgrid(np.arange(step / 2, self.raw.width, step), np.arange(step / 2, self.raw.height, step))
+    def plate_kept_share(self, samples: int = 8192) -> float:
+        """Share of the raw left plate inside the rectified frames, from the centres of about
+        ``samples`` equal cells of the plate, cheap enough for a check at opening."""
+        w, h = self.raw.width, self.raw.height
+        k = np.sqrt(samples / (w * h))
+        nx, ny = max(2, min(w, round(w * k))), max(2, min(h, round(h * k)))
+        u, v = np.meshgrid((np.arange(nx) + 0.5) * w / nx - 0.5, (np.arange(ny) + 0.5) * h / ny - 0.5)  # cell centres
         return float(1.0 - self.rectified_positions(u, v)[3].mean())
 
     @cached_property
