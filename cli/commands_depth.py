@@ -120,16 +120,23 @@ def eval_depth(
         typer.echo(json.dumps(res, indent=2))
         return
     cols = [c for c in ("before", "after") if c in res]
-    labels = {"before": "before TTT", "after": "after TTT" if res["ttt"] else "depth"}
+    labels = {"before": "before TTT", "after": "after TTT" if res["ttt"] else "depth", "export": "exported"}
     keys = [k for k in res["after"] if k not in ("gt_n",)]
     num = lambda v, spec: "n/a" if v is None else format(v, spec)  # noqa: E731
+    exported = res.get("export", {})
     typer.echo(f"{'metric':28s}" + "".join(f"{labels[c]:>14s}" for c in cols)
-               + ("   after/before" if len(cols) == 2 else ""))
+               + (f"{'after/before':>14s}" if len(cols) == 2 else "") + (f"{'exported':>14s}" if exported else ""))
     for k in keys:
         row = f"{k:28s}" + "".join(f"{num(res[c][k], '14.5f'):>14s}" for c in cols)
-        if len(cols) == 2 and k in res.get("ratio_after_before", {}):
-            row += f"   {num(res['ratio_after_before'][k], '.3f')}"
+        if len(cols) == 2:
+            ratio = res.get("ratio_after_before", {})
+            row += f"{num(ratio[k], '14.3f'):>14s}" if k in ratio else f"{'-':>14s}"
+        if exported:
+            row += f"{num(exported[k], '14.5f'):>14s}" if k in exported else f"{'-':>14s}"
         typer.echo(row)
+    if exported:
+        typer.echo(f"exported = export/depth/ on its own grid ({exported['size'][0]}x{exported['size'][1]}, "
+                   f"{exported['frames_scored']} frames); the other columns at the processing size")
     typer.echo("delta_exceed_k = share with ratio error > 1.25^k (paper tables); delta_acc_k = 1 - that")
     if res["gt_depth_frames"]:
         typer.echo(f"GT depth for {res['gt_depth_frames']} of {res['frames']} frames"

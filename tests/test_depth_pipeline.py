@@ -121,6 +121,9 @@ def test_cli_sgbm_no_ttt_and_eval(short_street, tmp_path):
     assert "before" not in res and res["after"]["gt_abs_rel"] < 0.5
     r = CliRunner().invoke(app, ["eval-depth", str(tmp_path)])
     assert "photometric_l1" in r.output and "delta_exceed" in r.output
+    row = next(line.split() for line in r.output.splitlines() if line.startswith("gt_abs_rel"))
+    assert float(row[1]) == pytest.approx(res["after"]["gt_abs_rel"], abs=1e-5)  # the export on the plate's grid beside
+    assert float(row[2]) == pytest.approx(res["export"]["gt_abs_rel"], abs=1e-5) and "exported = export/depth/" in r.output
 
 
 def test_cli_errors(short_street, tmp_path, capsys):
