@@ -74,7 +74,7 @@ def run_clip(source: str | Path, run_dir: str | Path, cfg: Config, device: str |
         res.stage = getattr(exc, "ecsv_stage", "setup")  # raised before any stage ran: setup
         res.error = _one_line(exc)
         res.frames, res.frames_posed = _counts_so_far(run_dir)
-        if not isinstance(exc, UserError):
+        if as_user_error(exc) is None:  # a bug's traceback is kept; a user error's one line says it all
             res.traceback = traceback.format_exc()
         return res
     res.status = "ok"

@@ -391,3 +391,23 @@ def test_batch_into_a_file_is_one_line(clips, tmp_path, capsys):
     assert _cli(["batch", str(clips[0]), "-o", str(tmp_path / "afile"), *SMALL]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"ecsv-recon: error: {tmp_path / 'afile'}: is a file, not a folder"], err
+
+
+def test_a_clip_the_user_may_not_read_fails_in_one_line_without_a_traceback(tiny_seq, tmp_path, monkeypatch):
+    """A PermissionError naming a path is the user's to fix, as the CLI says: batch.json gets
+    its one line and no traceback (a bug's traceback is still kept)."""
+    from pathlib import Path
+
+    from ecsv_recon.batch_clip import run_clip
+    from ecsv_recon.config import load_config
+
+    left, real = tiny_seq / "left", Path.iterdir
+
+    def iterdir(self):
+        if self == left:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real(self)
+
+    monkeypatch.setattr(Path, "iterdir", iterdir)
+    res = run_clip(tiny_seq, tmp_path / "run", load_config(None, ["ttt.enabled=false", "poses.backend=gt"]))
+    assert res.status == "failed" and "Permission denied" in res.error and res.traceback is None
