@@ -190,6 +190,8 @@ def test_camera_exports_are_on_the_plates_grid_with_its_images_and_depth(tmp_pat
     assert (cam.width, cam.height) == (640, 480) and np.isclose(cam.focal_length_x, K[0, 0])
     assert {img.name for img in rec.images.values()} == {f"{k:06d}.png" for k in range(3)}
     assert not list((tmp_path / "run" / "export" / "depth").glob("stmap_*"))  # a pinhole plate has no lens maps
+    # recorded at ingest, so later stages need not open (for a video: decode) the source to know
+    assert json.loads((tmp_path / "run" / "input" / "source.json").read_text())["rectified_on_the_fly"] is False
 
 
 def test_report_of_a_run_without_ttt_does_not_caption_a_ttt_comparison(run):
@@ -245,6 +247,7 @@ def test_a_raw_rig_is_exported_on_the_plates_own_distorted_grid(raw_clip, tmp_pa
     cam = json.loads((out / "export" / "depth" / "camera.json").read_text())
     assert cam["grid"] == "raw" and (cam["width"], cam["height"]) == (320, 240)
     assert all((out / "export" / "depth" / f"stmap_{k}.exr").is_file() for k in ("undistort", "redistort"))
+    assert json.loads((out / "input" / "source.json").read_text())["rectified_on_the_fly"] is True
     assert np.allclose(cam["K"], raw.K_left) and np.allclose(cam["dist"], raw.dist_left)
     raw_T = np.loadtxt(raw_clip / "poses.txt").reshape(-1, 3, 4)
     data, T = read_transforms_json(out / "transforms.json")

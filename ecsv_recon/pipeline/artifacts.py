@@ -89,6 +89,9 @@ class IngestInfo:
     gt_poses: bool
     gt_depth: bool
     gt_mesh: str | None
+    rectified_on_the_fly: bool | None = None
+    """The source's rig was raw and is rectified when read (None: a run from before this was
+    recorded; open the source to know)."""
 
 
 def ingest_info(run: RunDir) -> IngestInfo:
@@ -134,6 +137,16 @@ def plate_sequence(run: RunDir) -> StereoSequence | None:
     from ..io.readers import open_sequence
 
     return subset_sequence(open_sequence(info.source, info.layout), info.indices)
+
+
+def plate_rectification(run: RunDir):
+    """The :class:`ecsv_recon.io.rectify.Rectification` of a source whose rig is rectified on
+    the fly, else None (also when the source is gone). The source is opened only when ingest
+    recorded a raw rig (a video is decoded whole to count its frames)."""
+    if ingest_info(run).rectified_on_the_fly is False:
+        return None
+    plate = plate_sequence(run)
+    return None if plate is None else plate.rectification
 
 
 def lost_ranges(valid: np.ndarray) -> list[list[int]]:

@@ -214,11 +214,13 @@ def _export_grid(run: RunDir, cfg: Config, seq) -> ExportGrid:
         return ExportGrid(seq.rig)
     if not Path(info.source).exists():
         return ExportGrid(seq.rig, notes=[f"the source clip {info.source} is gone: depth exported at the processing size"])
-    plate = plate_sequence(run)
-    raw = plate.rectification if res == "source" else None
-    if raw is None and tuple(info.size) == tuple(info.source_size):
+    plate = plate_sequence(run) if res == "source" and info.rectified_on_the_fly is not False else None
+    if plate is not None and plate.rectification is not None:  # back onto the raw plate
+        return ExportGrid(plate.rig, plate, plate.rectification)
+    if tuple(info.size) == tuple(info.source_size):
         return ExportGrid(seq.rig)
-    return ExportGrid(plate.rig, plate, raw)
+    guide = plate if plate is not None else source_sequence(run)
+    return ExportGrid(guide.rig, guide)
 
 
 def _write_camera(path: Path, grid: ExportGrid, kind: str) -> Path:

@@ -15,7 +15,7 @@ from ..config import Config
 from ..errors import ConfigError, InputError
 from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress
-from .artifacts import final_depth_kind, ingest_info, load_depth, load_input, load_mask, load_poses, plate_sequence
+from .artifacts import final_depth_kind, ingest_info, load_depth, load_input, load_mask, load_poses, plate_rectification
 from .rundir import RunDir
 from .stages import StageOutput, pose_failure_message
 
@@ -207,8 +207,8 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     T_wc = poses.T_wc @ grid.T_rect_cam  # the camera of the exported images (the raw plate's, for a raw rig)
     # the plate's own left camera, whatever the grid (pose files given back are read as this camera);
     # the main tracked segment only (poses.use): another segment is another map, in its own frame
-    plate = plate_sequence(run)
-    T_plate = grid.T_rect_cam if plate is None or plate.rectification is None else plate.rectification.T_rect_raw
+    rect = plate_rectification(run)
+    T_plate = grid.T_rect_cam if rect is None else rect.T_rect_raw
     files = write_pose_exports(run.path("export"), poses.T_wc @ T_plate, seq.timestamps, poses.use)
     progress.advance(1)
     notes: list[str] = []

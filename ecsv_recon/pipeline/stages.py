@@ -23,7 +23,7 @@ from ..errors import ConfigError, InputError
 from ..geometry import resize_nearest
 from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
-from .artifacts import IngestInfo, ingest_info, load_input, lost_ranges, plate_sequence, source_sequence
+from .artifacts import IngestInfo, ingest_info, load_input, lost_ranges, plate_rectification, source_sequence
 from .rundir import RunDir
 
 
@@ -116,7 +116,8 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     progress.end()
     gt_mesh = source / "gt_mesh.ply"
     info = IngestInfo(str(source.resolve()), seq.layout, idx, (sw, sh), (w, h), poses is not None,
-                      depths is not None, str(gt_mesh.resolve()) if gt_mesh.is_file() else None)
+                      depths is not None, str(gt_mesh.resolve()) if gt_mesh.is_file() else None,
+                      seq.rectification is not None)
     atomic_write_text(out / "source.json", json.dumps(dataclasses.asdict(info), indent=1))
     files = [out / "rig.yaml", out / "times.txt", out / "source.json"]
     files += [out / d / f"{k:06d}.png" for d in ("left", "right") for k in range(len(idx))]
@@ -201,10 +202,10 @@ def _file_poses_of_the_rectified_camera(run: RunDir, T_wc: np.ndarray) -> tuple[
     """A pose file describes the plate's own left camera, as the exports do: for a rig rectified
     on the fly, the raw one, turned into the rectified camera the pipeline works in
     (``T_w_rect = T_w_raw @ T_rect_raw^-1``, as the sequence's GT poses are). ``(T, note)``."""
-    plate = plate_sequence(run)
-    if plate is None or plate.rectification is None:
+    rect = plate_rectification(run)
+    if rect is None:
         return T_wc, ""
-    return T_wc @ np.linalg.inv(plate.rectification.T_rect_raw), " (the raw left camera's, turned into the rectified one)"
+    return T_wc @ np.linalg.inv(rect.T_rect_raw), " (the raw left camera's, turned into the rectified one)"
 
 
 ASPECT_TOLERANCE = 0.01

@@ -198,7 +198,7 @@ def evaluate_depth_run(
         ``RUN/depth_metrics.json``.
     """
     from ..config import from_dict
-    from ..pipeline.artifacts import final_depth_kind, ingest_info, load_input, load_poses, plate_sequence
+    from ..pipeline.artifacts import final_depth_kind, ingest_info, load_input, load_poses, plate_rectification
     from ..pipeline.rundir import RunDir
     from .plan import ttt_flow_cache
 
@@ -235,9 +235,9 @@ def evaluate_depth_run(
                              f"{source_index[0]:06d}.npy)", Path(gt))
         gt_frames = gt_depths.count
         export_gt = gt_depths
-        plate = plate_sequence(run)
-        if plate is not None and plate.rectification is not None:  # the GT of the plate's own, raw camera
-            raw_maps, rect = gt_depths, plate.rectification
+        rect = plate_rectification(run)
+        if rect is not None:  # the GT of the plate's own, raw camera
+            raw_maps = gt_depths
             gt_depths = MapSequence(n, lambda i: None if raw_maps[i] is None else rect.rectify_depth(raw_maps[i]))
             if not _exported_on_raw_grid(run):
                 export_gt = gt_depths
