@@ -120,7 +120,7 @@ def eval_depth(
         typer.echo(json.dumps(res, indent=2))
         return
     cols = [c for c in ("before", "after") if c in res]
-    labels = {"before": "before TTT", "after": "after TTT" if res["ttt"] else "depth", "export": "exported"}
+    labels = {"before": "before TTT", "after": "after TTT" if res["ttt"] else "depth"}
     keys = [k for k in res["after"] if k not in ("gt_n",)]
     num = lambda v, spec: "n/a" if v is None else format(v, spec)  # noqa: E731
     exported = res.get("export", {})

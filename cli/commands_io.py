@@ -48,7 +48,7 @@ def info(
     typer.echo(f"rectified  {'yes' if s['rectified'] else 'no'}{on_the_fly if sequence.transform is not None else ''}")
     if "raw_plate_outside_rectified" in s:
         typer.echo(f"raw plate  {100 * s['raw_plate_outside_rectified']:.1f} % of it (the corners) lies outside the "
-                   "rectified frames: no depth there (exported with confidence 0)")
+                   "rectified frames: its depth there is the nearest rectified pixel's, with confidence 0")
     typer.echo(f"GT poses   {'yes' if s['gt_poses'] else 'no'}")
     typer.echo(f"GT depth   {'yes' if s['gt_depth'] else 'no'}")
     for note in s["notes"]:

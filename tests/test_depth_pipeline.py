@@ -385,14 +385,22 @@ def test_the_report_repeats_the_warnings_of_the_run(short_street, tmp_path):
 def test_eval_depth_with_a_gt_folder_of_a_raw_rig_reads_it_as_the_raw_cameras(raw_clip, tmp_path):
     """--gt CLIP/depth on a rig rectified on the fly: the files are the raw camera's (as the
     export), so the processing-grid metrics must rectify them first; scored as they are they
-    gave AbsRel 0.054 for 0.020. With or without --gt, the same numbers."""
+    gave AbsRel 0.054 for 0.020. With or without --gt, the same numbers, and still so once the
+    clip is gone (the run keeps its rectification in input/rectification.json)."""
+    import shutil
+
+    clip = tmp_path / "clip"
+    shutil.copytree(raw_clip, clip)
     run = tmp_path / "run"
-    r = CliRunner().invoke(app, ["depth", str(raw_clip), "-o", str(run), "--no-ttt", "--poses", "gt"])
+    r = CliRunner().invoke(app, ["depth", str(clip), "-o", str(run), "--no-ttt", "--poses", "gt"])
     assert r.exit_code == 0, r.output
     own = evaluate_depth_run(run)
-    given = evaluate_depth_run(run, gt=raw_clip / "depth")
+    given = evaluate_depth_run(run, gt=clip / "depth")
     assert given["after"]["gt_abs_rel"] == pytest.approx(own["after"]["gt_abs_rel"], rel=0.03)
     assert given["export"]["gt_abs_rel"] == pytest.approx(own["export"]["gt_abs_rel"], rel=1e-6)
+    clip.rename(tmp_path / "moved")
+    gone = evaluate_depth_run(run, gt=tmp_path / "moved" / "depth")
+    assert gone["after"]["gt_abs_rel"] == pytest.approx(given["after"]["gt_abs_rel"], rel=1e-6)
 
 
 def test_eval_depth_says_why_the_export_is_not_scored_when_the_clip_is_gone(tiny_seq, tmp_path):

@@ -272,8 +272,10 @@ def test_a_raw_rig_is_exported_on_the_plates_own_distorted_grid(raw_clip, tmp_pa
     back = np.asarray(camera.img_from_cam(pts_w @ pose.rotation.matrix().T + pose.translation))[:, :2] - 0.5
     assert np.abs(back - pix).max() < 1e-3
     gt = seq.gt_depth(1, rectified=False)
-    seen = (conf > 0) & (gt > 0)
-    assert seen.mean() > 0.8 and (conf[~seen & (gt > 0)] == 0).all()
+    outside = seq.rectification.raw_pixels_in_rectified[3]  # the corners the rectified crop lost
+    assert 0.02 < outside.mean() < 0.2 and (conf[outside] == 0).all() and (depth[outside] > 0).all()
+    seen = ~outside & (gt > 0)
+    assert seen.mean() > 0.8 and (conf[seen] > 0).mean() > 0.5
     assert np.median(np.abs(depth[seen] - gt[seen]) / gt[seen]) < 0.05
     report = json.loads((out / "report.json").read_text())
     assert report["run"]["export_grid"] == {"size": [320, 240], "grid": "raw"}

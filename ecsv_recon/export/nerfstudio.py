@@ -24,6 +24,15 @@ from ..io.atomic import atomic_write_text
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+def nerfstudio_distortion(dist: np.ndarray | None) -> list[float]:
+    """OpenCV distortion -> nerfstudio's ``k1, k2, p1, p2, k3`` (its ``k4`` is 0). ValueError
+    for terms beyond ``k3`` (OpenCV's rational ``k4..k6`` are not nerfstudio's ``k4``)."""
+    d = np.zeros(5) if dist is None else np.asarray(dist, float)
+    if np.any(d[5:]):
+        raise ValueError("nerfstudio's camera model has no OpenCV rational, thin-prism or tilt distortion terms")
+    return [float(x) for x in np.concatenate([d[:5], np.zeros(5 - min(d.size, 5))])]
+
+
 def write_transforms_json(
     path: str | Path,
     K: np.ndarray,
@@ -38,12 +47,9 @@ def write_transforms_json(
 ) -> Path:
     """Write ``transforms.json`` (frames with ``valid`` False are left out). ``depth_file_paths``:
     per frame a 16-bit PNG of depth in millimetres (nerfstudio's default
-    ``depth_unit_scale_factor`` 1e-3), 0 = no depth. ``dist``: OpenCV distortion; ValueError
-    for terms beyond ``k3`` (OpenCV's rational ``k4..k6`` are not nerfstudio's ``k4``)."""
-    d = np.zeros(5) if dist is None else np.asarray(dist, float)
-    if np.any(d[5:]):
-        raise ValueError("nerfstudio's camera model has no OpenCV rational, thin-prism or tilt distortion terms")
-    k1, k2, p1, p2, k3 = np.concatenate([d[:5], np.zeros(5 - min(d.size, 5))])
+    ``depth_unit_scale_factor`` 1e-3), 0 = no depth. ``dist``: OpenCV distortion
+    (:func:`nerfstudio_distortion`)."""
+    k1, k2, p1, p2, k3 = nerfstudio_distortion(dist)
     valid = np.ones(len(T_wc), bool) if valid is None else np.asarray(valid, bool)
     depths = depth_file_paths if depth_file_paths is not None else [None] * len(T_wc)
     frames = []

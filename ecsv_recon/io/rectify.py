@@ -53,6 +53,19 @@ class Rectification:
     R1: np.ndarray
     K_rect: np.ndarray
 
+    def to_dict(self) -> dict:
+        """Plain data (``RUN/input/rectification.json``): the raw rig as in ``rig.yaml``, R1, K_rect."""
+        return {"raw_rig": self.raw.to_dict(), "R1": np.asarray(self.R1).tolist(), "K_rect": np.asarray(self.K_rect).tolist()}
+
+    @staticmethod
+    def from_dict(data: dict, source: str | Path) -> "Rectification":
+        """Inverse of :meth:`to_dict`; an :class:`InputError` naming ``source`` if malformed."""
+        try:
+            return Rectification(StereoRig.from_dict(data["raw_rig"], source), np.asarray(data["R1"], float).reshape(3, 3),
+                                 np.asarray(data["K_rect"], float).reshape(3, 3))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"malformed rectification record ({type(exc).__name__}: {exc})", source) from None
+
     @property
     def T_rect_raw(self) -> np.ndarray:
         """``(4, 4)`` rectified-from-raw left camera: ``T_w_raw = T_w_rect @ T_rect_raw``."""
@@ -72,10 +85,12 @@ class Rectification:
         rays = np.concatenate([xn, np.ones((len(xn), 1))], 1)
         back = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
         rays = rays @ self.R1.T  # R1 [xn, yn, 1]
-        proj = (rays / rays[:, 2:]) @ self.K_rect.T
+        ahead = rays[:, 2] > 1e-9
+        proj = np.where(ahead[:, None], rays / np.where(ahead, rays[:, 2], 1.0)[:, None], -1e6) @ self.K_rect.T
         shape = np.shape(u)
-        x, y, scale = (a.reshape(shape).astype(np.float32) for a in (proj[:, 0], proj[:, 1], 1.0 / rays[:, 2]))
-        unknown = (np.linalg.norm(back - pix, axis=1) >= 0.05).reshape(shape) | (rays[:, 2].reshape(shape) <= 0)
+        scale = np.where(ahead, 1.0 / np.where(ahead, rays[:, 2], 1.0), 1.0)
+        x, y, scale = (a.reshape(shape).astype(np.float32) for a in (proj[:, 0], proj[:, 1], scale))
+        unknown = ~(np.linalg.norm(back - pix, axis=1) < 0.05).reshape(shape) | ~ahead.reshape(shape)
         unknown |= (x < -0.5) | (x > w - 0.5) | (y < -0.5) | (y > h - 0.5)
         return x, y, scale, unknown
 
@@ -127,8 +142,10 @@ class Rectification:
         is then rescaled to the raw camera's axis. Raw pixels whose ray leaves the rectified
         image (its ``alpha=0`` crop) take the depth of the nearest border pixel, confidence 0.
         """
-        x, y, scale, unknown = self.raw_pixels_in_rectified
         h, w = depth.shape
+        if (w, h) != (self.raw.width, self.raw.height):
+            raise ValueError(f"depth {w}x{h} is not on the rectified source grid {self.raw.width}x{self.raw.height}")
+        x, y, scale, unknown = self.raw_pixels_in_rectified
         x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
         x0 = np.minimum(x.astype(np.int64), w - 2)  # floor: x >= 0
         y0 = np.minimum(y.astype(np.int64), h - 2)

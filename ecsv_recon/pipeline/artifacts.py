@@ -11,12 +11,16 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..io.atomic import atomic_path
 from ..sequence import StereoSequence
 from .rundir import RunDir
+
+if TYPE_CHECKING:
+    from ..io.rectify import Rectification
 
 STAGES = (
     "ingest", "poses", "flow", "depth", "ttt", "depth_export", "consistency", "fusion", "export",
@@ -122,9 +126,7 @@ def source_sequence(run: RunDir) -> StereoSequence:
     info = ingest_info(run)
     if tuple(info.size) == tuple(info.source_size) or not Path(info.source).exists():
         return load_input(run)
-    from ..io.readers import open_sequence
-
-    return subset_sequence(open_sequence(info.source, info.layout), info.indices)
+    return plate_sequence(run)
 
 
 def plate_sequence(run: RunDir) -> StereoSequence | None:
@@ -139,11 +141,16 @@ def plate_sequence(run: RunDir) -> StereoSequence | None:
     return subset_sequence(open_sequence(info.source, info.layout), info.indices)
 
 
-def plate_rectification(run: RunDir):
+def plate_rectification(run: RunDir) -> Rectification | None:
     """The :class:`ecsv_recon.io.rectify.Rectification` of a source whose rig is rectified on
-    the fly, else None (also when the source is gone). The source is opened only when ingest
-    recorded a raw rig (a video is decoded whole to count its frames)."""
-    if ingest_info(run).rectified_on_the_fly is False:
+    the fly (``RUN/input/rectification.json``, written by ingest), else None. A run from before
+    that record opens its source to know (None if the source is gone)."""
+    record = run.path("input", "rectification.json")
+    if record.is_file():
+        from ..io.rectify import Rectification
+
+        return Rectification.from_dict(json.loads(record.read_text()), record)
+    if ingest_info(run).rectified_on_the_fly is not None:
         return None
     plate = plate_sequence(run)
     return None if plate is None else plate.rectification

@@ -25,6 +25,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -48,6 +49,10 @@ from .artifacts import (
 )
 from .rundir import RunDir
 from .stages import StageOutput
+
+if TYPE_CHECKING:
+    from ..io.rectify import Rectification
+    from ..sequence import StereoSequence
 
 NON_LEARNED = ("gt", "sgbm")
 """Depth backends without a network (no TTT)."""
@@ -198,8 +203,8 @@ class ExportGrid:
     """
 
     rig: StereoRig
-    guide: object | None = None
-    raw: object | None = None
+    guide: StereoSequence | None = None
+    raw: Rectification | None = None
     notes: list[str] = dataclasses.field(default_factory=list)
 
 
@@ -238,7 +243,7 @@ def _write_camera(path: Path, grid: ExportGrid, kind: str) -> Path:
             "T_rectified_camera": grid.raw.T_rect_raw.tolist(), "grid": "raw",
             "disparity": "fx*B/z with this grid's fx: an inverse depth, not a match offset on this unrectified grid",
             "raw": "the plate's own pixels: the calibrated left camera, OpenCV distortion 'dist' "
-                   "(k1, k2, p1, p2[, k3[, k4, k5, k6]]); the pipeline's rectified camera is turned by "
+                   "(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, tx, ty]]]]); the pipeline's rectified camera is turned by "
                    "T_rectified_camera (poses of this camera: T_wc = T_w_rectified @ T_rectified_camera)",
         })
     atomic_write_text(path, json.dumps(data, indent=1))
@@ -254,11 +259,13 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     frame index (:func:`ecsv_recon.export.depth.export_depth_frame`: EXR with the left-right
     confidence, 16-bit mm PNG, PFM disparity, preview), ``camera.json`` (the intrinsics of
     that grid) and ``preview.mp4`` (input | D^0 | after TTT, processing size); with
-    ``export.images`` the rectified left frame on the same grid in ``RUN/export/images/``.
+    ``export.images`` the left frame on the same grid in ``RUN/export/images/``.
 
     On the source grid (``export.depth_resolution: source``, default) the depth and its
-    confidence are upsampled with the source left image as guide
-    (:func:`ecsv_recon.export.upsample.joint_bilateral_upsample`).
+    confidence are upsampled with the rectified source left image as guide
+    (:func:`ecsv_recon.export.upsample.joint_bilateral_upsample`); for a rig rectified on the
+    fly they are then warped onto the raw plate (:meth:`Rectification.to_raw_grid`), whose
+    frames the images are, and its lens ST maps are written beside (:mod:`ecsv_recon.export.stmap`).
     """
     from ..export.depth import PNG_MAX_DEPTH_M, PreviewVideoWriter, export_depth_frame, inverse_depth_range
     from ..export.upsample import joint_bilateral_upsample

@@ -190,12 +190,21 @@ def camera_grid(run: RunDir, cfg: Config, n: int) -> CameraGrid:
     return CameraGrid(rig.K_left, rig.width, rig.height, [f"input/left/{i:06d}.png" for i in range(n)], None)
 
 
+def _lens_problem(check, *args) -> str | None:
+    """Why an export format cannot describe the grid's lens (``check`` raises ValueError), or None."""
+    try:
+        check(*args)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> StageOutput:
     """Files for other tools and the report: ``RUN/export/poses_{tum,kitti}.txt``,
     ``RUN/export/colmap/`` (text model) and ``RUN/transforms.json`` (nerfstudio) on the grid of
     :func:`camera_grid`, ``RUN/report.{html,md,json}`` (per-frame depth: the ``depth_export`` stage)."""
-    from ..export.colmap_text import write_colmap_text
-    from ..export.nerfstudio import write_transforms_json
+    from ..export.colmap_text import colmap_camera, write_colmap_text
+    from ..export.nerfstudio import nerfstudio_distortion, write_transforms_json
     from ..export.poses import write_pose_exports
     from ..fusion.consistency import read_cloud_ply
 
@@ -211,22 +220,21 @@ def export_stage(run: RunDir, cfg: Config, progress: Progress | None = None) -> 
     T_plate = grid.T_rect_cam if rect is None else rect.T_rect_raw
     files = write_pose_exports(run.path("export"), poses.T_wc @ T_plate, seq.timestamps, poses.use)
     progress.advance(1)
-    notes: list[str] = []
-    try:  # a lens model the format lacks (thin prism, tilt, rational): that file is left out, with a note
-        if cfg.export.colmap:
-            pts, cols = read_cloud_ply(run.path("cloud.ply"), max_points=cfg.export.colmap_max_points)
-            files += write_colmap_text(run.path("export", "colmap"), grid.K, grid.width, grid.height,
-                                       T_wc, [Path(p).name for p in grid.images], poses.use, pts, cols,
-                                       max_points=cfg.export.colmap_max_points, dist=grid.dist)
-    except ValueError as exc:
-        notes.append(f"export/colmap left out: {exc}")
+    # a lens model the format lacks (thin prism, tilt, rational): that file is left out, with a note
+    colmap_lens = _lens_problem(colmap_camera, grid.K, grid.dist)
+    nerfstudio_lens = _lens_problem(nerfstudio_distortion, grid.dist)
+    notes = [f"{name} left out: {why}" for name, why, wanted in
+             (("export/colmap", colmap_lens, cfg.export.colmap),
+              ("transforms.json", nerfstudio_lens, cfg.export.nerfstudio)) if why and wanted]
+    if cfg.export.colmap and not colmap_lens:
+        pts, cols = read_cloud_ply(run.path("cloud.ply"), max_points=cfg.export.colmap_max_points)
+        files += write_colmap_text(run.path("export", "colmap"), grid.K, grid.width, grid.height,
+                                   T_wc, [Path(p).name for p in grid.images], poses.use, pts, cols,
+                                   max_points=cfg.export.colmap_max_points, dist=grid.dist)
     progress.advance(1)
-    try:
-        if cfg.export.nerfstudio:
-            files.append(write_transforms_json(run.path("transforms.json"), grid.K, grid.width, grid.height, T_wc,
-                                               grid.images, poses.use, "cloud.ply", grid.depths, dist=grid.dist))
-    except ValueError as exc:
-        notes.append(f"transforms.json left out: {exc}")
+    if cfg.export.nerfstudio and not nerfstudio_lens:
+        files.append(write_transforms_json(run.path("transforms.json"), grid.K, grid.width, grid.height, T_wc,
+                                           grid.images, poses.use, "cloud.ply", grid.depths, dist=grid.dist))
     for note in notes:
         progress.warn(note)
     progress.advance(1)

@@ -153,7 +153,7 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
         "source": str(info.source), "frames": len(seq), "size": list(info.size), "source_size": list(info.source_size),
         "poses_backend": poses.backend, "posed": int(poses.valid.sum()), "fused": int(poses.use.sum()),
         "depth_backend": cfg.depth.backend, "depth": r.kind, "stage_seconds": {d["stage"]: d["seconds"] for d in stages},
-        "export_grid": _export_grid_summary(run)}
+        "export_grid": _export_grid_summary(run) if cfg.export.depth else None}
     data = ReportData(f"ecsv-recon run: {Path(r.info.source).name}", _summary_rows(r), stages, r.tables, r.figures,
                       r.notes, r.metrics, viewer, r.captions)
     return write_report(run.root, data), r.metrics

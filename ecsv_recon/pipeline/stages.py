@@ -120,6 +120,9 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
                       seq.rectification is not None)
     atomic_write_text(out / "source.json", json.dumps(dataclasses.asdict(info), indent=1))
     files = [out / "rig.yaml", out / "times.txt", out / "source.json"]
+    if seq.rectification is not None:  # the raw camera, for the exports, without the source
+        files.append(out / "rectification.json")
+        atomic_write_text(files[-1], json.dumps(seq.rectification.to_dict(), indent=1))
     files += [out / d / f"{k:06d}.png" for d in ("left", "right") for k in range(len(idx))]
     if poses is not None:
         files.append(out / "poses.txt")
