@@ -35,10 +35,14 @@ def redistort_positions(K: np.ndarray, dist: np.ndarray, size: tuple[int, int]) 
     """Per pixel ``(H, W)`` of the raw plate: its position ``x, y`` in the undistorted image
     (float32 pixels; the lens model inverted by iteration)."""
     w, h = size
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    xn = undistort_to_normalised(np.stack([u, v], -1).reshape(-1, 1, 2), K, dist).reshape(h, w, 2)
-    return ((K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2]).astype(np.float32),
-            (K[1, 1] * xn[..., 1] + K[1, 2]).astype(np.float32))
+    xs, ys = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
+    band = max(1, 2**18 // w)  # rows at a time: bounded scratch memory on large plates
+    for r in range(0, h, band):
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(r, min(r + band, h), dtype=np.float64))
+        xn = undistort_to_normalised(np.stack([u, v], -1).reshape(-1, 1, 2), K, dist).reshape(*u.shape, 2)
+        xs[r:r + len(u)] = K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2]
+        ys[r:r + len(u)] = K[1, 1] * xn[..., 1] + K[1, 2]
+    return xs, ys
 
 
 def write_stmap(path: str | Path, x: np.ndarray, y: np.ndarray, input_size: tuple[int, int]) -> None:

@@ -96,9 +96,14 @@ class Rectification:
 
     @cached_property
     def raw_pixels_in_rectified(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`rectified_positions` of every raw pixel, ``(H, W)`` each."""
-        u, v = np.meshgrid(np.arange(self.raw.width, dtype=np.float64), np.arange(self.raw.height, dtype=np.float64))
-        return self.rectified_positions(u, v)
+        """:meth:`rectified_positions` of every raw pixel, ``(H, W)`` each (in bands of rows, so
+        a 4K plate needs tens of MB of scratch, not GB)."""
+        w, h = self.raw.width, self.raw.height
+        band = max(1, 2**18 // w)
+        parts = [self.rectified_positions(*np.meshgrid(np.arange(w, dtype=np.float64),
+                                                       np.arange(r, min(r + band, h), dtype=np.float64)))
+                 for r in range(0, h, band)]
+        return tuple(np.concatenate(p) for p in zip(*parts))
 
     def plate_kept_share(self, samples: int = 8192) -> float:
         """Share of the raw left plate inside the rectified frames, from the centres of about
