@@ -150,25 +150,36 @@ class Rectification:
         h, w = depth.shape
         if (w, h) != (self.raw.width, self.raw.height):
             raise ValueError(f"depth {w}x{h} is not on the rectified source grid {self.raw.width}x{self.raw.height}")
+        i00, fx, fy, near, scale, unknown = self._raw_taps
+        flat = depth.ravel()
+        taps = [flat.take(i00), flat.take(i00 + 1), flat.take(i00 + w), flat.take(i00 + w + 1)]
+        lo, hi = np.minimum.reduce(taps), np.maximum.reduce(taps)
+        smooth = (lo > 0) & (hi <= lo * (1 + max_rel_step))
+
+        def sample(img: np.ndarray, t: list[np.ndarray]) -> np.ndarray:
+            bil = (1 - fy) * ((1 - fx) * t[0] + fx * t[1]) + fy * ((1 - fx) * t[2] + fx * t[3])
+            return np.where(smooth, bil, img.ravel().take(near)).reshape(h, w).astype(np.float32)
+
+        out = (sample(depth, taps) * scale).astype(np.float32)
+        if confidence is None:
+            return out, None
+        c = confidence.ravel()
+        conf = sample(confidence, [c.take(i00), c.take(i00 + 1), c.take(i00 + w), c.take(i00 + w + 1)])
+        return out, np.where(unknown, 0.0, conf).astype(np.float32)
+
+    @cached_property
+    def _raw_taps(self) -> tuple[np.ndarray, ...]:
+        """For :meth:`to_raw_grid`, per raw pixel (flat): the index of the top-left of the four
+        rectified pixels around its position, the bilinear weights ``fx, fy``, the index of the
+        nearest of the four, and (``(H, W)``) the z scale and the unknown mask."""
+        w, h = self.raw.width, self.raw.height
         x, y, scale, unknown = self.raw_pixels_in_rectified
-        x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+        x, y = np.clip(x, 0, w - 1).ravel(), np.clip(y, 0, h - 1).ravel()
         x0 = np.minimum(x.astype(np.int64), w - 2)  # floor: x >= 0
         y0 = np.minimum(y.astype(np.int64), h - 2)
         fx, fy = x - x0, y - y0
-        taps = [depth[y0, x0], depth[y0, x0 + 1], depth[y0 + 1, x0], depth[y0 + 1, x0 + 1]]
-        lo, hi = np.minimum.reduce(taps), np.maximum.reduce(taps)
-        smooth = (lo > 0) & (hi <= lo * (1 + max_rel_step))
-        near_x, near_y = x0 + (fx >= 0.5), y0 + (fy >= 0.5)
-
-        def sample(img: np.ndarray) -> np.ndarray:
-            bil = ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x0 + 1])
-                   + fy * ((1 - fx) * img[y0 + 1, x0] + fx * img[y0 + 1, x0 + 1]))
-            return np.where(smooth, bil, img[near_y, near_x]).astype(np.float32)
-
-        out = (sample(depth) * scale).astype(np.float32)
-        if confidence is None:
-            return out, None
-        return out, np.where(unknown, 0.0, sample(confidence)).astype(np.float32)
+        near = (y0 + (fy >= 0.5)) * w + x0 + (fx >= 0.5)
+        return y0 * w + x0, fx, fy, near, scale, unknown
 
 
 def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
