@@ -108,7 +108,8 @@ def _note(name: str, s: dict) -> str:
                           + (" (size from the clip's disparity, without TTT)" if s.get("size_choice") else ""),
         "poses": lambda: f"{s.get('backend')}: {s.get('posed')} posed, lost {s.get('lost_ranges') or 'none'}",
         "depth": lambda: f"{s.get('backend')}",
-        "depth_export": lambda: f"{s.get('frames')} frames ({s.get('depth')}) at {size[0]}x{size[1]}",
+        "depth_export": lambda: f"{s.get('frames')} frames ({s.get('depth')}) at {size[0]}x{size[1]}"
+                                + (" on the raw plate" if s.get("grid") == "raw" else ""),
         "consistency": lambda: f"{100 * s.get('kept_share', 0):.1f} % pixels kept, {s.get('cloud_points')} points"
                                + (f"; {100 * s['beyond_max_share']:.0f} % beyond {s.get('max_depth') or 0:.1f} m, not fused"
                                   if s.get("beyond_max_share", 0) >= 0.005 else ""),
