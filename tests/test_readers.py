@@ -106,7 +106,7 @@ def test_one_frame_under_two_names_is_refused(tiny_seq, tmp_path, extra):
     assert exc.value.path == clip / "left"
 
 
-def test_sixteen_bit_depth_is_found_over_every_frame(tiny_seq, tmp_path):
+def test_sixteen_bit_depth_is_found_over_every_frame(tiny_seq, tmp_path, monkeypatch):
     """A 12-bit clip whose first, middle and last frames are dim: the bit depth used to be found
     from those three (10 bits here), and the bright frames were clipped to white."""
     clip = tmp_path / "bits"
@@ -121,6 +121,22 @@ def test_sixteen_bit_depth_is_found_over_every_frame(tiny_seq, tmp_path):
     seq12 = open_sequence(clip)
     assert np.array_equal(seq12.frame(1).left, frames[1].left)
     assert seq12.source.bits == 12
+    # found once, at ingest: a stage that opens the source again is given it, not searching again
+    import ecsv_recon.sequence as sequence_module
+    from ecsv_recon.config import IngestConfig
+    from ecsv_recon.pipeline.artifacts import ingest_info, plate_sequence
+    from ecsv_recon.pipeline.rundir import RunDir
+    from ecsv_recon.pipeline.stages import ingest
+
+    run = RunDir(tmp_path / "run")
+    ingest(clip, run, IngestConfig(max_pixels=None))
+    assert ingest_info(run).bits == 12
+
+    def no_search(views):
+        raise AssertionError("the bit depth was searched for again")
+
+    monkeypatch.setattr(sequence_module, "sensor_bits", no_search)
+    assert np.array_equal(plate_sequence(run).frame(1).left, frames[1].left)
 
 
 def _unrectified_rig(width: int, height: int) -> StereoRig:

@@ -96,6 +96,10 @@ class IngestInfo:
     rectified_on_the_fly: bool | None = None
     """The source's rig was raw and is rectified when read (None: a run from before this was
     recorded; open the source to know)."""
+    bits: int | None = None
+    """The bit depth ingest found for the source's image files (16 for 8-bit files, where it is
+    not used; None for a video or a run from before this was recorded), given to the source
+    when a stage opens it again, so that it is not searched for again."""
 
 
 def ingest_info(run: RunDir) -> IngestInfo:
@@ -138,7 +142,10 @@ def plate_sequence(run: RunDir) -> StereoSequence | None:
         return None
     from ..io.readers import open_sequence
 
-    return subset_sequence(open_sequence(info.source, info.layout), info.indices)
+    plate = open_sequence(info.source, info.layout)
+    if info.bits is not None and hasattr(plate.source, "bits"):
+        plate.source.bits = info.bits
+    return subset_sequence(plate, info.indices)
 
 
 def plate_rectification(run: RunDir) -> Rectification | None:

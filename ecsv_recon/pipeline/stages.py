@@ -117,7 +117,7 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     gt_mesh = source / "gt_mesh.ply"
     info = IngestInfo(str(source.resolve()), seq.layout, idx, (sw, sh), (w, h), poses is not None,
                       depths is not None, str(gt_mesh.resolve()) if gt_mesh.is_file() else None,
-                      seq.rectification is not None)
+                      seq.rectification is not None, getattr(seq.source, "bits", None))
     atomic_write_text(out / "source.json", json.dumps(dataclasses.asdict(info), indent=1))
     files = [out / "rig.yaml", out / "times.txt", out / "source.json"]
     if seq.rectification is not None:  # the raw camera, for the exports, without the source
