@@ -279,6 +279,7 @@ def test_a_raw_rig_is_exported_on_the_plates_own_distorted_grid(raw_clip, tmp_pa
     assert np.median(np.abs(depth[seen] - gt[seen]) / gt[seen]) < 0.05
     report = json.loads((out / "report.json").read_text())
     assert report["run"]["export_grid"] == {"size": [320, 240], "grid": "raw"}
+    assert "320x240, the raw plate" in (out / "report.md").read_text()
     scored = report["depth"]["export"]  # against the raw GT
     assert scored["size"] == [320, 240] and scored["frames_scored"] == 3 and scored["gt_abs_rel"] < 0.15
 

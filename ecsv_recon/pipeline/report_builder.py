@@ -439,6 +439,11 @@ def _summary_rows(r: _Report) -> list[tuple[str, str]]:
         ("fusion", f"voxel {voxel:.3f} m, truncation {fsum['params']['truncation']:.3f} m, "
                    f"depth {fsum['params']['depth_min']:.2f}-{r.depth_max:.1f} m, {fsum['integrate_fps']:.0f} frames/s"),
     ]
+    grid = _export_grid_summary(r.run) if r.cfg.export.depth else None
+    if grid:
+        summary.insert(4, ("exported depth", f"{grid['size'][0]}x{grid['size'][1]}, "
+                                             + ("the raw plate (its lens distortion, export/depth/camera.json)"
+                                                if grid["grid"] == "raw" else "rectified")))
     ttt = r.run.read_record("ttt").summary if r.kind == "ttt" else {}
     if ttt.get("windows"):
         bc = ttt.get("border_consistency", {}).get("ttt", {})
