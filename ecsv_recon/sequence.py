@@ -143,7 +143,7 @@ class StereoSequence:
 
     def summary(self) -> dict:
         """Plain-data description for ``ecsv-recon info`` (for a rig rectified on the fly also
-        the share of the raw left plate outside the rectified frames: its depth is unknown)."""
+        the share of the raw left plate outside the rectified frames, where no depth is computed)."""
         K = self.rig.K_left
         return {
             "root": str(self.root),
