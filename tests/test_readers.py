@@ -168,7 +168,8 @@ def _write_euroc(seq_dir: Path, dst: Path, rig: StereoRig) -> Path:
             "camera_model": "pinhole",
             "intrinsics": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],
             "distortion_model": "radial-tangential",
-            "distortion_coefficients": [0.0, 0.0, 0.0, 0.0],
+            "distortion_coefficients": [float(x) for x in ((rig.dist_left if cam == "cam0" else rig.dist_right)[:4]
+                                                           if rig.dist_left.size else np.zeros(4))],
         }
         (dst / "mav0" / cam / "sensor.yaml").write_text("%YAML:1.0\n" + yaml.safe_dump(sensor))
     return dst
@@ -359,3 +360,33 @@ def test_synth_raw_renders_a_distorted_unrectified_rig_that_is_read_rectified(tm
     assert seq.rig.rectified and seq.rectification is not None
     main(["info", str(out)])
     assert re.search(r"raw plate  \d+\.\d % of it \(the corners\) lies outside the rectified frames", capsys.readouterr().out)
+
+
+def test_a_distorted_euroc_clip_is_exported_on_cam0s_own_grid(raw_clip, tmp_path):
+    """EuRoC's cam0 with its radial-tangential lens: depth, images and camera.json on cam0's
+    own 320x240 grid (grey, as recorded), its K and distortion; poses given as a TUM file of
+    cam0 come back unchanged in export/poses_tum.txt."""
+    from ecsv_recon.export.depth import read_depth_exr
+    from ecsv_recon.export.poses import format_tum
+    from ecsv_recon.synth import get_preset, raw_rig
+    from ecsv_recon.traj.io import read_trajectory
+
+    rig = raw_rig(get_preset("room", width=320, height=240))
+    root = _write_euroc(raw_clip, tmp_path / "euroc", rig)
+    seq = open_sequence(root)
+    raw_T = np.loadtxt(raw_clip / "poses.txt").reshape(-1, 3, 4)
+    T = np.tile(np.eye(4), (len(raw_T), 1, 1))
+    T[:, :3] = raw_T
+    (tmp_path / "cam0.tum").write_text(format_tum(T, seq.timestamps))
+    run = tmp_path / "run"
+    main(["depth", str(root), "-o", str(run), "--no-ttt", "--poses", str(tmp_path / "cam0.tum")])
+    cam = json.loads((run / "export" / "depth" / "camera.json").read_text())
+    assert cam["grid"] == "raw" and np.allclose(cam["K"], rig.K_left) and np.allclose(cam["dist"], rig.dist_left[:4])
+    assert read_depth_exr(run / "export" / "depth" / "000001.exr")["Z"].shape == (240, 320)
+    assert cv2.imread(str(run / "export" / "images" / "000001.png"), cv2.IMREAD_UNCHANGED).shape == (240, 320)
+    from ecsv_recon.config import load_config
+    from ecsv_recon.pipeline import run_pipeline
+
+    run_pipeline(root, run, load_config(None, ["poses.backend=file", f"poses.file={tmp_path / 'cam0.tum'}",
+                                                "ttt.enabled=false", "export.report=false"]))
+    assert np.allclose(read_trajectory(run / "export" / "poses_tum.txt").T_wc[:, :3], raw_T, atol=1e-6)
