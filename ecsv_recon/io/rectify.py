@@ -115,22 +115,26 @@ class Rectification:
         return float(1.0 - self.rectified_positions(u, v)[3].mean())
 
     @cached_property
-    def rectified_from_raw(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per rectified pixel its raw position ``x, y`` (the left image's rectification maps)
-        and ``z_rect / z_raw`` of the point it sees (float32 ``(H, W)`` each)."""
-        w, h = self.raw.width, self.raw.height
+    def rectified_from_raw(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per rectified pixel its raw position ``x, y`` (float32 ``(H, W)``): the left image's
+        rectification maps."""
         dist = self.raw.dist_left if self.raw.dist_left.size else np.zeros(5)
-        x, y = cv2.initUndistortRectifyMap(self.raw.K_left, dist, self.R1, self.K_rect, (w, h), cv2.CV_32FC1)
-        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        return cv2.initUndistortRectifyMap(self.raw.K_left, dist, self.R1, self.K_rect,
+                                           (self.raw.width, self.raw.height), cv2.CV_32FC1)
+
+    @cached_property
+    def _rectified_z_scale(self) -> np.ndarray:
+        """Per rectified pixel ``z_rect / z_raw`` of the point it sees (float32 ``(H, W)``)."""
+        u, v = np.meshgrid(np.arange(self.raw.width, dtype=np.float64), np.arange(self.raw.height, dtype=np.float64))
         rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(self.K_rect).T @ self.R1  # R1^T K^-1 [u v 1]
-        return x, y, (1.0 / rays[..., 2]).astype(np.float32)
+        return (1.0 / rays[..., 2]).astype(np.float32)
 
     def rectify_depth(self, depth: np.ndarray) -> np.ndarray:
         """z-depth of the raw left camera ``(H, W)`` (metres, 0 = none; any size of the plate's
         aspect, read at the plate's size) -> that of the rectified left camera: each rectified
         pixel takes the depth of the raw pixel on its ray (nearest, so edges stay edges),
         rescaled from the raw camera's z axis to the rectified one's."""
-        x, y, scale = self.rectified_from_raw
+        (x, y), scale = self.rectified_from_raw, self._rectified_z_scale
         if depth.shape != x.shape:
             depth = resize_nearest(depth, (self.raw.width, self.raw.height))
         z = cv2.remap(depth.astype(np.float32), x, y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
@@ -204,7 +208,7 @@ def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
         raise InputError(f"rectifying this rig keeps {100 * kept:.0f} % of the left plate: the calibration does not "
                          "describe these views (check K_right against K_left, dist, and T_right_left's rotation "
                          "and units)", source)
-    maps_l = rect.rectified_from_raw[:2]
+    maps_l = rect.rectified_from_raw
     maps_r = cv2.initUndistortRectifyMap(raw.K_right, d_r, R2, P2, size, cv2.CV_32FC1)
     baseline = -P2[0, 3] / P2[0, 0]
     seq.rig = StereoRig.rectified_pair(P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2], baseline, *size).validate(source)
