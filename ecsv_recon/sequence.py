@@ -143,7 +143,8 @@ class StereoSequence:
 
     def summary(self) -> dict:
         """Plain-data description for ``ecsv-recon info`` (for a rig rectified on the fly also
-        the share of the raw left plate outside the rectified frames, where no depth is computed)."""
+        the raw left camera, as the exports describe it, and the share of its plate outside the
+        rectified frames, where no depth is computed)."""
         K = self.rig.K_left
         return {
             "root": str(self.root),
@@ -160,6 +161,14 @@ class StereoSequence:
             "gt_poses": self.gt_poses is not None,
             "gt_depth": self.gt_depth_paths is not None,
             "notes": list(self.notes),
-            **({"raw_plate_outside_rectified": round(1.0 - self.rectification.plate_kept_share(), 4)}
-               if self.rectification is not None else {}),
+            **(self._raw_summary() if self.rectification is not None else {}),
         }
+
+    def _raw_summary(self) -> dict:
+        """The raw left camera of a rig rectified on the fly, and the share of its plate outside
+        the rectified frames."""
+        raw = self.rectification.raw
+        K = raw.K_left
+        return {"raw_left": {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+                             "dist": [float(x) for x in raw.dist_left]},
+                "raw_plate_outside_rectified": round(1.0 - self.rectification.plate_kept_share(), 4)}

@@ -359,7 +359,9 @@ def test_synth_raw_renders_a_distorted_unrectified_rig_that_is_read_rectified(tm
     seq = open_sequence(out)
     assert seq.rig.rectified and seq.rectification is not None
     main(["info", str(out)])
-    assert re.search(r"raw plate  \d+\.\d % of it \(the corners\) lies outside the rectified frames", capsys.readouterr().out)
+    printed = capsys.readouterr().out
+    assert re.search(r"raw plate  \d+\.\d % of it \(the corners\) lies outside the rectified frames", printed)
+    assert f"raw left   fx={data['left']['K'][0][0]:.4f}" in printed and f"dist={data['left']['dist'][0]:g}," in printed
 
 
 def test_a_distorted_euroc_clip_is_exported_on_cam0s_own_grid(raw_clip, tmp_path):
