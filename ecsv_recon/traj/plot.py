@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-
 from ..errors import OutputError
 from ..io.atomic import atomic_path
 from .evaluate import TrajectoryReport, evaluate
@@ -27,12 +26,14 @@ def plot_trajectories(
     title: str | None = None,
     dpi: int = 120,
 ) -> Path:
-    """Write a PNG: left the xz-plane (top view, x right, z forward), right x, y, z over
-    time, and the APE (m) of each estimate over time.
+    """Write a figure (format from ``path``'s suffix, :func:`figure_format`): left the
+    xz-plane (top view, x right, z forward), right x, y, z over time, and the APE (m) of each
+    estimate over time.
 
     ``estimates``: label -> trajectory; each is evaluated against ``gt`` with ``align``
     unless ``reports`` already holds its :class:`TrajectoryReport`. Written atomically.
     """
+    fmt = figure_format(path)  # before any work
     import matplotlib
 
     matplotlib.use("Agg")
@@ -85,11 +86,6 @@ def plot_trajectories(
     ax_ape.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
-    try:
-        fmt = figure_format(path)
-    except OutputError:
-        plt.close(fig)
-        raise
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format=fmt)
     plt.close(fig)
