@@ -122,6 +122,10 @@ class Rectification:
         return cv2.initUndistortRectifyMap(self.raw.K_left, dist, self.R1, self.K_rect,
                                            (self.raw.width, self.raw.height), cv2.CV_32FC1)
 
+    def rectify_left(self, image: np.ndarray) -> np.ndarray:
+        """The raw left image (any channels) as the rectified left camera sees it (bilinear)."""
+        return cv2.remap(image, *self.rectified_from_raw, cv2.INTER_LINEAR)
+
     @cached_property
     def _rectified_z_scale(self) -> np.ndarray:
         """Per rectified pixel ``z_rect / z_raw`` of the point it sees (float32 ``(H, W)``)."""
@@ -208,16 +212,12 @@ def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
         raise InputError(f"rectifying this rig keeps {100 * kept:.0f} % of the left plate: the calibration does not "
                          "describe these views (check K_right against K_left, dist, and T_right_left's rotation "
                          "and units)", source)
-    maps_l = rect.rectified_from_raw
     maps_r = cv2.initUndistortRectifyMap(raw.K_right, d_r, R2, P2, size, cv2.CV_32FC1)
     baseline = -P2[0, 3] / P2[0, 0]
     seq.rig = StereoRig.rectified_pair(P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2], baseline, *size).validate(source)
 
     def rectify(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return (
-            cv2.remap(left, maps_l[0], maps_l[1], cv2.INTER_LINEAR),
-            cv2.remap(right, maps_r[0], maps_r[1], cv2.INTER_LINEAR),
-        )
+        return rect.rectify_left(left), cv2.remap(right, maps_r[0], maps_r[1], cv2.INTER_LINEAR)
 
     seq.transform = rectify
     seq.notes.append("rectified on the fly (OpenCV stereoRectify)")

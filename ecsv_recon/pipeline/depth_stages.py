@@ -313,13 +313,16 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
             shown = [load_depth(run, "initial", i, cfg.depth.min_depth), depth] if kind == "ttt" else [depth]
             video.write(shown, frame.left)
             image = frame.left
-            if grid.guide is not None:
+            if grid.raw is not None:  # the plate read once: it guides (rectified) and is exported
+                plate = grid.guide.raw_left(i)
+                if depth.shape != plate.shape[:2]:
+                    depth, conf = joint_bilateral_upsample(depth, grid.raw.rectify_left(plate), confidence=conf)
+                depth, conf = grid.raw.to_raw_grid(depth, conf)  # the rectified source grid -> the plate's own
+                image = plate
+            elif grid.guide is not None:
                 image = grid.guide.frame(i).left
                 if depth.shape != image.shape[:2]:
                     depth, conf = joint_bilateral_upsample(depth, image, confidence=conf)
-            if grid.raw is not None:  # the rectified source grid -> the plate's own
-                depth, conf = grid.raw.to_raw_grid(depth, conf)
-                image = grid.guide.raw_left(i)
             if cfg.export.min_confidence > 0:
                 depth = np.where(conf >= cfg.export.min_confidence, depth, 0).astype(np.float32)
             clipped += int(np.count_nonzero(depth > PNG_MAX_DEPTH_M))
