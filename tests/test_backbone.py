@@ -233,6 +233,30 @@ def test_right_view_disparity_shape_and_grad(net):
     assert right.grad is not None
 
 
+def test_hole_fill_tells_occlusions_from_mismatches():
+    """Background 10 px, a near block at 30 px (columns 50-79). The 20 columns left of it
+    (30-49) are occluded in the right view; a textureless hole straddles the block's right
+    edge (columns 70-85, rows 12-17). The occluded band takes the background; the hole's
+    block part takes the block (its 8-direction median), where a row-wise background fill
+    puts the background."""
+    from ecsv_recon.depth.sgbm import background_fill, fill_invalid, occluded_pixels
+
+    disp = np.full((30, 120), 10.0, np.float32)
+    disp[5:25, 50:80] = 30.0
+    valid = np.ones_like(disp, bool)
+    valid[5:25, 30:50] = False  # occluded: x - 10 lands behind the block's right-image span [20, 50)
+    valid[12:18, 70:86] = False  # mismatched: a textureless patch
+    given = np.where(valid, disp, 0.0)
+    occluded = occluded_pixels(given, valid, background_fill(given, valid))
+    assert occluded[5:25, 30:50].all() and not occluded[12:18, 70:84].any()
+    filled = fill_invalid(given, valid)
+    assert np.array_equal(filled[5:25, 30:50], disp[5:25, 30:50])
+    assert np.array_equal(filled[12:18, 70:80], disp[12:18, 70:80])  # the block
+    assert np.array_equal(filled[12:18, 81:86], disp[12:18, 81:86])  # the background beside it
+    assert (background_fill(given, valid)[12:18, 70:80] == 10.0).all()
+    assert np.array_equal(fill_invalid(disp, np.ones_like(valid)), disp)
+
+
 def test_sgbm_interface_and_quality(val_pairs):
     sgbm = load_backbone("sgbm")
     assert sum(p.numel() for p in sgbm.parameters()) == 0

@@ -238,6 +238,20 @@ def test_shipped_weights_not_worse_than_sgbm_on_middlebury_all(gt_pairs, shipped
     assert net.config.gate == "valid"
 
 
+def test_shipped_weights_meet_issue_13_on_the_real_pairs_at_full_size(gt_pairs, shipped_and_sgbm):
+    """Issue 13's absolute targets, at the GT's own size: KITTI 2015 EPE <= 0.89 px and D1 <=
+    3.1 %, Middlebury-Q EPE <= 1.52 px (measured 0.882 px, 3.09 %, 1.519 px)."""
+    from ecsv_recon.depth.evaluate import evaluate_pair
+
+    net, _ = shipped_and_sgbm
+    kitti = gt_pairs["kitti2015_000046"]
+    k = evaluate_pair(net, kitti["left"], kitti["right"], kitti["gt"], kitti["masks"])[0]["all"]
+    assert k["epe"] <= 0.89 and k["d1"] <= 0.031, k
+    mb = gt_pairs["middlebury2014Q_motorcycle"]
+    m = evaluate_pair(net, mb["left"], mb["right"], mb["gt"], mb["masks"])[0]["all"]
+    assert m["epe"] <= 1.52, m
+
+
 @pytest.mark.parametrize("name", ["sgbm", "compact-sgbm"])
 def test_sgbm_backbones_copy_and_pickle(name):
     """The OpenCV matcher inside is rebuilt on copy (TTT benchmarks deepcopy the start weights;

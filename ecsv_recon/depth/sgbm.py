@@ -10,10 +10,13 @@ Choices (documented in docs/backbone.md):
   match that lands in those columns (``x - d < 0``) matched the replicated border, not the
   image, and counts as invalid.
 - ``num_disparities`` is ``max_disparity`` rounded up to a multiple of 16.
-- Pixels SGBM leaves invalid (uniqueness / speckle / left-right check) are filled along the
-  row with the smaller of the nearest valid disparities to the left and right (background
-  fill), rows without any valid pixel with the image's median; then clamped to
-  ``>= 1e-3``.
+- Pixels SGBM leaves invalid (uniqueness / speckle / left-right check) are filled as in
+  Hirschmüller's SGM paper (PAMI 2008, sec. 3.5), which tells occlusions from mismatches:
+  an *occluded* pixel, whose match at the background's disparity lies behind a nearer
+  surface in the right image, takes the smaller of the nearest valid disparities to its left
+  and right in the row (background fill); a *mismatched* one (a textureless patch, say)
+  takes the median of the nearest valid disparities in 8 directions. Rows without any valid
+  pixel take the image's median; then clamped to ``>= 1e-3``.
 """
 
 from __future__ import annotations
@@ -96,10 +99,53 @@ class SGBMStereo(nn.Module):
         return np.maximum(fill_invalid(np.where(valid, raw, 0), valid), DISP_EPS).astype(np.float32), valid
 
 
+OCCLUSION_TOLERANCE_PX = 1.0
+"""How far (pixels) a background match may lie right of a nearer surface's left edge in the
+right image and still count as hidden by it: SGBM's own left-right tolerance
+(``disp12MaxDiff``)."""
+
+_DIRECTIONS = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
+
+
 def fill_invalid(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Fill the invalid pixels of ``(H, W)`` left disparity ``disp`` (pixels; ``valid`` True
+    where it was matched): occluded pixels (:func:`occluded_pixels`) with the row's background
+    (:func:`background_fill`), the others (mismatches) with the median of the nearest valid
+    disparities in 8 directions (Hirschmüller 2008, sec. 3.5). Returns float32 ``(H, W)``."""
+    out = background_fill(disp, valid)
+    if valid.all() or not valid.any():
+        return out
+    mismatched = ~valid & ~occluded_pixels(disp, valid, out)
+    if mismatched.any():
+        candidates = np.stack([_nearest_valid_along(disp, valid, dy, dx)[mismatched] for dy, dx in _DIRECTIONS])
+        found = np.isfinite(candidates).any(0)
+        median = np.nanmedian(np.where(found, candidates, 0.0), axis=0)
+        out[mismatched] = np.where(found, median, out[mismatched])
+    return out
+
+
+def occluded_pixels(disp: np.ndarray, valid: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool: the invalid pixels of the left view that the right camera cannot see.
+
+    An invalid pixel ``x`` (disparity taken as ``background``, the row's background fill) is
+    occluded when its match ``x - background`` lies at or right of where a valid pixel
+    ``x' > x`` of the same row lands in the right image (``x' - d(x')``, within
+    :data:`OCCLUSION_TOLERANCE_PX`): a nearer surface hides it (the ordering constraint
+    broken). Matches outside the right image (``x - background < 0``) count as occluded too.
+    """
+    h, w = disp.shape
+    cols = np.arange(w, dtype=np.float32)[None]
+    lands = np.where(valid, cols - disp, np.inf)
+    leftmost_right_of = np.minimum.accumulate(lands[:, ::-1], axis=1)[:, ::-1]  # min over x' >= x
+    leftmost_right_of = np.concatenate([leftmost_right_of[:, 1:], np.full((h, 1), np.inf, np.float32)], 1)
+    match = cols - background
+    return ~valid & ((leftmost_right_of <= match + OCCLUSION_TOLERANCE_PX) | (match < 0))
+
+
+def background_fill(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Fill invalid pixels of ``(H, W)`` disparity row-wise with the smaller of the nearest
-    valid values on the left and right (occlusions take the background); rows with no valid
-    pixel get the median of all valid pixels (1.0 if there is none)."""
+    valid values on the left and right (the background); rows with no valid pixel get the
+    median of all valid pixels (1.0 if there is none). Returns float32 ``(H, W)``."""
     h, w = disp.shape
     out = disp.astype(np.float32).copy()
     if not valid.any():
@@ -120,6 +166,26 @@ def fill_invalid(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
         lv = np.where(left_idx >= 0, row[np.clip(left_idx, 0, w - 1)], np.inf)
         rv = np.where(right_idx < w, row[np.clip(right_idx, 0, w - 1)], np.inf)
         out[y] = np.where(v, row, np.minimum(lv, rv))
+    return out
+
+
+def _nearest_valid_along(disp: np.ndarray, valid: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """``(H, W)`` float32: for each pixel the nearest valid value of ``disp`` met walking from
+    it by steps ``(-dy, -dx)`` (itself if valid), NaN if the walk leaves the image first."""
+    out = np.where(valid, disp, np.nan).astype(np.float32)
+    if dy == 0:  # along the rows: a running index of the last valid column
+        flip = dx < 0
+        v, o = (valid[:, ::-1], out[:, ::-1]) if flip else (valid, out)
+        last = np.maximum.accumulate(np.where(v, np.arange(v.shape[1])[None], -1), axis=1)
+        found = np.where(last >= 0, np.take_along_axis(o, np.maximum(last, 0), 1), np.nan)
+        return found[:, ::-1] if flip else found
+    rows = range(1, out.shape[0]) if dy > 0 else range(out.shape[0] - 2, -1, -1)
+    for y in rows:
+        prev = out[y - dy]
+        if dx:
+            prev = np.roll(prev, dx)
+            prev[0 if dx > 0 else -1] = np.nan
+        out[y] = np.where(valid[y], out[y], prev)
     return out
 
 
