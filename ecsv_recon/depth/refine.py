@@ -14,7 +14,7 @@ modes (:class:`RefineConfig` ``local_offsets``):
   error|, d0 / 64, validity]`` and regresses an unbounded residual ``r``; ``d = d0 + r``.
 
 Gate (:class:`RefineConfig` ``gate``): ``"valid"`` (default) multiplies the correction by
-SGBM's validity and the in-image mask, so SGBM's filled holes keep SGBM's background fill
+SGBM's validity and the in-image mask, so SGBM's filled holes keep SGBM's hole fill
 exactly; ``"none"`` lets the correction act everywhere.
 
 The output is ``softplus_4(d) + 1e-3`` (softplus with beta 4: the identity within 0.5 %
@@ -64,7 +64,7 @@ class RefineConfig:
     offset_step: float = 0.5
     # Where the learned correction may act: "valid" (default) only where SGBM found a match
     # (the correction is multiplied by SGBM's validity and the in-image mask, so SGBM's
-    # filled holes stay SGBM's background fill exactly); "none" everywhere. Weights files
+    # filled holes stay SGBM's hole fill exactly); "none" everywhere. Weights files
     # written before this option existed carry no "gate" and load as "none".
     gate: str = "valid"
 

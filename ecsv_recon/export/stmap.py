@@ -20,14 +20,13 @@ import cv2
 import numpy as np
 
 from ..io.atomic import atomic_path
-from ..io.rectify import undistort_to_normalised
+from ..io.rectify import opencv_dist, undistort_to_normalised
 
 
 def undistort_positions(K: np.ndarray, dist: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel ``(H, W)`` of the undistorted image (``K``, ``size = (W, H)``): its position
     ``x, y`` in the raw, distorted plate (float32 pixels)."""
-    d = dist if dist.size else np.zeros(5)
-    x, y = cv2.initUndistortRectifyMap(K, d, None, K, size, cv2.CV_32FC1)
+    x, y = cv2.initUndistortRectifyMap(K, opencv_dist(dist), None, K, size, cv2.CV_32FC1)
     return x, y
 
 

@@ -27,11 +27,17 @@ are a degree or two apart keep 80-95 % (EuRoC 79 %); a K_right in other units, o
 in degrees read as radians, keeps a few percent."""
 
 
+def opencv_dist(dist: np.ndarray) -> np.ndarray:
+    """A rig's OpenCV distortion coefficients, five zeros for a rig without any (``dist`` of
+    size 0), which not every OpenCV function takes."""
+    return dist if dist.size else np.zeros(5)
+
+
 def undistort_to_normalised(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Distorted pixel positions ``(N, 1, 2)`` -> undistorted normalised coordinates ``(N, 1, 2)``
     (``z = 1``), iterated to convergence (OpenCV's default stops after 5 iterations, which
     leaves visible errors in the corners of strongly distorted lenses)."""
-    dist = dist if dist.size else np.zeros(5)
+    dist = opencv_dist(dist)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-6)
     eye = np.eye(3)
     if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x: the criteria are a separate function's
@@ -80,7 +86,7 @@ class Rectification:
         where the lens model cannot be inverted, 0.05 px or more off when projected back)."""
         w, h = self.raw.width, self.raw.height
         pix = np.stack([np.ravel(u), np.ravel(v)], -1).astype(np.float64)
-        K, dist = self.raw.K_left, self.raw.dist_left if self.raw.dist_left.size else np.zeros(5)
+        K, dist = self.raw.K_left, opencv_dist(self.raw.dist_left)
         xn = undistort_to_normalised(pix.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
         rays = np.concatenate([xn, np.ones((len(xn), 1))], 1)
         back = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
@@ -118,8 +124,7 @@ class Rectification:
     def rectified_from_raw(self) -> tuple[np.ndarray, np.ndarray]:
         """Per rectified pixel its raw position ``x, y`` (float32 ``(H, W)``): the left image's
         rectification maps."""
-        dist = self.raw.dist_left if self.raw.dist_left.size else np.zeros(5)
-        return cv2.initUndistortRectifyMap(self.raw.K_left, dist, self.R1, self.K_rect,
+        return cv2.initUndistortRectifyMap(self.raw.K_left, opencv_dist(self.raw.dist_left), self.R1, self.K_rect,
                                            (self.raw.width, self.raw.height), cv2.CV_32FC1)
 
     def rectify_left(self, image: np.ndarray) -> np.ndarray:
@@ -201,10 +206,9 @@ def attach_rectification(seq: StereoSequence, source: Path) -> Rectification:
     size = (raw.width, raw.height)
     R = raw.T_rl[:3, :3]
     t = raw.T_rl[:3, 3].reshape(3, 1).copy()
-    d_l = raw.dist_left if raw.dist_left.size else np.zeros(5)
-    d_r = raw.dist_right if raw.dist_right.size else np.zeros(5)
+    d_r = opencv_dist(raw.dist_right)
     R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(
-        raw.K_left, d_l, raw.K_right, d_r, size, R, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0
+        raw.K_left, opencv_dist(raw.dist_left), raw.K_right, d_r, size, R, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0
     )
     rect = Rectification(raw, R1, P1[:3, :3].copy())
     kept = rect.plate_kept_share()

@@ -163,6 +163,13 @@ def plate_rectification(run: RunDir) -> Rectification | None:
     return None if plate is None else plate.rectification
 
 
+def exported_camera(run: RunDir) -> dict | None:
+    """``RUN/export/depth/camera.json`` (the camera of the exported depth's grid, written
+    last by the depth export), or None when the run has no depth export."""
+    path = run.path("export", "depth", "camera.json")
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def lost_ranges(valid: np.ndarray) -> list[list[int]]:
     """Inclusive ``[first, last]`` frame ranges where ``valid (N,)`` is False."""
     out, start = [], None

@@ -15,7 +15,7 @@ from ..config import Config
 from ..errors import ConfigError, InputError
 from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress
-from .artifacts import final_depth_kind, ingest_info, load_depth, load_input, load_mask, load_poses, plate_rectification
+from .artifacts import exported_camera, final_depth_kind, ingest_info, load_depth, load_input, load_mask, load_poses, plate_rectification
 from .rundir import RunDir
 from .stages import StageOutput, pose_failure_message
 
@@ -179,9 +179,8 @@ class CameraGrid:
 def camera_grid(run: RunDir, cfg: Config, n: int) -> CameraGrid:
     """The exported depth's grid (the source plate's by default) when the depth export wrote
     its images (``export.images``), else the processing grid of ``RUN/input/left/``."""
-    camera = run.path("export", "depth", "camera.json")
-    if cfg.export.depth and cfg.export.images and camera.is_file():
-        cam = json.loads(camera.read_text())
+    cam = exported_camera(run) if cfg.export.depth and cfg.export.images else None
+    if cam is not None:
         names = [f"{i:06d}" for i in ingest_info(run).indices]
         return CameraGrid(np.asarray(cam["K"], float), int(cam["width"]), int(cam["height"]),
                           [f"export/images/{nm}.png" for nm in names], [f"export/depth/{nm}.png" for nm in names],

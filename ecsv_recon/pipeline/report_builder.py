@@ -23,7 +23,7 @@ from ..export.report import (
 from ..metrics.depth import BoundaryErrorSums, DepthErrorSums, temporal_inconsistency
 from ..sequence import StereoSequence
 from .rundir import RunDir
-from .artifacts import (STAGES, IngestInfo, Poses, depth_path, final_depth_kind, ingest_info, load_input,
+from .artifacts import (STAGES, IngestInfo, Poses, depth_path, exported_camera, final_depth_kind, ingest_info, load_input,
                         load_mask, load_poses, lost_ranges, source_sequence)
 
 
@@ -362,11 +362,8 @@ def _mesh_section(r: _Report):
 
 def _export_grid_summary(run: RunDir) -> dict | None:
     """``{"size": [W, H], "grid": "rectified" | "raw"}`` of the exported depth, or None."""
-    path = run.path("export", "depth", "camera.json")
-    if not path.is_file():
-        return None
-    cam = json.loads(path.read_text())
-    return {"size": [cam["width"], cam["height"]], "grid": cam.get("grid", "rectified")}
+    cam = exported_camera(run)
+    return None if cam is None else {"size": [cam["width"], cam["height"]], "grid": cam.get("grid", "rectified")}
 
 
 def observed_gt_surface(run: RunDir, ids: list[int], depth_max: float, voxel: float) -> tuple[np.ndarray, float]:

@@ -198,7 +198,7 @@ def evaluate_depth_run(
         ``RUN/depth_metrics.json``.
     """
     from ..config import from_dict
-    from ..pipeline.artifacts import final_depth_kind, ingest_info, load_input, load_poses, plate_rectification
+    from ..pipeline.artifacts import exported_camera, final_depth_kind, ingest_info, load_input, load_poses, plate_rectification
     from ..pipeline.rundir import RunDir
     from .plan import ttt_flow_cache
 
@@ -239,7 +239,7 @@ def evaluate_depth_run(
         if rect is not None:  # the GT of the plate's own, raw camera
             raw_maps = gt_depths
             gt_depths = MapSequence(n, lambda i: None if raw_maps[i] is None else rect.rectify_depth(raw_maps[i]))
-            if not _exported_on_raw_grid(run):
+            if (exported_camera(run) or {}).get("grid") != "raw":
                 export_gt = gt_depths
     elif seq.gt_depth_paths is not None:
         gt_depths = MapSequence(n, seq.gt_depth)
@@ -262,8 +262,7 @@ def evaluate_depth_run(
     res["notes"] = []
     if exported:
         res["export"] = exported
-    elif gt_frames and export_gt is None and run.path("export", "depth", "camera.json").is_file() \
-            and not Path(info.source).exists():
+    elif gt_frames and export_gt is None and exported_camera(run) is not None and not Path(info.source).exists():
         res["notes"].append(f"export/depth not scored: its GT is the source clip's, and {info.source} is gone")
     if before is not None:
         res["ratio_after_before"] = {
@@ -295,12 +294,6 @@ def _scratch_flow_cache(run_dir: Path, seq: StereoSequence, cfg, scratch: Path) 
     return cache
 
 
-def _exported_on_raw_grid(run) -> bool:
-    """Whether ``RUN/export/depth/`` is on the raw plate of a rig rectified on the fly."""
-    camera = run.path("export", "depth", "camera.json")
-    return camera.is_file() and json.loads(camera.read_text()).get("grid") == "raw"
-
-
 def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.ndarray | None] | None = None
                      ) -> dict | None:
     """GT depth errors and boundary errors of ``export/depth/SSSSSS.exr`` on its own grid
@@ -308,12 +301,13 @@ def evaluate_export(run, n: int, max_depth: float | None, gt_maps: Sequence[np.n
     sequence's GT depth at that grid (the raw camera's on a raw plate grid); None when there
     is no export or no GT at its size."""
     from ..export.depth import read_depth_exr
-    from ..pipeline.artifacts import ingest_info, plate_sequence, source_sequence
+    from ..pipeline.artifacts import exported_camera, ingest_info, plate_sequence, source_sequence
 
     folder = run.path("export", "depth")
-    if not (folder / "camera.json").is_file():
+    camera = exported_camera(run)
+    if camera is None:
         return None
-    raw = _exported_on_raw_grid(run)
+    raw = camera.get("grid") == "raw"
     src = None
     if gt_maps is None:
         src = plate_sequence(run) if raw else source_sequence(run)
