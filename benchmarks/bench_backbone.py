@@ -11,6 +11,10 @@ The last line also prints each size's step against the first size's (what a larg
 ``compact-convex`` is the compact net with ``CompactConfig.upsample="convex"`` (the shipped
 weights and a zero, i.e. bilinear, upsampling head: its cost, not a trained one).
 
+Also times SGBM's hole fill alone (``fill_invalid``, occlusions told from mismatches, against
+the row-wise ``background_fill`` it starts from) on SGBM's disparity of a held-out synthetic
+pair rendered at the size (the random images of the other rows leave almost no valid pixel).
+
 Prints median wall times, CPU times and ratios against SGBM at the same size. Timings on
 a shared machine are noisy: compare the ratios, and the CPU-time column, which is less
 affected by other processes than wall time.
@@ -22,9 +26,13 @@ import argparse
 import statistics
 import time
 
+import cv2
+import numpy as np
 import torch
 
 from ecsv_recon.depth import BACKBONES, build_backbone, load_backbone
+from ecsv_recon.depth.sgbm import background_fill, fill_invalid
+from ecsv_recon.depth.synthdata import SynthStereoSource
 
 
 def _time(fn, repeats: int) -> tuple[float, float]:
@@ -67,6 +75,13 @@ def main() -> None:
         g = torch.Generator().manual_seed(0)
         left, right = torch.rand(1, 3, h, w, generator=g), torch.rand(1, 3, h, w, generator=g)
         rows = [("SGBM forward", _time(lambda left=left, right=right: sgbm(left, right), args.repeats))]
+        pair = SynthStereoSource(0, "val", size=(w, h), supersample=1).render(1000)
+        raw = sgbm.raw_disparity_numpy(*(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (pair.left, pair.right)))
+        valid = np.isfinite(raw)
+        disp = np.where(valid, raw, 0.0)
+        rows += [(f"hole fill by cause ({100 * (1 - valid.mean()):.0f} % holes)",
+                  _time(lambda d=disp, v=valid: fill_invalid(d, v), args.repeats)),
+                 ("hole fill, background only", _time(lambda d=disp, v=valid: background_fill(d, v), args.repeats))]
         for name, (net, opt) in nets.items():
 
             def step(net=net, opt=opt, left=left, right=right):
