@@ -1,6 +1,7 @@
-"""Depth exported on the source grid: the joint bilateral upsampling the export uses (first
-order) against its zero-order form (the export until session 13), a plain bilinear upsampling
-of the same processing-size depth, and running the same
+"""Depth exported on the source grid: the export's upsampling (first-order joint bilateral,
+guided by the source image and SGBM's matches on the source-size pair) against the image
+alone as guide (the export until session 18), its zero-order form (until session 13), a plain
+bilinear upsampling of the same processing-size depth, and running the same
 network (start or adapted weights) on the source frames at the source size, on synthetic clips
 with exact GT of two kinds (a 4:3 hand-held room, a wide street), scored at the source
 resolution: AbsRel, the iBims-1-style depth-boundary completeness / accuracy (px), and the
@@ -25,7 +26,7 @@ import cv2
 import numpy as np
 
 from ecsv_recon.config import load_config
-from ecsv_recon.export.upsample import bilinear_upsample, joint_bilateral_upsample
+from ecsv_recon.export.upsample import bilinear_upsample, export_upsample, joint_bilateral_upsample
 from ecsv_recon.geometry import backproject
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.metrics.depth import BoundaryErrorSums, DepthErrorSums, depth_boundaries
@@ -77,14 +78,16 @@ def score(seq, run: Path, kind: str) -> dict[str, tuple[float, float, float, flo
     """Per method: (AbsRel, boundary completeness, boundary accuracy, median normal error deg, seconds per frame)."""
     out = {}
     net = source_size_net(run, kind)
-    for name in ("joint bilateral", "zero-order JBU", "bilinear", "net at the source size"):
+    for name in ("export", "joint bilateral", "zero-order JBU", "bilinear", "net at the source size"):
         e, b, secs, angles = DepthErrorSums(), BoundaryErrorSums(), 0.0, []
         for i in range(len(seq)):
             d = np.load(run / "depth" / kind / f"{i:06d}.npy")
             g, frame = seq.gt_depth(i), seq.frame(i)
             img = frame.left
             t0 = time.perf_counter()
-            if name == "joint bilateral":
+            if name == "export":  # the image and the stereo guide
+                up = export_upsample(d, img, frame.right, seq.rig.focal, seq.rig.baseline)[0]
+            elif name == "joint bilateral":  # the image alone (the export until session 18)
                 up = joint_bilateral_upsample(d, img)[0]
             elif name == "zero-order JBU":  # the parameters it had: sigma 1 low-res pixel, a 4x4 window
                 up = joint_bilateral_upsample(d, img, sigma_space=1.0, radius=2, first_order=False)[0]
@@ -104,7 +107,7 @@ def score(seq, run: Path, kind: str) -> dict[str, tuple[float, float, float, flo
 
 def kitti_part(args, tmp: Path) -> None:
     """The shared KITTI clip (GT poses, no GT depth): photometric L1 and temporal inconsistency
-    of the depth on the source grid (joint bilateral, as the export) before and after TTT."""
+    of the depth on the source grid (upsampled as the export) before and after TTT."""
     from ecsv_recon.ttt.config import TTTConfig
     from ecsv_recon.ttt.data import MapSequence
     from ecsv_recon.ttt.evaluate import evaluate_depth_series
@@ -120,8 +123,12 @@ def kitti_part(args, tmp: Path) -> None:
     print(f"KITTI 06, {n} frames, processed at {lo.width}x{lo.height}, scored at {size[0]}x{size[1]}, GT poses")
     res = {}
     for name, kind in (("D^0", "initial"), ("after TTT", "ttt")):
-        up = MapSequence(n, lambda i, k=kind: joint_bilateral_upsample(np.load(run / "depth" / k / f"{i:06d}.npy"),
-                                                                     src.frame(i).left)[0])
+        def exported(i: int, k: str = kind) -> np.ndarray:
+            frame = src.frame(i)
+            return export_upsample(np.load(run / "depth" / k / f"{i:06d}.npy"), frame.left, frame.right,
+                                   src.rig.focal, src.rig.baseline)[0]
+
+        up = MapSequence(n, exported)
         res[name] = evaluate_depth_series(src, up, size, src.gt_poses, cache)
         print(f"  {name:9s} photometric L1 {res[name]['photometric_l1']:.4f}  "
               f"temporal inconsistency {res[name]['temporal_inconsistency']:.4f}")
@@ -171,12 +178,13 @@ def main() -> None:
                 for method, (ar, comp, acc, nerr, secs) in by_method.items():
                     print(f"  {name:9s} {method:22s} AbsRel {ar:.4f}  boundary completeness {comp:.2f} px  "
                           f"accuracy {acc:.2f} px  normals {nerr:.1f} deg  {secs:.3f} s/frame")
-                j, b = by_method["joint bilateral"], by_method["bilinear"]
-                print(f"  {name:9s} joint bilateral / bilinear: AbsRel {j[0] / b[0]:.3f}x, completeness "
-                      f"{j[1] / b[1]:.2f}x, accuracy {j[2] / b[2]:.2f}x")
+                for method in ("export", "joint bilateral"):
+                    j, b = by_method[method], by_method["bilinear"]
+                    print(f"  {name:9s} {method} / bilinear: AbsRel {j[0] / b[0]:.3f}x, completeness "
+                          f"{j[1] / b[1]:.2f}x, accuracy {j[2] / b[2]:.2f}x")
             if args.ttt_epochs:
-                a, b = rows["after TTT"]["joint bilateral"], rows["D^0"]["joint bilateral"]
-                print(f"  exported (joint bilateral), after / before TTT: AbsRel {a[0] / b[0]:.3f}x "
+                a, b = rows["after TTT"]["export"], rows["D^0"]["export"]
+                print(f"  exported, after / before TTT: AbsRel {a[0] / b[0]:.3f}x "
                       f"(target <= 0.7x and <= 0.05), completeness {a[1] / b[1]:.3f}x (target <= 0.8x), "
                       f"accuracy {a[2] / b[2]:.3f}x (target <= 1)")
         if args.kitti and args.ttt_epochs:

@@ -183,6 +183,10 @@ class ExportConfig:
     processing size with the source image as guide, and for a rig rectified on the fly
     brought back onto the raw, distorted left camera), ``rectified`` (the rectified left
     camera at the source size) or ``processing``."""
+    stereo_guide: bool = True
+    """On the source grid, let SGBM's matches on the source-size pair place the depth edges
+    (:func:`ecsv_recon.export.upsample.stereo_inverse_depth`); false: the source image alone
+    guides the upsampling (the export until session 18)."""
     depth_npy: bool = False
     """Also write ``export/depth/SSSSSS.npy`` (float32 metres)."""
     min_confidence: float = 0.0

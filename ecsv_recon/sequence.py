@@ -99,6 +99,11 @@ class StereoSequence:
 
     def frame(self, index: int) -> StereoFrame:
         """Read frame ``index`` (checked against the rig's image size)."""
+        return self.frame_and_raw_left(index)[0]
+
+    def frame_and_raw_left(self, index: int) -> tuple[StereoFrame, np.ndarray]:
+        """:meth:`frame` ``index`` and its left image as read, before any rectification (the
+        plate itself), from one read."""
         if not 0 <= index < len(self):
             raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
         left, right = self.source.read(index)
@@ -110,6 +115,7 @@ class StereoSequence:
                 f"{self.rig.width}x{self.rig.height})",
                 self.source.describe(index, odd),
             )
+        raw_left = left
         if self.transform is not None:
             left, right = self.transform(left, right)
         h, w = left.shape[:2]
@@ -118,15 +124,11 @@ class StereoSequence:
                 f"frame size {w}x{h} differs from the sequence's {self.rig.width}x{self.rig.height}",
                 self.source.describe(index),
             )
-        return StereoFrame(index, float(self.timestamps[index]), left, right)
+        return StereoFrame(index, float(self.timestamps[index]), left, right), raw_left
 
     def __iter__(self):
         for i in range(len(self)):
             yield self.frame(i)
-
-    def raw_left(self, index: int) -> np.ndarray:
-        """Left image of frame ``index`` as read, before any rectification (the plate itself)."""
-        return self.source.read(index)[0]
 
     def gt_depth(self, index: int, rectified: bool = True) -> np.ndarray | None:
         """Ground-truth left z-depth ``(H, W)`` float32 in metres (0 = none) of the rectified

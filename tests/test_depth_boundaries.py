@@ -123,3 +123,51 @@ def test_upsampling_puts_no_second_edge_at_an_image_edge_beside_the_depth_edge()
     up, _ = joint_bilateral_upsample(lo, image)
     assert boundary_errors(up, gt)["boundary_accuracy_px"] <= 1.0
     assert np.allclose(up[:, col:col + rim + 4], 5.0, rtol=0.05)  # the rim and just beyond keep the foreground's depth
+
+
+def _stereo_step_scene(w: int = 256, h: int = 128, f_b: float = 20.0, d_far: float = 8.0, d_near: float = 24.0):
+    """A rectified pair of a textured background (disparity ``d_far`` px) behind a rectangle
+    (``d_near`` px) textured alike, so that no image edge marks the depth edge; its GT depth
+    ``(h, w)`` (m, ``f_b`` = focal x baseline)."""
+    rng = np.random.default_rng(3)
+    tex = lambda: cv2.GaussianBlur(rng.uniform(0, 255, (h, w + 64)).astype(np.float32), (0, 0), 1.2)  # noqa: E731
+    back, front = tex(), tex()
+    x0, x1, y0, y1 = 96, 176, 32, 96
+    cols, rows = np.arange(w), np.arange(h)[:, None]
+    inside = (rows >= y0) & (rows < y1)
+    fg_left = inside & (cols >= x0) & (cols < x1)
+    left = np.where(fg_left, front[:, :w], back[:, :w])
+    xr_fg = cols + int(d_near)  # the left-image column each right pixel sees on either surface
+    xr_bg = cols + int(d_far)
+    fg_right = inside & (xr_fg >= x0) & (xr_fg < x1)
+    right = np.where(fg_right, front[:, np.clip(xr_fg, 0, w + 63)], back[:, np.clip(xr_bg, 0, w + 63)])
+    gt = np.where(fg_left, f_b / d_near, f_b / d_far).astype(np.float32)
+    to_u8 = lambda a: np.repeat(np.clip(a, 0, 255).astype(np.uint8)[..., None], 3, 2)  # noqa: E731
+    return to_u8(left), to_u8(right), gt, f_b
+
+
+def test_stereo_guide_puts_the_step_where_the_match_has_it():
+    """Where the image shows no depth edge, the image-guided upsampling blurs the step over the
+    low-res window; SGBM's matches on the source-size pair place it (export's default)."""
+    from ecsv_recon.export.upsample import export_upsample, stereo_inverse_depth
+
+    left, right, gt, f_b = _stereo_step_scene()
+    low = cv2.resize(gt, (64, 32), interpolation=cv2.INTER_AREA)  # the step averaged into 4x4 cells
+    focal, baseline = 200.0, f_b / 200.0
+    stereo = stereo_inverse_depth(left, right, focal, baseline, float(1 / low.min()))
+    matched = stereo > 0
+    assert matched.mean() > 0.7
+    assert np.median(np.abs(stereo[matched] * gt[matched] - 1)) < 0.05  # SGBM's inverse depth, in 1/m
+    image_only = joint_bilateral_upsample(low, left)[0]
+    guided, _ = export_upsample(low, left, right, focal, baseline)
+    near_edge = cv2.dilate(depth_boundaries(gt).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    err = lambda d: float(np.mean(np.abs(d[near_edge] / gt[near_edge] - 1)))  # noqa: E731
+    assert err(guided) < 0.7 * err(image_only), (err(guided), err(image_only))  # measured 0.19 vs 0.35
+    e_guided, e_image = boundary_errors(guided, gt), boundary_errors(image_only, gt)
+    assert e_guided["boundary_completeness_px"] < e_image["boundary_completeness_px"]
+    assert e_guided["boundary_accuracy_px"] < e_image["boundary_accuracy_px"]
+    # no match anywhere: the image-guided result exactly; a guide of another size is refused
+    assert np.array_equal(joint_bilateral_upsample(low, left, stereo=np.zeros_like(gt))[0], image_only)
+    assert np.array_equal(export_upsample(low, left, right, focal, baseline, stereo_guide=False)[0], image_only)
+    with pytest.raises(ValueError, match="stereo guide"):
+        joint_bilateral_upsample(low, left, stereo=np.zeros((10, 10), np.float32))

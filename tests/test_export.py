@@ -256,7 +256,7 @@ def test_a_raw_rig_is_exported_on_the_plates_own_distorted_grid(raw_clip, tmp_pa
     tum = np.loadtxt(out / "export" / "poses_tum.txt")
     assert np.allclose(tum[:, 1:4], raw_T[:, :, 3], atol=1e-9)
     plate = cv2.imread(str(out / "export" / "images" / "000001.png"), cv2.IMREAD_UNCHANGED)[..., ::-1]
-    assert np.array_equal(plate, seq.raw_left(1))
+    assert np.array_equal(plate, seq.frame_and_raw_left(1)[1])
     rec = pycolmap.Reconstruction(str(out / "export" / "colmap"))
     camera = rec.cameras[1]
     assert camera.model.name == "OPENCV"

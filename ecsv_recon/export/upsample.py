@@ -18,6 +18,14 @@ every plane's samples towards like-coloured neighbours and print the texture int
 is linear along a plane in image space). Missing depth (0) takes no part, and a source pixel
 whose nearest low-res pixel has none stays 0 (holes keep their outline).
 
+Stereo guide (:func:`stereo_inverse_depth`, the export's default): SGBM run on the source-size
+pair gives an inverse depth per source pixel where it found a match, with edges at the source
+resolution. There the range weight is mostly (``stereo_weight``, 0.75) how close the low-res
+neighbour's inverse depth is to SGBM's (Gaussian, ``sigma_stereo`` relative, 0.03) and the
+rest the intensity weight, so the step lands where the stereo match puts it; where SGBM found
+none, the intensity weight alone. SGBM only chooses among the neighbours' depths: the values
+stay those of the processing-size depth (docs/depth_ttt.md, session 18).
+
 Pixel centres: low-res pixel ``(u, v)`` sits at source coordinates ``((u + 0.5) / s - 0.5)``
 with ``s`` the low/high scale per axis, the convention of :mod:`ecsv_recon.geometry`.
 """
@@ -37,6 +45,54 @@ RANGE_WEIGHT_FLOOR = 1e-6
 """Added to every intensity weight: a source pixel unlike all its low-res neighbours (a
 one-pixel highlight or wire, averaged away at the low resolution) takes their spatially
 weighted depth instead of none."""
+
+
+STEREO_WEIGHT = 0.75
+"""Share of the range weight that compares depths with the stereo guide, where it has one
+(1 gave sharper synthetic edges but more flicker on the real KITTI clip; docs/depth_ttt.md)."""
+STEREO_SIGMA = 0.03
+"""Relative inverse-depth difference (Gaussian sigma) of the stereo part of the range weight."""
+STEREO_GUIDE_BUDGET = 1.5e9
+"""Most pixels x disparities SGBM matches for the stereo guide (about 5 s on one core; a
+1080p plate with a 720 px range); beyond, SGBM runs on the pair scaled down to fit, and its
+inverse depth is brought back to the source grid by nearest neighbour."""
+
+
+def stereo_inverse_depth(left: np.ndarray, right: np.ndarray, focal_px: float, baseline_m: float,
+                         max_inverse_depth: float) -> np.ndarray:
+    """SGBM inverse depth ``(H, W)`` float32 (1/m, 0 where SGBM found no match) of a rectified
+    source-size pair ``left``, ``right`` ``(H, W[, 3])`` (8 / 16 bit or float in [0, 1]) whose
+    left camera has focal ``focal_px`` and baseline ``baseline_m``. The disparity range covers
+    ``max_inverse_depth`` (1/m, the processing-size depth's nearest) with a 25 % margin."""
+    from ..depth.sgbm import SGBMStereo
+
+    h, w = left.shape[:2]
+    f_b = float(focal_px) * float(baseline_m)
+    needed = max(16.0, 1.25 * float(max_inverse_depth) * f_b)
+    scale = min(1.0, float(np.sqrt(STEREO_GUIDE_BUDGET / (w * h * needed))))  # pixels and range both shrink
+    sw, sh = max(16, round(w * scale)), max(8, round(h * scale))
+    grey = [(_unit_gray(im) * 255.0 + 0.5).astype(np.uint8) for im in (left, right)]
+    if (sw, sh) != (w, h):
+        grey = [cv2.resize(g, (sw, sh), interpolation=cv2.INTER_AREA) for g in grey]
+    sx = sw / w
+    raw = SGBMStereo(max_disparity=int(np.ceil(needed * sx)), block_size=5).raw_disparity_numpy(*grey)
+    inv = np.where(np.isfinite(raw) & (raw > 0.5), raw / (sx * f_b), 0.0).astype(np.float32)
+    if (sw, sh) != (w, h):
+        inv = cv2.resize(inv, (w, h), interpolation=cv2.INTER_NEAREST)
+    return inv
+
+
+def export_upsample(depth: np.ndarray, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_m: float,
+                    confidence: np.ndarray | None = None, stereo_guide: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The depth export's upsampling: processing-size ``depth`` ``(h, w)`` (metres, 0 = none)
+    and its ``confidence`` onto the grid of the rectified source-size pair ``left``, ``right``
+    (left camera focal ``focal_px``, baseline ``baseline_m``), :func:`joint_bilateral_upsample`
+    guided by the left image and, with ``stereo_guide``, by :func:`stereo_inverse_depth`."""
+    stereo = None
+    if stereo_guide and np.any(depth > 0):
+        stereo = stereo_inverse_depth(left, right, focal_px, baseline_m, 1.0 / float(depth[depth > 0].min()))
+    return joint_bilateral_upsample(depth, left, confidence=confidence, stereo=stereo)
 
 
 def _unit_gray(guide: np.ndarray) -> np.ndarray:
@@ -74,7 +130,9 @@ def _row_slopes(inv: np.ndarray, valid: np.ndarray) -> np.ndarray:
 def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: float = 1.5,
                              sigma_range: float = 0.04, radius: int = 4,
                              confidence: np.ndarray | None = None, first_order: bool = True,
-                             threads: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+                             threads: int | None = None, stereo: np.ndarray | None = None,
+                             stereo_weight: float = STEREO_WEIGHT, sigma_stereo: float = STEREO_SIGMA
+                             ) -> tuple[np.ndarray, np.ndarray | None]:
     """Depth ``(h, w)`` (metres, 0 = none) onto the grid of ``guide`` ``(H, W)`` / ``(H, W, 3)`` (uint8,
     uint16, or float in [0, 1]).
 
@@ -90,6 +148,10 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
         first_order: each neighbour predicts along its minmod slope (default); False: the
             plain weighted mean of the neighbours.
         threads: bands of rows computed at once (default: the CPU count, at most 8).
+        stereo: optional ``(H, W)`` inverse depth on the guide's grid (1/m, 0 = none;
+            :func:`stereo_inverse_depth`): where it has a value, ``stereo_weight`` of the range
+            weight is the Gaussian (``sigma_stereo``, relative) of a neighbour's inverse depth
+            against it, the rest the intensity weight.
     Returns:
         ``(depth (H, W) float32, confidence (H, W) float32 or None)``.
     """
@@ -110,14 +172,18 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
                   cv2.dilate(inv, kernel, borderType=cv2.BORDER_REPLICATE))
     if confidence is not None:
         planes.append(np.asarray(confidence, np.float32))
+    if stereo is not None and stereo.shape != (H, W):
+        raise ValueError(f"stereo guide {stereo.shape[1]}x{stereo.shape[0]} is not the guide's {W}x{H}")
+    stereo_rows = None if stereo is None else (np.asarray(stereo, np.float32), float(stereo_weight), float(sigma_stereo))
     ys, xs = _positions(H, h), _positions(W, w)
     out = np.zeros((H, W), np.float32)
     conf = np.zeros((H, W), np.float32) if confidence is not None else None
 
     def band(r0: int, r1: int) -> None:
         """Rows ``[r0, r1)`` of ``out`` (and ``conf``)."""
+        st = None if stereo_rows is None else (stereo_rows[0][r0:r1], *stereo_rows[1:])
         o, c = _upsample_rows(planes, gh[r0:r1], ys[r0:r1], xs, sigma_space, sigma_range, radius, first_order,
-                              confidence is not None, bounds)
+                              confidence is not None, bounds, st)
         out[r0:r1] = o
         if conf is not None:
             conf[r0:r1] = c
@@ -136,17 +202,23 @@ def joint_bilateral_upsample(depth: np.ndarray, guide: np.ndarray, sigma_space: 
 
 def _upsample_rows(planes: list[np.ndarray], gh: np.ndarray, ys: np.ndarray, xs: np.ndarray, sigma_space: float,
                    sigma_range: float, radius: int, first_order: bool, with_confidence: bool,
-                   bounds: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+                   bounds: tuple[np.ndarray, np.ndarray] | None = None,
+                   stereo: tuple[np.ndarray, float, float] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """:func:`joint_bilateral_upsample` of the high-res rows at low-res positions ``ys`` (guide
     rows ``gh``); ``planes``: low-res guide, validity, inverse depth, [slopes x, y], [confidence];
     ``bounds``: low-res ``(min, max)`` of the valid inverse depth around each pixel, which the
-    result is clipped to (at the nearest low-res pixel)."""
+    result is clipped to (at the nearest low-res pixel); ``stereo``: the stereo guide's rows,
+    its weight and relative sigma."""
     h, w = planes[0].shape
     y0, x0 = np.floor(ys).astype(np.int64), np.floor(xs).astype(np.int64)
     shape = gh.shape
     num, den = np.zeros(shape, np.float32), np.zeros(shape, np.float32)
     cnum = np.zeros(shape, np.float32) if with_confidence else None
     inv_range = np.float32(-0.5 / sigma_range**2)
+    if stereo is not None:
+        s_inv, s_weight, s_sigma = stereo
+        s_share = (s_weight * (s_inv > 0)).astype(np.float32)  # of the range weight, per pixel
+        s_scale = (1.0 / (s_sigma * np.maximum(s_inv, 1e-12))).astype(np.float32)
     for dy in range(-radius + 1, radius + 1):
         qy = np.clip(y0 + dy, 0, h - 1)
         off_y = (ys - qy).astype(np.float32)
@@ -161,6 +233,15 @@ def _upsample_rows(planes: list[np.ndarray], gh: np.ndarray, ys: np.ndarray, xs:
             wgt *= inv_range
             cv2.exp(wgt, wgt)  # SIMD, ~2.5x numpy's exp
             wgt += RANGE_WEIGHT_FLOOR
+            if stereo is not None:  # (1 - a) * intensity weight + a * stereo weight
+                dep = (nb[2] - s_inv) * s_scale
+                dep *= dep
+                dep *= np.float32(-0.5)
+                cv2.exp(dep, dep)
+                dep += RANGE_WEIGHT_FLOOR
+                dep -= wgt
+                dep *= s_share
+                wgt += dep
             wgt *= nb[1]
             wgt *= wy[:, None] * wx[None, :]
             value = nb[2]

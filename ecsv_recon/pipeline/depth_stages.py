@@ -263,12 +263,13 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
 
     On the source grid (``export.depth_resolution: source``, default) the depth and its
     confidence are upsampled with the rectified source left image as guide
-    (:func:`ecsv_recon.export.upsample.joint_bilateral_upsample`); for a rig rectified on the
+    (:func:`ecsv_recon.export.upsample.export_upsample`), and SGBM's matches on the
+    source-size pair where it has them (``export.stereo_guide``); for a rig rectified on the
     fly they are then warped onto the raw plate (:meth:`Rectification.to_raw_grid`), whose
     frames the images are, and its lens ST maps are written beside (:mod:`ecsv_recon.export.stmap`).
     """
     from ..export.depth import PNG_MAX_DEPTH_M, PreviewVideoWriter, export_depth_frame, inverse_depth_range
-    from ..export.upsample import joint_bilateral_upsample
+    from ..export.upsample import export_upsample
     from ..ttt.data import FrameReader
     from ..ttt.flow import precompute_flows
     from ..ttt.plan import ttt_flow_cache
@@ -313,16 +314,14 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
             shown = [load_depth(run, "initial", i, cfg.depth.min_depth), depth] if kind == "ttt" else [depth]
             video.write(shown, frame.left)
             image = frame.left
-            if grid.raw is not None:  # the plate read once: it guides (rectified) and is exported
-                plate = grid.guide.raw_left(i)
-                if depth.shape != plate.shape[:2]:
-                    depth, conf = joint_bilateral_upsample(depth, grid.raw.rectify_left(plate), confidence=conf)
-                depth, conf = grid.raw.to_raw_grid(depth, conf)  # the rectified source grid -> the plate's own
-                image = plate
-            elif grid.guide is not None:
-                image = grid.guide.frame(i).left
-                if depth.shape != image.shape[:2]:
-                    depth, conf = joint_bilateral_upsample(depth, image, confidence=conf)
+            if grid.guide is not None:  # the source frame read once: it guides and is exported
+                source, plate = grid.guide.frame_and_raw_left(i)
+                image = plate if grid.raw is not None else source.left
+                if depth.shape != source.left.shape[:2]:
+                    depth, conf = export_upsample(depth, source.left, source.right, grid.guide.rig.focal,
+                                                  grid.guide.rig.baseline, conf, cfg.export.stereo_guide)
+                if grid.raw is not None:
+                    depth, conf = grid.raw.to_raw_grid(depth, conf)  # the rectified source grid -> the plate's own
             if cfg.export.min_confidence > 0:
                 depth = np.where(conf >= cfg.export.min_confidence, depth, 0).astype(np.float32)
             clipped += int(np.count_nonzero(depth > PNG_MAX_DEPTH_M))
