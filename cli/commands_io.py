@@ -49,7 +49,7 @@ def info(
     if "raw_left" in s:
         r = s["raw_left"]
         typer.echo(f"raw left   fx={r['fx']:.4f} fy={r['fy']:.4f} cx={r['cx']:.4f} cy={r['cy']:.4f} dist="
-                   + ",".join(f"{d:g}" for d in r["dist"]) + " (the camera of the exports)")
+                   + (",".join(f"{d:g}" for d in r["dist"]) or "none") + " (the camera of the exports)")
     if "raw_plate_outside_rectified" in s:
         typer.echo(f"raw plate  {100 * s['raw_plate_outside_rectified']:.1f} % of it (the corners) lies outside the "
                    "rectified frames: its depth there is the nearest rectified pixel's, with confidence 0")

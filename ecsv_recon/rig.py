@@ -16,6 +16,9 @@ from .errors import InputError
 from .geometry import invert_pose, is_rigid
 
 RIG_FORMAT = "ecsv-recon-rig/1"
+MAX_SKEW = 1e-4
+"""Largest skew ``K[0, 1]`` accepted, as a share of fx (a rounding residue of a calibration
+tool; the exports' camera models have no skew)."""
 
 
 RIG_KEYS = ("format", "image_size", "rectified", "left", "right", "T_right_left", "baseline_m")
@@ -129,12 +132,18 @@ class StereoRig:
                     f"{name} focal length must be positive (fx={K[0, 0]:g}, fy={K[1, 1]:g})",
                     source,
                 )
+            if abs(K[0, 1]) > MAX_SKEW * K[0, 0] or K[1, 0] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)):
+                raise InputError(f"{name}.K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), not "
+                                 f"{np.array2string(K, separator=', ')}".replace("\n", ""), source)
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"image size {self.width}x{self.height} is not positive", source)
         for name, dist in (("left", self.dist_left), ("right", self.dist_right)):
-            if dist.size not in DIST_SIZES or not np.all(np.isfinite(dist)):
-                raise InputError(f"{name}.dist must be 4, 5, 8, 12 or 14 finite numbers (OpenCV's k1, k2, p1, p2"
-                                 f"[, k3[, k4, k5, k6[, s1, s2, s3, s4[, tx, ty]]]]), not {dist.size}", source)
+            if dist.ndim != 1 or dist.size not in DIST_SIZES:
+                given = f"{dist.size}" + ("" if dist.ndim == 1 else f" in shape {list(dist.shape)}")
+                raise InputError(f"{name}.dist must be a flat list of 4, 5, 8, 12 or 14 numbers (OpenCV's k1, k2, "
+                                 f"p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, tx, ty]]]]), not {given}", source)
+            if not np.all(np.isfinite(dist)):
+                raise InputError(f"{name}.dist holds a value that is not a finite number: {dist.tolist()}", source)
         if self.rectified:
             for name, dist in (("left", self.dist_left), ("right", self.dist_right)):
                 if np.any(dist != 0):
@@ -223,11 +232,24 @@ class StereoRig:
         for side in ("left", "right"):
             if isinstance(data[side], dict) and "K" not in data[side]:
                 raise InputError(f"missing key '{side}.K' (the camera matrix)", source)
+        fmt = data.get("format", RIG_FORMAT)
+        if fmt != RIG_FORMAT:
+            raise InputError(f"format {fmt!r} is not {RIG_FORMAT!r}, the rig format this ecsv-recon reads", source)
         rectified = data.get("rectified", True)
         if not isinstance(rectified, bool):
             raise InputError(f"'rectified' must be true or false, not {rectified!r}", source)
+        size = data["image_size"]
+        if not (isinstance(size, (list, tuple)) and len(size) == 2
+                and all(isinstance(x, int) and not isinstance(x, bool) for x in size)):
+            raise InputError(f"image_size must be [width, height] in whole pixels, not {size!r}", source)
+        for side in ("left", "right"):
+            dist = data[side].get("dist") if isinstance(data[side], dict) else None
+            if dist is not None and not (isinstance(dist, (list, tuple))
+                                         and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in dist)):
+                raise InputError(f"{side}.dist must be a flat list of numbers (OpenCV's k1, k2, p1, p2[, k3...]), "
+                                 f"not {dist!r}", source)
         try:
-            w, h = (int(x) for x in data["image_size"])
+            w, h = size
             rig = StereoRig(
                 np.asarray(data["left"]["K"], dtype=np.float64),
                 np.asarray(data["right"]["K"], dtype=np.float64),

@@ -159,6 +159,7 @@ class StereoSequence:
             "cy": float(K[1, 2]),
             "baseline_m": round(self.rig.baseline, 6),
             "rectified": self.rig.rectified,
+            "rectified_on_the_fly": self.rectification is not None,
             "duration_s": float(self.timestamps[-1] - self.timestamps[0]) if len(self) else 0.0,
             "gt_poses": self.gt_poses is not None,
             "gt_depth": self.gt_depth_paths is not None,

@@ -249,7 +249,19 @@ def test_malformed_rig_yaml(tiny_seq, tmp_path, capsys):
      "the right camera is not beside the left one (it sits at x, y, z = 0.000, 0.120, 0.000 m)"),
     # three distortion numbers (k1, k2, k3): OpenCV failed deep inside the rectification
     (lambda d: d.update(rectified=False) or d["left"].update(dist=[-0.1, 0.01, 0.0]),
-     "left.dist must be 4, 5, 8, 12 or 14 finite numbers"),
+     "left.dist must be a flat list of 4, 5, 8, 12 or 14 numbers"),
+    # audit of session 18: a nested dist reached the exports ("dist": [[...]] in camera.json, no COLMAP)
+    (lambda d: d.update(rectified=False) or d["left"].update(dist=[[-0.12, 0.03, 0.0004, -0.0003, 0.0]]),
+     "left.dist must be a flat list of numbers"),
+    (lambda d: d.update(rectified=False) or d["left"].update(dist=[float("nan"), 0.03, 0.0, 0.0, 0.0]),
+     "left.dist holds a value that is not a finite number"),
+    # a skew or a scaled last row of K: the rectification ignored them, camera.json copied them
+    (lambda d: d["left"]["K"][0].__setitem__(1, 40.0), "left.K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)"),
+    (lambda d: d["right"]["K"].__setitem__(2, [0.0, 0.0, 2.0]), "right.K must be [[fx, 0, cx]"),
+    # image_size: a fraction was truncated, a string failed with Python's unpacking message
+    (lambda d: d.update(image_size=[160.5, 120]), "image_size must be [width, height] in whole pixels"),
+    (lambda d: d.update(image_size="160x120"), "image_size must be [width, height] in whole pixels, not '160x120'"),
+    (lambda d: d.update(format="ecsv-recon-rig/99"), "format 'ecsv-recon-rig/99' is not 'ecsv-recon-rig/1'"),
     # a raw rig whose right principal point is off by a focal length: the rectified frames were
     # a sliver of the plate, processed without a word
     (lambda d: d.update(rectified=False) or d["right"]["K"][0].__setitem__(2, d["right"]["K"][0][2] + d["right"]["K"][0][0]),

@@ -121,6 +121,6 @@ def test_a_distortion_vector_of_a_length_opencv_does_not_know_is_refused():
     a common slip) would otherwise fail deep inside the rectification with an OpenCV assertion."""
     rig = StereoRig.rectified_pair(500.0, 500.0, 100.0, 80.0, 0.3, 200, 160)
     raw = replace(rig, dist_left=np.array([-0.1, 0.01, 0.0]), rectified=False)
-    with pytest.raises(InputError, match=r"left.dist must be 4, 5, 8, 12 or 14 finite numbers .*not 3"):
+    with pytest.raises(InputError, match=r"left.dist must be a flat list of 4, 5, 8, 12 or 14 numbers .*not 3"):
         raw.validate("rig.yaml")
     replace(rig, dist_left=np.array([-0.1, 0.01, 0.0, 0.0]), rectified=False).validate("rig.yaml")

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ecsv_recon import RUN_FORMAT_VERSION
 from ecsv_recon.config import load_config
-from ecsv_recon.errors import OutputError
+from ecsv_recon.errors import InputError, OutputError
 from ecsv_recon.pipeline import RunDir, run_pipeline
 from ecsv_recon.pipeline.runner import downstream
 
@@ -128,6 +129,20 @@ def test_run_folder_of_another_clip_is_refused(tiny_seq, tmp_path):
     shutil.copytree(tiny_seq, other)
     with pytest.raises(OutputError, match=r"holds a run of another clip \(.*tiny"):
         run_pipeline(other, tmp_path / "r", load_config(None, FAST), force=["all"])
+
+
+def test_a_folder_whose_clip_was_refused_takes_another_clip(tiny_seq, tmp_path):
+    """Swapped views are refused at ingest; the folder, where nothing was computed, then takes
+    the right clip (it was refused as "a run of another clip")."""
+    swapped = tmp_path / "swapped"
+    shutil.copytree(tiny_seq, swapped)
+    (swapped / "left").rename(swapped / "l")
+    (swapped / "right").rename(swapped / "left")
+    (swapped / "l").rename(swapped / "right")
+    with pytest.raises(InputError, match="left and right views look swapped"):
+        run_pipeline(swapped, tmp_path / "r", load_config(None, FAST), until="ingest")
+    run_pipeline(tiny_seq, tmp_path / "r", load_config(None, FAST), until="ingest")
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["source"] == str(Path(tiny_seq).resolve())
 
 
 def test_a_shorter_selection_removes_the_earlier_runs_extra_frames(tiny_seq, tmp_path):

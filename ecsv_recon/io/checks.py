@@ -18,12 +18,14 @@ class PairCheck:
     """Statistics of ORB matches between the left and right image of one frame.
 
     ``median_dy``: median |y_left - y_right| in pixels (0 for a rectified pair);
-    ``share_negative``: share of matches with x_left < x_right (near 0 for a correct pair).
+    ``share_negative``: share of matches with x_left < x_right (near 0 for a correct pair);
+    ``median_dx``: median x_left - x_right of the row-consistent matches (a disparity, > 0).
     """
 
     matches: int
     median_dy: float
     share_negative: float
+    median_dx: float = float("nan")
 
 
 def check_pair(left: np.ndarray, right: np.ndarray, max_features: int = 2000) -> PairCheck:
@@ -47,15 +49,22 @@ def check_pair(left: np.ndarray, right: np.ndarray, max_features: int = 2000) ->
     rowish = dy < max(2.0, float(np.median(dy)) * 2)
     dx = pl[rowish, 0] - pr[rowish, 0]
     share_neg = float(np.mean(dx < -0.5)) if dx.size else float("nan")
-    return PairCheck(len(good), float(np.median(dy)), share_neg)
+    return PairCheck(len(good), float(np.median(dy)), share_neg, float(np.median(dx)) if dx.size else float("nan"))
 
 
-def validate_stereo_order(seq: StereoSequence, frames: int = 3, max_dy: float = 1.5) -> list[str]:
-    """Check a few frames of a rectified sequence; return warnings, raise on a clear fault.
+SWAPPED_MIN_SHIFT_PX = 1.0
+"""Views count as swapped when most matches have a negative disparity and their median is
+below minus this: a scene of distant features, whose disparities are noise around 0, is not."""
+
+
+def validate_stereo_order(seq: StereoSequence, frames: int = 3, max_dy: float = 1.5,
+                          vertical_fatal: bool = True) -> list[str]:
+    """Check a few frames of a rectified sequence (rectified on the fly or as given); return
+    warnings, raise on a clear fault.
 
     Raises:
-        InputError: the views look swapped, or the "rectified" pair has a vertical
-            epipolar error above ``max_dy`` pixels.
+        InputError: the views look swapped, or (``vertical_fatal``; else a warning) the
+            rectified pair has a vertical epipolar error above ``max_dy`` pixels.
     """
     warnings: list[str] = []
     if not seq.rig.rectified:
@@ -73,19 +82,24 @@ def validate_stereo_order(seq: StereoSequence, frames: int = 3, max_dy: float = 
         return warnings
     dy = float(np.median([c.median_dy for c in checks]))
     neg = float(np.median([c.share_negative for c in checks]))
+    shift = float(np.median([c.median_dx for c in checks]))
     where = seq.source.describe(picks[0])
-    if dy > max_dy:
-        raise InputError(
-            f"the pair is declared rectified but matched features differ by {dy:.1f} px vertically "
-            "(unrectified input? give the real calibration with rectified: false)",
-            where,
-        )
-    if neg > 0.5:
+    if neg > 0.5 and shift < -SWAPPED_MIN_SHIFT_PX:
         raise InputError(
             f"{neg:.0%} of matched features lie further right in the left image than in the right: "
             "left and right views look swapped",
             where,
         )
+    if dy > max_dy:
+        if getattr(seq, "rectification", None) is not None:
+            message = (f"rectified with the calibration (rectified: false), matched features still differ by "
+                       f"{dy:.1f} px vertically: the calibration does not describe these views")
+        else:
+            message = (f"the pair is declared rectified but matched features differ by {dy:.1f} px vertically "
+                       "(unrectified input? give the real calibration with rectified: false)")
+        if vertical_fatal:
+            raise InputError(message, where)
+        warnings.append(message)
     return warnings
 
 

@@ -283,7 +283,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     grid = _export_grid(run, cfg, seq)
     notes = list(grid.notes)
     if grid.raw is not None:
-        outside = float(grid.raw.raw_pixels_in_rectified[3].mean())
+        outside = 1.0 - grid.raw.plate_kept_share()  # as `info` gives it
         if outside > 0.001:
             notes.append(f"{100 * outside:.1f} % of the plate (its corners) lies outside the rectified frames the depth "
                          "was computed on: there it is the nearest rectified pixel's, with confidence 0")

@@ -84,6 +84,7 @@ class RunDir:
         it must hold ``run.json``; nothing is created and the folder need not be writable."""
         self.root = Path(root)
         meta_path = self.root / "run.json"
+        adopted = False
         if self.root.exists() and not self.root.is_dir():
             raise OutputError("output path exists and is not a folder", self.root)
         if read_only and not meta_path.is_file():
@@ -103,8 +104,12 @@ class RunDir:
                 )
             self.meta = meta
             if source is not None and meta.get("source") not in (None, source):
-                raise OutputError(f"run folder holds a run of another clip ({meta['source']}); choose a new -o "
-                                  "folder or delete this one", self.root)
+                if any((self.root / "stages").glob("*.json*")):
+                    raise OutputError(f"run folder holds a run of another clip ({meta['source']}); choose a new -o "
+                                      "folder or delete this one", self.root)
+                # nothing was computed for that clip (its input was refused): the folder is this clip's
+                self.meta = dict(meta, source=source, created_at=time.time())
+                adopted = True
         else:
             if self.root.is_dir() and any(self.root.iterdir()):
                 raise OutputError(
@@ -122,7 +127,7 @@ class RunDir:
             return
         if not os.access(self.root, os.W_OK):
             raise OutputError("run folder is not writable", self.root)
-        if not meta_path.is_file():
+        if adopted or not meta_path.is_file():
             atomic_write_text(meta_path, json.dumps(self.meta, indent=2))
         (self.root / "stages").mkdir(exist_ok=True)
 

@@ -75,14 +75,14 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
     ``size_note``: how the size was chosen (:mod:`ecsv_recon.pipeline.sizing`), kept in the summary."""
     import cv2
 
-    from ..io.checks import check_channels
+    from ..io.checks import check_channels, validate_stereo_order
     from ..io.generic import write_generic_sequence
     from ..io.readers import open_sequence
 
     progress = progress or NullProgress()
     source = Path(source)
     seq = open_sequence(source, cfg.layout)
-    for doubt in seq.rig.calibration_warnings():
+    for doubt in seq.rig.calibration_warnings() + validate_stereo_order(seq, vertical_fatal=False):
         progress.warn(doubt)
     idx = frame_indices(len(seq), cfg, source)
     sw, sh = seq.rig.width, seq.rig.height
