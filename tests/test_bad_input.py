@@ -515,3 +515,17 @@ def test_unreadable_input_is_one_line_not_a_traceback(tiny_seq, tmp_path, monkey
 
     monkeypatch.setattr(Path, "iterdir", iterdir)
     _expect_error(["info", str(tiny_seq)], f"{left}: Permission denied: check the owner and mode", capsys)
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (lambda p: p.write_bytes(b"not numpy"), "not a readable .npy depth map"),
+    (lambda p: np.save(p, np.ones((60, 80), np.float32)), "depth map is float32 (60, 80)"),
+])
+def test_info_reads_every_gt_depth_map(tiny_seq, tmp_path, capsys, damage, needle):
+    """info said "GT depth yes" over a corrupt or wrongly sized GT file (audit of session 18);
+    the run then failed at ingest, after writing input frames."""
+    root = tmp_path / "g"
+    shutil.copytree(tiny_seq, root)
+    damage(root / "depth" / "000002.npy")
+    line = _expect_error(["info", str(root)], needle, capsys)
+    assert "000002.npy" in line

@@ -104,16 +104,20 @@ def validate_stereo_order(seq: StereoSequence, frames: int = 3, max_dy: float = 
 
 
 def check_frames(seq: StereoSequence) -> int:
-    """Decode every stereo pair of ``seq`` (sizes checked against the rig); return the count.
+    """Decode every stereo pair of ``seq`` (sizes checked against the rig) and every GT depth
+    map it has; return the count of pairs.
 
     Raises:
         InputError: the first frame that is missing, truncated, not an image, of another
             size than the sequence's, or grey where the first frame is colour (or the
-            other way round), named in the message.
+            other way round), or the first GT depth map that is unreadable or of another
+            size, named in the message.
     """
     channels = None
     for i in range(len(seq)):
         channels = check_channels(seq, seq.frame(i), channels)
+        if seq.gt_depth_paths is not None:
+            seq.gt_depth(i, rectified=False)  # as stored: its reader checks the file and size
     return len(seq)
 
 
