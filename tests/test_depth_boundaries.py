@@ -171,3 +171,19 @@ def test_stereo_guide_puts_the_step_where_the_match_has_it():
     assert np.array_equal(export_upsample(low, left, right, focal, baseline, stereo_guide=False)[0], image_only)
     with pytest.raises(ValueError, match="stereo guide"):
         joint_bilateral_upsample(low, left, stereo=np.zeros((10, 10), np.float32))
+
+
+def test_stereo_guide_of_a_plate_beyond_the_budget_is_matched_scaled_down(monkeypatch):
+    """A plate whose pixels x disparities exceed the budget (4K with near objects) is matched
+    at a smaller size; the inverse depth comes back on the source grid, in the same units."""
+    from ecsv_recon.export import upsample
+    from ecsv_recon.export.upsample import stereo_inverse_depth
+
+    left, right, gt, f_b = _stereo_step_scene()
+    full = stereo_inverse_depth(left, right, 200.0, f_b / 200.0, float(1 / gt.min()))
+    monkeypatch.setattr(upsample, "STEREO_GUIDE_BUDGET", 256 * 128 * 30 / 4)  # half the size per axis
+    half = stereo_inverse_depth(left, right, 200.0, f_b / 200.0, float(1 / gt.min()))
+    assert half.shape == gt.shape
+    both = (half > 0) & (full > 0) & (cv2.dilate(depth_boundaries(gt).astype(np.uint8), np.ones((9, 9), np.uint8)) == 0)
+    assert both.mean() > 0.5
+    assert np.median(np.abs(half[both] * gt[both] - 1)) < 0.05  # 1/m of the source camera, not of the scaled one
