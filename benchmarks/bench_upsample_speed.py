@@ -1,8 +1,11 @@
 """Speed of the export's depth upsampling (processing size -> source grid), as ratios against
 the zero-order joint bilateral upsampling (the export until session 13) and bilinear, timed in
 the same process on a synthetic frame (random texture; the cost does not depend on content).
-Also the warp of a raw rig's export onto its distorted plate (``Rectification.to_raw_grid``,
-per frame, its maps computed once per run and timed apart).
+Also the stereo guide (SGBM on the source-size pair, ``stereo_inverse_depth``; the right
+image is the left shifted by 8 px, the range the one a 0.12 m rig at depths from 2 m needs),
+the export's whole upsampling with it (``export_upsample``), and the warp of a raw rig's
+export onto its distorted plate (``Rectification.to_raw_grid``, per frame, its maps computed
+once per run and timed apart).
 
     .venv/bin/python benchmarks/bench_upsample_speed.py [--repeats 3]
 """
@@ -15,7 +18,7 @@ import time
 
 import numpy as np
 
-from ecsv_recon.export.upsample import bilinear_upsample, joint_bilateral_upsample
+from ecsv_recon.export.upsample import bilinear_upsample, export_upsample, joint_bilateral_upsample, stereo_inverse_depth
 from ecsv_recon.io.rectify import Rectification
 from ecsv_recon.synth import get_preset, raw_rig
 
@@ -45,12 +48,15 @@ def main() -> None:
         depth = (2.0 + rng.random((h, w))).astype(np.float32)
         conf = rng.random((h, w)).astype(np.float32)
         guide = (rng.random((H, W, 3)) * 255).astype(np.uint8)
+        right, focal = np.roll(guide, -8, axis=1), 0.8 * W
         runs = {
             "zero order (sigma 1, 4x4)": lambda: joint_bilateral_upsample(depth, guide, sigma_space=1.0, radius=2,
                                                                           confidence=conf, first_order=False, threads=1),
             "first order, 1 thread": lambda: joint_bilateral_upsample(depth, guide, confidence=conf, threads=1),
             f"first order, {n_cpu} threads (default)": lambda: joint_bilateral_upsample(depth, guide, confidence=conf),
             "bilinear": lambda: bilinear_upsample(depth, (W, H)),
+            "stereo guide (SGBM, source pair)": lambda: stereo_inverse_depth(guide, right, focal, 0.12, 0.5),
+            "export (first order + stereo guide)": lambda: export_upsample(depth, guide, right, focal, 0.12, conf),
         }
         rig = raw_rig(get_preset("room", width=W, height=H))
         R1 = np.eye(3)
