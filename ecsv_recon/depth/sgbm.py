@@ -146,27 +146,13 @@ def background_fill(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Fill invalid pixels of ``(H, W)`` disparity row-wise with the smaller of the nearest
     valid values on the left and right (the background); rows with no valid pixel get the
     median of all valid pixels (1.0 if there is none). Returns float32 ``(H, W)``."""
-    h, w = disp.shape
     out = disp.astype(np.float32).copy()
     if not valid.any():
         out[:] = 1.0
         return out
-    median = float(np.median(disp[valid]))
-    idx = np.arange(w)
-    for y in range(h):
-        v = valid[y]
-        if v.all():
-            continue
-        if not v.any():
-            out[y] = median
-            continue
-        row = disp[y]
-        left_idx = np.maximum.accumulate(np.where(v, idx, -1))
-        right_idx = np.minimum.accumulate(np.where(v, idx, w)[::-1])[::-1]
-        lv = np.where(left_idx >= 0, row[np.clip(left_idx, 0, w - 1)], np.inf)
-        rv = np.where(right_idx < w, row[np.clip(right_idx, 0, w - 1)], np.inf)
-        out[y] = np.where(v, row, np.minimum(lv, rv))
-    return out
+    nearest = np.fmin(_nearest_valid_along(disp, valid, 0, 1), _nearest_valid_along(disp, valid, 0, -1))
+    nearest[np.isnan(nearest)] = float(np.median(disp[valid]))  # rows without a valid pixel
+    return np.where(valid, out, nearest).astype(np.float32)
 
 
 def _nearest_valid_along(disp: np.ndarray, valid: np.ndarray, dy: int, dx: int) -> np.ndarray:
