@@ -91,7 +91,7 @@ def validate_stereo_order(seq: StereoSequence, frames: int = 3, max_dy: float = 
             where,
         )
     if dy > max_dy:
-        if getattr(seq, "rectification", None) is not None:
+        if seq.rectification is not None:
             message = (f"rectified with the calibration (rectified: false), matched features still differ by "
                        f"{dy:.1f} px vertically: the calibration does not describe these views")
         else:

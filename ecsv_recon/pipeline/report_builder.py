@@ -436,7 +436,7 @@ def _summary_rows(r: _Report) -> list[tuple[str, str]]:
         ("fusion", f"voxel {voxel:.3f} m, truncation {fsum['params']['truncation']:.3f} m, "
                    f"depth {fsum['params']['depth_min']:.2f}-{r.depth_max:.1f} m, {fsum['integrate_fps']:.0f} frames/s"),
     ]
-    grid = _export_grid_summary(r.run) if r.cfg.export.depth else None
+    grid = r.metrics["run"]["export_grid"]  # build_report reads it before the summary rows
     if grid:
         summary.insert(4, ("exported depth", f"{grid['size'][0]}x{grid['size'][1]}, "
                                              + ("the raw plate (its lens distortion, export/depth/camera.json)"
