@@ -184,6 +184,8 @@ def test_stereo_guide_of_a_plate_beyond_the_budget_is_matched_scaled_down(monkey
     monkeypatch.setattr(upsample, "STEREO_GUIDE_BUDGET", 256 * 128 * 30 / 4)  # half the size per axis
     half = stereo_inverse_depth(left, right, 200.0, f_b / 200.0, float(1 / gt.min()))
     assert half.shape == gt.shape
+    assert np.array_equal(half[0::2, 0::2], half[1::2, 1::2])  # matched at 128x64, each value on 2x2 pixels
+    assert not np.array_equal(full[0::2, 0::2], full[1::2, 1::2])
     both = (half > 0) & (full > 0) & (cv2.dilate(depth_boundaries(gt).astype(np.uint8), np.ones((9, 9), np.uint8)) == 0)
     assert both.mean() > 0.5
     assert np.median(np.abs(half[both] * gt[both] - 1)) < 0.05  # 1/m of the source camera, not of the scaled one
