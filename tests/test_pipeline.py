@@ -85,6 +85,16 @@ def test_changed_key_reruns_only_dependants(first_run):
     assert st["poses"] == "cached" and st["depth"] == st["consistency"] == st["fusion"] == "ran"
 
 
+@pytest.mark.parametrize("setting", ["export.stereo_guide=false", "export.min_confidence=0.5"])
+def test_every_setting_the_depth_export_reads_reruns_it(first_run, setting):
+    """export.stereo_guide and export.min_confidence were missing from the depth export's key:
+    a run given another value reused the files written with the old one."""
+    seq, run, _, _ = first_run
+    run_pipeline(seq, run, load_config(None, FAST))
+    st = _status(run_pipeline(seq, run, load_config(None, FAST + [setting])))
+    assert st["depth"] == "cached" and st["depth_export"] == "ran"
+
+
 def test_missing_output_or_record_reruns_that_stage(first_run):
     seq, run, cfg, _ = first_run
     run_pipeline(seq, run, cfg)

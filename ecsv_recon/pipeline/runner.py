@@ -94,6 +94,9 @@ def _deps(cfg: Config) -> dict[str, list[str]]:
 
 
 #: Config sections whose values (all of them, defaults included) enter each stage's key.
+DEPTH_EXPORT_KEYS = ("depth", "depth_npy", "depth_resolution", "images", "min_confidence", "stereo_guide")
+"""The ``export`` settings the depth export reads (the rest are the export stage's)."""
+
 _STAGE_SECTIONS = {
     "ingest": ["ingest"], "poses": ["poses"], "flow": ["flow"], "depth": ["depth"], "ttt": ["ttt", "depth"],
     "depth_export": ["depth"], "consistency": ["consistency", "depth"], "fusion": ["fusion", "depth"],
@@ -109,7 +112,7 @@ def _stage_config(cfg: Config, name: str, grid_device: str, torch_device: str) -
     if name in ("flow", "depth_export"):  # only the settings of the flow it reads
         out["ttt"] = without_later_settings_off({k: d["ttt"][k] for k in ("enabled", *FLOW_KEYS)})
     if name == "depth_export":
-        out["export"] = {k: d["export"][k] for k in ("depth", "depth_npy", "depth_resolution", "images")}
+        out["export"] = {k: d["export"][k] for k in DEPTH_EXPORT_KEYS}
     if name == "consistency":
         out["fusion"] = {k: d["fusion"][k] for k in ("depth_max", "max_rel_error", "scene_share")}
     if name == "fusion":
