@@ -361,3 +361,25 @@ def test_a_raw_rigs_exported_poses_read_back_as_a_pose_file_round_trip(raw_clip,
         assert np.allclose(read_trajectory(tmp_path / run / "export" / "poses_tum.txt").T_wc[:, :3], raw_T, atol=1e-6)
     _, T = read_transforms_json(tmp_path / "b" / "transforms.json")
     assert np.allclose(T, open_sequence(raw_clip).gt_poses, atol=1e-6)
+
+
+def test_camera_json_relates_a_rectified_grid_to_the_plate_cameras_pose_files(raw_clip, tmp_path):
+    """With depth on the rectified grid of a raw rig, export/poses_*.txt still describe the
+    plate's (raw) camera; camera.json's T_plate_camera turns them into the grid's camera
+    (audit of session 19: it said only T_rectified_camera = I, and points combined naively
+    were 2 cm off on this rig)."""
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.traj.io import read_trajectory
+
+    cfg = ["poses.backend=gt", "ttt.enabled=false", "export.report=false", "export.colmap=false"]
+    for grid in ("rectified", "source"):
+        out = tmp_path / grid
+        run_pipeline(raw_clip, out, load_config(None, [*cfg, f"export.depth_resolution={grid}"]))
+        cam = json.loads((out / "export" / "depth" / "camera.json").read_text())
+        T_plate = read_trajectory(out / "export" / "poses_tum.txt").T_wc
+        T_grid = T_plate @ np.asarray(cam["T_plate_camera"])
+        if grid == "rectified":
+            assert cam["grid"] == "rectified" and not np.allclose(cam["T_plate_camera"], np.eye(4))
+            assert np.allclose(T_grid, open_sequence(raw_clip).gt_poses, atol=1e-6)  # the rectified camera's
+        else:
+            assert cam["grid"] == "raw" and np.allclose(cam["T_plate_camera"], np.eye(4))

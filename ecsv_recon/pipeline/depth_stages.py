@@ -43,6 +43,7 @@ from .artifacts import (
     load_depth,
     load_input,
     load_poses,
+    plate_rectification,
     plate_sequence,
     save_npy,
     source_sequence,
@@ -228,11 +229,16 @@ def _export_grid(run: RunDir, cfg: Config, seq) -> ExportGrid:
     return ExportGrid(guide.rig, guide)
 
 
-def _write_camera(path: Path, grid: ExportGrid, kind: str) -> Path:
-    """``export/depth/camera.json``: the camera of the exported grid (left camera)."""
+def _write_camera(path: Path, grid: ExportGrid, kind: str, plate: Rectification | None) -> Path:
+    """``export/depth/camera.json``: the camera of the exported grid (left camera). ``plate``:
+    the rectification of a rig rectified on the fly, whose plate camera the pose files describe."""
     rig = grid.rig
+    # this grid's camera seen from the plate's, the camera of export/poses_*.txt
+    T_plate_camera = np.eye(4) if plate is None or grid.raw is not None else np.linalg.inv(plate.T_rect_raw)
     data = {"width": rig.width, "height": rig.height, "K": np.asarray(rig.K_left).tolist(), "dist": [],
             "T_rectified_camera": np.eye(4).tolist(), "baseline_m": rig.baseline,
+            "T_plate_camera": T_plate_camera.tolist(),
+            "poses": "T_wc of this camera = T_wc of export/poses_*.txt (the plate's left camera) @ T_plate_camera",
             "depth": "z in the left camera, metres; 0 = no depth", "disparity": "pixels of this grid, f*B/z",
             "pixel_centres": "pixel (u, v) has its centre at image coordinates (u, v)", "frames": "SSSSSS = source index",
             "source": kind, "grid": "rectified"}
@@ -339,7 +345,7 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
 
         raw = grid.raw.raw
         files += write_lens_stmaps(out, raw.K_left, raw.dist_left, (raw.width, raw.height))
-    files.append(_write_camera(out / "camera.json", grid, cfg.export.depth_resolution))  # last: the folder is complete
+    files.append(_write_camera(out / "camera.json", grid, cfg.export.depth_resolution, plate_rectification(run)))  # last: the folder is complete
     progress.end()
     if blank:
         notes.append(f"{len(blank)} frame(s) with a blank (uniform) view exported without depth (0, confidence 0): "

@@ -34,7 +34,7 @@ from .ttt_stage import TTTEngine, test_time_training
 
 #: Bump a stage's number when its outputs change meaning for the same inputs and config
 #: (not for changed defaults: every config value, default or not, is in the stage key).
-STAGE_CODE_VERSION = {"ingest": 3, "poses": 3, "flow": 6, "depth": 4, "ttt": 5, "depth_export": 10,
+STAGE_CODE_VERSION = {"ingest": 3, "poses": 3, "flow": 6, "depth": 4, "ttt": 5, "depth_export": 11,
                       "consistency": 5, "fusion": 9, "export": 9}
 POSE_BACKEND_CODE_VERSION = {"gt": 4, "file": 5}
 """The poses stage's number for backends whose code changed alone (a pose file's gaps: one
