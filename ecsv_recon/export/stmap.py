@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from ..io.atomic import atomic_path
-from ..io.rectify import opencv_dist, undistort_to_normalised
+from ..io.rectify import opencv_dist, pixel_bands, undistort_to_normalised
 
 
 def undistort_positions(K: np.ndarray, dist: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -35,9 +35,7 @@ def redistort_positions(K: np.ndarray, dist: np.ndarray, size: tuple[int, int]) 
     (float32 pixels; the lens model inverted by iteration)."""
     w, h = size
     xs, ys = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
-    band = max(1, 2**18 // w)  # rows at a time: bounded scratch memory on large plates
-    for r in range(0, h, band):
-        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(r, min(r + band, h), dtype=np.float64))
+    for r, u, v in pixel_bands(w, h):
         xn = undistort_to_normalised(np.stack([u, v], -1).reshape(-1, 1, 2), K, dist).reshape(*u.shape, 2)
         xs[r:r + len(u)] = K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2]
         ys[r:r + len(u)] = K[1, 1] * xn[..., 1] + K[1, 2]

@@ -8,6 +8,7 @@ one is turned by ``R1``: ``x_rect = R1 x_raw`` (camera coordinates, metres).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -43,6 +44,16 @@ def undistort_to_normalised(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray)
     if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x: the criteria are a separate function's
         return cv2.undistortPointsIter(pixels, K, dist, eye, eye, criteria)
     return cv2.undistortPoints(pixels, K, dist, None, eye, eye, criteria)
+
+
+def pixel_bands(w: int, h: int, pixels: int = 2**18) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """The pixel coordinates of a ``w`` x ``h`` grid, a band of about ``pixels`` at a time
+    (bounded scratch memory on large plates): ``(first row, u, v)``, ``u, v`` float64
+    ``(rows, w)``."""
+    band = max(1, pixels // w)
+    for r in range(0, h, band):
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(r, min(r + band, h), dtype=np.float64))
+        yield r, u, v
 
 
 @dataclass(frozen=True)
@@ -104,11 +115,7 @@ class Rectification:
     def raw_pixels_in_rectified(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`rectified_positions` of every raw pixel, ``(H, W)`` each (in bands of rows, so
         a 4K plate needs tens of MB of scratch, not GB)."""
-        w, h = self.raw.width, self.raw.height
-        band = max(1, 2**18 // w)
-        parts = [self.rectified_positions(*np.meshgrid(np.arange(w, dtype=np.float64),
-                                                       np.arange(r, min(r + band, h), dtype=np.float64)))
-                 for r in range(0, h, band)]
+        parts = [self.rectified_positions(u, v) for _, u, v in pixel_bands(self.raw.width, self.raw.height)]
         return tuple(np.concatenate(p) for p in zip(*parts))
 
     def plate_kept_share(self, samples: int = 8192) -> float:
