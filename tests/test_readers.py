@@ -392,3 +392,86 @@ def test_a_distorted_euroc_clip_is_exported_on_cam0s_own_grid(raw_clip, tmp_path
     run_pipeline(root, run, load_config(None, ["poses.backend=file", f"poses.file={tmp_path / 'cam0.tum'}",
                                                 "ttt.enabled=false", "export.report=false"]))
     assert np.allclose(read_trajectory(run / "export" / "poses_tum.txt").T_wc[:, :3], raw_T, atol=1e-6)
+
+
+def _video_clip(tiny_seq: Path, root: Path, frames: int, side_by_side: bool = True, fps_right: float = 10.0) -> list:
+    """``root``: tiny_seq's rig.yaml and its first ``frames`` pairs as MJPG video(s); the pairs."""
+    src = open_sequence(tiny_seq)
+    pairs = [src.source.read(i) for i in range(frames)]
+    root.mkdir()
+    shutil.copy(tiny_seq / "rig.yaml", root / "rig.yaml")
+    if side_by_side:
+        _write_video(root / "stereo.avi", [np.hstack(p) for p in pairs])
+    else:
+        _write_video(root / "left.avi", [p[0] for p in pairs])
+        _write_video(root / "right.avi", [p[1] for p in pairs], fps=fps_right)
+    return pairs
+
+
+def test_a_one_frame_video_reads_its_frame_again(tiny_seq, tmp_path):
+    """Audit of session 19: a 1-frame video read twice (the stereo-order check, then the frame
+    check) failed with "cannot decode frame 0": a seek after the end fails on such a file."""
+    pairs = _video_clip(tiny_seq, tmp_path / "v", 1)
+    seq = open_sequence(tmp_path / "v")
+    assert len(seq) == 1
+    for _ in range(3):
+        assert np.abs(seq.frame(0).left.astype(int) - pairs[0][0]).mean() < 8
+
+
+def test_video_inputs_that_do_not_fit_are_refused_or_named(tiny_seq, tmp_path, monkeypatch):
+    """Audit of session 19: views at different frame rates, an odd side-by-side width and a
+    folder with both videos and image folders ran without a word; a cut-off file kept its
+    damaged last frame; an implausible header rate was believed."""
+    from ecsv_recon.io import layout_video
+
+    _video_clip(tiny_seq, tmp_path / "fps", 3, side_by_side=False, fps_right=30.0)
+    with pytest.raises(InputError, match=r"30 fps but left.avi is 10 fps") as exc:
+        open_sequence(tmp_path / "fps")
+    assert "right.avi" in str(exc.value)
+
+    both = tmp_path / "both"
+    shutil.copytree(tiny_seq, both)
+    _write_video(both / "stereo.avi", [np.hstack(open_sequence(tiny_seq).source.read(0))])
+    with pytest.raises(InputError, match=r"both video \(stereo.avi\) and left/ right/ image folders"):
+        open_sequence(both)
+    assert open_sequence(both, layout="generic").layout == "generic"
+
+    cut = tmp_path / "cut"
+    src = open_sequence(tiny_seq)
+    rng = np.random.default_rng(0)  # noise: frames of many bytes, so half the file is frames lost
+    frames = [np.hstack(src.source.read(i % len(src))) for i in range(8)]
+    frames = [np.clip(f.astype(int) + rng.integers(-40, 40, f.shape), 0, 255).astype(np.uint8) for f in frames]
+    cut.mkdir()
+    shutil.copy(tiny_seq / "rig.yaml", cut / "rig.yaml")
+    _write_video(cut / "stereo.avi", frames)
+    data = (cut / "stereo.avi").read_bytes()
+    (cut / "stereo.avi").write_bytes(data[: len(data) // 2])
+    decodable = layout_video.count_frames(cut / "stereo.avi")
+    seq = open_sequence(cut)
+    assert 1 < len(seq) < 7 and len(seq) == decodable.frames
+    assert any("cut off" in n and "left out" in n for n in seq.notes)
+
+    real = layout_video.count_frames
+    sbs = tmp_path / "sbs"
+    _video_clip(tiny_seq, sbs, 2)
+    monkeypatch.setattr(layout_video, "count_frames", lambda p: layout_video.VideoInfo(2, 10.0, (321, 120), []))
+    with pytest.raises(InputError, match=r"side-by-side frames 321 px wide: an odd width"):
+        open_sequence(sbs)
+    monkeypatch.setattr(layout_video, "count_frames", real)
+
+    capture = cv2.VideoCapture
+
+    class FastHeader:  # a container that says 100000 fps
+        def __init__(self, path):
+            self.cap = capture(path)
+
+        def get(self, prop):
+            return 1e5 if prop == cv2.CAP_PROP_FPS else self.cap.get(prop)
+
+        def __getattr__(self, name):
+            return getattr(self.cap, name)
+
+    monkeypatch.setattr(layout_video.cv2, "VideoCapture", FastHeader)
+    seq = open_sequence(sbs)
+    assert seq.timestamps[1] == pytest.approx(0.1)  # the default 10 fps, not 1e-5 s apart
+    assert any("100000 fps is not plausible" in n for n in seq.notes)

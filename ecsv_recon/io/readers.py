@@ -72,7 +72,11 @@ def detect_layout(root: Path) -> str:
     names = {p.name for p in root.iterdir()}
     if not names:
         raise InputError("sequence folder is empty", root)
+    videos = sorted(n for n in names if Path(n).suffix.lower() in VIDEO_SUFFIXES)
     if "rig.yaml" in names and {"left", "right"} <= names:
+        if videos:
+            raise InputError(f"both video ({', '.join(videos)}) and left/ right/ image folders: say which with "
+                             "--layout video or --layout generic", root)
         return "generic"
     if "rig.yaml" in names and any(Path(n).suffix.lower() in VIDEO_SUFFIXES for n in names):
         return "video"
