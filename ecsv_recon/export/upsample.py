@@ -89,10 +89,11 @@ def export_upsample(depth: np.ndarray, left: np.ndarray, right: np.ndarray, foca
     and its ``confidence`` onto the grid of the rectified source-size pair ``left``, ``right``
     (left camera focal ``focal_px``, baseline ``baseline_m``), :func:`joint_bilateral_upsample`
     guided by the left image and, with ``stereo_guide``, by :func:`stereo_inverse_depth`."""
+    grey = _unit_gray(left)  # once for both guides (a grey float image passes through _unit_gray as is)
     stereo = None
     if stereo_guide and np.any(depth > 0):
-        stereo = stereo_inverse_depth(left, right, focal_px, baseline_m, 1.0 / float(depth[depth > 0].min()))
-    return joint_bilateral_upsample(depth, left, confidence=confidence, stereo=stereo)
+        stereo = stereo_inverse_depth(grey, right, focal_px, baseline_m, 1.0 / float(depth[depth > 0].min()))
+    return joint_bilateral_upsample(depth, grey, confidence=confidence, stereo=stereo)
 
 
 def _unit_gray(guide: np.ndarray) -> np.ndarray:
