@@ -78,7 +78,7 @@ def detect_layout(root: Path) -> str:
             raise InputError(f"both video ({', '.join(videos)}) and left/ right/ image folders: say which with "
                              "--layout video or --layout generic", root)
         return "generic"
-    if "rig.yaml" in names and any(Path(n).suffix.lower() in VIDEO_SUFFIXES for n in names):
+    if "rig.yaml" in names and videos:
         return "video"
     if "mav0" in names or {"cam0", "cam1"} <= names and (root / "cam0" / "data.csv").exists():
         return "euroc"

@@ -345,7 +345,8 @@ def export_depth_stage(run: RunDir, cfg: Config, device: str = "cpu", progress: 
 
         raw = grid.raw.raw
         files += write_lens_stmaps(out, raw.K_left, raw.dist_left, (raw.width, raw.height))
-    files.append(_write_camera(out / "camera.json", grid, cfg.export.depth_resolution, plate_rectification(run)))  # last: the folder is complete
+    camera = _write_camera(out / "camera.json", grid, cfg.export.depth_resolution, plate_rectification(run))
+    files.append(camera)  # last: the folder is complete
     progress.end()
     if blank:
         notes.append(f"{len(blank)} frame(s) with a blank (uniform) view exported without depth (0, confidence 0): "
