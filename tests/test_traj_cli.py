@@ -61,14 +61,14 @@ def test_eval_traj_cli_names_its_own_align_flag(tmp_path: Path, capsys) -> None:
         main(["eval-traj", str(tmp_path / "line.tum"), str(tmp_path / "gt.tum")])
     assert ei.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert err.endswith("matched positions are degenerate (all on one line or one point); use --align origin or none")
+    assert err.endswith("matched positions of 'line' are degenerate (all on one line or one point); use --align origin or none")
     assert "align='origin'" not in err
     with pytest.raises(SystemExit) as ei:
         main(["eval-traj", str(tmp_path / "gt.tum"), str(tmp_path / "gt.tum"), "--baseline", str(tmp_path / "base.tum"),
               "--baseline-align", "sim3"])
     assert ei.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert "cannot sim3-align 'base'" in err and err.endswith("use --baseline-align origin or none"), err
+    assert "cannot sim3-align: the 10 matched positions of 'base'" in err and err.endswith("use --baseline-align origin or none"), err
 
 
 def test_plot_several_estimates(tmp_path: Path) -> None:

@@ -350,3 +350,20 @@ def test_numeric_parameters_out_of_range(bad: dict) -> None:
     gt = drive_trajectory(n=20, length_m=20.0, seed=5)
     with pytest.raises(UserError, match=next(iter(bad))):
         evaluate(gt, gt, **bad)
+
+
+def test_a_degenerate_alignment_names_the_trajectory_on_a_line_and_w2c_poses_get_a_note() -> None:
+    """Audit of session 19: a straight GT was reported as the estimate's fault; an estimate
+    written world-to-camera gave APE rotation 179 deg on KITTI 06 without a word."""
+    gt = drive_trajectory(n=40, length_m=40.0, seed=3)
+    line = Trajectory(gt.timestamps, gt.T_wc.copy(), name="straight")
+    line.T_wc[:, :3, 3] = np.outer(np.arange(40), [0, 0, 1.0])
+    with pytest.raises(UserError, match=r"positions of 'straight' are degenerate"):
+        evaluate(gt, line)
+    rng = np.random.default_rng(0)
+    est = Trajectory(gt.timestamps, gt.T_wc.copy(), name="est")
+    est.T_wc[:, :3, 3] += rng.normal(0, 0.05, (40, 3))
+    assert not any("inverted" in n for n in evaluate(est, gt).notes)
+    w2c = Trajectory(gt.timestamps, np.linalg.inv(est.T_wc), name="w2c")
+    note = [n for n in evaluate(w2c, gt).notes if "inverted" in n]
+    assert len(note) == 1 and "world-to-camera" in note[0]

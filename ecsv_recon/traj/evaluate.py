@@ -28,8 +28,9 @@ class DegenerateAlignmentError(UserError):
     ``reason`` is the problem alone, for a caller (the CLI) that words its own advice.
     """
 
-    def __init__(self, est_name: str, align: str, n_matched: int) -> None:
-        self.reason = (f"cannot {align}-align '{est_name}': its {n_matched} matched positions are degenerate "
+    def __init__(self, names: list[str], align: str, n_matched: int) -> None:
+        whose = " and ".join(f"'{n}'" for n in names)
+        self.reason = (f"cannot {align}-align: the {n_matched} matched positions of {whose} are degenerate "
                        "(all on one line or one point)")
         self.align = align
         super().__init__(f"{self.reason}; use align='origin' or align='none'")
@@ -298,12 +299,18 @@ def evaluate(
     if associate == "auto" and mode == "index":
         notes.append("associated by row index: neither trajectory has timestamps")
     m = len(e_m)
-    g_ev, e_al, (R, t, s) = _align(e_m, g_m, align, est_name)
+    g_ev, e_al, (R, t, s) = _align(e_m, g_m, align, est_name, gt.name or "ground truth")
     if align == "sim3" and not 1e-2 < s < 1e2:
         notes.append(f"Sim3 scale {s:.4g}: expected of a monocular (scale-free) estimate; otherwise the estimate "
                      "and the GT may be in different units (mm and m: 1000)")
     T_al = np.stack(e_al.poses_se3)
     ape_t, ape_rot, rpe = _ape_rpe(g_ev, e_al, g_m, T_al, m, rpe_delta_frames, rpe_delta_m, notes)
+    inverted = _inverted_fit(e_m, g_m, align, est_name, gt.name or "ground truth")
+    if inverted is not None and inverted[0] < INVERTED_FIT_RATIO * _rms(ape_t) \
+            and inverted[1] < INVERTED_FIT_RATIO * _rms(ape_rot):
+        notes.append(f"'{est_name}' fits far better with every pose inverted (APE {inverted[0]:.3g} m, "
+                     f"{inverted[1]:.3g} deg against {_rms(ape_t):.3g} m, {_rms(ape_rot):.3g} deg): are its poses "
+                     "world-to-camera? Pose files hold camera-to-world")
     ape_rot_line = None
     if align in ("se3", "sim3"):
         ape_rot_line = _rotation_error_about_a_line(g_m.T_wc, T_al, notes)
@@ -451,7 +458,36 @@ def _matched_poses(est: Trajectory, gt: Trajectory, mode: str, max_time_diff: fl
     return e_m, g_m, notes
 
 
-def _align(e_m: Trajectory, g_m: Trajectory, align: str, est_name: str):
+INVERTED_FIT_RATIO = 0.5
+"""An estimate whose inverted poses give at most this share of its APE, in translation and in
+rotation, gets a note: poses written world-to-camera are a common mistake, and on a straight
+drive their translation APE alone can look plausible."""
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def _inverted_fit(e_m: Trajectory, g_m: Trajectory, align: str, est_name: str, gt_name: str
+                  ) -> tuple[float, float] | None:
+    """RMS APE translation (m) and rotation (deg) of ``e_m`` with every pose inverted, aligned as
+    ``align``; None where that alignment is degenerate."""
+    inv = Trajectory(e_m.timestamps, np.linalg.inv(e_m.T_wc), e_m.timed, est_name)
+    try:
+        g_ev, e_al, _ = _align(inv, g_m, align, est_name, gt_name)
+    except UserError:
+        return None
+    T_al = np.stack(e_al.poses_se3)
+    trans = np.linalg.norm(T_al[:, :3, 3] - g_m.T_wc[:, :3, 3], axis=1)
+    return _rms(trans), _rms(_angles_deg(np.einsum("nji,njk->nik", T_al[:, :3, :3], g_m.T_wc[:, :3, :3])))
+
+
+def _on_a_line(positions: np.ndarray) -> bool:
+    """Whether ``(N, 3)`` positions lie on one line or point (centred rank below 2, numpy's tolerance)."""
+    return np.linalg.matrix_rank(positions - positions.mean(axis=0)) < 2
+
+
+def _align(e_m: Trajectory, g_m: Trajectory, align: str, est_name: str, gt_name: str):
     """``(gt_evo, aligned_est_evo, (R (3, 3), t (3,) m, s))`` with ``p_gt ~ s R p_est + t``."""
     from evo.core.geometry import GeometryException
 
@@ -465,8 +501,9 @@ def _align(e_m: Trajectory, g_m: Trajectory, align: str, est_name: str):
         elif align == "origin":
             T = e_al.align_origin(g_ev)
             R, t = T[:3, :3].copy(), T[:3, 3].copy()
-    except GeometryException:
-        raise DegenerateAlignmentError(est_name, align, len(e_m)) from None
+    except GeometryException:  # Umeyama needs both position sets spread beyond a line: name which is not
+        names = [name for name, traj in ((est_name, e_m), (gt_name, g_m)) if _on_a_line(traj.T_wc[:, :3, 3])]
+        raise DegenerateAlignmentError(names or [est_name, gt_name], align, len(e_m)) from None
     if align == "sim3" and not (np.isfinite(s) and s > 0):
         raise UserError(f"sim3 alignment of '{est_name}' gave an invalid scale {s}")
     return g_ev, e_al, (R, t, s)
