@@ -51,13 +51,16 @@ class BatchResult:
     total: int
     seconds: float
     resources: dict = field(default_factory=dict)
+    state: str = "running"
+    """``running`` (written when the batch starts), ``finished``, or ``interrupted`` (Ctrl-C,
+    SIGTERM, or an error of the batch itself): a watcher never takes a stopped batch for done."""
 
     @property
     def failed(self) -> list[ClipResult]:
         return [c for c in self.clips if not c.ok]
 
     def to_dict(self) -> dict:
-        return {"format_version": BATCH_FORMAT_VERSION, "engine": self.engine, "address": self.address,
+        return {"format_version": BATCH_FORMAT_VERSION, "state": self.state, "engine": self.engine, "address": self.address,
                 "resources_per_clip": self.resources, "total": self.total, "done": len(self.clips),
                 "ok": sum(c.ok for c in self.clips), "failed": len(self.failed), "seconds": self.seconds,
                 "clips": [dataclasses.asdict(c) for c in self.clips]}
@@ -150,19 +153,25 @@ def run_batch(
         if on_result is not None:
             on_result(res)
 
-    if engine == "local":
-        progress.start("batch", len(jobs))
-        for src, run_dir in jobs:
-            if cancelled is not None and cancelled():
-                raise KeyboardInterrupt
-            finished(run_clip(src, run_dir, cfg, device))
-    else:
-        run_on_ray(jobs, cfg, address, cpus_per_clip, gpus_per_clip, device, num_cpus, progress, finished,
-                    cancelled)
+    write_batch_json(result)  # a previous batch's "all done" must not stand while this one runs
+    try:
+        if engine == "local":
+            progress.start("batch", len(jobs))
+            for src, run_dir in jobs:
+                if cancelled is not None and cancelled():
+                    raise KeyboardInterrupt
+                finished(run_clip(src, run_dir, cfg, device))
+        else:
+            run_on_ray(jobs, cfg, address, cpus_per_clip, gpus_per_clip, device, num_cpus, progress, finished,
+                       cancelled)
+    except BaseException:
+        result.state, result.seconds = "interrupted", time.perf_counter() - t0
+        write_batch_json(result)
+        raise
     progress.end()
     order = {str(r): i for i, (_, r) in enumerate(jobs)}
     result.clips.sort(key=lambda c: order[c.run_dir])
-    result.seconds = time.perf_counter() - t0
+    result.seconds, result.state = time.perf_counter() - t0, "finished"
     write_batch_json(result)
     return result
 

@@ -70,10 +70,13 @@ def run_clip(source: str | Path, run_dir: str | Path, cfg: Config, device: str |
     try:
         summary = run_pipeline(source, run_dir, cfg, None, device=device)
     except Exception as exc:  # noqa: BLE001 - a failing clip is reported, the batch goes on
+        interrupt = _interrupt_in_chain(exc)
+        if interrupt is not None:  # a Ctrl-C a library turned into its own error (Open3D's import: ImportError)
+            raise interrupt from None
         res.seconds = time.perf_counter() - t0
         res.stage = getattr(exc, "ecsv_stage", "setup")  # raised before any stage ran: setup
         res.error = _one_line(exc)
-        res.frames, res.frames_posed = _counts_so_far(run_dir)
+        res.frames, res.frames_posed = counts_so_far(run_dir)
         if as_user_error(exc) is None:  # a bug's traceback is kept; a user error's one line says it all
             res.traceback = traceback.format_exc()
         return res
@@ -90,7 +93,19 @@ def run_clip(source: str | Path, run_dir: str | Path, cfg: Config, device: str |
     return res
 
 
-def _counts_so_far(run_dir: Path) -> tuple[int, int]:
+def _interrupt_in_chain(exc: BaseException) -> KeyboardInterrupt | None:
+    """The ``KeyboardInterrupt`` that ``exc`` was raised from or while handling, if any."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        if isinstance(cur, KeyboardInterrupt):
+            return cur
+        seen.add(id(cur))
+        cur = cur.__cause__ or cur.__context__
+    return None
+
+
+def counts_so_far(run_dir: Path) -> tuple[int, int]:
     """(frames ingested, frames posed) of a run that stopped: from the records of the stages
     that finished (0 where they did not)."""
     from .pipeline.rundir import RunDir

@@ -11,7 +11,7 @@ import signal
 import threading
 from collections.abc import Callable
 
-from .batch_clip import ClipResult, failed_stage, run_clip
+from .batch_clip import ClipResult, counts_so_far, failed_stage, run_clip
 from .config import Config
 from .errors import ConfigError
 from .progress import Progress
@@ -122,6 +122,7 @@ def run_on_ray(jobs, cfg, address, cpus, gpus, device, num_cpus, progress: Progr
                 except Exception as exc:  # noqa: BLE001 - the worker died (crash, OOM kill, node lost)
                     res = ClipResult(run_dir.name, str(src), str(run_dir), "failed",
                                      stage=failed_stage(run_dir, cfg), error=_ray_error(exc))
+                    res.frames, res.frames_posed = counts_so_far(run_dir)  # as a failure in the worker has
                 finished(res)
     finally:
         for ref in pending:  # interrupted: stop the clips still running (their finished stages are kept)

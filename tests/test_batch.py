@@ -198,7 +198,7 @@ def test_engine_local_runs_in_this_process_and_equals_fuse(clips, serial, tmp_pa
     finally:
         torch.set_num_threads(before)
     data = _batch_json(out)
-    assert data["engine"] == "local" and data["resources_per_clip"] == {}
+    assert data["engine"] == "local" and data["resources_per_clip"] == {} and data["state"] == "finished"
     entry = data["clips"][0]
     assert entry["status"] == "ok" and entry["worker"].endswith(f":{os.getpid()}")
     _same_outputs(out / clips[1].name, serial[clips[1].name])
@@ -308,6 +308,7 @@ def test_interrupt_exits_with_one_line(sig, engine, code, clips, tmp_path):
     assert len(lines) == 1 and "Traceback" not in err, err
     assert lines[0].startswith(f"ecsv-recon: interrupted by {signal.Signals(sig).name} in stage 'batch' at 0/2"), lines
     assert "rerun the same command: finished clips and stages are reused" in lines[0]
+    assert _batch_json(out)["state"] == "interrupted" and _batch_json(out)["done"] == 0  # not a stale "all done"
     # finished stages are kept for the rerun; the interrupted TTT left no record
     assert any((out / c.name / "stages" / "depth.json").is_file() for c in clips)
     assert not any((out / c.name / "stages" / "ttt.json").is_file() for c in clips)
@@ -411,3 +412,21 @@ def test_a_clip_the_user_may_not_read_fails_in_one_line_without_a_traceback(tiny
     monkeypatch.setattr(Path, "iterdir", iterdir)
     res = run_clip(tiny_seq, tmp_path / "run", load_config(None, ["ttt.enabled=false", "poses.backend=gt"]))
     assert res.status == "failed" and "Permission denied" in res.error and res.traceback is None
+
+
+def test_a_ctrl_c_a_library_turned_into_its_own_error_stops_the_batch(tiny_seq, tmp_path, monkeypatch):
+    """Audit of session 19: a Ctrl-C during Open3D's first import surfaces as ImportError; the
+    batch recorded the clip as failed in fusion and went on, instead of stopping."""
+    import ecsv_recon.pipeline as pipeline
+    from ecsv_recon.batch_clip import run_clip
+    from ecsv_recon.config import load_config
+
+    def interrupted_import(*args, **kwargs):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed")  # as open3d's pybind import does
+
+    monkeypatch.setattr(pipeline, "run_pipeline", interrupted_import)
+    with pytest.raises(KeyboardInterrupt):
+        run_clip(tiny_seq, tmp_path / "run", load_config(None, ["ttt.enabled=false"]))

@@ -2,7 +2,9 @@
 the interactive 3D view's script and scene inlined) and ``report.md`` (images in
 ``report_assets/``).
 
-Contents: run summary, stage table (time, ran or reused), pose metrics against ground
+Contents: run summary, stage table (each stage done or disabled, with the seconds of the run
+that made its outputs: the report belongs to the cached export stage, so it cannot say which
+stages a later call reused; the terminal and ``batch.json`` say), pose metrics against ground
 truth when the sequence has it, depth metrics against GT depth (from
 :mod:`ecsv_recon.metrics.depth`), consistency share kept, mesh size and mesh-vs-cloud
 agreement, mesh F-score / Chamfer against a GT mesh when the source has ``gt_mesh.ply``,
