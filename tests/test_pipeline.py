@@ -288,3 +288,28 @@ def test_pose_file_with_a_missing_row_keeps_the_frames_on_both_sides(tiny_seq, t
     poses = np.load(run / "poses" / "poses.npz")
     assert poses["use"].tolist() == [True, False, True, True]
     assert poses["segments"].tolist() == [[0, 3]]
+
+
+def test_depth_without_ttt_needs_no_poses_but_fusion_does(tmp_path):
+    """Audit of session 19: `depth --no-ttt` reads no pose, yet a pose backend refusing the clip
+    (ORB-SLAM3 on 40-row frames, no GT) stopped it with exit 2; `fuse` must still refuse."""
+    from ecsv_recon.progress import NullProgress
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    clip = render_sequence(tmp_path / "thin", get_preset("street", frames=3, width=160, height=40), seed=3)
+    (clip / "poses.txt").unlink()
+    cfg = load_config(None, ["ttt.enabled=false"])
+
+    class Warnings(NullProgress):
+        def __init__(self):
+            self.seen: list[str] = []
+
+        def warn(self, message: str) -> None:
+            self.seen.append(message)
+
+    progress = Warnings()
+    run_pipeline(clip, tmp_path / "run", cfg, progress, until="depth_export")
+    assert len(list((tmp_path / "run" / "export" / "depth").glob("*.exr"))) == 3
+    assert any("too small for ORB-SLAM3" in w and "does not need them" in w for w in progress.seen)
+    with pytest.raises(InputError, match="too small for ORB-SLAM3"):
+        run_pipeline(clip, tmp_path / "run", cfg)

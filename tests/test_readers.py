@@ -475,3 +475,66 @@ def test_video_inputs_that_do_not_fit_are_refused_or_named(tiny_seq, tmp_path, m
     seq = open_sequence(sbs)
     assert seq.timestamps[1] == pytest.approx(0.1)  # the default 10 fps, not 1e-5 s apart
     assert any("100000 fps is not plausible" in n for n in seq.notes)
+
+
+def test_euroc_pairs_its_cameras_by_timestamp_checks_the_resolution_and_runs_with_late_gt(tmp_path):
+    """Audit of session 19: cam0 and cam1 rows were paired by position (a missing cam1 row
+    paired images 50 ms apart, AbsRel 1.3), sensor.yaml's resolution was believed over the
+    images, and ground truth starting after the first frame stopped every run."""
+    from ecsv_recon.config import load_config
+    from ecsv_recon.pipeline import run_pipeline
+    from ecsv_recon.pipeline.artifacts import load_poses
+    from ecsv_recon.pipeline.rundir import RunDir
+
+    rig = _unrectified_rig(240, 180)
+    rendered = render_sequence(tmp_path / "render", get_preset("room", frames=4, width=240, height=180,
+                                                              supersample=1), seed=3, rig=rig)
+    root = _write_euroc(rendered, tmp_path / "euroc", rig)
+    cam1 = root / "mav0" / "cam1" / "data.csv"
+    rows = cam1.read_text().splitlines()
+    # cam1 lost frame 1 and has a frame after cam0's last: still 4 rows, but only 3 pairs
+    late = int(rows[-1].split(",")[0]) + 50_000_000
+    cam1.write_text("\n".join([rows[0], rows[1], *rows[3:], f"{late},{rows[-1].split(',')[1]}"]) + "\n")
+    seq = open_sequence(root)
+    assert len(seq) == 3 and seq.timestamps[1] == pytest.approx(1.1)  # frames 0, 2, 3 (1 s + 50 ms each)
+    assert any("1 cam0 and 1 cam1 frames have no partner" in n for n in seq.notes)
+    assert [p.name for p in seq.source.right_paths] == [r.split(",")[1] for r in (rows[1], rows[3], rows[4])]
+
+    sensors = [root / "mav0" / cam / "sensor.yaml" for cam in ("cam0", "cam1")]
+    good = [f.read_text() for f in sensors]
+    for f, text in zip(sensors, good):
+        f.write_text(text.replace("- 240\n", "- 244\n"))
+    with pytest.raises(InputError, match=r"resolution 244x180 differs from the frames' 240x180"):
+        open_sequence(root)
+    for f, text in zip(sensors, good):
+        f.write_text(text)
+
+    gt_dir = root / "mav0" / "state_groundtruth_estimate0"
+    gt_dir.mkdir()
+    T = open_sequence(rendered, layout="generic").gt_poses  # the raw left camera = body (T_BS of cam0 = I)
+    lines = ["#timestamp,p_x,p_y,p_z,q_w,q_x,q_y,q_z"]
+    for i in (2, 3):  # GT starts after frame 0 (as in most EuRoC recordings)
+        q = Rotation.from_matrix(T[i][:3, :3]).as_quat()
+        lines.append(f"{int(1e9 + i * 5e7)},{','.join(map(str, T[i][:3, 3]))},{q[3]},{q[0]},{q[1]},{q[2]}")
+    (gt_dir / "data.csv").write_text("\n".join(lines) + "\n")
+    run_pipeline(root, tmp_path / "run", load_config(None, ["poses.backend=gt", "ttt.enabled=false"]),
+                 until="depth_export")
+    assert (tmp_path / "run" / "export" / "depth" / "camera.json").is_file()
+    assert load_poses(RunDir(tmp_path / "run")).valid.tolist() == [False, True, True]  # frames 0, 2, 3
+
+
+def test_part_of_a_kitti_sequence_takes_its_times_rows_by_frame_number(kitti_clip, tmp_path):
+    """Audit of session 19: frames 0, 2, 4 beside the sequence's own times.txt (51 rows) were
+    refused, although the poses of the same tree are matched by frame number."""
+    root = _make_kitti_layout(kitti_clip, tmp_path / "sequences" / "06", frames=5)
+    all_times = (kitti_clip / "times.txt").read_text().split()
+    (root / "times.txt").write_text("".join(t + "\n" for t in all_times))
+    for side in ("image_0", "image_1"):
+        for i in (1, 3):
+            (root / side / f"{i:06d}.png").unlink()
+    seq = open_sequence(root)
+    assert len(seq) == 3 and seq.timestamps.tolist() == pytest.approx([float(all_times[i]) for i in (0, 2, 4)])
+    assert any("3 of the 51 rows of times.txt, matched by frame number" in n for n in seq.notes)
+    (root / "times.txt").write_text("".join(t + "\n" for t in all_times[:2]))
+    with pytest.raises(InputError, match="has 2 timestamps but the sequence has 3 frames"):
+        open_sequence(root)

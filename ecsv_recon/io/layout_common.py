@@ -71,8 +71,10 @@ def first_frame_size(source: ImagePairSource) -> tuple[int, int]:
 
 
 def optional_poses(path: Path, n: int, times: np.ndarray) -> np.ndarray | None:
-    """GT ``poses.txt`` of the sequence folder: ``(n, 4, 4)`` ``T_wc``, exactly one row per frame, or an error."""
-    return read_kitti_poses(path, expected=n, timestamps=times) if path.is_file() else None
+    """GT ``poses.txt`` of the sequence folder: ``(n, 4, 4)`` ``T_wc``, exactly one row per frame
+    (a row of ``nan``: no GT pose for that frame, as an ingested EuRoC clip whose ground truth
+    starts late has), or an error."""
+    return read_kitti_poses(path, expected=n, timestamps=times, allow_missing=True) if path.is_file() else None
 
 
 def timestamps(path: Path, n: int, fps: float = DEFAULT_FPS) -> tuple[np.ndarray, list[str]]:

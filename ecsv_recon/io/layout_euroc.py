@@ -17,6 +17,7 @@ from ..errors import InputError
 from ..geometry import invert_pose
 from ..rig import StereoRig
 from ..sequence import ImagePairSource, StereoSequence
+from .layout_common import first_frame_size
 from .rectify import attach_rectification
 from .text import read_text
 
@@ -36,7 +37,8 @@ def load_euroc_yaml(path: Path) -> dict:
 
 
 def euroc_frames(cam_dir: Path) -> tuple[list[Path], np.ndarray]:
-    """Image paths and ``(N,)`` timestamps (s) listed in a camera folder's ``data.csv``."""
+    """Image paths and ``(N,)`` int64 timestamps (ns, as EuRoC stores them) listed in a camera
+    folder's ``data.csv``."""
     csv = cam_dir / "data.csv"
     if not csv.is_file():
         raise InputError("frame list not found", csv)
@@ -46,13 +48,28 @@ def euroc_frames(cam_dir: Path) -> tuple[list[Path], np.ndarray]:
             continue
         parts = [p.strip() for p in line.split(",")]
         try:
-            stamps.append(int(parts[0]) * 1e-9)
+            stamps.append(int(parts[0]))
             paths.append(cam_dir / "data" / parts[1])
         except (ValueError, IndexError):
             raise InputError(f"line {lineno}: expected 'timestamp_ns,filename'", csv) from None
     if not paths:
         raise InputError("no frames listed", csv)
-    return paths, np.asarray(stamps)
+    return paths, np.asarray(stamps, dtype=np.int64)
+
+
+STEREO_SYNC_NS = 100_000
+"""cam0 and cam1 rows pair when their timestamps are this close (0.1 ms; EuRoC's cameras are
+triggered together, so a pair's stamps are equal)."""
+
+
+def pair_by_timestamp(t0: np.ndarray, t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(i0, i1)`` of the cam0 / cam1 rows whose ns timestamps ``t0``, ``t1`` (each
+    increasing) lie within :data:`STEREO_SYNC_NS` of each other, in cam0's order."""
+    j = np.clip(np.searchsorted(t1, t0), 1, max(1, len(t1) - 1))
+    cand = np.stack([j - 1, np.minimum(j, len(t1) - 1)])  # the cam1 rows either side
+    best = cand[np.argmin(np.abs(t1[cand] - t0[None]), axis=0), np.arange(len(t0))]
+    ok = np.abs(t1[best] - t0) <= STEREO_SYNC_NS
+    return np.flatnonzero(ok), best[ok]
 
 
 def euroc_camera(cam_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], list[Path], np.ndarray]:
@@ -76,24 +93,42 @@ def open_euroc(root: Path) -> StereoSequence:
     base = root / "mav0" if (root / "mav0").is_dir() else root
     K0, d0, T_b0, size0, p0, t0 = euroc_camera(base / "cam0")
     K1, d1, T_b1, size1, p1, t1 = euroc_camera(base / "cam1")
-    if len(p0) != len(p1):
-        raise InputError(f"{len(p0)} cam0 frames but {len(p1)} cam1 frames", base / "cam1" / "data.csv")
     if size0 != size1:
         raise InputError("cam0 and cam1 resolutions differ", base / "cam1" / "sensor.yaml")
+    for name, ts in (("cam0", t0), ("cam1", t1)):
+        if np.any(np.diff(ts) <= 0):
+            k = int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
+            raise InputError(f"timestamps must increase (row {k + 1}: {ts[k]} after {ts[k - 1]})",
+                             base / name / "data.csv")
+    i0, i1 = pair_by_timestamp(t0, t1)
+    if len(i0) == 0:
+        raise InputError("no cam0 and cam1 timestamps agree (within 0.1 ms): these are not stereo pairs",
+                         base / "cam1" / "data.csv")
+    notes = []
+    if len(i0) < max(len(t0), len(t1)):
+        lone = np.setdiff1d(t0, t0[i0])[:1].tolist() or np.setdiff1d(t1, t1[i1])[:1].tolist()
+        notes.append(f"{len(t0) - len(i0)} cam0 and {len(t1) - len(i1)} cam1 frames have no partner at their "
+                     f"timestamp (first: {lone[0]} ns) and are left out; {len(i0)} pairs remain")
+    p0, p1, t0 = [p0[i] for i in i0], [p1[i] for i in i1], t0[i0]
+    size = first_frame_size(ImagePairSource(p0, p1))
+    if size != size0:
+        raise InputError(f"resolution {size0[0]}x{size0[1]} differs from the frames' {size[0]}x{size[1]} "
+                         f"({p0[0].name})", base / "cam0" / "sensor.yaml")
     T_rl = invert_pose(T_b1) @ T_b0  # cam1-from-cam0
     raw = StereoRig(K0, K1, size0[0], size0[1], T_rl, d0, d1, rectified=False)
     raw.validate(base / "cam1" / "sensor.yaml")
     gt_csv = base / "state_groundtruth_estimate0" / "data.csv"
     gt = interpolate_euroc_gt(gt_csv, t0) @ T_b0 if gt_csv.is_file() else None  # world-from-raw-cam0
-    seq = StereoSequence(root, "euroc", raw, ImagePairSource(p0, p1), t0, gt)
+    # absolute seconds as float64 (to ~0.2 us at EuRoC's epoch); matching is done on the ns integers
+    seq = StereoSequence(root, "euroc", raw, ImagePairSource(p0, p1), t0 * 1e-9, gt, notes=notes)
     attach_rectification(seq, base / "cam1" / "sensor.yaml")  # moves the GT into the rectified camera
     if gt is not None and np.isnan(seq.gt_poses).any():
         seq.notes.append("ground truth does not cover every frame: those poses are NaN")
     return seq
 
 
-def interpolate_euroc_gt(path: Path, times: np.ndarray) -> np.ndarray:
-    """``(N, 4, 4)`` world-from-body poses at ``times`` (s), linear/slerp interpolated; NaN outside."""
+def interpolate_euroc_gt(path: Path, times_ns: np.ndarray) -> np.ndarray:
+    """``(N, 4, 4)`` world-from-body poses at ``times_ns`` (int64 ns), linear/slerp interpolated; NaN outside."""
     from scipy.spatial.transform import Rotation, Slerp
 
     try:
@@ -102,7 +137,8 @@ def interpolate_euroc_gt(path: Path, times: np.ndarray) -> np.ndarray:
         raise InputError("ground-truth rows are not numeric", path) from None
     if data.shape[1] < 8 or len(data) < 2:
         raise InputError("expected rows 'timestamp, px, py, pz, qw, qx, qy, qz, ...'", path)
-    tg = data[:, 0] * 1e-9
+    tg = (data[:, 0] - float(times_ns[0])) * 1e-9  # seconds from the first frame: float64 keeps the ns
+    times = (times_ns - times_ns[0]) * 1e-9
     rot = Rotation.from_quat(data[:, [5, 6, 7, 4]])  # scipy wants x, y, z, w
     inside = (times >= tg[0]) & (times <= tg[-1])
     out = np.full((len(times), 4, 4), np.nan)

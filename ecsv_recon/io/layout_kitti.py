@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import InputError
 from ..rig import StereoRig
 from ..sequence import ImagePairSource, StereoSequence
-from ..traj.io import read_kitti_poses
+from ..traj.io import read_kitti_poses, read_timestamps
 from .layout_common import (
     MAX_CALIB_VALUE,
     first_frame_size,
@@ -90,6 +90,24 @@ def dataset_poses(path: Path, source: ImagePairSource, times: np.ndarray) -> tup
     return T[idx], notes
 
 
+def kitti_times(path: Path, source: ImagePairSource) -> tuple[np.ndarray, list[str]]:
+    """``(N,)`` seconds of the frames present: ``times.txt`` row by row when it has one row per
+    frame, else (a folder holding part of a sequence beside the sequence's own ``times.txt``)
+    its rows by frame number, as :func:`dataset_poses` matches the poses."""
+    n = len(source)
+    if not path.is_file():
+        return timestamps(path, n)
+    t = read_timestamps(path)
+    if t.size == n:
+        return t, []
+    stems = [p.stem for p in source.left_paths]
+    idx = np.array([int(s) for s in stems]) if all(s.isdigit() for s in stems) else None
+    if idx is None or idx.max() >= t.size:
+        raise InputError(f"has {t.size} timestamps but the sequence has {n} frames (and its frame numbers do "
+                         f"not index the rows)", path)
+    return t[idx], [f"timestamps: {n} of the {t.size} rows of {path.name}, matched by frame number"]
+
+
 def open_kitti(root: Path) -> StereoSequence:
     """A KITTI odometry sequence folder (grey ``image_0/1`` or colour ``image_2/3``)."""
     pair = ("image_0", "image_1") if (root / "image_0").is_dir() else ("image_2", "image_3")
@@ -102,7 +120,7 @@ def open_kitti(root: Path) -> StereoSequence:
         raise InputError(f"no {missing[0]} row", calib_path)
     rig = rig_from_projections(rows[keys[0]], rows[keys[1]], first_frame_size(source), calib_path)
     n = len(source)
-    times, notes = timestamps(root / "times.txt", n)
+    times, notes = kitti_times(root / "times.txt", source)
     gt_path = root / "poses.txt"
     if gt_path.is_file():
         gt = optional_poses(gt_path, n, times)

@@ -378,6 +378,7 @@ def observed_gt_surface(run: RunDir, ids: list[int], depth_max: float, voxel: fl
     from ..fusion.evaluate import observed_gt_points
 
     src = source_sequence(run)  # the same frames, rectified left camera and GT poses
+    ids = [i for i in ids if np.all(np.isfinite(src.gt_poses[i]))]  # GT that starts late (EuRoC) has NaN poses
     in_range: list[np.ndarray] = []
 
     def gt_depths():

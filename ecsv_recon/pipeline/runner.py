@@ -183,6 +183,8 @@ def run_pipeline(
         atomic_write_text(run.path("config.yaml"), dump_yaml(cfg))
         grid_device = device or cfg.fusion.device
         en, deps = _enabled(cfg), _deps(cfg)
+        # depth without TTT (``depth --no-ttt``) reads no pose: a backend that refuses the clip must not stop it
+        poses_needed = en["ttt"] or until is None or STAGES.index(until) > STAGES.index("depth_export")
         forced = set(downstream(cfg, force)) if force else set()
         if "ttt" in force:  # a forced TTT trains afresh instead of resuming its last checkpoint or windows
             run.path("ttt", "checkpoint.pt").unlink(missing_ok=True)
@@ -191,7 +193,7 @@ def run_pipeline(
         fns: dict[str, Callable[[], S.StageOutput]] = {
             "ingest": lambda: S.ingest(source, run, cfg.ingest, progress,
                                        size_choice.describe() if size_choice else None),
-            "poses": lambda: S.estimate_poses_stage(run, cfg.poses, progress),
+            "poses": lambda: S.estimate_poses_stage(run, cfg.poses, progress, required=poses_needed),
             "flow": lambda: DS.compute_flow(run, cfg, torch_device, progress),
             "depth": lambda: DS.initial_depth(run, cfg, torch_device, progress),
             "ttt": lambda: test_time_training(run, cfg, torch_device, progress, key_of["ttt"], engine),
@@ -214,6 +216,8 @@ def run_pipeline(
                            if name == "poses" else STAGE_CODE_VERSION[name])
                 code = f"{__version__}+{version}"
                 conf = _stage_config(cfg, name, grid_device, torch_device)
+                if name == "poses" and not poses_needed:  # a later run that needs them tries again
+                    conf["optional"] = True
                 key_of[name] = hash_json({"stage": name, "code": code, "config": conf, "inputs": inputs})
                 report, digests[name] = _run_stage(run, name, key_of[name], code, conf, inputs, fns[name], progress,
                                                    reuse=name not in forced)

@@ -228,20 +228,30 @@ def size_notes(source: tuple[int, int], size: tuple[int, int]) -> list[str]:
     return notes
 
 
-def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | None = None) -> StageOutput:
+def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | None = None,
+                         required: bool = True) -> StageOutput:
     """Poses from the sequence's ground truth (``gt``), a trajectory file (``file``, TUM/KITTI/
     EuRoC, ``poses.file``) or a pose backend of :mod:`ecsv_recon.poses` (``orbslam3``,
     ``colmap-rig``, ``colmap``), written to ``RUN/poses/``:
     ``poses.npz`` (``T_wc``, ``valid``, ``use``) and the backend's files
     (:func:`ecsv_recon.poses.result.write_pose_result`). Later stages use only frames with a
     valid pose in the segment with the most valid frames (others are in another frame)."""
-    from ..poses.result import write_pose_result
+    from ..poses.result import PoseResult, write_pose_result
 
     progress = progress or NullProgress()
     seq = load_input(run)
     n = len(seq)
+    refused = False
     progress.start(f"poses ({cfg.backend})", n)
-    result = _pose_result(run, cfg, progress)
+    try:
+        result = _pose_result(run, cfg, progress)
+    except InputError as exc:  # ``required`` False: the run reads no pose (depth without TTT)
+        if required:
+            raise
+        progress.warn(f"no poses: {exc}; this run does not need them")
+        refused = True
+        result = PoseResult(cfg.backend, np.full((n, 4, 4), np.nan), np.zeros(n, bool), ["NO_POSE"] * n, [],
+                            {"total": 0.0}, [f"no poses ({exc})"])
     files = list(write_pose_result(result, run.root, seq.timestamps).values())
     valid = np.asarray(result.valid, bool) & np.all(np.isfinite(result.T_wc.reshape(n, -1)), axis=1)
     use = valid.copy()
@@ -265,7 +275,7 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
     atomic_write_text(meta, json.dumps({"backend": result.backend, "notes": notes,
                                         "segments": [list(s) for s in result.segments]}, indent=1))
     progress.end()
-    if int(use.sum()) < min(2, n):
+    if int(use.sum()) < min(2, n) and not refused:
         progress.warn(pose_failure_message(result.backend, int(valid.sum()), n, ingest_info(run).gt_poses))
     lost = lost_ranges(valid)
     return StageOutput(files + [npz, meta], {"backend": result.backend, "frames": n, "posed": int(valid.sum()),
