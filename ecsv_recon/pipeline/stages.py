@@ -261,7 +261,9 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
         a, b = result.segments[main]
         use[:a] = False
         use[b + 1:] = False
-        notes.append(f"{len(result.segments)} tracked segments; fusing the largest (frames {a}-{b})")
+        notes.append(f"{len(result.segments)} tracked segments (tracking was lost and restarted in a new map); "
+                     f"fusing the largest, frames {a}-{b}: the others' poses are in other frames")
+        progress.warn(notes[-1])
     motion = motion_warning(result.T_wc[use], seq.rig.baseline)
     if motion:
         notes.append(motion)
