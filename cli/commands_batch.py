@@ -21,7 +21,7 @@ def batch(
     address: Optional[str] = typer.Option(None, "--address", help="An existing Ray cluster (e.g. auto, "
                                           "ray://head:10001). Default: start a local Ray instance."),
     config: Optional[str] = typer.Option(None, "--config", "-c",
-                                         help="Preset name (kitti, handheld) or a YAML file. Default: built-in defaults."),
+                                         help="Preset name (kitti, handheld, paper) or a YAML file. Default: built-in defaults."),
     poses: Optional[str] = typer.Option(None, "--poses", help="Pose source: gt, orbslam3, colmap-rig, colmap, or a "
                                         "TUM/KITTI/EuRoC trajectory file (the same for every clip)."),
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Skip test-time training (fuse the initial depth)."),

@@ -39,7 +39,7 @@ def _ttt_overrides(**given) -> list[str]:
 def depth(
     seq: Path = typer.Argument(..., help="Sequence folder."),
     out: Path = typer.Option(..., "-o", "--out", help="Run folder; depth goes to RUN/export/depth/ (fuse can continue it)."),
-    config: Optional[str] = typer.Option(None, "--config", "-c", help="Preset name (kitti, handheld) or a YAML file."),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="Preset name (kitti, handheld, paper) or a YAML file."),
     poses: Optional[str] = typer.Option(None, help="Poses for L^T: gt, orbslam3 (the default), colmap-rig, colmap, "
                                         "or a TUM/KITTI/EuRoC trajectory file."),
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Export the backbone's depth without test-time training (default backbone then: compact-sgbm)."),

@@ -26,7 +26,7 @@ def fuse(
     seq: Path = typer.Argument(..., help="Sequence folder (any layout `ecsv-recon info` reads)."),
     out: Path = typer.Option(..., "-o", "--out", help="Run folder (created; rerun the same command to resume)."),
     config: Optional[str] = typer.Option(None, "--config", "-c",
-                                         help="Preset name (kitti, handheld) or a YAML file. Default: built-in defaults."),
+                                         help="Preset name (kitti, handheld, paper) or a YAML file. Default: built-in defaults."),
     poses: Optional[str] = typer.Option(None, "--poses", help="Pose source: gt, orbslam3, colmap-rig, colmap, or a "
                                         "TUM/KITTI/EuRoC trajectory file."),
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Skip test-time training (fuse the initial depth; default backbone then: compact-sgbm)."),

@@ -116,7 +116,8 @@ class ConsistencyConfig:
     """Multi-view geometric consistency check (see :mod:`ecsv_recon.fusion.consistency`)."""
 
     neighbours: int = 4
-    """K: number of nearest frames (by frame index) each frame is checked against."""
+    """K: number of nearest frames (by frame index) each frame is checked against (0: no check,
+    every pixel with depth is kept)."""
     min_views: int = 2
     """k: a pixel is kept when at least this many neighbours agree."""
     rel_tol: float = 0.03
@@ -274,9 +275,45 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
         cfg = apply_override(cfg, item, overrides_source)
     cfg.ttt.trainer_config()  # a bad TTT setting fails here, before any stage runs
     _check_fusion(cfg.fusion)
-    if not 0 <= cfg.export.min_confidence < 1:
-        raise ConfigError(f"export.min_confidence must be in [0, 1), not {cfg.export.min_confidence}")
+    _check_settings(cfg)
     return resolve_backend(cfg)
+
+
+MESH_FORMATS = ("ply", "obj", "glb")
+EXPORT_GRIDS = ("source", "rectified", "processing")
+DEVICES = ("cpu", "cuda")
+POSE_BACKENDS = ("orbslam3", "colmap-rig", "colmap", "gt", "file")
+BACKBONE_NAMES = ("compact", "compact-sgbm", "psmnet", "sgbm")
+"""``ecsv_recon.depth.BACKBONES``' names, here without importing torch (a test keeps them equal)."""
+
+
+def _check_settings(cfg: Config) -> None:
+    """Settings out of range or unknown names are a ConfigError naming the key before any stage
+    runs (an audit found some failing only in their stage, after TTT, or with a traceback)."""
+    g, c, e = cfg.ingest, cfg.consistency, cfg.export
+    at_least = {"ingest.start": (g.start, 0), "ingest.stride": (g.stride, 1), "ingest.end": (g.end, 0),
+                "ingest.width": (g.width, 16), "ingest.height": (g.height, 16), "ingest.max_pixels": (g.max_pixels, 256),
+                "ingest.no_ttt_max_pixels": (g.no_ttt_max_pixels, 256), "consistency.neighbours": (c.neighbours, 0),
+                "consistency.min_views": (c.min_views, 1), "consistency.cloud_stride": (c.cloud_stride, 1)}
+    for key, (v, low) in at_least.items():
+        if v is not None and v < low:
+            raise ConfigError(f"{key} must be >= {low}, not {v}")
+    for key, v in {"consistency.rel_tol": c.rel_tol, "consistency.max_depth": c.max_depth}.items():
+        if v is not None and not v > 0:
+            raise ConfigError(f"{key} must be > 0, not {v}")
+    if not 0 <= e.min_confidence < 1:
+        raise ConfigError(f"export.min_confidence must be in [0, 1), not {e.min_confidence}")
+    named = {"export.depth_resolution": ([e.depth_resolution], EXPORT_GRIDS),
+             "export.mesh_formats": ([f.lower().lstrip(".") for f in e.mesh_formats], MESH_FORMATS),
+             "depth.backend": ([cfg.depth.backend], ("auto", *BACKBONE_NAMES)), "poses.backend": ([cfg.poses.backend], POSE_BACKENDS),
+             "ttt.device": ([cfg.ttt.device.split(":")[0].lower()], DEVICES),
+             "fusion.device": ([cfg.fusion.device.split(":")[0].lower()], DEVICES)}
+    for key, (values, known) in named.items():
+        bad = [v for v in values if v not in known]
+        if bad:
+            raise ConfigError(f"{key}: unknown {bad[0]!r} (one of {', '.join(known)})")
+    if not cfg.ttt.losses:
+        raise ConfigError("ttt.losses is empty: TTT needs at least one loss (or turn it off: ttt.enabled=false)")
 
 
 def _check_fusion(f: "FusionConfig") -> None:

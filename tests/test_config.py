@@ -135,3 +135,33 @@ def test_the_default_backbone_is_the_ttt_net_with_ttt_and_sgbm_refined_without(p
     assert load_config(preset, ["ttt.enabled=false"]).depth.backend == "compact-sgbm"
     assert load_config(preset, ["ttt.enabled=false", "depth.backend=compact"]).depth.backend == "compact"
     assert Config().depth.backend == "auto"  # made concrete by load_config and run_pipeline
+
+
+@pytest.mark.parametrize("item, needle", [
+    ("export.mesh_formats=[ply,xyz]", "export.mesh_formats: unknown 'xyz'"),
+    ("export.depth_resolution=foo", "export.depth_resolution: unknown 'foo'"),
+    ("fusion.device=tpu", "fusion.device: unknown 'tpu'"),
+    ("ttt.device=tpu", "ttt.device: unknown 'tpu'"),
+    ("depth.backend=foo", "depth.backend: unknown 'foo'"),
+    ("poses.backend=foo", "poses.backend: unknown 'foo'"),
+    ("ingest.height=-3", "ingest.height must be >= 16"),
+    ("ingest.width=0", "ingest.width must be >= 16"),
+    ("ingest.max_pixels=0", "ingest.max_pixels must be >= 256"),
+    ("ingest.start=-5", "ingest.start must be >= 0"),
+    ("consistency.cloud_stride=0", "consistency.cloud_stride must be >= 1"),
+    ("consistency.min_views=0", "consistency.min_views must be >= 1"),
+    ("consistency.rel_tol=-1", "consistency.rel_tol must be > 0"),
+    ("ttt.losses=[]", "ttt.losses is empty"),
+])
+def test_settings_out_of_range_fail_before_any_stage(item, needle):
+    """Audit of session 19: these failed only in their stage (after TTT for the exports), with a
+    traceback (ingest.height, consistency.cloud_stride), or not at all (ttt.device=tpu ran on the CPU)."""
+    with pytest.raises(ConfigError, match=needle.replace("[", r"\[")):
+        load_config(None, [item])
+
+
+def test_the_config_knows_the_backbones_by_name():
+    from ecsv_recon.config import BACKBONE_NAMES
+    from ecsv_recon.depth import BACKBONES
+
+    assert BACKBONE_NAMES == tuple(BACKBONES)

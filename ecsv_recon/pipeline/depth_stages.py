@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..config import Config
+from ..config import EXPORT_GRIDS, Config
 from ..errors import ConfigError, InputError
 from ..geometry import backproject, depth_to_disparity, disparity_to_depth, project, transform_points
 from ..io.atomic import atomic_write_text
@@ -186,7 +186,6 @@ def lr_confidence(depth: np.ndarray, flow_lr: np.ndarray, mask_lr: np.ndarray, r
     return conf.astype(np.float32)
 
 
-EXPORT_GRIDS = ("source", "rectified", "processing")
 """``export.depth_resolution``: the plate's own pixels (for a rig rectified on the fly, the raw,
 distorted left camera's), the rectified left camera at the source size, or the processing grid."""
 

@@ -216,15 +216,21 @@ def run_pipeline(
                            if name == "poses" else STAGE_CODE_VERSION[name])
                 code = f"{__version__}+{version}"
                 conf = _stage_config(cfg, name, grid_device, torch_device)
-                if name == "poses" and not poses_needed:  # a later run that needs them tries again
-                    conf["optional"] = True
                 key_of[name] = hash_json({"stage": name, "code": code, "config": conf, "inputs": inputs})
+                retry = name == "poses" and poses_needed and _poses_were_refused(run)  # by a run that needed none
                 report, digests[name] = _run_stage(run, name, key_of[name], code, conf, inputs, fns[name], progress,
-                                                   reuse=name not in forced)
+                                                   reuse=name not in forced and not retry)
                 reports.append(report)
             if until == name:
                 break
         return _summary(run, reports, time.perf_counter() - t_start, progress)
+
+
+def _poses_were_refused(run: RunDir) -> bool:
+    """Whether the recorded poses stage went on without poses when the backend refused the clip
+    (a run that read none, ``depth --no-ttt``): a run that needs poses tries again."""
+    record = run.read_record("poses")
+    return record is not None and bool(record.summary.get("refused"))
 
 
 def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: dict,

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import IngestConfig, PosesConfig
+from ..config import POSE_BACKENDS, IngestConfig, PosesConfig
 from ..errors import ConfigError, InputError
 from ..geometry import resize_nearest
 from ..io.atomic import atomic_path, atomic_write_text
@@ -136,7 +136,6 @@ def ingest(source: str | Path, run: RunDir, cfg: IngestConfig, progress: Progres
 # ----------------------------------------------------------------------------- poses
 
 
-POSE_BACKENDS = ("orbslam3", "colmap-rig", "colmap", "gt", "file")
 
 
 def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
@@ -282,7 +281,7 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
     lost = lost_ranges(valid)
     return StageOutput(files + [npz, meta], {"backend": result.backend, "frames": n, "posed": int(valid.sum()),
                                              "used": int(use.sum()), "segments": len(result.segments),
-                                             "lost_ranges": lost, "notes": notes})
+                                             "lost_ranges": lost, "notes": notes, "refused": refused})
 
 
 def pose_failure_message(backend: str, posed: int, frames: int, has_gt: bool) -> str:
