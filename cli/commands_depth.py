@@ -15,6 +15,7 @@ from .pipeline_options import (
     pose_overrides,
     SIZE_OPTION,
     print_summary,
+    refuse_ttt_flags_without_ttt,
     size_overrides,
     ttt_engine,
     window_overrides,
@@ -79,6 +80,8 @@ def depth(
     from ecsv_recon.pipeline import run_pipeline
     from ecsv_recon.pipeline.depth_stages import NON_LEARNED
 
+    refuse_ttt_flags_without_ttt(no_ttt, losses=losses, epochs=epochs, lr=lr, pairs_per_step=pairs_per_step, lam=lam,
+                                 pairs=pairs, edge_share=edge_share, window=window)
     overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window, set_)
     overrides += _ttt_overrides(losses=losses, epochs=epochs, lr=lr, pairs_per_step=pairs_per_step, lam=lam,
                                 pairs=pairs, seed=seed, edge_share=edge_share, threads=threads)

@@ -14,6 +14,7 @@ from .pipeline_options import (
     pose_overrides,
     SIZE_OPTION,
     print_summary,
+    refuse_ttt_flags_without_ttt,
     size_overrides,
     ttt_engine,
     window_overrides,
@@ -55,6 +56,7 @@ def fuse(
     from ecsv_recon.config import load_config
     from ecsv_recon.pipeline import run_pipeline
 
+    refuse_ttt_flags_without_ttt(no_ttt, epochs=epochs, window=window)
     overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window, set_)
     if no_ttt:
         overrides.append("ttt.enabled=false")

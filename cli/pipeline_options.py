@@ -81,6 +81,17 @@ def window_overrides(window: int | None, settings: list[str] | None = None) -> l
     return out
 
 
+def refuse_ttt_flags_without_ttt(no_ttt: bool, **flags) -> None:
+    """``--no-ttt`` with a TTT flag given (``flags``: option name -> value, None when not given)
+    is a contradiction: a UserError naming the flag instead of quietly ignoring it."""
+    from ecsv_recon.errors import UserError
+
+    given = [name for name, value in flags.items() if value is not None]
+    if no_ttt and given:
+        flag = "--" + given[0].replace("_", "-")
+        raise UserError(f"{flag} sets test-time training, which --no-ttt turns off: drop one of the two")
+
+
 def ttt_engine(cfg, engine: str, address: str | None, cpus: float = 1.0, gpus: float = 0.0):
     """``--engine`` / ``--address`` / ``--cpus-per-window`` / ``--gpus-per-window``: where the
     TTT windows of ``cfg`` run (Ray's presence checked before any stage)."""

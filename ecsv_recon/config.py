@@ -273,7 +273,10 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
         cfg.preset = str(preset)
     for item in overrides or []:
         cfg = apply_override(cfg, item, overrides_source)
-    cfg.ttt.trainer_config()  # a bad TTT setting fails here, before any stage runs
+    try:
+        cfg.ttt.trainer_config()  # a bad TTT setting fails here, before any stage runs
+    except ConfigError as exc:  # its message names the setting without its section
+        raise ConfigError(f"ttt: {exc}") from None
     _check_fusion(cfg.fusion)
     _check_settings(cfg)
     return resolve_backend(cfg)
@@ -284,7 +287,8 @@ EXPORT_GRIDS = ("source", "rectified", "processing")
 DEVICES = ("cpu", "cuda")
 POSE_BACKENDS = ("orbslam3", "colmap-rig", "colmap", "gt", "file")
 BACKBONE_NAMES = ("compact", "compact-sgbm", "psmnet", "sgbm")
-"""``ecsv_recon.depth.BACKBONES``' names, here without importing torch (a test keeps them equal)."""
+"""``ecsv_recon.depth.BACKBONES``' names, here without importing torch (a test keeps them equal);
+``depth.backend`` may also be ``auto`` or ``gt`` (the clip's GT depth, for checks)."""
 
 
 def _check_settings(cfg: Config) -> None:
@@ -305,7 +309,7 @@ def _check_settings(cfg: Config) -> None:
         raise ConfigError(f"export.min_confidence must be in [0, 1), not {e.min_confidence}")
     named = {"export.depth_resolution": ([e.depth_resolution], EXPORT_GRIDS),
              "export.mesh_formats": ([f.lower().lstrip(".") for f in e.mesh_formats], MESH_FORMATS),
-             "depth.backend": ([cfg.depth.backend], ("auto", *BACKBONE_NAMES)), "poses.backend": ([cfg.poses.backend], POSE_BACKENDS),
+             "depth.backend": ([cfg.depth.backend], ("auto", *BACKBONE_NAMES, "gt")), "poses.backend": ([cfg.poses.backend], POSE_BACKENDS),
              "ttt.device": ([cfg.ttt.device.split(":")[0].lower()], DEVICES),
              "fusion.device": ([cfg.fusion.device.split(":")[0].lower()], DEVICES)}
     for key, (values, known) in named.items():

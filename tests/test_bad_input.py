@@ -529,3 +529,12 @@ def test_info_reads_every_gt_depth_map(tiny_seq, tmp_path, capsys, damage, needl
     damage(root / "depth" / "000002.npy")
     line = _expect_error(["info", str(root)], needle, capsys)
     assert "000002.npy" in line
+
+
+def test_ttt_flags_with_no_ttt_are_a_contradiction_not_ignored(tiny_seq, tmp_path, capsys):
+    """Audit of session 19: `--no-ttt --epochs 5` and `depth --no-ttt --lr 0.1` ran without a word."""
+    _expect_error(["fuse", str(tiny_seq), "-o", str(tmp_path / "a"), "--no-ttt", "--epochs", "5"],
+                  "--epochs sets test-time training, which --no-ttt turns off", capsys)
+    _expect_error(["depth", str(tiny_seq), "-o", str(tmp_path / "b"), "--no-ttt", "--lr", "0.1"],
+                  "--lr sets test-time training, which --no-ttt turns off", capsys)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
