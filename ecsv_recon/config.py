@@ -309,7 +309,8 @@ def _check_settings(cfg: Config) -> None:
         raise ConfigError(f"export.min_confidence must be in [0, 1), not {e.min_confidence}")
     named = {"export.depth_resolution": ([e.depth_resolution], EXPORT_GRIDS),
              "export.mesh_formats": ([f.lower().lstrip(".") for f in e.mesh_formats], MESH_FORMATS),
-             "depth.backend": ([cfg.depth.backend], ("auto", *BACKBONE_NAMES, "gt")), "poses.backend": ([cfg.poses.backend], POSE_BACKENDS),
+             "depth.backend": ([cfg.depth.backend], ("auto", *BACKBONE_NAMES, "gt")),
+             "poses.backend": ([cfg.poses.backend], POSE_BACKENDS),
              "ttt.device": ([cfg.ttt.device.split(":")[0].lower()], DEVICES),
              "fusion.device": ([cfg.fusion.device.split(":")[0].lower()], DEVICES)}
     for key, (values, known) in named.items():

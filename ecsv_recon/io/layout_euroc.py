@@ -137,7 +137,7 @@ def interpolate_euroc_gt(path: Path, times_ns: np.ndarray) -> np.ndarray:
         raise InputError("ground-truth rows are not numeric", path) from None
     if data.shape[1] < 8 or len(data) < 2:
         raise InputError("expected rows 'timestamp, px, py, pz, qw, qx, qy, qz, ...'", path)
-    tg = (data[:, 0] - float(times_ns[0])) * 1e-9  # seconds from the first frame: float64 keeps the ns
+    tg = (data[:, 0] - float(times_ns[0])) * 1e-9  # seconds from the first frame (the csv's ns read as float: ~0.2 us)
     times = (times_ns - times_ns[0]) * 1e-9
     rot = Rotation.from_quat(data[:, [5, 6, 7, 4]])  # scipy wants x, y, z, w
     inside = (times >= tg[0]) & (times <= tg[-1])
