@@ -203,16 +203,8 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: float = 10.0) -> Non
 
 @pytest.mark.parametrize("side_by_side", [False, True])
 def test_video_layout(tiny_seq, tmp_path, side_by_side):
-    src = open_sequence(tiny_seq)
-    pairs = [src.source.read(i) for i in range(len(src))]
     root = tmp_path / "video"
-    root.mkdir()
-    shutil.copy(tiny_seq / "rig.yaml", root / "rig.yaml")
-    if side_by_side:
-        _write_video(root / "stereo.avi", [np.hstack(p) for p in pairs])
-    else:
-        _write_video(root / "left.avi", [p[0] for p in pairs])
-        _write_video(root / "right.avi", [p[1] for p in pairs])
+    pairs = _video_clip(tiny_seq, root, len(open_sequence(tiny_seq)), side_by_side)
     seq = open_sequence(root)
     assert seq.layout == "video" and len(seq) == 4
     assert seq.timestamps[1] == pytest.approx(0.1)
