@@ -530,3 +530,14 @@ def test_part_of_a_kitti_sequence_takes_its_times_rows_by_frame_number(kitti_cli
     (root / "times.txt").write_text("".join(t + "\n" for t in all_times[:2]))
     with pytest.raises(InputError, match="has 2 timestamps but the sequence has 3 frames"):
         open_sequence(root)
+
+
+def test_euroc_pairs_of_a_rig_synchronised_in_software_are_kept_with_a_note():
+    from ecsv_recon.io.layout_euroc import pair_by_timestamp
+
+    t0 = np.arange(6, dtype=np.int64) * 50_000_000
+    t1 = t0 + np.array([0, 0, 2_000_000, 0, 0, 0])  # one pair 2 ms apart
+    assert [a.tolist() for a in pair_by_timestamp(t0, t1)] == [list(range(6))] * 2
+    lost = np.delete(t0, 3)  # cam1 lost frame 3: its neighbours (50 ms away) are not its partner
+    i0, i1 = pair_by_timestamp(t0, lost)
+    assert i0.tolist() == [0, 1, 2, 4, 5] and i1.tolist() == [0, 1, 2, 3, 4]

@@ -58,17 +58,24 @@ def euroc_frames(cam_dir: Path) -> tuple[list[Path], np.ndarray]:
 
 
 STEREO_SYNC_NS = 100_000
-"""cam0 and cam1 rows pair when their timestamps are this close (0.1 ms; EuRoC's cameras are
-triggered together, so a pair's stamps are equal)."""
+"""cam0 and cam1 stamps this close (0.1 ms) are one exposure: EuRoC's cameras are triggered
+together, so a pair's stamps are equal. Pairs further apart (a rig synchronised in software)
+are still paired up to :data:`STEREO_PAIR_MAX_NS`, with a note."""
+STEREO_PAIR_MAX_NS = 5_000_000
+"""The most two stamps of a pair may differ (5 ms, and at most a quarter of the frame interval,
+so a lost frame's neighbour is never taken for its partner)."""
 
 
 def pair_by_timestamp(t0: np.ndarray, t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices ``(i0, i1)`` of the cam0 / cam1 rows whose ns timestamps ``t0``, ``t1`` (each
-    increasing) lie within :data:`STEREO_SYNC_NS` of each other, in cam0's order."""
+    increasing) are nearest each other, within :data:`STEREO_PAIR_MAX_NS` and a quarter of
+    cam0's median frame interval, in cam0's order."""
     j = np.clip(np.searchsorted(t1, t0), 1, max(1, len(t1) - 1))
     cand = np.stack([j - 1, np.minimum(j, len(t1) - 1)])  # the cam1 rows either side
     best = cand[np.argmin(np.abs(t1[cand] - t0[None]), axis=0), np.arange(len(t0))]
-    ok = np.abs(t1[best] - t0) <= STEREO_SYNC_NS
+    limit = min(STEREO_PAIR_MAX_NS, np.median(np.diff(t0)) / 4) if len(t0) > 1 else STEREO_PAIR_MAX_NS
+    ok = np.abs(t1[best] - t0) <= max(limit, STEREO_SYNC_NS)
+    ok[1:] &= best[1:] != best[:-1]  # one to one
     return np.flatnonzero(ok), best[ok]
 
 
@@ -102,9 +109,13 @@ def open_euroc(root: Path) -> StereoSequence:
                              base / name / "data.csv")
     i0, i1 = pair_by_timestamp(t0, t1)
     if len(i0) == 0:
-        raise InputError("no cam0 and cam1 timestamps agree (within 0.1 ms): these are not stereo pairs",
+        raise InputError("no cam0 and cam1 timestamps agree (within 5 ms): these are not stereo pairs",
                          base / "cam1" / "data.csv")
     notes = []
+    offset = np.abs(t1[i1] - t0[i0])
+    if offset.max() > STEREO_SYNC_NS:
+        notes.append(f"{int((offset > STEREO_SYNC_NS).sum())} stereo pairs have stamps up to "
+                     f"{offset.max() / 1e6:.2f} ms apart: the cameras are not triggered together")
     if len(i0) < max(len(t0), len(t1)):
         lone = np.setdiff1d(t0, t0[i0])[:1].tolist() or np.setdiff1d(t1, t1[i1])[:1].tolist()
         notes.append(f"{len(t0) - len(i0)} cam0 and {len(t1) - len(i1)} cam1 frames have no partner at their "
