@@ -41,10 +41,14 @@ def batch(
     """
     from rich.console import Console
 
-    from ecsv_recon.batch import run_batch
+    from ecsv_recon.batch import ENGINES, run_batch
     from ecsv_recon.config import load_config
+    from ecsv_recon.errors import ConfigError
 
     from . import interrupt
+
+    if engine not in ENGINES:  # the library names its parameter; the flag is ours
+        raise ConfigError(f"unknown engine '{engine}' ({', '.join(ENGINES)})", "--engine")
 
     overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device)
     if no_ttt:

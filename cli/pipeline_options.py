@@ -97,7 +97,10 @@ def ttt_engine(cfg, engine: str, address: str | None, cpus: float = 1.0, gpus: f
     TTT windows of ``cfg`` run (Ray's presence checked before any stage)."""
     from ecsv_recon.errors import ConfigError
     from ecsv_recon.pipeline import TTTEngine
+    from ecsv_recon.pipeline.ttt_stage import ENGINES
 
+    if engine not in ENGINES:
+        raise ConfigError(f"unknown engine '{engine}' (choose {', '.join(ENGINES)})", "--engine")
     if engine != "ray" and (address or cpus != 1.0 or gpus):
         raise ConfigError("--address and the per-window resources need --engine ray", "--engine")
     if engine == "ray" and not (cfg.ttt.enabled and cfg.ttt.window):

@@ -175,3 +175,13 @@ def test_report_gt_surface_is_read_at_the_source_resolution(tiny_seq, tmp_path):
     dist = scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
     assert len(pts) > 1000 and 1.0 < median < 30.0
     assert np.percentile(dist, 99) < 2e-3
+
+
+def test_a_warning_that_repeats_a_stage_note_is_listed_once():
+    """Audit of session 19: the report listed the poses' motion message as a note and again as a warning."""
+    from ecsv_recon.pipeline.report_builder import merge_stage_warnings
+
+    notes = ["camera hardly moves", "metric scale from the stereo baseline"]
+    out = merge_stage_warnings(notes, {"poses": ["camera hardly moves"], "fusion": ["empty mesh"]})
+    assert out == ["warning (poses): camera hardly moves", "metric scale from the stereo baseline",
+                   "warning (fusion): empty mesh"]

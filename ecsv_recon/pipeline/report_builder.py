@@ -113,6 +113,21 @@ def ttt_regression_note(metrics: dict, tolerance: float = 1.05) -> str | None:
             f"-> {after:.3g} with {t.get('poses')} poses): check the poses, or compare with --no-ttt")
 
 
+def merge_stage_warnings(notes: list[str], warnings: dict[str, list[str]]) -> list[str]:
+    """``notes`` with each stage's ``warnings`` (stage -> messages, in pipeline order) tagged
+    ``warning (stage): ...``; a warning that repeats a note (the poses stage warns of what it
+    notes: little motion, several segments) takes the note's place instead of a second line."""
+    out = list(notes)
+    for stage, messages in warnings.items():
+        for w in messages:
+            tagged = f"warning ({stage}): {w}"
+            if w in out:
+                out[out.index(w)] = tagged
+            else:
+                out.append(tagged)
+    return out
+
+
 def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
     """Write the report files of ``run``; returns them and the metrics dict."""
     seq = load_input(run)
@@ -125,9 +140,9 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
                 metrics={"consistency": csum, "fusion": fsum}, notes=list(poses.notes))
     if records["ingest"] and records["ingest"].summary.get("size_choice"):
         r.notes.insert(0, f"processed {records['ingest'].summary['size_choice']}")
-    for s in STAGES:  # the warnings the terminal showed, so the report does not read as all clear
-        rec = records.get(s)
-        r.notes += [f"warning ({s}): {w}" for w in (rec.summary.get("warnings", []) if rec else [])]
+    # the warnings the terminal showed, so the report does not read as all clear
+    r.notes = merge_stage_warnings(r.notes, {s: rec.summary.get("warnings", []) for s in STAGES
+                                             if (rec := records.get(s)) is not None})
     lost = lost_ranges(poses.valid)
     if lost:
         spans = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in lost)
