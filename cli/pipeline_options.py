@@ -113,12 +113,9 @@ def ttt_engine(cfg, engine: str, address: str | None, cpus: float = 1.0, gpus: f
     return TTTEngine(engine, address, cpus, gpus)
 
 
-def _frame_ranges(ranges: list | None) -> str:
-    """``[[0, 11], [14, 14]]`` -> ``0-11, 14``."""
-    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in ranges or [])
-
-
 def _note(name: str, s: dict) -> str:
+    from ecsv_recon.pipeline.artifacts import format_frame_ranges
+
     if not s:
         return ""
     size = s.get("size", ["?", "?"])
@@ -128,7 +125,7 @@ def _note(name: str, s: dict) -> str:
         "poses": lambda: f"{s.get('backend')}: {s.get('posed')} posed"
                          + (f", {s['used']} used (largest tracked segment)" if s.get("used", s.get("posed")) != s.get("posed")
                             else "")
-                         + f", lost {_frame_ranges(s.get('lost_ranges')) or 'none'}",
+                         + f", lost {format_frame_ranges(s.get('lost_ranges')) or 'none'}",
         "depth": lambda: f"{s.get('backend')}",
         "depth_export": lambda: f"{s.get('frames')} frames ({s.get('depth')}) at {size[0]}x{size[1]}"
                                 + (" on the raw plate" if s.get("grid") == "raw" else ""),

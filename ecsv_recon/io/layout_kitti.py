@@ -71,19 +71,25 @@ def rig_from_projections(P_left: np.ndarray, P_right: np.ndarray, size: tuple[in
     return StereoRig(K, K.copy(), size[0], size[1], T).validate(path)
 
 
+def frame_numbers(source: ImagePairSource) -> np.ndarray | None:
+    """``(N,)`` the frame number of each left image (``000042.png`` is 42), or None when a name
+    is not a number."""
+    stems = [p.stem for p in source.left_paths]
+    return np.array([int(s) for s in stems]) if all(s.isdigit() for s in stems) else None
+
+
 def dataset_poses(path: Path, source: ImagePairSource, times: np.ndarray) -> tuple[np.ndarray | None, list[str]]:
     """GT of the KITTI odometry dataset (``poses/<seq>.txt``, one row per frame of the whole
     sequence): the ``(N, 4, 4)`` ``T_wc`` rows of the frames present, matched by frame number
     (``000042.png`` is row 42), so a folder holding part of a sequence gets the right poses."""
     if not path.is_file():
         return None, []
-    stems = [p.stem for p in source.left_paths]
-    if not all(s.isdigit() for s in stems):
-        return optional_poses(path, len(stems), times), []
+    idx = frame_numbers(source)
+    if idx is None:
+        return optional_poses(path, len(source), times), []
     T = read_kitti_poses(path)
-    idx = np.array([int(s) for s in stems])
     if idx.max() >= len(T):
-        raise InputError(f"has {len(T)} pose rows but the sequence has frame {stems[int(idx.argmax())]} "
+        raise InputError(f"has {len(T)} pose rows but the sequence has frame {source.left_paths[int(idx.argmax())].stem} "
                          "(rows are matched to frames by frame number)", path)
     notes = [] if len(idx) == len(T) else [f"ground truth: {len(idx)} of the {len(T)} rows of {path.name}, "
                                            "matched by frame number"]
@@ -100,8 +106,7 @@ def kitti_times(path: Path, source: ImagePairSource) -> tuple[np.ndarray, list[s
     t = read_timestamps(path)
     if t.size == n:
         return t, []
-    stems = [p.stem for p in source.left_paths]
-    idx = np.array([int(s) for s in stems]) if all(s.isdigit() for s in stems) else None
+    idx = frame_numbers(source)
     if idx is None or idx.max() >= t.size:
         raise InputError(f"has {t.size} timestamps but the sequence has {n} frames (and its frame numbers do "
                          f"not index the rows)", path)

@@ -170,6 +170,11 @@ def exported_camera(run: RunDir) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def format_frame_ranges(ranges: list[list[int]] | None) -> str:
+    """Inclusive ranges as text: ``[[0, 11], [14, 14]]`` -> ``0-11, 14``."""
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in ranges or [])
+
+
 def lost_ranges(valid: np.ndarray) -> list[list[int]]:
     """Inclusive ``[first, last]`` frame ranges where ``valid (N,)`` is False."""
     out, start = [], None

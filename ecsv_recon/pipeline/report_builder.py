@@ -23,8 +23,8 @@ from ..export.report import (
 from ..metrics.depth import BoundaryErrorSums, DepthErrorSums, temporal_inconsistency
 from ..sequence import StereoSequence
 from .rundir import RunDir
-from .artifacts import (STAGES, IngestInfo, Poses, depth_path, exported_camera, final_depth_kind, ingest_info, load_input,
-                        load_mask, load_poses, lost_ranges, source_sequence)
+from .artifacts import (STAGES, IngestInfo, Poses, depth_path, exported_camera, final_depth_kind, format_frame_ranges,
+                        ingest_info, load_input, load_mask, load_poses, lost_ranges, source_sequence)
 
 
 def _fmt(x, digits: int = 4) -> str:
@@ -145,7 +145,7 @@ def build_report(run: RunDir, cfg: Config) -> tuple[list[Path], dict]:
                                              if (rec := records.get(s)) is not None})
     lost = lost_ranges(poses.valid)
     if lost:
-        spans = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in lost)
+        spans = format_frame_ranges(lost)
         r.notes.append(f"tracking lost (no pose, not fused) for frames {spans}: {int((~poses.valid).sum())} of "
                        f"{len(poses.valid)}")
     _pose_section(r)

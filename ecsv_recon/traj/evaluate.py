@@ -165,6 +165,12 @@ def _angles_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(Rotation.from_matrix(R).magnitude())
 
 
+def _rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
+    """``(N,)`` angles (deg) of ``R_est^T R_gt`` for ``(N, 3, 3)`` rotations: evo's APE rotation,
+    batched (evo's per-pose so3_log took 81 % of evaluate() on 4541 poses, measured)."""
+    return _angles_deg(np.einsum("nji,njk->nik", R_est, R_gt))
+
+
 def to_evo(traj: Trajectory):
     """An evo ``PoseTrajectory3D`` of the (all valid) rows of ``traj``."""
     from evo.core.trajectory import PoseTrajectory3D
@@ -294,23 +300,24 @@ def evaluate(
     """
     _check_modes(align, associate, rpe_delta_frames, max_time_diff, rpe_delta_m, time_offset)
     mode = _auto_mode(est, gt) if associate == "auto" else associate
-    est_name = est.name or "estimate"
+    est_name, gt_name = est.name or "estimate", gt.name or "ground truth"
     e_m, g_m, notes = _matched_poses(est, gt, mode, max_time_diff, time_offset)
     if associate == "auto" and mode == "index":
         notes.append("associated by row index: neither trajectory has timestamps")
     m = len(e_m)
-    g_ev, e_al, (R, t, s) = _align(e_m, g_m, align, est_name, gt.name or "ground truth")
+    g_ev, e_al, (R, t, s) = _align(e_m, g_m, align, est_name, gt_name)
     if align == "sim3" and not 1e-2 < s < 1e2:
         notes.append(f"Sim3 scale {s:.4g}: expected of a monocular (scale-free) estimate; otherwise the estimate "
                      "and the GT may be in different units (mm and m: 1000)")
     T_al = np.stack(e_al.poses_se3)
     ape_t, ape_rot, rpe = _ape_rpe(g_ev, e_al, g_m, T_al, m, rpe_delta_frames, rpe_delta_m, notes)
-    inverted = _inverted_fit(e_m, g_m, align, est_name, gt.name or "ground truth")
-    if inverted is not None and inverted[0] < INVERTED_FIT_RATIO * _rms(ape_t) \
-            and inverted[1] < INVERTED_FIT_RATIO * _rms(ape_rot):
+    ape_t_stats, ape_rot_stats = Stats.of(ape_t), Stats.of(ape_rot)
+    inverted = _inverted_fit(e_m, g_m, align, est_name, gt_name)
+    if inverted is not None and inverted[0] < INVERTED_FIT_RATIO * ape_t_stats.rmse \
+            and inverted[1] < INVERTED_FIT_RATIO * ape_rot_stats.rmse:
         notes.append(f"'{est_name}' fits far better with every pose inverted (APE {inverted[0]:.3g} m, "
-                     f"{inverted[1]:.3g} deg against {_rms(ape_t):.3g} m, {_rms(ape_rot):.3g} deg): are its poses "
-                     "world-to-camera? Pose files hold camera-to-world")
+                     f"{inverted[1]:.3g} deg against {ape_t_stats.rmse:.3g} m, {ape_rot_stats.rmse:.3g} deg): are "
+                     "its poses world-to-camera? Pose files hold camera-to-world")
     ape_rot_line = None
     if align in ("se3", "sim3"):
         ape_rot_line = _rotation_error_about_a_line(g_m.T_wc, T_al, notes)
@@ -324,7 +331,7 @@ def evaluate(
     n_est_bad, n_gt_bad = int((~est.valid).sum()), int((~gt.valid).sum())
     return TrajectoryReport(
         est_name=est_name,
-        gt_name=gt.name or "ground truth",
+        gt_name=gt_name,
         align=align,
         association=mode,
         max_time_diff_s=max_time_diff if mode == "timestamp" else None,
@@ -339,8 +346,8 @@ def evaluate(
         align_R=R,
         align_t=t,
         align_scale=s,
-        ape_trans_m=Stats.of(ape_t),
-        ape_rot_deg=Stats.of(ape_rot),
+        ape_trans_m=ape_t_stats,
+        ape_rot_deg=ape_rot_stats,
         ape_rot_line_deg=None if ape_rot_line is None else Stats.of(ape_rot_line),
         rpe_delta_frames=rpe_delta_frames,
         rpe_trans_m=rpe[0],
@@ -386,7 +393,7 @@ def _rotation_error_about_a_line(T_gt: np.ndarray, T_al: np.ndarray, notes: list
 
     N = np.einsum("nij,nkj->ik", T_al[:, :3, :3], T_gt[:, :3, :3])  # sum A_i G_i^T
     best = float(np.arctan2(np.trace(K @ N), -np.trace(K @ K @ N)))  # argmax tr(R_c N), R_c about u
-    residual = np.radians(_angles_deg(np.einsum("nji,njk->nik", turned(best), T_gt[:, :3, :3])))
+    residual = np.radians(_rotation_errors_deg(turned(best), T_gt[:, :3, :3]))
     sigma_rot = max(float(np.sqrt(np.mean(residual**2) / len(P))), 1e-9)
     rmse = float(np.sqrt(np.mean(np.sum((T_al[:, :3, 3] - P) ** 2, 1))))
     sigma_pos = rmse / sv[1]
@@ -396,7 +403,7 @@ def _rotation_error_about_a_line(T_gt: np.ndarray, T_al: np.ndarray, notes: list
                  f"so they fix the rotation about it {known}: the APE rotation (evo's) includes that roll; "
                  f"'APE rot, line-corr.' turns the aligned estimate {np.degrees(theta):.3g} deg about the line, "
                  "towards the GT orientations (not an evo figure)")
-    return _angles_deg(np.einsum("nji,njk->nik", turned(theta), T_gt[:, :3, :3]))
+    return _rotation_errors_deg(turned(theta), T_gt[:, :3, :3])
 
 
 class ParameterError(UserError):
@@ -464,22 +471,18 @@ rotation, gets a note: poses written world-to-camera are a common mistake, and o
 drive their translation APE alone can look plausible."""
 
 
-def _rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
-
-
 def _inverted_fit(e_m: Trajectory, g_m: Trajectory, align: str, est_name: str, gt_name: str
                   ) -> tuple[float, float] | None:
     """RMS APE translation (m) and rotation (deg) of ``e_m`` with every pose inverted, aligned as
     ``align``; None where that alignment is degenerate."""
     inv = Trajectory(e_m.timestamps, np.linalg.inv(e_m.T_wc), e_m.timed, est_name)
     try:
-        g_ev, e_al, _ = _align(inv, g_m, align, est_name, gt_name)
+        _, e_al, _ = _align(inv, g_m, align, est_name, gt_name)
     except UserError:
         return None
     T_al = np.stack(e_al.poses_se3)
     trans = np.linalg.norm(T_al[:, :3, 3] - g_m.T_wc[:, :3, 3], axis=1)
-    return _rms(trans), _rms(_angles_deg(np.einsum("nji,njk->nik", T_al[:, :3, :3], g_m.T_wc[:, :3, :3])))
+    return Stats.of(trans).rmse, Stats.of(_rotation_errors_deg(T_al[:, :3, :3], g_m.T_wc[:, :3, :3])).rmse
 
 
 def _on_a_line(positions: np.ndarray) -> bool:
@@ -532,9 +535,7 @@ def _ape_rpe(g_ev, e_al, g_m: Trajectory, T_al: np.ndarray, m: int, rpe_delta_fr
 
     ape_t = metrics.APE(metrics.PoseRelation.translation_part)
     ape_t.process_data((g_ev, e_al))
-    # Rotation angles: evo's formula (scipy rotation-vector norm of the error rotation), but
-    # batched: evo's per-pose so3_log took 81 % of evaluate() on 4541 poses (measured).
-    ape_rot = _angles_deg(np.einsum("nji,njk->nik", T_al[:, :3, :3], g_m.T_wc[:, :3, :3]))
+    ape_rot = _rotation_errors_deg(T_al[:, :3, :3], g_m.T_wc[:, :3, :3])  # evo's formula, batched
     rpe_t = rpe_r = None
     if m > rpe_delta_frames:
         rpe_t, rpe_r = _rpe_stats(g_ev, e_al, rpe_delta_frames, Unit.frames)
