@@ -76,9 +76,7 @@ def depth(
     from rich.console import Console
 
     from ecsv_recon.config import load_config
-    from ecsv_recon.errors import ConfigError
     from ecsv_recon.pipeline import run_pipeline
-    from ecsv_recon.pipeline.depth_stages import NON_LEARNED
 
     refuse_ttt_flags_without_ttt(no_ttt, losses=losses, epochs=epochs, lr=lr, pairs_per_step=pairs_per_step, lam=lam,
                                  pairs=pairs, edge_share=edge_share, window=window)
@@ -95,8 +93,6 @@ def depth(
     if npy:
         overrides.append("export.depth_npy=true")
     cfg = load_config(config, overrides + ["export.depth=true"], "--set")
-    if cfg.ttt.enabled and cfg.depth.backend in NON_LEARNED:
-        raise ConfigError(f"the {cfg.depth.backend} backbone has no weights to train; add --no-ttt", "--backbone")
     with RichProgress(Console(stderr=True)) as progress:
         summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until="depth_export",
                                engine=ttt_engine(cfg, engine, address, cpus_per_window, gpus_per_window))

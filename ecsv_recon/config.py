@@ -273,27 +273,38 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
         cfg.preset = str(preset)
     for item in overrides or []:
         cfg = apply_override(cfg, item, overrides_source)
+    return check_config(resolve_backend(cfg))
+
+
+def check_config(cfg: Config) -> Config:
+    """``cfg`` (unchanged) if its settings are in range and its names known, else a ConfigError
+    naming the key. The one validation of a config: :func:`load_config` and
+    :func:`ecsv_recon.pipeline.runner.run_pipeline` call it, so a bad setting fails before any
+    stage runs, from the CLI as from Python (an audit found some failing only in their stage,
+    after TTT, or with a traceback)."""
     try:
-        cfg.ttt.trainer_config()  # a bad TTT setting fails here, before any stage runs
+        cfg.ttt.trainer_config()
     except ConfigError as exc:  # its message names the setting without its section
         raise ConfigError(f"ttt: {exc}") from None
     _check_fusion(cfg.fusion)
     _check_settings(cfg)
-    return resolve_backend(cfg)
+    return cfg
 
 
 MESH_FORMATS = ("ply", "obj", "glb")
 EXPORT_GRIDS = ("source", "rectified", "processing")
 DEVICES = ("cpu", "cuda")
 POSE_BACKENDS = ("orbslam3", "colmap-rig", "colmap", "gt", "file")
+NO_TTT_SIZES = ("disparity", "max_pixels")
 BACKBONE_NAMES = ("compact", "compact-sgbm", "psmnet", "sgbm")
 """``ecsv_recon.depth.BACKBONES``' names, here without importing torch (a test keeps them equal);
 ``depth.backend`` may also be ``auto`` or ``gt`` (the clip's GT depth, for checks)."""
+NON_LEARNED = ("gt", "sgbm")
+"""Depth backends without weights: nothing for TTT to adapt."""
 
 
 def _check_settings(cfg: Config) -> None:
-    """Settings out of range or unknown names are a ConfigError naming the key before any stage
-    runs (an audit found some failing only in their stage, after TTT, or with a traceback)."""
+    """Ranges and names of the sections other than ``ttt`` and ``fusion`` (:func:`check_config`)."""
     g, c, e = cfg.ingest, cfg.consistency, cfg.export
     at_least = {"ingest.start": (g.start, 0), "ingest.stride": (g.stride, 1), "ingest.end": (g.end, 0),
                 "ingest.width": (g.width, 16), "ingest.height": (g.height, 16), "ingest.max_pixels": (g.max_pixels, 256),
@@ -319,6 +330,13 @@ def _check_settings(cfg: Config) -> None:
             raise ConfigError(f"{key}: unknown {bad[0]!r} (one of {', '.join(known)})")
     if not cfg.ttt.losses:
         raise ConfigError("ttt.losses is empty: TTT needs at least one loss (or turn it off: ttt.enabled=false)")
+    if g.no_ttt_size not in NO_TTT_SIZES:
+        raise ConfigError(f"ingest.no_ttt_size must be one of {', '.join(NO_TTT_SIZES)}, not {g.no_ttt_size!r}")
+    if cfg.ttt.enabled and cfg.depth.backend in NON_LEARNED:
+        raise ConfigError(f"depth.backend {cfg.depth.backend} has no weights for test-time training to adapt; "
+                          "turn TTT off (--no-ttt, ttt.enabled=false) or choose a learned backbone")
+    if cfg.poses.backend == "file" and not cfg.poses.file:
+        raise ConfigError("poses.backend is file but poses.file is not set")
 
 
 def _check_fusion(f: "FusionConfig") -> None:

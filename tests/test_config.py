@@ -152,12 +152,28 @@ def test_the_default_backbone_is_the_ttt_net_with_ttt_and_sgbm_refined_without(p
     ("consistency.min_views=0", "consistency.min_views must be >= 1"),
     ("consistency.rel_tol=-1", "consistency.rel_tol must be > 0"),
     ("ttt.losses=[]", "ttt.losses is empty"),
+    ("ingest.no_ttt_size=half", "ingest.no_ttt_size must be one of"),
+    ("poses.backend=file", "poses.file is not set"),
+    ("depth.backend=sgbm", "has no weights for test-time training"),
 ])
 def test_settings_out_of_range_fail_before_any_stage(item, needle):
     """Audit of session 19: these failed only in their stage (after TTT for the exports), with a
     traceback (ingest.height, consistency.cloud_stride), or not at all (ttt.device=tpu ran on the CPU)."""
     with pytest.raises(ConfigError, match=needle.replace("[", r"\[")):
         load_config(None, [item])
+
+
+def test_run_pipeline_checks_a_config_built_in_python_before_any_stage(tmp_path):
+    """A Config made in Python, not by load_config, is checked the same way: the run folder is
+    not even created."""
+    from ecsv_recon.config import Config
+    from ecsv_recon.pipeline import run_pipeline
+
+    cfg = Config()
+    cfg.export.depth_resolution = "plate"
+    with pytest.raises(ConfigError, match="export.depth_resolution: unknown 'plate'"):
+        run_pipeline(tmp_path / "clip", tmp_path / "run", cfg)
+    assert not (tmp_path / "run").exists()
 
 
 def test_the_config_knows_the_backbones_by_name():

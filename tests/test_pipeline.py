@@ -75,6 +75,21 @@ def test_a_call_that_stops_early_lists_only_its_own_outputs(first_run):
     assert "mesh" in run_pipeline(seq, run, cfg).outputs
 
 
+def test_a_rerun_stopped_before_the_export_leaves_no_report_of_the_earlier_run(tiny_seq, tmp_path):
+    """Audit of session 19: a rerun with other settings, stopped (or Ctrl-C'd) before the
+    export, left the earlier run's report in place, reading as this run's."""
+    run = tmp_path / "run"
+    with_report = [x for x in FAST if not x.startswith("export.report")]
+    run_pipeline(tiny_seq, run, load_config(None, with_report))
+    assert (run / "report.html").is_file() and (run / "report_assets").is_dir()
+    s = run_pipeline(tiny_seq, run, load_config(None, with_report), until="depth")  # nothing reruns
+    assert (run / "report.html").is_file() and _status(s)["depth"] == "cached"
+    run_pipeline(tiny_seq, run, load_config(None, with_report + ["depth.block_size=7"]), until="depth")
+    assert not any((run / n).exists() for n in ("report.html", "report.md", "report.json", "report_assets"))
+    s = run_pipeline(tiny_seq, run, load_config(None, with_report + ["depth.block_size=7"]))
+    assert _status(s)["export"] == "ran" and (run / "report.html").is_file() and (run / "report.json").is_file()
+
+
 def test_changed_key_reruns_only_dependants(first_run):
     seq, run, _, _ = first_run
     cfg = load_config(None, FAST + ["fusion.voxel_size=0.08"])

@@ -29,8 +29,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..config import EXPORT_GRIDS, Config
-from ..errors import ConfigError, InputError
+from ..config import Config
+from ..errors import InputError
 from ..geometry import backproject, depth_to_disparity, disparity_to_depth, project, transform_points
 from ..io.atomic import atomic_write_text
 from ..io.images import to_gray, write_image
@@ -54,9 +54,6 @@ from .stages import StageOutput
 if TYPE_CHECKING:
     from ..io.rectify import Rectification
     from ..sequence import StereoSequence
-
-NON_LEARNED = ("gt", "sgbm")
-"""Depth backends without a network (no TTT)."""
 
 
 def load_model(cfg: Config, device: str):
@@ -212,8 +209,6 @@ def _export_grid(run: RunDir, cfg: Config, seq) -> ExportGrid:
     """The grid ``export.depth_resolution`` asks for (``source`` by default), or the nearest one
     that the run can still give (its source clip gone: the processing grid, with a note)."""
     res = cfg.export.depth_resolution
-    if res not in EXPORT_GRIDS:
-        raise ConfigError(f"export.depth_resolution must be one of {', '.join(EXPORT_GRIDS)}, not {res!r}")
     info = ingest_info(run)
     if res == "processing":
         return ExportGrid(seq.rig)

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import MESH_FORMATS, Config
-from ..errors import ConfigError, InputError
+from ..config import Config
+from ..errors import InputError
 from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress
 from .artifacts import exported_camera, final_depth_kind, ingest_info, load_depth, load_input, load_mask, load_poses, plate_rectification
@@ -122,8 +122,6 @@ def fusion_stage(run: RunDir, cfg: Config, device: str | None = None, progress: 
     if "ply" not in formats:
         formats.insert(0, "ply")
     for fmt in formats:
-        if fmt not in MESH_FORMATS:
-            raise ConfigError(f"export.mesh_formats: unknown format '{fmt}' ({', '.join(MESH_FORMATS)})")
         p = run.path(f"mesh.{fmt}")
         save_mesh(res.mesh, p)
         files.append(p)

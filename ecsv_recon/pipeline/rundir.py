@@ -26,6 +26,7 @@ import contextlib
 import hashlib
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,8 @@ from ..errors import OutputError
 from ..io.atomic import atomic_write_text
 
 RUN_FORMAT = "ecsv-recon-run"
+REPORT_FILES = ("report.html", "report.md", "report.json")
+REPORT_ASSETS = "report_assets"
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
@@ -223,6 +226,14 @@ class RunDir:
         p = self.record_path(stage)
         if p.is_file():
             os.replace(p, self.previous_path(stage))
+
+    def retire_report(self) -> None:
+        """Delete the report (``report.html``, ``.md``, ``.json``, ``report_assets/``) once a stage
+        it describes reruns: a rerun stopped before the export must not leave a report of the
+        earlier run that reads as this one's. The export stage writes it again."""
+        for name in REPORT_FILES:
+            self.path(name).unlink(missing_ok=True)
+        shutil.rmtree(self.path(REPORT_ASSETS), ignore_errors=True)
 
     def remove_previous_outputs(self, stage: str, keep: list[Path]) -> list[Path]:
         """Delete the outputs of ``stage``'s retired record that are not in ``keep`` (this run's

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .. import __version__
-from ..config import Config, dump_yaml, resolve_backend
+from ..config import Config, check_config, dump_yaml, resolve_backend
 from ..errors import ConfigError
 from ..io.atomic import atomic_write_text
 from ..progress import NullProgress, Progress, WarningRecorder
@@ -167,12 +167,13 @@ def run_pipeline(
         until: stop after this stage.
         engine: where the TTT windows run (``ttt.window > 0``; default one after another here).
     Raises:
-        ConfigError: unknown stage name in ``force`` / ``until``; OutputError: bad run dir;
+        ConfigError: a setting out of range or unknown (:func:`check_config`), an unknown stage name
+            in ``force`` / ``until``; OutputError: bad run dir;
         InputError: bad sequence.
     """
     progress = WarningRecorder(progress or NullProgress())
     t_start = time.perf_counter()
-    cfg = resolve_backend(copy.deepcopy(cfg))
+    cfg = check_config(resolve_backend(copy.deepcopy(cfg)))
     source = Path(source)
     force = _check_request(source, list(force or []), until)
     torch_device = "cuda" if str(device or cfg.ttt.device).startswith("cuda") else "cpu"
@@ -249,6 +250,8 @@ def _run_stage(run: RunDir, name: str, key: str, code: str, conf: dict, inputs: 
         progress.take()
         return StageReport(name, "cached", 0.0, rec.summary), rec.digest
     run.invalidate(name)
+    if name != "export":
+        run.retire_report()
     progress.take()
     t0 = time.perf_counter()
     progress.begin_stage(name)

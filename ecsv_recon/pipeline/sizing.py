@@ -94,15 +94,11 @@ def resolve_size(cfg, source, device: str = "cpu") -> SizeChoice | None:
     """``ingest.no_ttt_size: disparity`` made concrete (in place: ``ingest.width`` and ``height``
     set to :func:`size_without_ttt`'s choice) for a run without TTT that gives neither; returns
     the choice, or None where the rule does not apply (TTT on, a size given, GT depth, a clip
-    already at or below the TTT size). Raises ConfigError on an unknown mode, InputError on a
-    bad clip."""
-    from ..errors import ConfigError
+    already at or below the TTT size). Raises InputError on a bad clip."""
     from ..io.readers import open_sequence
     from .stages import frame_indices, processing_size
 
     ic = cfg.ingest
-    if ic.no_ttt_size not in ("disparity", "max_pixels"):
-        raise ConfigError(f"ingest.no_ttt_size must be disparity or max_pixels, not {ic.no_ttt_size!r}")
     if cfg.ttt.enabled or ic.width or ic.height or ic.no_ttt_size != "disparity" or cfg.depth.backend == "gt":
         return None
     seq = open_sequence(source, ic.layout)

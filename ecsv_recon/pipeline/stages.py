@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import POSE_BACKENDS, IngestConfig, PosesConfig
+from ..config import IngestConfig, PosesConfig
 from ..errors import ConfigError, InputError
 from ..geometry import resize_nearest
 from ..io.atomic import atomic_path, atomic_write_text
@@ -40,8 +40,6 @@ class StageOutput:
 
 def frame_indices(n: int, cfg: IngestConfig, source: Path) -> list[int]:
     """Source frame indices selected by ``start``/``end``/``stride``."""
-    if cfg.stride < 1:
-        raise ConfigError(f"ingest.stride must be >= 1, got {cfg.stride}")
     end = n if cfg.end is None else min(cfg.end, n)
     idx = list(range(max(cfg.start, 0), end, cfg.stride))
     if not idx:
@@ -145,8 +143,6 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
     seq = load_input(run)
     info = ingest_info(run)
     n = len(seq)
-    if cfg.backend not in POSE_BACKENDS:
-        raise ConfigError(f"poses.backend: unknown backend '{cfg.backend}' ({', '.join(POSE_BACKENDS)})")
     if cfg.backend in ("gt", "file"):
         if cfg.backend == "gt":
             if seq.gt_poses is None:

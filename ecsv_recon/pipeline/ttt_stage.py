@@ -30,7 +30,7 @@ from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
 from ..ttt.windows import Window, blend_depth, blend_weights, border_consistency, plan_windows
 from .artifacts import depth_path, load_depth, save_npy, subset_sequence
-from .depth_stages import NON_LEARNED, load_model, ttt_inputs
+from .depth_stages import load_model, ttt_inputs
 from .rundir import RunDir
 from .stages import StageOutput
 
@@ -220,9 +220,6 @@ def test_time_training(run: RunDir, cfg: Config, device: str = "cpu", progress: 
     and their depth is blended.
     """
     progress = progress or NullProgress()
-    if cfg.depth.backend in NON_LEARNED:
-        raise ConfigError(f"test-time training needs a learned backbone, not depth.backend={cfg.depth.backend}; "
-                          "set ttt.enabled=false")
     tcfg, seq, T, _ = ttt_inputs(run, cfg, device)
     if tcfg.epochs is not None and 0 < tcfg.epochs < FEW_EPOCHS and tcfg.step_budget == 0 and tcfg.lr_warmup == 0:
         progress.warn(f"TTT with {tcfg.epochs} epoch(s) and no warm-up: the first epochs move the depth away from D^0 "
