@@ -14,6 +14,7 @@ values derived). The ``ttt`` section is :class:`ecsv_recon.ttt.config.TTTConfig`
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib.resources
 import types
@@ -271,9 +272,20 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
         data.pop("preset", None)
         cfg = merge(cfg, data, source=str(path))
         cfg.preset = str(preset)
+    from_file = copy.deepcopy(cfg)
     for item in overrides or []:
         cfg = apply_override(cfg, item, overrides_source)
-    return check_config(resolve_backend(cfg))
+    try:
+        return check_config(resolve_backend(cfg))
+    except ConfigError as exc:
+        if exc.path is not None:
+            raise
+        try:  # name where the bad value came from: the file's settings alone pass, so an override
+            check_config(resolve_backend(from_file))
+            source = overrides_source if overrides else None
+        except ConfigError:
+            source = str(preset_path(preset)) if preset is not None else None
+        raise ConfigError(exc.message, source) from None
 
 
 def check_config(cfg: Config) -> Config:
@@ -285,7 +297,7 @@ def check_config(cfg: Config) -> Config:
     try:
         cfg.ttt.trainer_config()
     except ConfigError as exc:  # its message names the setting without its section
-        raise ConfigError(f"ttt: {exc}") from None
+        raise ConfigError(f"ttt.{exc.message}") from None
     _check_fusion(cfg.fusion)
     _check_settings(cfg)
     return cfg

@@ -163,6 +163,25 @@ def test_settings_out_of_range_fail_before_any_stage(item, needle):
         load_config(None, [item])
 
 
+def test_a_bad_setting_names_the_key_and_where_it_came_from(tmp_path):
+    """Audit of session 19: TTT's errors named neither the key's section nor the file or flag."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ttt:\n  lr: -1.0\nexport:\n  depth_resolution: plate\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(bad)
+    assert err.value.path == bad and err.value.message.startswith("ttt.lr (the learning rate) must be positive")
+    with pytest.raises(ConfigError, match=r"^--set: ttt\.lr \(the learning rate\) must be positive"):
+        load_config(None, ["ttt.lr=-1"], "--set")
+    good = tmp_path / "good.yaml"
+    good.write_text("ttt:\n  epochs: 3\n")
+    with pytest.raises(ConfigError, match=r"^--set: ttt\.edge_share must be in"):
+        load_config(good, ["ttt.edge_share=0.9"], "--set")  # the file is fine: the flag is named
+    with pytest.raises(ConfigError, match=r"bad.yaml: "):
+        load_config(bad, ["ttt.epochs=3"], "--set")  # the file is at fault, not the flag
+    with pytest.raises(ConfigError, match=r"ttt\.losses: unknown loss"):
+        load_config(None, ["ttt.losses=[lr,zz]"])
+
+
 def test_run_pipeline_checks_a_config_built_in_python_before_any_stage(tmp_path):
     """A Config made in Python, not by load_config, is checked the same way: the run folder is
     not even created."""

@@ -190,13 +190,13 @@ class TTTConfig:
     def validate(self) -> "TTTConfig":
         bad = [x for x in self.losses if x not in LOSS_NAMES]
         if bad:
-            raise ConfigError(f"unknown loss(es) {', '.join(bad)}; choose from {', '.join(LOSS_NAMES)}")
+            raise ConfigError(f"losses: unknown loss(es) {', '.join(bad)}; choose from {', '.join(LOSS_NAMES)}")
         if self.epochs is not None and self.epochs < 0:
             raise ConfigError(f"epochs must be >= 0 (or null: {EPOCHS}, more on short clips), not {self.epochs}")
         if self.min_steps < 0:
             raise ConfigError(f"min_steps must be >= 0, not {self.min_steps}")
         if self.lr <= 0 or not np.isfinite(self.lr):
-            raise ConfigError(f"learning rate must be positive, not {self.lr}")
+            raise ConfigError(f"lr (the learning rate) must be positive, not {self.lr}")
         if self.rigid_tol < 0 or self.stereo_tol < 0:
             raise ConfigError("rigid_tol and stereo_tol must be >= 0 (0 = check off)")
         if self.threads < 0:
@@ -206,7 +206,7 @@ class TTTConfig:
         if self.keyframe_stride < 1:
             raise ConfigError(f"keyframe_stride must be >= 1, not {self.keyframe_stride}")
         if self.pairs_per_step < 1:
-            raise ConfigError("pairs_per_step must be >= 1")
+            raise ConfigError(f"pairs_per_step must be >= 1, not {self.pairs_per_step}")
         if not 0 < self.edge_share < 0.5:
             raise ConfigError(f"edge_share must be in (0, 0.5), not {self.edge_share}")
         if self.edge_source not in EDGE_SOURCES:
@@ -232,7 +232,7 @@ class TTTConfig:
         if self.window < 0 or (self.window and self.window < 4):
             raise ConfigError(f"window must be 0 (whole clip) or at least 4 frames, not {self.window}")
         if self.window and not 0 <= 2 * self.window_overlap <= self.window:
-            raise ConfigError(f"ttt.window_overlap must be in [0, window / 2] = [0, {self.window // 2}], "
+            raise ConfigError(f"window_overlap must be in [0, window / 2] = [0, {self.window // 2}], "
                               f"not {self.window_overlap}: --set ttt.window_overlap={self.window // 2}")
         if self.pairs not in ("consecutive", "hierarchical"):
             raise ConfigError(f"pairs must be 'consecutive' or 'hierarchical', not {self.pairs!r}")
