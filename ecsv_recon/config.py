@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import importlib.resources
+import numbers
 import types
 import typing
 from dataclasses import dataclass, field
@@ -294,6 +295,11 @@ def check_config(cfg: Config) -> Config:
     :func:`ecsv_recon.pipeline.runner.run_pipeline` call it, so a bad setting fails before any
     stage runs, from the CLI as from Python (an audit found some failing only in their stage,
     after TTT, or with a traceback)."""
+    for section in SECTIONS:  # a config made in Python has not been through merge's type checks
+        obj = getattr(cfg, section)
+        hints = typing.get_type_hints(type(obj))
+        for f in dataclasses.fields(obj):
+            check_type(getattr(obj, f.name), hints[f.name], f"{section}.{f.name}", None)
     try:
         cfg.ttt.trainer_config()
     except ConfigError as exc:  # its message names the setting without its section
@@ -479,13 +485,13 @@ def check_type(value: Any, tp: Any, key: str, source: str) -> Any:
             raise ConfigError(f"'{key}' must be true or false, got {value!r}", source)
         return value
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ConfigError(f"'{key}' must be a number, got {value!r}", source)
         return float(value)
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
             raise ConfigError(f"'{key}' must be an integer, got {value!r}", source)
-        return value
+        return int(value)
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"'{key}' must be a string, got {value!r}", source)

@@ -136,6 +136,8 @@ class StereoSequence:
         :class:`InputError` naming the file when it is not a map of the frames' size."""
         if self.gt_depth_paths is None:
             return None
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
         depth = read_depth_npy(self.gt_depth_paths[index], (self.rig.height, self.rig.width))
         return self.depth_transform(depth) if self.depth_transform is not None and rectified else depth
 

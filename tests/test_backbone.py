@@ -350,3 +350,18 @@ def test_cli_eval_backbone_json(capsys):
     rows = json.loads(capsys.readouterr().out)
     kitti = [r for r in rows if r["dataset"] == "kitti2015_000046/all" and r["size"] == "1242x375"][0]
     assert kitti["epe"] < 1.5 and kitti["d1"] < 0.06  # measured 0.89 px, 3.1 %
+
+
+def test_image_to_tensor_scales_by_dtype_and_refuses_unscaled_floats():
+    """Audit of session 20 (the Python API): a 0-255 float or a 16-bit pair was taken as [0, 1]
+    floats, and gave disparities 8x and 2000x too large without a word."""
+    from ecsv_recon.depth import image_to_tensor
+
+    img = np.full((4, 6, 3), 200, np.uint8)
+    ref = image_to_tensor(img)
+    assert torch.allclose(image_to_tensor(img.astype(np.uint16) * 257), ref)
+    assert torch.allclose(image_to_tensor(img.astype(np.float32) / 255), ref)
+    with pytest.raises(ValueError, match=r"\[0, 1\].*pass it as uint8"):
+        image_to_tensor(img.astype(np.float32))
+    with pytest.raises(TypeError, match="uint8, uint16 or float"):
+        image_to_tensor(img.astype(np.int32))

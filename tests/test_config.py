@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import yaml
 
@@ -193,6 +194,18 @@ def test_run_pipeline_checks_a_config_built_in_python_before_any_stage(tmp_path)
     with pytest.raises(ConfigError, match="export.depth_resolution: unknown 'plate'"):
         run_pipeline(tmp_path / "clip", tmp_path / "run", cfg)
     assert not (tmp_path / "run").exists()
+    from ecsv_recon.config import check_config
+
+    cfg = Config()
+    cfg.ingest.width = "abc"  # merge's type checks are not run on a config made in Python
+    with pytest.raises(ConfigError, match="'ingest.width' must be an integer"):
+        check_config(cfg)
+    cfg.ingest.width = np.int64(640)  # a number computed with numpy is a number
+    cfg.consistency.rel_tol = np.float32(0.05)
+    assert check_config(cfg) is cfg
+    cfg.consistency.neighbours = -2
+    with pytest.raises(ConfigError, match="consistency.neighbours must be >= 0"):
+        check_config(cfg)
 
 
 def test_the_config_knows_the_backbones_by_name():

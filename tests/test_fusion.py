@@ -221,3 +221,21 @@ def test_observed_gt_points_streams_to_the_batch_answer():
     allp = np.concatenate(pts)
     _, first = np.unique(np.floor(allp / 0.05).astype(np.int64), axis=0, return_index=True)
     np.testing.assert_array_equal(observed_gt_points(depths, poses, K, 5.0, 0.05), allp[np.sort(first)])
+
+
+def test_integrate_refuses_inputs_of_the_wrong_kind():
+    """Audit of session 20 (the Python API): depth in integer millimetres was taken as metres and
+    a colour image of another size was accepted; a 3x4 pose failed deep in numpy."""
+    from ecsv_recon.fusion.tsdf import TSDFFusion, default_fusion_params
+
+    fusion = TSDFFusion(default_fusion_params(30.0, 0.1, depth_percentile_98=3.0, voxel_size=0.05))
+    K, T = np.array([[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]]), np.eye(4)
+    depth = np.full((24, 32), 2.0, np.float32)
+    with pytest.raises(TypeError, match="float metres"):
+        fusion.integrate((depth * 1000).astype(np.uint16), None, K, T)
+    with pytest.raises(ValueError, match="colour must be uint8 of the depth's size"):
+        fusion.integrate(depth, np.zeros((10, 32, 3), np.uint8), K, T)
+    with pytest.raises(ValueError, match=r"T_wc \(4, 4\)"):
+        fusion.integrate(depth, None, K, T[:3])
+    fusion.integrate(depth, np.zeros((24, 32, 3), np.uint8), K, T)
+    assert fusion.frames == 1

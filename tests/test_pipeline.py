@@ -328,3 +328,22 @@ def test_depth_without_ttt_needs_no_poses_but_fusion_does(tmp_path):
     assert any("too small for ORB-SLAM3" in w and "does not need them" in w for w in progress.seen)
     with pytest.raises(InputError, match="too small for ORB-SLAM3"):
         run_pipeline(clip, tmp_path / "run", cfg)
+
+
+def test_a_run_on_scale_free_mono_colmap_poses_warns(tiny_seq, tmp_path, monkeypatch):
+    """Audit of session 20: ``fuse --poses colmap`` (monocular, arbitrary units) fused the metric
+    stereo depth on its poses without a word on the terminal. COLMAP itself is stood in for by
+    the clip's GT poses at half scale, as mono COLMAP might return them."""
+    import ecsv_recon.poses as poses_pkg
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.poses.result import PoseResult
+
+    T = np.asarray(open_sequence(tiny_seq).gt_poses).copy()
+    T[:, :3, 3] *= 0.5
+    n = len(T)
+    monkeypatch.setattr(poses_pkg, "estimate_poses", lambda seq, backend, **kw: PoseResult(
+        backend, T, np.ones(n, bool), ["OK"] * n, [(0, n - 1)], {"total": 0.0}, ["monocular COLMAP: scale-free"]))
+    s = run_pipeline(tiny_seq, tmp_path / "run", load_config(None, FAST[1:] + ["poses.backend=colmap"]), until="poses")
+    assert any("colmap is monocular" in w and "colmap-rig" in w for w in s.warnings)
+    s = run_pipeline(tiny_seq, tmp_path / "gt", load_config(None, FAST), until="poses")
+    assert not any("monocular" in w for w in s.warnings)

@@ -131,3 +131,46 @@ def test_out_of_range_and_mangled_rows(tmp_path: Path, fmt: str, text: str, matc
 def test_euroc_header_without_hash_is_skipped(tmp_path: Path):
     (tmp_path / "p.csv").write_text("timestamp,x,y,z,qw,qx,qy,qz\n1000,0,0,0,1,0,0,0\n2000,1,0,0,1,0,0,0\n")
     assert len(read_trajectory(tmp_path / "p.csv")) == 2
+
+
+def _tum_of(seq, path: Path, shift_s: float = 0.0, frames=None) -> None:
+    frames = range(len(seq)) if frames is None else frames
+    T = np.asarray(seq.gt_poses)[list(frames)]
+    t = np.asarray(seq.timestamps, np.float64)[list(frames)] + shift_s
+    write_trajectory(path, Trajectory(t, T), "tum")
+
+
+def test_a_pose_file_matches_frames_within_10_ms_and_never_the_neighbouring_frame(tiny_seq, tmp_path: Path):
+    """Audit of session 20: a TUM file 0.06 s late on a 10 Hz clip gave every frame the previous
+    frame's pose without a word (the match allowed half a frame interval)."""
+    from ecsv_recon.errors import InputError
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.ttt.posesource import load_sequence_poses, match_tolerance
+
+    seq = open_sequence(tiny_seq)
+    dt = float(np.median(np.diff(seq.timestamps)))
+    assert match_tolerance(np.asarray(seq.timestamps)) == min(0.01, dt / 4)
+    _tum_of(seq, tmp_path / "close.tum", shift_s=0.004)
+    T, _ = load_sequence_poses(seq, tmp_path / "close.tum")
+    np.testing.assert_allclose(T, seq.gt_poses, atol=1e-9)
+    _tum_of(seq, tmp_path / "late.tum", shift_s=0.6 * dt)  # nearer the next frame than its own
+    with pytest.raises(InputError, match="no pose timestamp .* within .* ms of a frame"):
+        load_sequence_poses(seq, tmp_path / "late.tum")
+
+
+def test_a_13_column_kitti_file_numbered_by_frame_is_read_by_row(tiny_seq, tmp_path: Path):
+    """Audit of session 20: a KITTI file whose 13th (first) column is the frame number was
+    matched as seconds, giving frame 10 of a 10 Hz clip row 1's pose."""
+    from ecsv_recon.errors import InputError
+    from ecsv_recon.io.readers import open_sequence
+    from ecsv_recon.ttt.posesource import load_sequence_poses
+
+    seq = open_sequence(tiny_seq)
+    assert not np.allclose(seq.timestamps, np.arange(len(seq)))  # else index and time read the same
+    rows = [f"{i} " + " ".join(f"{v:.15g}" for v in T[:3].ravel()) for i, T in enumerate(seq.gt_poses)]
+    (tmp_path / "idx.kitti").write_text("\n".join(rows) + "\n")
+    T, _ = load_sequence_poses(seq, tmp_path / "idx.kitti")
+    np.testing.assert_allclose(T, seq.gt_poses, atol=1e-9)
+    (tmp_path / "short.kitti").write_text("\n".join(rows[:-1]) + "\n")
+    with pytest.raises(InputError, match="numbered by frame"):
+        load_sequence_poses(seq, tmp_path / "short.kitti")

@@ -181,13 +181,23 @@ def _device(device: str) -> torch.device:
 
 
 def image_to_tensor(image: np.ndarray) -> torch.Tensor:
-    """uint8 ``(H, W)`` grey or ``(H, W, 3)`` RGB (or float in [0, 1]) -> ``(1, 3, H, W)``
-    float32 in ``[0, 1]``; grey is replicated to 3 channels."""
+    """uint8 or uint16 ``(H, W)`` grey or ``(H, W, 3)`` RGB (or float in [0, 1]) -> ``(1, 3, H, W)``
+    float32 in ``[0, 1]``; grey is replicated to 3 channels.
+
+    Raises:
+        TypeError: another dtype; ValueError: float values outside [0, 1] (a 0-255 image held
+            as float: pass it as uint8), another shape.
+    """
     a = np.asarray(image)
-    if a.dtype == np.uint8:
-        a = a.astype(np.float32) / 255.0
-    else:
+    if a.dtype in (np.uint8, np.uint16):
+        a = a.astype(np.float32) / float(np.iinfo(a.dtype).max)
+    elif np.issubdtype(a.dtype, np.floating):
         a = a.astype(np.float32)
+        if a.size and not (np.nanmin(a) >= -1e-6 and np.nanmax(a) <= 1 + 1e-6):
+            raise ValueError(f"a float image must hold values in [0, 1], not {np.nanmin(a):g}..{np.nanmax(a):g} "
+                             "(a 0-255 image: pass it as uint8)")
+    else:
+        raise TypeError(f"image must be uint8, uint16 or float in [0, 1], not {a.dtype}")
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
     if a.ndim != 3 or a.shape[2] != 3:

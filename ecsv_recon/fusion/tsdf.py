@@ -171,7 +171,11 @@ class TSDFFusion:
             colour: ``(H, W, 3)`` or ``(H, W)`` uint8 of the same size, or None (grey 0.5).
             K: ``(3, 3)`` intrinsics of this image size.
             T_wc: ``(4, 4)`` camera-to-world pose.
+        Raises:
+            ValueError / TypeError: inputs of other shapes or types (depth in integer millimetres,
+                a colour image of another size, a 3x4 pose).
         """
+        _check_frame(depth, colour, K, T_wc)
         o3d, o3c, p = self._o3d, self._o3c, self.params
         with np.errstate(invalid="ignore"):
             d = np.where(np.isfinite(depth) & (depth >= p.depth_min) & (depth <= p.depth_max), depth, 0)
@@ -308,3 +312,17 @@ def progress_frames(n: int, read: Callable[[int], tuple[np.ndarray, np.ndarray |
     """Generator over ``read(i)`` for ``i < n`` (keeps one frame in memory at a time)."""
     for i in range(n):
         yield read(i)
+
+
+def _check_frame(depth: np.ndarray, colour: np.ndarray | None, K: np.ndarray, T_wc: np.ndarray) -> None:
+    """The argument checks of :meth:`TSDFFusion.integrate`."""
+    depth = np.asarray(depth)
+    if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
+        raise TypeError(f"depth must be (H, W) float metres, got {depth.dtype} {depth.shape} "
+                        "(integer millimetres? divide by 1000)")
+    if colour is not None:
+        colour = np.asarray(colour)
+        if colour.shape[:2] != depth.shape or colour.ndim not in (2, 3) or colour.dtype != np.uint8:
+            raise ValueError(f"colour must be uint8 of the depth's size {depth.shape}, got {colour.dtype} {colour.shape}")
+    if np.shape(K) != (3, 3) or np.shape(T_wc) != (4, 4):
+        raise ValueError(f"K must be (3, 3) and T_wc (4, 4), got {np.shape(K)} and {np.shape(T_wc)}")

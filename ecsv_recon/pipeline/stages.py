@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import IngestConfig, PosesConfig
-from ..errors import ConfigError, InputError
+from ..errors import InputError
 from ..geometry import resize_nearest
 from ..io.atomic import atomic_path, atomic_write_text
 from ..progress import NullProgress, Progress
@@ -182,15 +182,14 @@ def _poses_from_file(seq, info: IngestInfo, path: str | None) -> tuple[np.ndarra
     """``(N, 4, 4)`` T_wc of the ingested frames from a TUM/KITTI/EuRoC file (KITTI rows: one per
     ingested frame, or one per source frame, then the ingested ones are picked)."""
     from ..traj.io import read_trajectory
-    from ..ttt.posesource import load_sequence_poses
+    from ..ttt.posesource import counts_frames, load_sequence_poses
 
-    if not path:
-        raise ConfigError("poses.backend is file but poses.file is not set")
-    p = Path(path)
+    p = Path(path or "")
     if not p.is_file():
         raise InputError("pose file not found", p)
     traj = read_trajectory(p)
-    if not traj.timed and len(traj) != len(seq) and len(traj) > max(info.indices):
+    by_row = not traj.timed or counts_frames(traj.timestamps, np.asarray(seq.timestamps, np.float64))
+    if by_row and len(traj) != len(seq) and len(traj) > max(info.indices):
         return traj.T_wc[np.asarray(info.indices)].copy(), f"poses from {p} (rows of the selected frames)"
     T, _ = load_sequence_poses(seq, p)
     return T, f"poses from {p}"
@@ -259,7 +258,10 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
         notes.append(f"{len(result.segments)} tracked segments (tracking was lost and restarted in a new map); "
                      f"fusing the largest, frames {a}-{b}: the others' poses are in other frames")
         progress.warn(notes[-1])
-    motion = motion_warning(result.T_wc[use], seq.rig.baseline)
+    if result.backend == "colmap" and valid.any():
+        notes.append(MONO_SCALE_WARNING)
+        progress.warn(MONO_SCALE_WARNING)
+    motion = motion_warning(result.T_wc[use], seq.rig.baseline) if result.backend != "colmap" else None
     if motion:
         notes.append(motion)
         progress.warn(motion)
@@ -280,11 +282,19 @@ def estimate_poses_stage(run: RunDir, cfg: PosesConfig, progress: Progress | Non
                                              "lost_ranges": lost, "notes": notes, "refused": refused})
 
 
+MONO_SCALE_WARNING = ("poses.backend colmap is monocular: its poses are in arbitrary units, yet TTT's temporal loss "
+                      "and the fusion take them as metres beside the metric stereo depth; --poses colmap-rig or "
+                      "orbslam3 give metric poses (colmap is the scale-free baseline of compare-poses)")
+"""The warning of a run on mono COLMAP poses (an audit fused a street on them without a word:
+its path 1.85x too long)."""
+
+
 def pose_failure_message(backend: str, posed: int, frames: int, has_gt: bool) -> str:
     """What to tell the user when ``backend`` posed fewer than two of ``frames`` frames: the
     likely cause and the flag that gets poses anyway."""
     cause = {"orbslam3": "ORB-SLAM3 starts on a stereo pair with more than 500 matched ORB features: black, "
-                         "textureless or very small frames?"}.get(backend, "too little texture or overlap?")
+                         "textureless or very small frames?",
+             "file": "its rows are all NaN or none matches a frame"}.get(backend, "too little texture or overlap?")
     fix = ("the clip has ground-truth poses: rerun with --poses gt" if has_gt else
            "try --poses colmap-rig, or give a trajectory with --set poses.backend=file --set poses.file=PATH")
     return f"{backend} posed {posed} of {frames} frames ({cause}); {fix}"

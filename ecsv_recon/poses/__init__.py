@@ -5,6 +5,7 @@ All backends return a :class:`PoseResult` with ``T_wc`` of the left camera
 (camera-to-world, metres; see :mod:`ecsv_recon.geometry`) relative to the first posed
 frame, NaN rows for frames without a trusted pose, and per-frame states.
 
+    from pathlib import Path
     from ecsv_recon.io.readers import open_sequence
     from ecsv_recon.poses import estimate_poses, write_pose_result
     seq = open_sequence("clip")

@@ -72,7 +72,7 @@ def initial_depth_batches(model: torch.nn.Module, frames: FrameReader, rig: Ster
 @torch.no_grad()
 def predict_depth(model: torch.nn.Module, left: np.ndarray, right: np.ndarray, rig: StereoRig, device: str = "cpu",
                   min_disparity: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """Metric depth of one stereo pair.
+    """Metric depth of one stereo pair (puts ``model`` in ``eval()`` mode).
 
     Args:
         left, right: uint8 images (grey or RGB) of any size; they are resized to the
@@ -80,8 +80,13 @@ def predict_depth(model: torch.nn.Module, left: np.ndarray, right: np.ndarray, r
 
     Returns:
         ``(depth, disparity)``, each ``(H, W)`` float32 at the working resolution:
-        ``depth = f * B / d`` in metres, ``d`` the left disparity in pixels of the resized image.
+        ``depth = f * B / max(d, min_disparity)`` in metres, ``d`` the left disparity in pixels
+        of the resized image.
+    Raises:
+        TypeError: images other than uint8.
     """
+    if np.asarray(left).dtype != np.uint8 or np.asarray(right).dtype != np.uint8:
+        raise TypeError(f"left and right must be uint8 images, not {np.asarray(left).dtype} and {np.asarray(right).dtype}")
     model.eval()
     size = (rig.width, rig.height)
     dev = torch.device(device)

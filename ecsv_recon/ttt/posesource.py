@@ -2,8 +2,11 @@
 
 A file written by the pose stage (``RUN/poses/orbslam3.kitti``, ``.tum``, EuRoC csv) is
 matched to the sequence's frames: KITTI rows by index (one row per frame), timestamped
-rows (TUM/EuRoC) by nearest timestamp within half the median frame interval. Frames
-without a matching pose get NaN rows (they drop out of L^T).
+rows (TUM/EuRoC, KITTI with a 13th column) by the nearest timestamp within
+:data:`MATCH_TOL_S` and a quarter of the median frame interval. A first column that counts
+0, 1, 2, ... where the frames' times do not is a frame index (a 13-column KITTI file
+written that way), and its rows are matched by index. Frames without a matching pose get
+NaN rows (they drop out of L^T).
 """
 
 from __future__ import annotations
@@ -34,13 +37,14 @@ def load_sequence_poses(seq: StereoSequence, spec: str | Path) -> tuple[np.ndarr
 
     path = Path(spec)
     traj = read_trajectory(path)
-    if not traj.timed:
+    ts = np.asarray(seq.timestamps, dtype=np.float64)
+    if not traj.timed or counts_frames(traj.timestamps, ts):
         if len(traj) != n:
-            raise InputError(f"has {len(traj)} KITTI pose rows but the sequence has {n} frames", path)
+            what = "KITTI pose rows" if not traj.timed else "pose rows numbered by frame (first column 0, 1, 2, ...)"
+            raise InputError(f"has {len(traj)} {what} but the sequence has {n} frames", path)
         return traj.T_wc.copy(), str(path)
     out = np.full((n, 4, 4), np.nan)
-    ts = np.asarray(seq.timestamps, dtype=np.float64)
-    tol = 0.5 * float(np.median(np.diff(ts))) if n > 1 else 1e-3
+    tol = match_tolerance(ts)
     k = np.clip(np.searchsorted(traj.timestamps, ts), 0, len(traj) - 1)
     for i, t in enumerate(ts):
         cands = [c for c in (k[i] - 1, k[i]) if 0 <= c < len(traj)]
@@ -48,5 +52,29 @@ def load_sequence_poses(seq: StereoSequence, spec: str | Path) -> tuple[np.ndarr
         if abs(traj.timestamps[best] - t) <= tol:
             out[i] = traj.T_wc[best]
     if not np.isfinite(out.reshape(n, -1)).all(axis=1).any():
-        raise InputError("no pose timestamp matches a frame of the sequence", path)
+        first = f"{traj.timestamps[0]:.6f}-{traj.timestamps[-1]:.6f} s"
+        raise InputError(f"no pose timestamp ({first}) is within {tol * 1e3:.4g} ms of a frame's "
+                         f"({ts[0]:.6f}-{ts[-1]:.6f} s): the file belongs to another clip or clock", path)
     return out, str(path)
+
+
+MATCH_TOL_S = 0.01
+"""Largest difference (s) between a pose's timestamp and its frame's, as ``eval-traj``'s
+default ``--max-diff``."""
+
+
+def match_tolerance(frame_times: np.ndarray) -> float:
+    """The timestamp tolerance (s) of a pose-to-frame match: :data:`MATCH_TOL_S`, at most a
+    quarter of the median frame interval, so that a file one frame off matches no frame
+    instead of the neighbouring one."""
+    if len(frame_times) < 2:
+        return MATCH_TOL_S
+    return min(MATCH_TOL_S, 0.25 * float(np.median(np.diff(frame_times))))
+
+
+def counts_frames(first_column: np.ndarray, frame_times: np.ndarray) -> bool:
+    """Whether a pose file's first column is ``0, 1, 2, ...`` (frame numbers) where the frames'
+    times are not those numbers (a clip at 1 Hz from 0 s reads the same either way)."""
+    m = len(first_column)
+    counts = np.array_equal(np.asarray(first_column, np.float64), np.arange(m, dtype=np.float64))
+    return counts and not (len(frame_times) >= m and np.allclose(frame_times[:m], np.arange(m), rtol=0, atol=1e-6))
