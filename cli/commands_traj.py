@@ -77,7 +77,7 @@ def eval_traj(
     baseline_format: Optional[str] = typer.Option(None, help="tum, kitti or euroc (default: detect)."),
     baseline_times: Optional[Path] = typer.Option(None, help="Timestamps (s) for a KITTI baseline, one per line "
                                                   "(default: the times.txt beside it)."),
-    baseline_align: Optional[str] = typer.Option(None, help="Alignment of the baseline (default: --align; sim3 for mono COLMAP)."),
+    baseline_align: Optional[str] = typer.Option(None, help="Alignment of the baseline (default: --align; give sim3 for a mono COLMAP baseline, which has no scale)."),
     plot: Optional[Path] = typer.Option(None, help="Write a trajectory figure (format from the suffix: .png, .pdf, .svg, .jpg)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON."),
 ) -> None:

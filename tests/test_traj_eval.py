@@ -367,3 +367,25 @@ def test_a_degenerate_alignment_names_the_trajectory_on_a_line_and_w2c_poses_get
     w2c = Trajectory(gt.timestamps, np.linalg.inv(est.T_wc), name="w2c")
     note = [n for n in evaluate(w2c, gt).notes if "inverted" in n]
     assert len(note) == 1 and "world-to-camera" in note[0]
+
+
+def test_w2c_poses_of_a_nearly_straight_drive_get_the_note_too() -> None:
+    """Audit of session 20: KITTI frames 10-17 written world-to-camera fit as well as the true
+    poses after a half turn (APE 0.0182 against 0.0181 m), so no note came, beside 180 deg of
+    rotation error."""
+    rng = np.random.default_rng(4)
+    n = 8
+    T = np.repeat(np.eye(4)[None], n, axis=0)
+    for i in range(n):
+        yaw = 0.002 * i + rng.normal(0, 0.001)
+        c, s = np.cos(yaw), np.sin(yaw)
+        T[i, :3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+        T[i, :3, 3] = [0.02 * i**2 / n + rng.normal(0, 0.01), rng.normal(0, 0.005), 0.9 * i]
+    gt = Trajectory(np.arange(n) * 0.1, T, name="gt")
+    est = Trajectory(gt.timestamps, T.copy(), name="est")
+    est.T_wc[:, :3, 3] += rng.normal(0, 0.01, (n, 3))
+    assert not any("inverted" in m for m in evaluate(est, gt).notes)
+    w2c = Trajectory(gt.timestamps, np.linalg.inv(est.T_wc), name="w2c")
+    r = evaluate(w2c, gt)
+    assert r.ape_rot_deg.rmse > 90
+    assert any("inverted" in m and "world-to-camera" in m for m in r.notes)

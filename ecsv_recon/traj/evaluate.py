@@ -313,8 +313,7 @@ def evaluate(
     ape_t, ape_rot, rpe = _ape_rpe(g_ev, e_al, g_m, T_al, m, rpe_delta_frames, rpe_delta_m, notes)
     ape_t_stats, ape_rot_stats = Stats.of(ape_t), Stats.of(ape_rot)
     inverted = _inverted_fit(e_m, g_m, align, est_name, gt_name)
-    if inverted is not None and inverted[0] < INVERTED_FIT_RATIO * ape_t_stats.rmse \
-            and inverted[1] < INVERTED_FIT_RATIO * ape_rot_stats.rmse:
+    if _fits_better_inverted(inverted, ape_t_stats.rmse, ape_rot_stats.rmse):
         notes.append(f"'{est_name}' fits far better with every pose inverted (APE {inverted[0]:.3g} m, "
                      f"{inverted[1]:.3g} deg against {ape_t_stats.rmse:.3g} m, {ape_rot_stats.rmse:.3g} deg): are "
                      "its poses world-to-camera? Pose files hold camera-to-world")
@@ -469,6 +468,21 @@ INVERTED_FIT_RATIO = 0.5
 """An estimate whose inverted poses give at most this share of its APE, in translation and in
 rotation, gets a note: poses written world-to-camera are a common mistake, and on a straight
 drive their translation APE alone can look plausible."""
+INVERTED_ROTATION_DEG = 10.0
+"""On a nearly straight path the inverted positions fit as well as the true ones after a half
+turn, so only the rotation tells: an estimate whose APE rotation exceeds this (deg) and whose
+inverted poses halve it at no cost in translation gets the note too."""
+
+
+def _fits_better_inverted(inverted: tuple[float, float] | None, ape_t: float, ape_rot: float) -> bool:
+    """Whether the inverted poses' ``(APE m, APE deg)`` say "world-to-camera?" (see
+    :data:`INVERTED_FIT_RATIO`, :data:`INVERTED_ROTATION_DEG`)."""
+    if inverted is None:
+        return False
+    t_inv, rot_inv = inverted
+    both = t_inv < INVERTED_FIT_RATIO * ape_t and rot_inv < INVERTED_FIT_RATIO * ape_rot
+    turned = ape_rot > INVERTED_ROTATION_DEG and rot_inv < INVERTED_FIT_RATIO * ape_rot and t_inv <= ape_t
+    return both or turned
 
 
 def _inverted_fit(e_m: Trajectory, g_m: Trajectory, align: str, est_name: str, gt_name: str
