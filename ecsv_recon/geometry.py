@@ -124,7 +124,7 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
 
 
 def depth_to_disparity(depth: np.ndarray, focal: float, baseline: float) -> np.ndarray:
-    """Disparity in pixels ``f * B / D``; 0 where depth is 0 or not finite."""
+    """Disparity in pixels ``f * B / D``, float32 (as the depth maps are); 0 where depth is 0 or not finite."""
     out = np.zeros_like(depth, dtype=np.float32)
     ok = np.isfinite(depth) & (depth > 0)
     out[ok] = focal * baseline / depth[ok]
@@ -132,7 +132,8 @@ def depth_to_disparity(depth: np.ndarray, focal: float, baseline: float) -> np.n
 
 
 def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float) -> np.ndarray:
-    """Metric depth ``D = f * B / d`` in metres; 0 where disparity is <= 0 or not finite."""
+    """Metric depth ``D = f * B / d`` in metres, float32 (as the depth maps are); 0 where disparity is <= 0 or
+    not finite."""
     out = np.zeros_like(disparity, dtype=np.float32)
     ok = np.isfinite(disparity) & (disparity > 0)
     out[ok] = focal * baseline / disparity[ok]
