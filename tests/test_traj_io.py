@@ -189,3 +189,19 @@ def test_directory_is_named_as_one(tmp_path: Path) -> None:
         read_trajectory(tmp_path)
     with pytest.raises(InputError, match="is a directory"):
         detect_format(tmp_path)
+
+
+def test_a_times_file_of_another_length_names_the_pose_file(tmp_path):
+    """Audit of session 20: ``eval-traj X.kitti GT --est-times T`` said "the sequence has 12
+    frames" where there is no sequence, only X.kitti's rows."""
+    import numpy as np
+    import pytest
+
+    from ecsv_recon.errors import InputError
+    from ecsv_recon.traj.io import Trajectory, read_trajectory, write_trajectory
+
+    T = np.repeat(np.eye(4)[None], 4, axis=0)
+    write_trajectory(tmp_path / "est.kitti", Trajectory(np.arange(4.0), T, timed=False), "kitti")
+    (tmp_path / "t3.txt").write_text("0.0\n0.1\n0.2\n")
+    with pytest.raises(InputError, match=r"t3.txt: has 3 timestamps but .*est.kitti has 4 pose rows"):
+        read_trajectory(tmp_path / "est.kitti", "kitti", tmp_path / "t3.txt")
