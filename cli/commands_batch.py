@@ -8,7 +8,7 @@ from typing import List, Optional
 import typer
 
 from .main import app
-from .pipeline_options import device_overrides, pose_overrides
+from .pipeline_options import LAYOUT_OPTION, device_overrides, layout_overrides, pose_overrides
 from .progress import RichProgress
 
 
@@ -25,6 +25,7 @@ def batch(
     poses: Optional[str] = typer.Option(None, "--poses", help="Pose source: gt, orbslam3, colmap-rig, colmap, or a "
                                         "TUM/KITTI/EuRoC trajectory file (the same for every clip)."),
     no_ttt: bool = typer.Option(False, "--no-ttt", help="Skip test-time training (fuse the initial depth)."),
+    layout: Optional[str] = LAYOUT_OPTION,
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set fusion.voxel_size=0.05"),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (networks and voxel grid)."),
     cpus_per_clip: float = typer.Option(1.0, "--cpus-per-clip", help="CPUs each clip's Ray task declares (and "
@@ -50,7 +51,7 @@ def batch(
     if engine not in ENGINES:  # the library names its parameter; the flag is ours
         raise ConfigError(f"unknown engine '{engine}' ({', '.join(ENGINES)})", "--engine")
 
-    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device)
+    overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + layout_overrides(layout)
     if no_ttt:
         overrides.append("ttt.enabled=false")
     cfg = load_config(config, overrides, "--set")

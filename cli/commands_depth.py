@@ -10,8 +10,10 @@ import typer
 
 from .main import app
 from .pipeline_options import (
+    LAYOUT_OPTION,
     WINDOW_OPTIONS,
     device_overrides,
+    layout_overrides,
     pose_overrides,
     SIZE_OPTION,
     print_summary,
@@ -55,6 +57,7 @@ def depth(
                                                  "(default 1, the paper's)."),
     lam: Optional[float] = typer.Option(None, "--lambda", help="Weight of the disparity term in L^LR and L^T (0.1)."),
     size: Optional[str] = SIZE_OPTION,
+    layout: Optional[str] = LAYOUT_OPTION,
     pairs: Optional[str] = typer.Option(None, help="Temporal pairs: consecutive or hierarchical (slow video)."),
     backbone: Optional[str] = typer.Option(None, help="Stereo backbone: compact, compact-sgbm, psmnet or sgbm (sgbm: --no-ttt only); default: compact with TTT, compact-sgbm without."),
     weights: Optional[Path] = typer.Option(None, help="Backbone weights file (default: the shipped ones)."),
@@ -83,7 +86,7 @@ def depth(
     overrides = list(set_ or []) + pose_overrides(poses) + device_overrides(device) + window_overrides(window, set_)
     overrides += _ttt_overrides(losses=losses, epochs=epochs, lr=lr, pairs_per_step=pairs_per_step, lam=lam,
                                 pairs=pairs, seed=seed, edge_share=edge_share, threads=threads)
-    overrides += size_overrides(size)
+    overrides += size_overrides(size) + layout_overrides(layout)
     if backbone is not None:
         overrides.append(f"depth.backend={backbone}")
     if weights is not None:

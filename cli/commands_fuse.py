@@ -9,8 +9,10 @@ import typer
 
 from .main import app
 from .pipeline_options import (
+    LAYOUT_OPTION,
     WINDOW_OPTIONS,
     device_overrides,
+    layout_overrides,
     pose_overrides,
     SIZE_OPTION,
     print_summary,
@@ -34,6 +36,7 @@ def fuse(
     epochs: Optional[int] = typer.Option(None, help="TTT epochs, exactly (default: 20, more on a short clip, to "
                                          "reach ttt.min_steps optimiser steps; as ttt.epochs)."),
     size: Optional[str] = SIZE_OPTION,
+    layout: Optional[str] = LAYOUT_OPTION,
     force: Optional[List[str]] = typer.Option(None, "--force",
                                               help="Rerun this stage (and those after it); repeatable; 'all'."),
     set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a config key: --set fusion.voxel_size=0.05"),
@@ -62,7 +65,7 @@ def fuse(
         overrides.append("ttt.enabled=false")
     if epochs is not None:
         overrides.append(f"ttt.epochs={epochs}")
-    overrides += size_overrides(size)
+    overrides += size_overrides(size) + layout_overrides(layout)
     cfg = load_config(config, overrides, "--set")
     with RichProgress(Console(stderr=True)) as progress:
         summary = run_pipeline(seq, out, cfg, progress, force=list(force or []), device=device, until=until,

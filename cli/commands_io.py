@@ -9,12 +9,13 @@ from typing import Optional
 import typer
 
 from .main import app
+from .pipeline_options import LAYOUT_OPTION
 
 
 @app.command()
 def info(
     seq: Path = typer.Argument(..., help="Sequence folder."),
-    layout: Optional[str] = typer.Option(None, help="Force a layout: kitti, plain, euroc, generic, video."),
+    layout: Optional[str] = LAYOUT_OPTION,
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
     check_frames: bool = typer.Option(True, "--check-frames/--no-check-frames",
                                       help="Decode every frame (default; ~10 ms per KITTI pair) or only the first."),

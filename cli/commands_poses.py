@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from .main import app
+from .pipeline_options import LAYOUT_OPTION
 from .progress import RichProgress
 
 
@@ -32,7 +33,7 @@ def poses(
                                 "or colmap-rig (stereo rig SfM, metric)."),
     vocab: Optional[Path] = typer.Option(None, help="ORB vocabulary (DBoW2 text, e.g. the official ORBvoc.txt; "
                                          "default: the shipped one)."),
-    layout: Optional[str] = typer.Option(None, help="Force a layout: kitti, plain, euroc, generic, video."),
+    layout: Optional[str] = LAYOUT_OPTION,
     keep_work: bool = typer.Option(False, help="Keep the backend's scratch files in RUN/work/<backend>."),
 ) -> None:
     """Estimate left-camera poses (T_wc) of every frame; write TUM, KITTI, frames and timing files."""
@@ -76,7 +77,7 @@ def compare_poses_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="Run directory."),
     mono: bool = typer.Option(False, "--mono/--no-mono", help="Also run mono COLMAP (scale-free)."),
     vocab: Optional[Path] = typer.Option(None, help="ORB vocabulary for orbslam3."),
-    layout: Optional[str] = typer.Option(None, help="Force a layout: kitti, plain, euroc, generic, video."),
+    layout: Optional[str] = LAYOUT_OPTION,
     keep_work: bool = typer.Option(False, help="Keep each backend's scratch files in RUN/work/<backend>."),
 ) -> None:
     """Run orbslam3 and colmap-rig (and mono colmap with --mono); write compare_poses.md/.json."""

@@ -40,6 +40,16 @@ def device_overrides(device: str | None) -> list[str]:
     return [f"ttt.device={device}", f"fusion.device={device}"]
 
 
+LAYOUT_OPTION = typer.Option(None, "--layout", help="Force a layout: kitti, plain, euroc, generic, video "
+                             "(default: detected; as ingest.layout).")
+"""``--layout`` of every command that reads a clip."""
+
+
+def layout_overrides(layout: str | None) -> list[str]:
+    """``--layout NAME``: the reader layout."""
+    return [] if layout is None else [f"ingest.layout={layout}"]
+
+
 SIZE_OPTION = typer.Option(None, "--size", help="Processing size WxH (default: the clip's aspect in at most "
                            "ingest.max_pixels = 43008 pixels).")
 """``--size`` of ``fuse`` and ``depth`` (:func:`size_overrides`)."""

@@ -49,8 +49,8 @@ class IngestConfig:
     """Processing height in pixels (None: from ``width`` and the source aspect, or from ``max_pixels``)."""
     max_pixels: int | None = 43008
     """Without width and height: the source size scaled down, aspect kept, to at most this many
-    pixels (43008 = 384 x 112, the paper's KITTI working area, where TTT takes ~6 s per frame
-    on 2 CPU cores); None keeps the source size."""
+    pixels (43008 = 384 x 112, the paper's KITTI working area, where TTT takes 2-11 s per frame
+    on the shared 2-core VM, by its load); None keeps the source size."""
     no_ttt_size: str = "max_pixels"
     """Without TTT (and without width and height): ``max_pixels`` (default) works at the TTT size
     as above; ``disparity`` picks a larger size from the clip's near-surface disparity

@@ -541,3 +541,17 @@ def test_euroc_pairs_of_a_rig_synchronised_in_software_are_kept_with_a_note():
     lost = np.delete(t0, 3)  # cam1 lost frame 3: its neighbours (50 ms away) are not its partner
     i0, i1 = pair_by_timestamp(t0, lost)
     assert i0.tolist() == [0, 1, 2, 4, 5] and i1.tolist() == [0, 1, 2, 3, 4]
+
+
+def test_fuse_depth_and_batch_take_layout(tiny_seq, tmp_path, capsys):
+    """Audit of session 20: README says "--layout to force", but fuse, depth and batch had no
+    such flag ("No such option"); only info and the pose commands did."""
+    from ecsv_recon_cli.main import main
+
+    for cmd in (["fuse", str(tiny_seq), "-o", str(tmp_path / "f")], ["depth", str(tiny_seq), "-o", str(tmp_path / "d")],
+                ["batch", str(tiny_seq), "-o", str(tmp_path / "b"), "--engine", "local"]):
+        with pytest.raises(SystemExit) as ex:
+            main(cmd + ["--layout", "euroc", "--no-ttt", "--poses", "gt"])
+        assert ex.value.code != 0, cmd
+        out = capsys.readouterr()
+        assert "sensor.yaml" in out.err + out.out, (cmd, out.err[-300:])  # read as EuRoC, as forced
