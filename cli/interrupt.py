@@ -53,6 +53,7 @@ class _State:
         self.done = 0
         self.epoch: float | None = None
         self.finished = False
+        self.raised_again = False
 
 
 _state = _State()
@@ -95,11 +96,24 @@ def uninstall() -> None:
         signal.signal(sig, old if old is not None else signal.SIG_DFL)
 
 
+def _raise_if_swallowed() -> None:
+    """Raise the signal's :class:`Interrupted` again if the run goes on after it. The handler
+    raises wherever the main thread is, and inside a weakref callback or a ``__del__`` Python
+    ignores the exception ("Exception ignored in ...": an audit saw a Ctrl-C in the export
+    stage lost that way); a progress call comes only from code that runs on, never from the
+    clean-up of an exception on its way out, so it is a safe place to raise it once more."""
+    if _state.signum is not None and not _state.raised_again and threading.current_thread() is threading.main_thread():
+        _state.raised_again = True
+        raise Interrupted(_state.signum)
+
+
 def note_start(stage: str, total: int | None = None) -> None:
+    _raise_if_swallowed()
     _state.stage, _state.total, _state.done, _state.epoch, _state.finished = stage, total, 0, None, False
 
 
 def note_advance(n: int = 1, **metrics: float) -> None:
+    _raise_if_swallowed()
     _state.done += n
     if "epoch" in metrics:
         _state.epoch = metrics["epoch"]

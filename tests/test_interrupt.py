@@ -275,3 +275,27 @@ def test_a_second_signal_lets_the_clean_up_finish():
         assert cleaned and interrupt.received() == signal.SIGINT
     finally:
         interrupt.uninstall()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_an_interrupt_that_python_swallows_is_raised_again_at_the_next_progress_call():
+    """Audit of session 20: a Ctrl-C whose exception was raised inside a weakref callback
+    ("Exception ignored in ...") was lost, and the export stage ran on to its end."""
+    from ecsv_recon_cli import interrupt
+
+    class RaisesInDel:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)  # the handler runs inside __del__: its raise is ignored
+            for _ in range(1000):
+                pass
+
+    interrupt.install()
+    try:
+        obj = RaisesInDel()
+        del obj
+        assert interrupt.received() == signal.SIGINT
+        with pytest.raises(interrupt.Interrupted):
+            interrupt.note_advance(1)
+        interrupt.note_advance(1)  # once only: the clean-up of that exception may report progress
+    finally:
+        interrupt.uninstall()
