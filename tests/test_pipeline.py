@@ -146,6 +146,14 @@ def test_run_dir_checks(tmp_path):
     f.write_text("x")
     with pytest.raises(OutputError, match="not a folder"):
         RunDir(f)
+    # what a new run writes before run.json: another process creating it now, or a first write
+    # a kill cut short (audit of session 20: refused as "not an ecsv-recon run folder")
+    started = tmp_path / "started"
+    (started / "stages").mkdir(parents=True)
+    (started / ".lock").write_text("")
+    (started / ".run.k3j9x.tmp.json").write_text('{"format": "ecsv-r')
+    RunDir(started, "/some/clip")
+    assert json.loads((started / "run.json").read_text())["source"] == "/some/clip"
 
 
 def test_run_folder_of_another_clip_is_refused(tiny_seq, tmp_path):

@@ -114,7 +114,7 @@ class RunDir:
                 self.meta = dict(meta, source=source, created_at=time.time())
                 adopted = True
         else:
-            if self.root.is_dir() and any(self.root.iterdir()):
+            if self.root.is_dir() and not _a_run_being_created(self.root):
                 raise OutputError(
                     "folder is not empty and is not an ecsv-recon run folder (no run.json); "
                     "choose a new or empty -o folder",
@@ -253,6 +253,18 @@ class RunDir:
                 removed.append(p)
         prev.unlink(missing_ok=True)
         return removed
+
+
+def _a_run_being_created(root: Path) -> bool:
+    """Whether a folder without ``run.json`` is empty, or holds only what a new run writes before
+    it (``.lock``, an empty ``stages/``, a temporary of ``run.json``): another process creating
+    it this moment (its lock then says so), or a first write that a kill cut short."""
+    for p in root.iterdir():
+        leftover = (p.name == ".lock" or (p.name == "stages" and p.is_dir() and not any(p.iterdir()))
+                    or (p.name.startswith(".run.") and ".tmp" in p.name))
+        if not leftover:
+            return False
+    return True
 
 
 def listing_digest(root: Path, small_limit: int = 1 << 16) -> str:
