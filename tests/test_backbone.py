@@ -365,3 +365,23 @@ def test_image_to_tensor_scales_by_dtype_and_refuses_unscaled_floats():
         image_to_tensor(img.astype(np.float32))
     with pytest.raises(TypeError, match="uint8, uint16 or float"):
         image_to_tensor(img.astype(np.int32))
+
+
+def test_add_convex_upsampling_keeps_the_output_and_the_random_state():
+    """TTT's ``upsample: convex`` adds the head to the shipped bilinear net: D^0 must stay D^0."""
+    net = load_backbone("compact")
+    left, right = torch.rand(1, 3, 40, 64, generator=torch.Generator().manual_seed(1)), torch.rand(1, 3, 40, 64)
+    with torch.no_grad():
+        before = net(left, right)
+    state = torch.random.get_rng_state()
+    net.add_convex_upsampling(seed=3)
+    assert torch.equal(torch.random.get_rng_state(), state) and net.config.upsample == "convex"
+    with torch.no_grad():
+        after = net(left, right)
+    assert float((after - before).abs().max()) < 1e-3
+    other = load_backbone("compact")
+    other.add_convex_upsampling(seed=3)
+    assert all(torch.equal(a, b) for a, b in zip(net.up_mask.parameters(), other.up_mask.parameters()))
+    n = len(list(net.parameters()))
+    net.add_convex_upsampling(seed=4)  # already convex: nothing changes
+    assert len(list(net.parameters())) == n

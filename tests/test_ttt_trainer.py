@@ -377,3 +377,26 @@ def test_stereo_edge_source_reads_the_lr_flow_and_trains(short_street, tmp_path)
     assert runs["stereo"].edge_share != runs["d0"].edge_share == runs["d0+stereo"].edge_share
     for src in ("stereo", "d0+stereo"):
         assert not torch.equal(runs[src].state_dict["conv.weight"], runs["d0"].state_dict["conv.weight"])
+
+
+def test_convex_upsampling_ttt_starts_from_d0_learns_the_head_and_resumes(short_street, tmp_path):
+    """``ttt.upsample=convex``: D^0 and the run key come from the bilinear start weights, the
+    head is trained (its last layer leaves zero), and an interrupted run resumes to the same
+    weights (the head is added before the checkpoint is read)."""
+    from ecsv_recon.depth import load_backbone
+
+    seq = open_sequence(short_street)
+    c = cfg(epochs=2, pairs_per_step=4, upsample="convex")
+    plain = run_ttt(seq, seq.gt_poses, load_backbone("compact"), cfg(epochs=0), tmp_path / "plain")
+    net = load_backbone("compact")
+    full = run_ttt(seq, seq.gt_poses, net, c, tmp_path / "full")
+    assert net.config.upsample == "convex" and np.allclose(full.d0, plain.d0, rtol=1e-4)
+    assert float(full.state_dict["up_mask.1.weight"].abs().max()) > 0
+    with pytest.raises(KeyboardInterrupt):
+        run_ttt(seq, seq.gt_poses, load_backbone("compact"), c, tmp_path / "part", progress=InterruptAt(2))
+    resumed = run_ttt(seq, seq.gt_poses, load_backbone("compact"), c, tmp_path / "part")
+    assert resumed.resumed_from == 1
+    for k in full.state_dict:
+        assert torch.allclose(resumed.state_dict[k], full.state_dict[k], atol=1e-5), k
+    with pytest.raises(ConfigError, match="compact backbone and freeze=none"):
+        run_ttt(seq, seq.gt_poses, StandIn(), c, tmp_path / "standin")

@@ -17,7 +17,7 @@ Convention
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -195,11 +195,7 @@ class CompactStereoNet(nn.Module):
         if cfg.upsample not in UPSAMPLE_MODES:
             raise ValueError(f"upsample must be one of {UPSAMPLE_MODES}, not {cfg.upsample!r}")
         if cfg.upsample == "convex":
-            # starts as bilinear: the last layer's weights and bias are zero on top of the prior
-            self.up_mask = nn.Sequential(_conv(a, a), nn.Conv2d(a, 9 * UP * UP, 1))
-            nn.init.zeros_(self.up_mask[-1].weight)
-            nn.init.zeros_(self.up_mask[-1].bias)
-            self.register_buffer("_up_prior", bilinear_prior_logits(), persistent=False)
+            self._add_convex_head()
         self.refine = nn.Sequential(
             _conv(3 + 1 + 1, r),
             _conv(r, r, dilation=1),
@@ -210,6 +206,30 @@ class CompactStereoNet(nn.Module):
             _conv(r, 1, act=False),
         )
         self.register_buffer("_candidates", torch.arange(nd, dtype=torch.float32).view(1, nd, 1, 1), persistent=False)
+
+    def _add_convex_head(self) -> None:
+        """The convex upsampling's weights, from the aggregated features; it starts as bilinear
+        interpolation: the last layer's weights and bias are zero on top of the prior."""
+        a = self.config.agg_channels
+        self.up_mask = nn.Sequential(_conv(a, a), nn.Conv2d(a, 9 * UP * UP, 1))
+        nn.init.zeros_(self.up_mask[-1].weight)
+        nn.init.zeros_(self.up_mask[-1].bias)
+        self.register_buffer("_up_prior", bilinear_prior_logits(), persistent=False)
+
+    def add_convex_upsampling(self, seed: int = 0) -> None:
+        """Switch this net, in place, from bilinear to convex upsampling (:func:`convex_upsample`)
+        with a head that starts as bilinear, so its output is unchanged (to float rounding,
+        ~1e-5 px) and training can learn to place a depth step inside a coarse pixel. The head's
+        first layer is drawn from ``seed`` (the global random state is left as it was). A no-op
+        on a net that upsamples convexly already."""
+        if self.config.upsample == "convex":
+            return
+        p = next(self.parameters())
+        self.config = replace(self.config, upsample="convex")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self._add_convex_head()
+        self.to(device=p.device, dtype=p.dtype)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """``(B,3,H,W)``, ``(B,3,H,W)`` in [0,1] -> ``(B,1,H,W)`` left disparity (pixels, > 0)."""

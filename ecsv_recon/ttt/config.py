@@ -23,9 +23,10 @@ FLOW_KEYS = ("losses", "joint_mask", "edge_source", "pairs", "keyframe_stride", 
 FREEZE_MODES = ("none", "features", "coarse")
 AUTOCAST_MODES = ("none", "bf16", "auto")
 EDGE_SOURCES = ("d0", "stereo", "d0+stereo")
+UPSAMPLE_MODES = ("bilinear", "convex")
 LATER_SETTINGS_OFF: dict[str, object] = {"freeze": "none", "autocast": "none", "step_budget": 0.0,
                                          "channels_last": False, "row_crop": 1.0, "parallel_halves": False,
-                                         "edge_source": "d0", "lr_warmup": 0}
+                                         "edge_source": "d0", "lr_warmup": 0, "upsample": "bilinear"}
 """Settings added after runs were first cached, each with the value that behaves as before it:
 at that value a setting is left out of the run key and the flow stage's key, so the runs
 before it keep their keys (:func:`without_later_settings_off`)."""
@@ -175,6 +176,13 @@ class TTTConfig:
     idle. Other rounding than the one batched pass. CPU only (on a GPU the batch runs as one),
     and not with ``right_view_grad`` (the right-view pass is then part of the graph);
     with ``threads`` 0 each of the three loop threads gets a third of the cores."""
+    upsample: str = "bilinear"
+    """How the compact net brings its quarter-resolution disparity to full resolution during TTT:
+    ``bilinear`` (as trained; the paper's networks have no such choice) or ``convex``: TTT first
+    adds a learned convex-upsampling head that starts as bilinear (the start depth is D^0 to
+    ~1e-5 px; :meth:`ecsv_recon.depth.compact.CompactStereoNet.add_convex_upsampling`) and
+    learns it with the rest, so a depth step can fall inside a coarse pixel instead of ramping
+    over several (``docs/depth_ttt.md``, session 20). Compact net with ``freeze`` none only."""
     row_crop: float = 1.0
     """Share of the rows each step trains on: a random horizontal band of ``round(row_crop * H)``
     full-width rows, the same band in every frame of the step (1: whole frames, the paper).
@@ -219,6 +227,8 @@ class TTTConfig:
             raise ConfigError(f"lr_warmup must be >= 0 steps (0 = none), not {self.lr_warmup}")
         if self.size is not None and (len(self.size) != 2 or min(self.size) < 8):
             raise ConfigError(f"size must be (W, H) of at least 8 pixels each, not {self.size}")
+        if self.upsample not in UPSAMPLE_MODES:
+            raise ConfigError(f"upsample must be one of {', '.join(UPSAMPLE_MODES)}, not {self.upsample!r}")
         if self.freeze not in FREEZE_MODES:
             raise ConfigError(f"freeze must be one of {', '.join(FREEZE_MODES)}, not {self.freeze!r}")
         if self.autocast not in AUTOCAST_MODES:
