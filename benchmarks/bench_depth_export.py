@@ -47,7 +47,10 @@ def source_size_net(run: Path, kind: str):
     cfg = load_config(run / "config.yaml")
     model = load_backbone("compact", weights=Path(cfg.depth.weights) if cfg.depth.weights else None)
     if kind == "ttt":
-        model.load_state_dict(torch.load(run / "ttt" / "weights_final.pt"))
+        state = torch.load(run / "ttt" / "weights_final.pt")
+        if any(k.startswith("up_mask.") for k in state):  # trained with ttt.upsample convex
+            model.add_convex_upsampling()
+        model.load_state_dict(state)
 
     def depth(frame, rig) -> np.ndarray:
         with torch.no_grad():

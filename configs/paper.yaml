@@ -20,3 +20,4 @@ ttt:
   pairs: consecutive
   pairs_per_step: 1
   lam: 0.1
+  upsample: bilinear

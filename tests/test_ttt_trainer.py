@@ -398,5 +398,4 @@ def test_convex_upsampling_ttt_starts_from_d0_learns_the_head_and_resumes(short_
     assert resumed.resumed_from == 1
     for k in full.state_dict:
         assert torch.allclose(resumed.state_dict[k], full.state_dict[k], atol=1e-5), k
-    with pytest.raises(ConfigError, match="compact backbone and freeze=none"):
-        run_ttt(seq, seq.gt_poses, StandIn(), c, tmp_path / "standin")
+    run_ttt(seq, seq.gt_poses, StandIn(), cfg(epochs=1, upsample="convex"), tmp_path / "standin")  # no head: as is

@@ -176,13 +176,16 @@ class TTTConfig:
     idle. Other rounding than the one batched pass. CPU only (on a GPU the batch runs as one),
     and not with ``right_view_grad`` (the right-view pass is then part of the graph);
     with ``threads`` 0 each of the three loop threads gets a third of the cores."""
-    upsample: str = "bilinear"
+    upsample: str = "convex"
     """How the compact net brings its quarter-resolution disparity to full resolution during TTT:
-    ``bilinear`` (as trained; the paper's networks have no such choice) or ``convex``: TTT first
-    adds a learned convex-upsampling head that starts as bilinear (the start depth is D^0 to
-    ~1e-5 px; :meth:`ecsv_recon.depth.compact.CompactStereoNet.add_convex_upsampling`) and
-    learns it with the rest, so a depth step can fall inside a coarse pixel instead of ramping
-    over several (``docs/depth_ttt.md``, session 20). Compact net with ``freeze`` none only."""
+    ``convex`` (the default since session 20): TTT first adds a learned convex-upsampling head
+    that starts as bilinear (the start depth is D^0 to ~1e-5 px;
+    :meth:`ecsv_recon.depth.compact.CompactStereoNet.add_convex_upsampling`) and learns it with
+    the rest, so a depth step can fall inside a coarse pixel instead of ramping over several
+    (better AbsRel and boundaries on seven synthetic clips, KITTI as good:
+    ``docs/depth_ttt.md``, session 20); ``bilinear``: the net as trained (the paper's networks
+    have no such head; ``--config paper``). Other backbones have no head to add: ``convex`` leaves
+    them as they are. With ``freeze`` coarse the head is frozen at bilinear with the rest."""
     row_crop: float = 1.0
     """Share of the rows each step trains on: a random horizontal band of ``round(row_crop * H)``
     full-width rows, the same band in every frame of the step (1: whole frames, the paper).

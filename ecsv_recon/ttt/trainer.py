@@ -200,9 +200,6 @@ class _TTTRun:
         self.rig = seq.rig.scaled(*cfg.size)
         self.frames = FrameReader(seq, cfg.size, capacity=2 * (cfg.pairs_per_step + 1) + 2)
         self.flow_frames = FrameReader(flow_seq if flow_seq is not None else seq, None, capacity=4)
-        if cfg.upsample == "convex" and (cfg.freeze != "none" or not hasattr(model, "add_convex_upsampling")):
-            raise ConfigError(f"ttt.upsample=convex needs the compact backbone and freeze=none, not "
-                              f"{type(model).__name__} with freeze={cfg.freeze}")
         if cfg.freeze != "none" and not supports_freeze(model):
             raise ConfigError(f"ttt.freeze={cfg.freeze} needs the compact backbone (a split forward pass); "
                               f"{type(model).__name__} has none: use freeze=none")
@@ -230,8 +227,8 @@ class _TTTRun:
         t0 = time.perf_counter()
         read_d0, d0_maps = self._initial_depth(d0, clip_key)  # one D^0 store for every window of the clip
         self.timings["d0_s"] = time.perf_counter() - t0
-        if cfg.upsample == "convex":  # after D^0 and the key: both are the start weights'
-            model.add_convex_upsampling(cfg.seed)
+        if cfg.upsample == "convex" and hasattr(model, "add_convex_upsampling"):  # the compact net; after D^0
+            model.add_convex_upsampling(cfg.seed)  # and the key, both of the start weights
         t0 = time.perf_counter()
         s0 = self.window.start
         read_window = lambda frames: read_d0([s0 + f for f in frames])  # noqa: E731 - the window's maps, 0-based
