@@ -28,6 +28,11 @@ import numpy as np
 
 from ..io.atomic import atomic_write_bytes, atomic_write_text
 
+REPORT_FILES = ("report.html", "report.md", "report.json")
+"""The report's files in the run folder, in the order :func:`write_report` writes them."""
+REPORT_ASSETS = "report_assets"
+"""Its folder of PNG figures (the Markdown report's images)."""
+
 
 @dataclass
 class ReportData:
@@ -351,7 +356,7 @@ def write_report(run_root: str | Path, data: ReportData) -> list[Path]:
     root = Path(run_root)
     files: list[Path] = []
     for name, png in data.figures.items():
-        p = root / "report_assets" / f"{name}.png"
+        p = root / REPORT_ASSETS / f"{name}.png"
         atomic_write_bytes(p, png)
         files.append(p)
     esc = html.escape
@@ -387,7 +392,7 @@ def write_report(run_root: str | Path, data: ReportData) -> list[Path]:
         table(title, rows)
     for name, png in data.figures.items():
         cap = data.captions.get(name, CAPTIONS.get(name, name))
-        md.append(f"\n## {cap}\n\n![{name}](report_assets/{name}.png)")
+        md.append(f"\n## {cap}\n\n![{name}]({REPORT_ASSETS}/{name}.png)")
         if name == "mesh_thumbnail" and data.viewer is not None:
             parts.append("<h2>3D view: mesh, consistent cloud, camera path</h2>"
                          "<p class='cap'>Interactive (three.js, embedded: works offline). The orange line is the "
@@ -401,8 +406,8 @@ def write_report(run_root: str | Path, data: ReportData) -> list[Path]:
         md.append("\n## Notes\n")
         md += [f"- {n}" for n in data.notes]
     parts.append("</body></html>")
-    for name, text in (("report.html", "".join(parts)), ("report.md", "\n".join(md) + "\n"),
-                       ("report.json", json.dumps(data.metrics, indent=1, default=float))):
+    texts = ("".join(parts), "\n".join(md) + "\n", json.dumps(data.metrics, indent=1, default=float))
+    for name, text in zip(REPORT_FILES, texts):
         atomic_write_text(root / name, text)
         files.append(root / name)
     return files

@@ -34,11 +34,10 @@ from typing import Any
 
 from .. import RUN_FORMAT_VERSION, __version__
 from ..errors import OutputError
+from ..export.report import REPORT_ASSETS, REPORT_FILES
 from ..io.atomic import atomic_write_text
 
 RUN_FORMAT = "ecsv-recon-run"
-REPORT_FILES = ("report.html", "report.md", "report.json")
-REPORT_ASSETS = "report_assets"
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

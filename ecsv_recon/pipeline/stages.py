@@ -182,17 +182,14 @@ def _poses_from_file(seq, info: IngestInfo, path: str | None) -> tuple[np.ndarra
     """``(N, 4, 4)`` T_wc of the ingested frames from a TUM/KITTI/EuRoC file (KITTI rows: one per
     ingested frame, or one per source frame, then the ingested ones are picked)."""
     from ..traj.io import read_trajectory
-    from ..ttt.posesource import counts_frames, load_sequence_poses
+    from ..ttt.posesource import poses_of_frames
 
     p = Path(path or "")
     if not p.is_file():
         raise InputError("pose file not found", p)
-    traj = read_trajectory(p)
-    by_row = not traj.timed or counts_frames(traj.timestamps, np.asarray(seq.timestamps, np.float64))
-    if by_row and len(traj) != len(seq) and len(traj) > max(info.indices):
-        return traj.T_wc[np.asarray(info.indices)].copy(), f"poses from {p} (rows of the selected frames)"
-    T, _ = load_sequence_poses(seq, p)
-    return T, f"poses from {p}"
+    T, by_source_row = poses_of_frames(read_trajectory(p), np.asarray(seq.timestamps, np.float64), p,
+                                       np.asarray(info.indices))
+    return T, f"poses from {p}" + (" (rows of the selected frames)" if by_source_row else "")
 
 
 def _file_poses_of_the_rectified_camera(run: RunDir, T_wc: np.ndarray) -> tuple[np.ndarray, str]:

@@ -127,11 +127,11 @@ def read_kitti_poses(path: str | Path, expected: int | None = None, *, timestamp
     return traj.T_wc
 
 
-def read_timestamps(path: str | Path, expected: int | None = None, owner: str = "the sequence") -> np.ndarray:
+def read_timestamps(path: str | Path, expected: int | None = None, rows_of: str | Path | None = None) -> np.ndarray:
     """Timestamps (seconds, one per line, strictly increasing) of a times file.
 
     ``expected``: the number of frames (or pose rows) they belong to; another count is an
-    :class:`InputError` that names ``owner`` (``"the sequence"``, or a pose file: its rows).
+    :class:`InputError` naming the sequence's frames, or ``rows_of``'s rows (a pose file).
     """
     from ..io.text import read_text
 
@@ -141,8 +141,8 @@ def read_timestamps(path: str | Path, expected: int | None = None, owner: str = 
     except ValueError:
         raise InputError("timestamps are not numeric", path) from None
     if expected is not None and t.size != expected:
-        what = "frames" if owner == "the sequence" else "pose rows"
-        raise InputError(f"has {t.size} timestamps but {owner} has {expected} {what}", path)
+        owner = f"the sequence has {expected} frames" if rows_of is None else f"{rows_of} has {expected} pose rows"
+        raise InputError(f"has {t.size} timestamps but {owner}", path)
     if not np.all(np.isfinite(t)):
         raise InputError("timestamps contain NaN or inf", path)
     bad = np.nonzero(np.diff(t) <= 0)[0]
@@ -277,7 +277,7 @@ def _kitti_from_rows(path: Path, rows: list[tuple[int, list[str]]], times: str |
         M[:3, :3] = orthonormalize(M[:3, :3])
         T[i] = M
     if times is not None:
-        t = read_timestamps(times, n, owner=str(path))
+        t = read_timestamps(times, n, rows_of=path)
         return Trajectory(t, T, timed=True)
     if prefixed:
         _check_times(path, stamps, linenos)

@@ -12,11 +12,15 @@ NaN rows (they drop out of L^T).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import InputError
 from ..sequence import StereoSequence
+
+if TYPE_CHECKING:
+    from ..traj.trajectory import Trajectory
 
 
 def load_sequence_poses(seq: StereoSequence, spec: str | Path) -> tuple[np.ndarray, str]:
@@ -28,7 +32,6 @@ def load_sequence_poses(seq: StereoSequence, spec: str | Path) -> tuple[np.ndarr
         InputError: no GT poses, unreadable file, or a KITTI file whose row count differs
             from the frame count, or a file matching no frame.
     """
-    n = len(seq)
     if str(spec) == "gt":
         if seq.gt_poses is None:
             raise InputError("the sequence has no ground-truth poses; give a trajectory file or use SLAM", seq.root)
@@ -36,13 +39,23 @@ def load_sequence_poses(seq: StereoSequence, spec: str | Path) -> tuple[np.ndarr
     from ..traj.io import read_trajectory
 
     path = Path(spec)
-    traj = read_trajectory(path)
-    ts = np.asarray(seq.timestamps, dtype=np.float64)
+    return poses_of_frames(read_trajectory(path), np.asarray(seq.timestamps, dtype=np.float64), path)[0], str(path)
+
+
+def poses_of_frames(traj: Trajectory, ts: np.ndarray, path: Path, source_rows: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, bool]:
+    """``(N, 4, 4)`` T_wc of the frames at times ``ts`` ``(N,)`` s from the trajectory ``traj``
+    read from ``path`` (as the module docstring matches them), and whether its rows were taken
+    by ``source_rows``: the frames' indices in the source clip, for a file with one row per
+    source frame (rows by frame, more than the frames, enough for the last index)."""
+    n = len(ts)
     if not traj.timed or counts_frames(traj.timestamps, ts):
+        if source_rows is not None and len(traj) != n and len(traj) > max(source_rows):
+            return traj.T_wc[np.asarray(source_rows)].copy(), True
         if len(traj) != n:
             what = "KITTI pose rows" if not traj.timed else "pose rows numbered by frame (first column 0, 1, 2, ...)"
             raise InputError(f"has {len(traj)} {what} but the sequence has {n} frames", path)
-        return traj.T_wc.copy(), str(path)
+        return traj.T_wc.copy(), False
     out = np.full((n, 4, 4), np.nan)
     tol = match_tolerance(ts)
     k = np.clip(np.searchsorted(traj.timestamps, ts), 0, len(traj) - 1)
@@ -55,7 +68,7 @@ def load_sequence_poses(seq: StereoSequence, spec: str | Path) -> tuple[np.ndarr
         first = f"{traj.timestamps[0]:.6f}-{traj.timestamps[-1]:.6f} s"
         raise InputError(f"no pose timestamp ({first}) is within {tol * 1e3:.4g} ms of a frame's "
                          f"({ts[0]:.6f}-{ts[-1]:.6f} s): the file belongs to another clip or clock", path)
-    return out, str(path)
+    return out, False
 
 
 MATCH_TOL_S = 0.01
