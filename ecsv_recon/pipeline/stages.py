@@ -151,6 +151,7 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
             T, note = seq.gt_poses.copy(), "ground-truth poses from the sequence"
         else:
             T, note = _poses_from_file(seq, info, cfg.file)
+            _check_pose_file(run, T, Path(cfg.file or ""), cfg.options.get("check", True))
             T, raw_note = _file_poses_of_the_rectified_camera(run, T)
             note += raw_note
         progress.advance(n)
@@ -190,6 +191,21 @@ def _poses_from_file(seq, info: IngestInfo, path: str | None) -> tuple[np.ndarra
     T, by_source_row = poses_of_frames(read_trajectory(p), np.asarray(seq.timestamps, np.float64), p,
                                        np.asarray(info.indices))
     return T, f"poses from {p}" + (" (rows of the selected frames)" if by_source_row else "")
+
+
+def _check_pose_file(run: RunDir, T_file: np.ndarray, path: Path, check: bool) -> None:
+    """Refuse a pose file whose matrices fit the images only when read another way (world-to-
+    camera, OpenGL axes, other units: :mod:`ecsv_recon.poses.check`); ``check`` False
+    (``--set poses.options.check=false``) skips it."""
+    from ..poses.check import pose_file_warning, pose_image_agreement
+
+    if not check:
+        return
+    rect = plate_rectification(run)
+    problem = pose_file_warning(pose_image_agreement(source_sequence(run), T_file,
+                                                     None if rect is None else rect.T_rect_raw))
+    if problem:
+        raise InputError(f"{problem} (--set poses.options.check=false uses them as they are)", path)
 
 
 def _file_poses_of_the_rectified_camera(run: RunDir, T_wc: np.ndarray) -> tuple[np.ndarray, str]:

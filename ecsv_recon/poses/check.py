@@ -1,0 +1,182 @@
+"""Do a trajectory file's poses agree with the images? The stereo rig says.
+
+A pose file from another tool can hold world-to-camera matrices, OpenGL camera axes (x right,
+y up, z backward) or translations in other units (millimetres, a monocular tracker's
+arbitrary scale). Read as the project's camera-to-world metres (:mod:`ecsv_recon.geometry`),
+such poses move the camera the wrong way, and TTT's temporal loss and the fusion quietly turn
+to mush. The rectified stereo pair of a frame gives metric 3D points (ORB features matched
+along the rows, ``Z = f B / d``); the same features found in a later frame must land where the
+relative pose puts them. :func:`pose_image_agreement` scores each reading of the file
+(:data:`READINGS`) by the median reprojection error over a few frame pairs, with the
+translation scaled by each factor of :data:`SCALES`, and :func:`pose_file_warning` names the
+reading and scale that fit when the file's own does not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..sequence import StereoSequence
+
+READINGS = ("camera-to-world", "world-to-camera", "camera-to-world in OpenGL axes", "world-to-camera in OpenGL axes")
+"""What a file's 4x4 matrices may mean; the first is the project's convention."""
+_GL_AXES = np.diag([1.0, -1.0, -1.0, 1.0])
+"""OpenGL camera axes (x right, y up, z backward) to OpenCV's (x right, y down, z forward): its own inverse."""
+SCALES = 10.0 ** np.linspace(-3.0, 3.0, 241)
+"""Factors tried on the file's translations (6 % apart, 1/1000 to 1000)."""
+AGREE_PX = 2.0
+"""A median reprojection error below this (source pixels) agrees with the images."""
+MARGIN = 3.0
+"""Another reading must fit this many times better than the file's own to be named."""
+MIN_POINTS = 40
+"""Fewer matched points than this over all pairs: no verdict."""
+MIN_MOTION_PX = 2.0
+"""Median feature motion (pixels) a pair needs: a still camera cannot tell the readings apart."""
+PAIR_STRIDE = 3
+"""Frames between the two views of a pair (fewer on a shorter clip)."""
+MAX_PAIRS = 8
+TIE = 1.25
+"""Readings whose errors lie within this factor of the best are named together."""
+SCALE_TOL = 1.25
+"""A best translation factor within this of 1 is taken as metres."""
+
+
+@dataclass(frozen=True)
+class PoseAgreement:
+    """Median reprojection error (source pixels) of each reading of a pose file.
+
+    ``error_px[r]``: reading ``r`` at the file's own scale; ``best_px[r]`` and ``best_scale[r]``:
+    at the translation factor of :data:`SCALES` that fits best. ``points`` over ``pairs``."""
+
+    error_px: dict[str, float]
+    best_px: dict[str, float]
+    best_scale: dict[str, float]
+    points: int
+    pairs: int
+
+
+def reread(T: np.ndarray, reading: str) -> np.ndarray:
+    """``(N, 4, 4)`` matrices read from a file, taken as ``reading`` (one of :data:`READINGS`),
+    turned into the project's camera-to-world poses (OpenCV camera axes)."""
+    if reading not in READINGS:
+        raise ValueError(f"reading must be one of {READINGS}, not {reading!r}")
+    out = np.linalg.inv(T) if reading.startswith("world-to-camera") else np.array(T, np.float64)
+    return out @ _GL_AXES if "OpenGL" in reading else out
+
+
+def _grey8(img: np.ndarray) -> np.ndarray:
+    """uint8 grey of an 8- or 16-bit grey / RGB image."""
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def _stereo_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, baseline: float, orb: cv2.ORB
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Left-camera points ``(M, 3)`` (metres) of ORB features matched along the rows of a
+    rectified pair, and their descriptors ``(M, 32)``."""
+    kl, dl = orb.detectAndCompute(left, None)
+    kr, dr = orb.detectAndCompute(right, None)
+    if dl is None or dr is None:
+        return np.zeros((0, 3)), np.zeros((0, 32), np.uint8)
+    m = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(dl, dr)
+    pl = np.array([kl[x.queryIdx].pt for x in m]).reshape(-1, 2)
+    pr = np.array([kr[x.trainIdx].pt for x in m]).reshape(-1, 2)
+    d = pl[:, 0] - pr[:, 0]
+    keep = (np.abs(pl[:, 1] - pr[:, 1]) <= 1.0) & (d > 0.5) & (np.array([x.distance for x in m]) < 64)
+    pl, d = pl[keep], d[keep]
+    z = K[0, 0] * baseline / d
+    pts = np.stack([(pl[:, 0] - K[0, 2]) * z / K[0, 0], (pl[:, 1] - K[1, 2]) * z / K[1, 1], z], 1)
+    return pts, dl[np.array([x.queryIdx for x in m], int)[keep]]
+
+
+def _tracked(desc: np.ndarray, grey: np.ndarray, orb: cv2.ORB) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into ``desc`` of the features found again in ``grey`` (Lowe's ratio 0.8) and
+    their pixels there ``(M, 2)``."""
+    kp, d = orb.detectAndCompute(grey, None)
+    if d is None or len(desc) == 0 or len(kp) < 2:
+        return np.zeros(0, int), np.zeros((0, 2))
+    pairs = [m for m in cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc, d, k=2) if len(m) == 2]
+    good = [a for a, b in pairs if a.distance < 0.8 * b.distance]
+    return np.array([a.queryIdx for a in good], int), np.array([kp[a.trainIdx].pt for a in good]).reshape(-1, 2)
+
+
+def pose_image_agreement(seq: StereoSequence, T_file: np.ndarray, T_rect_raw: np.ndarray | None = None
+                         ) -> PoseAgreement | None:
+    """Score every reading of the matrices ``T_file`` ``(N, 4, 4)`` (one per frame of ``seq``,
+    NaN where none) against the frames of ``seq`` (rectified; ``T_rect_raw``: the file's
+    camera to the rectified one, for a rig rectified on the fly). None when the clip cannot
+    tell (too few posed frames, features or motion)."""
+    ok = np.flatnonzero(np.isfinite(np.asarray(T_file).reshape(len(T_file), -1)).all(1))
+    if len(ok) < 2:
+        return None
+    stride = min(PAIR_STRIDE, len(ok) - 1)
+    starts = np.unique(np.linspace(0, len(ok) - 1 - stride, min(MAX_PAIRS, len(ok) - stride)).round().astype(int))
+    K = seq.rig.K_left
+    orb = cv2.ORB_create(nfeatures=2000, fastThreshold=10)
+    X, obs, pair_of, pairs = [], [], [], []
+    for s in starts:
+        i, j = int(ok[s]), int(ok[s + stride])
+        fi = seq.frame(i)
+        pts, desc = _stereo_points(_grey8(fi.left), _grey8(fi.right), K, seq.rig.baseline, orb)
+        idx, uv = _tracked(desc, _grey8(seq.frame(j).left), orb)
+        if len(idx) == 0:
+            continue
+        X.append(pts[idx])
+        obs.append(uv)
+        pair_of.append(np.full(len(idx), len(pairs)))
+        pairs.append((i, j))
+    if not pairs or sum(len(x) for x in X) < MIN_POINTS:
+        return None
+    X, obs, pair_of = np.concatenate(X), np.concatenate(obs), np.concatenate(pair_of)
+    still = K @ X.T
+    if np.median(np.linalg.norm(obs - (still[:2] / still[2]).T, axis=1)) < MIN_MOTION_PX:
+        return None
+    fix = np.eye(4) if T_rect_raw is None else np.linalg.inv(T_rect_raw)
+    error, best, scale = {}, {}, {}
+    for reading in READINGS:
+        T = reread(np.asarray(T_file, np.float64), reading) @ fix
+        rel = np.stack([np.linalg.inv(T[j]) @ T[i] for i, j in pairs])[pair_of]  # (P, 4, 4): T_ji per point
+        rotated = np.einsum("pab,pb->pa", rel[:, :3, :3], X)
+        cam = rotated[None] + SCALES[:, None, None] * rel[None, :, :3, 3]  # (S, P, 3)
+        proj = cam @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(proj[..., :2] / proj[..., 2:] - obs[None], axis=-1)
+        err = np.where((cam[..., 2] > 1e-6) & np.isfinite(err), err, 1e6)
+        med = np.median(err, axis=1)
+        k = int(np.argmin(med))
+        error[reading] = float(np.median(err[int(np.argmin(np.abs(np.log(SCALES))))]))
+        best[reading], scale[reading] = float(med[k]), float(SCALES[k])
+    return PoseAgreement(error, best, scale, len(X), len(pairs))
+
+
+def pose_file_warning(agreement: PoseAgreement | None) -> str | None:
+    """What to tell the user when the file's poses, as the project reads them, disagree with the
+    images and another reading or scale fits (:func:`pose_image_agreement`); None when they agree
+    or the clip cannot tell. Readings the motion cannot tell apart (within :data:`TIE`) are
+    named together, the first of :data:`READINGS` first."""
+    if agreement is None:
+        return None
+    own = agreement.error_px[READINGS[0]]
+    best = min(agreement.best_px.values())
+    if own <= AGREE_PX or own <= MARGIN * best:
+        return None
+    shown = f"{own:.1f} px" if own < 1e4 else "above 10000 px: most points land behind the camera"
+    head = (f"its poses disagree with the images (median reprojection error {shown}, "
+            f"{agreement.points} stereo points in {agreement.pairs} frame pairs)")
+    if best > AGREE_PX:
+        return f"{head}, read any way (at best {best:.1f} px): are they this clip's, of its left camera?"
+    fits = [r for r in READINGS if agreement.best_px[r] <= TIE * best]
+    scale = agreement.best_scale[fits[0]]
+    rescaled = not 1 / SCALE_TOL <= scale <= SCALE_TOL
+    how, must = [], []
+    if fits[0] != READINGS[0]:
+        how.append("as " + " or ".join(fits))
+        must.append("camera-to-world matrices in OpenCV camera axes (x right, y down, z forward)")
+    if rescaled:
+        how.append(f"with their translations times {scale:.3g}")
+        must.append("translations in metres (not other units or a monocular tracker's scale)")
+    return f"{head}; {' and '.join(how)} they agree ({best:.1f} px): the file must hold {' and '.join(must)}"

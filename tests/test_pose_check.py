@@ -1,0 +1,100 @@
+"""A pose file is checked against the images: world-to-camera matrices, OpenGL camera axes and
+translations in other units are named, before TTT and the fusion run on them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ecsv_recon.io.readers import open_sequence
+from ecsv_recon.poses.check import READINGS, pose_file_warning, pose_image_agreement, reread
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO / "examples" / "kitti06_f000-019"
+GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def kitti():
+    return open_sequence(EXAMPLE)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """A hand-held orbit: it turns and moves sideways, so every reading moves the camera differently."""
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    preset = get_preset("room", frames=8, width=320, height=240, supersample=1)
+    return open_sequence(render_sequence(tmp_path_factory.mktemp("room") / "clip", preset, seed=2))
+
+
+@pytest.mark.parametrize("reading", READINGS)
+def test_reread_undoes_each_way_of_writing_a_pose(reading):
+    rng = np.random.default_rng(0)
+    T = np.tile(np.eye(4), (3, 1, 1))
+    T[:, :3, :3] = np.linalg.qr(rng.normal(size=(3, 3, 3)))[0] * np.array([1, 1, -1])[None, None]  # some are reflections
+    T[:, :3, :3] *= np.sign(np.linalg.det(T[:, :3, :3]))[:, None, None]
+    T[:, :3, 3] = rng.normal(size=(3, 3))
+    written = {READINGS[0]: T, READINGS[1]: np.linalg.inv(T), READINGS[2]: T @ GL,
+               READINGS[3]: np.linalg.inv(T @ GL)}[reading]
+    assert np.allclose(reread(written, reading), T, atol=1e-9)
+
+
+def test_true_poses_agree_with_the_images(kitti, room):
+    for seq in (kitti, room):
+        a = pose_image_agreement(seq, seq.gt_poses)
+        assert a is not None and a.points > 200
+        assert a.error_px[READINGS[0]] < 2.5
+        assert abs(np.log(a.best_scale[READINGS[0]])) < np.log(1.25)
+        assert pose_file_warning(a) is None
+
+
+def test_world_to_camera_file_is_named(kitti, room):
+    for seq in (kitti, room):
+        msg = pose_file_warning(pose_image_agreement(seq, np.linalg.inv(seq.gt_poses)))
+        assert msg and "disagree" in msg and "world-to-camera" in msg.split(";")[1], msg
+        assert "times" not in msg
+
+
+def test_opengl_axes_are_told_from_inversion_where_the_motion_can(room):
+    """On a straight drive, flipping y and z looks like inverting; a hand-held orbit tells them apart."""
+    msg = pose_file_warning(pose_image_agreement(room, room.gt_poses @ GL))
+    assert msg and "as camera-to-world in OpenGL axes they agree" in msg, msg
+
+
+def test_millimetres_and_monocular_scale_are_named(kitti):
+    T = kitti.gt_poses.copy()
+    T[:, :3, 3] *= 1000.0
+    msg = pose_file_warning(pose_image_agreement(kitti, T))
+    assert msg and "translations times 0.001" in msg and "metres" in msg, msg
+    T[:, :3, 3] *= 1.85 / 1000.0  # a monocular tracker's path, 1.85x too long
+    a = pose_image_agreement(kitti, T)
+    assert abs(a.best_scale[READINGS[0]] * 1.85 - 1) < 0.1
+    assert "times 0.5" in pose_file_warning(a)
+
+
+def test_a_still_camera_gives_no_verdict(kitti):
+    still = np.tile(np.eye(4), (len(kitti), 1, 1))
+    frames = open_sequence(EXAMPLE)
+    frames.frame = lambda i, f=kitti.frame: f(0)  # every frame the first one
+    assert pose_image_agreement(frames, still) is None
+
+
+def test_depth_refuses_a_world_to_camera_file_in_one_line(kitti, tmp_path, capsys):
+    from ecsv_recon.traj.trajectory import Trajectory
+    from ecsv_recon.traj.writing import write_trajectory
+    from ecsv_recon_cli.main import main
+
+    pose_file = tmp_path / "w2c.tum"
+    write_trajectory(pose_file, Trajectory(np.asarray(kitti.timestamps, float), np.linalg.inv(kitti.gt_poses)),
+                     "tum")
+    args = ["depth", str(EXAMPLE), "-o", str(tmp_path / "run"), "--poses", str(pose_file), "--set", "ingest.end=8"]
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    err = [line for line in err.splitlines() if "error" in line]  # after the ingest's progress line
+    assert exc.value.code == 2 and len(err) == 1, err
+    assert "w2c.tum" in err[0] and "world-to-camera" in err[0] and "poses.options.check=false" in err[0]
