@@ -9,11 +9,20 @@ import numpy as np
 import pytest
 
 from ecsv_recon.io.readers import open_sequence
-from ecsv_recon.poses.check import READINGS, pose_file_warning, pose_image_agreement, reread
+from ecsv_recon.poses.check import READINGS, pose_file_verdict, pose_image_agreement, reread
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "kitti06_f000-019"
 GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _message(agreement, refused: bool = True) -> str | None:
+    """The verdict's message, checked to refuse the file (or not)."""
+    verdict = pose_file_verdict(agreement)
+    if verdict is None:
+        return None
+    assert verdict[1] is refused, verdict
+    return verdict[0]
 
 
 @pytest.fixture(scope="module")
@@ -48,31 +57,31 @@ def test_true_poses_agree_with_the_images(kitti, room):
         assert a is not None and a.points > 200
         assert a.error_px[READINGS[0]] < 2.5
         assert abs(np.log(a.best_scale[READINGS[0]])) < np.log(1.25)
-        assert pose_file_warning(a) is None
+        assert pose_file_verdict(a) is None
 
 
 def test_world_to_camera_file_is_named(kitti, room):
     for seq in (kitti, room):
-        msg = pose_file_warning(pose_image_agreement(seq, np.linalg.inv(seq.gt_poses)))
+        msg = _message(pose_image_agreement(seq, np.linalg.inv(seq.gt_poses)))
         assert msg and "disagree" in msg and "world-to-camera" in msg.split(";")[1], msg
         assert "times" not in msg
 
 
 def test_opengl_axes_are_told_from_inversion_where_the_motion_can(room):
     """On a straight drive, flipping y and z looks like inverting; a hand-held orbit tells them apart."""
-    msg = pose_file_warning(pose_image_agreement(room, room.gt_poses @ GL))
+    msg = _message(pose_image_agreement(room, room.gt_poses @ GL))
     assert msg and "as camera-to-world in OpenGL axes they agree" in msg, msg
 
 
 def test_millimetres_and_monocular_scale_are_named(kitti):
     T = kitti.gt_poses.copy()
     T[:, :3, 3] *= 1000.0
-    msg = pose_file_warning(pose_image_agreement(kitti, T))
+    msg = _message(pose_image_agreement(kitti, T))
     assert msg and "translations times 0.001" in msg and "metres" in msg, msg
     T[:, :3, 3] *= 1.85 / 1000.0  # a monocular tracker's path, 1.85x too long
     a = pose_image_agreement(kitti, T)
     assert abs(a.best_scale[READINGS[0]] * 1.85 - 1) < 0.1
-    assert "times 0.5" in pose_file_warning(a)
+    assert "times 0.5" in _message(a)
 
 
 def test_a_still_camera_gives_no_verdict(kitti):
@@ -98,3 +107,31 @@ def test_depth_refuses_a_world_to_camera_file_in_one_line(kitti, tmp_path, capsy
     err = [line for line in err.splitlines() if "error" in line]  # after the ingest's progress line
     assert exc.value.code == 2 and len(err) == 1, err
     assert "w2c.tum" in err[0] and "world-to-camera" in err[0] and "poses.options.check=false" in err[0]
+
+
+def test_poses_that_fit_no_reading_are_doubted_not_refused(kitti):
+    """Another clip's trajectory (or a scene that moves) fits no reading: a warning, the run goes on."""
+    T = kitti.gt_poses.copy()
+    T[:, :3, 3] = T[:, :3, 3][:, [2, 1, 0]]  # sideways instead of ahead: no reading turns one into the other
+    msg = _message(pose_image_agreement(kitti, T), refused=False)
+    assert msg and "read any way" in msg, msg
+
+
+def test_a_doubted_file_is_noted_in_the_run_and_used(kitti, tmp_path):
+    import json
+
+    from ecsv_recon.config import load_config
+    from ecsv_recon.pipeline.runner import run_pipeline
+    from ecsv_recon.traj.trajectory import Trajectory
+    from ecsv_recon.traj.writing import write_trajectory
+
+    T = kitti.gt_poses.copy()
+    T[:, :3, 3] = T[:, :3, 3][:, [2, 1, 0]]
+    pose_file = tmp_path / "other.tum"
+    write_trajectory(pose_file, Trajectory(np.asarray(kitti.timestamps, float), T), "tum")
+    run = tmp_path / "run"
+    run_pipeline(EXAMPLE, run, load_config(None, ["poses.backend=file", f"poses.file={pose_file}", "ingest.end=8"]),
+                 until="poses")
+    notes = json.loads((run / "poses" / "poses.json").read_text())["notes"]
+    assert any(n.startswith(f"{pose_file}: its poses disagree") for n in notes), notes
+    assert np.load(run / "poses" / "poses.npz")["use"].all()

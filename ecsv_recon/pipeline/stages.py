@@ -144,6 +144,7 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
     info = ingest_info(run)
     n = len(seq)
     if cfg.backend in ("gt", "file"):
+        notes = []
         if cfg.backend == "gt":
             if seq.gt_poses is None:
                 raise InputError("the sequence has no ground-truth poses (poses.backend=gt); use a SLAM backend",
@@ -151,7 +152,10 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
             T, note = seq.gt_poses.copy(), "ground-truth poses from the sequence"
         else:
             T, note = _poses_from_file(seq, info, cfg.file)
-            _check_pose_file(run, T, Path(cfg.file or ""), cfg.options.get("check", True))
+            doubt = _check_pose_file(run, T, Path(cfg.file or ""), cfg.options.get("check", True))
+            if doubt:
+                progress.warn(doubt)
+                notes.append(doubt)
             T, raw_note = _file_poses_of_the_rectified_camera(run, T)
             note += raw_note
         progress.advance(n)
@@ -159,7 +163,8 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
         posed = np.flatnonzero(ok)
         # one world frame for the whole file: frames without a pose leave a gap, not a new map
         segments = [(int(posed[0]), int(posed[-1]))] if len(posed) else []
-        return PoseResult(cfg.backend, T, ok, ["OK" if v else "NO_POSE" for v in ok], segments, {"total": 0.0}, [note])
+        return PoseResult(cfg.backend, T, ok, ["OK" if v else "NO_POSE" for v in ok], segments, {"total": 0.0},
+                          [note, *notes])
     if n == 1:  # a single stereo pair: nothing moves, so no backend is needed
         progress.advance(1)
         return PoseResult(cfg.backend, np.eye(4)[None], np.ones(1, bool), ["OK"], [(0, 0)], {"total": 0.0},
@@ -193,19 +198,23 @@ def _poses_from_file(seq, info: IngestInfo, path: str | None) -> tuple[np.ndarra
     return T, f"poses from {p}" + (" (rows of the selected frames)" if by_source_row else "")
 
 
-def _check_pose_file(run: RunDir, T_file: np.ndarray, path: Path, check: bool) -> None:
+def _check_pose_file(run: RunDir, T_file: np.ndarray, path: Path, check: bool) -> str | None:
     """Refuse a pose file whose matrices fit the images only when read another way (world-to-
-    camera, OpenGL axes, other units: :mod:`ecsv_recon.poses.check`); ``check`` False
-    (``--set poses.options.check=false``) skips it."""
-    from ..poses.check import pose_file_warning, pose_image_agreement
+    camera, OpenGL axes, other units: :mod:`ecsv_recon.poses.check`); a file that fits no way
+    gets a warning, returned. ``check`` False (``--set poses.options.check=false``) skips it."""
+    from ..poses.check import pose_file_verdict, pose_image_agreement
 
     if not check:
-        return
+        return None
     rect = plate_rectification(run)
-    problem = pose_file_warning(pose_image_agreement(source_sequence(run), T_file,
+    verdict = pose_file_verdict(pose_image_agreement(source_sequence(run), T_file,
                                                      None if rect is None else rect.T_rect_raw))
-    if problem:
-        raise InputError(f"{problem} (--set poses.options.check=false uses them as they are)", path)
+    if verdict is None:
+        return None
+    message, refuse = verdict
+    if refuse:
+        raise InputError(f"{message} (--set poses.options.check=false uses them as they are)", path)
+    return f"{path}: {message}"
 
 
 def _file_poses_of_the_rectified_camera(run: RunDir, T_wc: np.ndarray) -> tuple[np.ndarray, str]:

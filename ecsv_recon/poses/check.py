@@ -8,7 +8,7 @@ to mush. The rectified stereo pair of a frame gives metric 3D points (ORB featur
 along the rows, ``Z = f B / d``); the same features found in a later frame must land where the
 relative pose puts them. :func:`pose_image_agreement` scores each reading of the file
 (:data:`READINGS`) by the median reprojection error over a few frame pairs, with the
-translation scaled by each factor of :data:`SCALES`, and :func:`pose_file_warning` names the
+translation scaled by each factor of :data:`SCALES`, and :func:`pose_file_verdict` names the
 reading and scale that fit when the file's own does not.
 """
 
@@ -153,11 +153,12 @@ def pose_image_agreement(seq: StereoSequence, T_file: np.ndarray, T_rect_raw: np
     return PoseAgreement(error, best, scale, len(X), len(pairs))
 
 
-def pose_file_warning(agreement: PoseAgreement | None) -> str | None:
-    """What to tell the user when the file's poses, as the project reads them, disagree with the
-    images and another reading or scale fits (:func:`pose_image_agreement`); None when they agree
-    or the clip cannot tell. Readings the motion cannot tell apart (within :data:`TIE`) are
-    named together, the first of :data:`READINGS` first."""
+def pose_file_verdict(agreement: PoseAgreement | None) -> tuple[str, bool] | None:
+    """``(message, refuse)`` when the file's poses, as the project reads them, disagree with the
+    images (:func:`pose_image_agreement`): ``refuse`` when another reading or scale fits (the
+    message names it; readings the motion cannot tell apart, within :data:`TIE`, together),
+    not when none does (a moving scene could be the cause). None when they agree or the clip
+    cannot tell."""
     if agreement is None:
         return None
     own = agreement.error_px[READINGS[0]]
@@ -168,7 +169,7 @@ def pose_file_warning(agreement: PoseAgreement | None) -> str | None:
     head = (f"its poses disagree with the images (median reprojection error {shown}, "
             f"{agreement.points} stereo points in {agreement.pairs} frame pairs)")
     if best > AGREE_PX:
-        return f"{head}, read any way (at best {best:.1f} px): are they this clip's, of its left camera?"
+        return f"{head}, read any way (at best {best:.1f} px): are they this clip's, of its left camera?", False
     fits = [r for r in READINGS if agreement.best_px[r] <= TIE * best]
     scale = agreement.best_scale[fits[0]]
     rescaled = not 1 / SCALE_TOL <= scale <= SCALE_TOL
@@ -179,4 +180,4 @@ def pose_file_warning(agreement: PoseAgreement | None) -> str | None:
     if rescaled:
         how.append(f"with their translations times {scale:.3g}")
         must.append("translations in metres (not other units or a monocular tracker's scale)")
-    return f"{head}; {' and '.join(how)} they agree ({best:.1f} px): the file must hold {' and '.join(must)}"
+    return f"{head}; {' and '.join(how)} they agree ({best:.1f} px): the file must hold {' and '.join(must)}", True
