@@ -135,3 +135,12 @@ def test_a_doubted_file_is_noted_in_the_run_and_used(kitti, tmp_path):
     notes = json.loads((run / "poses" / "poses.json").read_text())["notes"]
     assert any(n.startswith(f"{pose_file}: its poses disagree") for n in notes), notes
     assert np.load(run / "poses" / "poses.npz")["use"].all()
+
+
+def test_frames_without_a_pose_are_left_out(kitti):
+    T = kitti.gt_poses.copy()
+    T[[2, 5]] = np.nan
+    a = pose_image_agreement(kitti, T)
+    assert a is not None and a.error_px[READINGS[0]] < 2.5
+    T[1:] = np.nan
+    assert pose_image_agreement(kitti, T) is None  # one posed frame: nothing to compare

@@ -38,6 +38,8 @@ MIN_MOTION_PX = 2.0
 PAIR_STRIDE = 3
 """Frames between the two views of a pair (fewer on a shorter clip)."""
 MAX_PAIRS = 8
+MAX_POINTS = 3000
+"""Points scored at most (taken evenly from all pairs)."""
 TIE = 1.25
 """Readings whose errors lie within this factor of the best are named together."""
 SCALE_TOL = 1.25
@@ -132,13 +134,16 @@ def pose_image_agreement(seq: StereoSequence, T_file: np.ndarray, T_rect_raw: np
     if not pairs or sum(len(x) for x in X) < MIN_POINTS:
         return None
     X, obs, pair_of = np.concatenate(X), np.concatenate(obs), np.concatenate(pair_of)
+    if len(X) > MAX_POINTS:  # evenly over the pairs' points: the scale search holds (scales x points x 3)
+        keep = np.linspace(0, len(X) - 1, MAX_POINTS).round().astype(int)
+        X, obs, pair_of = X[keep], obs[keep], pair_of[keep]
     still = K @ X.T
     if np.median(np.linalg.norm(obs - (still[:2] / still[2]).T, axis=1)) < MIN_MOTION_PX:
         return None
     fix = np.eye(4) if T_rect_raw is None else np.linalg.inv(T_rect_raw)
     error, best, scale = {}, {}, {}
     for reading in READINGS:
-        T = reread(np.asarray(T_file, np.float64), reading) @ fix
+        T = dict(zip(ok.tolist(), reread(np.asarray(T_file, np.float64)[ok], reading) @ fix))  # posed frames only
         rel = np.stack([np.linalg.inv(T[j]) @ T[i] for i, j in pairs])[pair_of]  # (P, 4, 4): T_ji per point
         rotated = np.einsum("pab,pb->pa", rel[:, :3, :3], X)
         cam = rotated[None] + SCALES[:, None, None] * rel[None, :, :3, 3]  # (S, P, 3)
