@@ -144,3 +144,34 @@ def test_frames_without_a_pose_are_left_out(kitti):
     assert a is not None and a.error_px[READINGS[0]] < 2.5
     T[1:] = np.nan
     assert pose_image_agreement(kitti, T) is None  # one posed frame: nothing to compare
+
+
+def test_a_turning_camera_names_no_scale_and_sparse_files_are_checked(tmp_path):
+    """Audit of session 21: a camera that only turns fits every translation factor alike (the
+    message named 'times 0.001'); a file posing every 4th frame gave no verdict."""
+    from ecsv_recon.synth import get_preset, render_sequence
+
+    turning = open_sequence(render_sequence(tmp_path / "turn", get_preset("room", frames=8, width=320, height=240,
+                                                                          supersample=1, path="rotate"), seed=2))
+    msg = _message(pose_image_agreement(turning, np.linalg.inv(turning.gt_poses)))
+    assert msg and "as world-to-camera" in msg and "times" not in msg, msg
+
+
+def test_sparse_and_rescaled_files(room):
+    T = room.gt_poses.copy()
+    T[np.arange(len(T)) % 4 != 0] = np.nan  # keyframes only
+    assert _message(pose_image_agreement(room, np.linalg.inv(T))) is not None
+    assert pose_file_verdict(pose_image_agreement(room, T)) is None
+    T = room.gt_poses.copy()
+    T[:, :3, 3] *= 0.5
+    msg = _message(pose_image_agreement(room, T))
+    assert msg and "baseline" in msg, msg  # never an empty reason
+    factor = float(msg.split("with their translations times ")[1].split()[0])
+    assert 1.6 < factor < 2.2, msg  # within the factors that fit about as well, the one nearest 1
+
+
+def test_full_resolution_kitti_w2c_is_refused(kitti_clip):
+    """At 1226x370 true poses score ~2 px: a fixed 2 px limit took every reading for 'no fit'."""
+    seq = open_sequence(kitti_clip)
+    assert pose_file_verdict(pose_image_agreement(seq, seq.gt_poses)) is None
+    assert "as world-to-camera" in _message(pose_image_agreement(seq, np.linalg.inv(seq.gt_poses)))

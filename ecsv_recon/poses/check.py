@@ -27,23 +27,38 @@ _GL_AXES = np.diag([1.0, -1.0, -1.0, 1.0])
 """OpenGL camera axes (x right, y up, z backward) to OpenCV's (x right, y down, z forward): its own inverse."""
 SCALES = 10.0 ** np.linspace(-3.0, 3.0, 241)
 """Factors tried on the file's translations (6 % apart, 1/1000 to 1000)."""
-AGREE_PX = 2.0
-"""A median reprojection error below this (source pixels) agrees with the images."""
-MARGIN = 3.0
-"""Another reading must fit this many times better than the file's own to be named."""
-MIN_POINTS = 40
-"""Fewer matched points than this over all pairs: no verdict."""
-MIN_MOTION_PX = 2.0
-"""Median feature motion (pixels) a pair needs: a still camera cannot tell the readings apart."""
-PAIR_STRIDE = 3
-"""Frames between the two views of a pair (fewer on a shorter clip)."""
-MAX_PAIRS = 8
-MAX_POINTS = 3000
-"""Points scored at most (taken evenly from all pairs)."""
+AGREE_SHARE = 0.004
+"""A median reprojection error below this share of the image diagonal (at least
+:data:`AGREE_MIN_PX`) agrees with the images: 2.6 px at 613x185, 5.1 px at 1226x370, where
+true poses score 1-3 px."""
+AGREE_MIN_PX = 2.0
+MARGIN = 1.5
+"""Another reading (or scale) must fit this many times better than the file's own to be named."""
 TIE = 1.25
 """Readings whose errors lie within this factor of the best are named together."""
 SCALE_TOL = 1.25
 """A best translation factor within this of 1 is taken as metres."""
+SCALE_OFF = 1.5
+SCALE_GAIN = 1.2
+"""A file whose own reading fits best at a factor beyond :data:`SCALE_OFF` (or below its
+inverse), at an error this many times lower than at 1, is refused too: on a slow camera a
+translation twice too long moves the points by little, but the factor shows it."""
+SCALE_FLAT = 1.05
+"""Of the factors whose error lies within this of the least, the one nearest 1 is the best (a
+camera that only turns fits every factor alike)."""
+MIN_POINTS = 40
+"""Fewer matched points than this over all pairs: no verdict."""
+MIN_PAIR_POINTS = 15
+MIN_MOTION_PX = 2.0
+"""Median feature motion (pixels) a pair needs: a still camera cannot tell the readings apart."""
+PAIR_OFFSETS = (1, 2, 3, 4, 5, 6, 8, 10)
+"""Frames from a pair's first view to its second, tried in turn until the features have moved
+:data:`TARGET_MOTION_SHARE` of the image diagonal (the more they move, the better a wrong
+reading or scale shows) or are lost; the second view must be posed."""
+TARGET_MOTION_SHARE = 0.02
+MAX_PAIRS = 8
+MAX_POINTS = 3000
+"""Points scored at most (taken evenly from all pairs)."""
 
 
 @dataclass(frozen=True)
@@ -51,13 +66,15 @@ class PoseAgreement:
     """Median reprojection error (source pixels) of each reading of a pose file.
 
     ``error_px[r]``: reading ``r`` at the file's own scale; ``best_px[r]`` and ``best_scale[r]``:
-    at the translation factor of :data:`SCALES` that fits best. ``points`` over ``pairs``."""
+    at the translation factor of :data:`SCALES` that fits best. ``points`` over ``pairs``;
+    ``agree_px``: the error below which poses agree at this image size (:data:`AGREE_SHARE`)."""
 
     error_px: dict[str, float]
     best_px: dict[str, float]
     best_scale: dict[str, float]
     points: int
     pairs: int
+    agree_px: float
 
 
 def reread(T: np.ndarray, reading: str) -> np.ndarray:
@@ -106,56 +123,76 @@ def _tracked(desc: np.ndarray, grey: np.ndarray, orb: cv2.ORB) -> tuple[np.ndarr
     return np.array([a.queryIdx for a in good], int), np.array([kp[a.trainIdx].pt for a in good]).reshape(-1, 2)
 
 
+def _pair_points(seq: StereoSequence, posed: np.ndarray) -> tuple[list[tuple[int, int]], list[np.ndarray], list[np.ndarray]]:
+    """Up to :data:`MAX_PAIRS` frame pairs ``(i, j)`` spread over the posed frames ``posed``
+    (sorted indices), each with the stereo points of ``i`` ``(M, 3)`` found again in ``j`` and
+    their pixels there ``(M, 2)``: ``j`` the nearest of :data:`PAIR_OFFSETS` where they moved
+    enough, else the farthest where at least half of those the nearest view found are found
+    still; a first view whose features did not move or are lost at once is left out."""
+    K = seq.rig.K_left
+    orb = cv2.ORB_create(nfeatures=2000, fastThreshold=10)
+    is_posed = set(posed.tolist())
+    firsts = [i for i in posed if any(i + o in is_posed for o in PAIR_OFFSETS)]
+    picks = np.unique(np.linspace(0, len(firsts) - 1, min(MAX_PAIRS, len(firsts))).round().astype(int)) if firsts else []
+    target = TARGET_MOTION_SHARE * float(np.hypot(seq.rig.width, seq.rig.height))
+    pairs, points, pixels = [], [], []
+    for i in (int(firsts[k]) for k in picks):
+        fi = seq.frame(i)
+        pts, desc = _stereo_points(_grey8(fi.left), _grey8(fi.right), K, seq.rig.baseline, orb)
+        found, first_count = None, None
+        for j in (i + o for o in PAIR_OFFSETS if i + o in is_posed):
+            idx, uv = _tracked(desc, _grey8(seq.frame(j).left), orb)
+            first_count = first_count or len(idx)
+            if len(idx) < max(MIN_PAIR_POINTS, first_count / 2):
+                break  # most are lost: farther views find fewer still
+            still = K @ pts[idx].T
+            motion = float(np.median(np.linalg.norm(uv - (still[:2] / still[2]).T, axis=1)))
+            if motion >= MIN_MOTION_PX:
+                found = (j, pts[idx], uv)
+            if motion >= target:
+                break
+        if found is not None:
+            pairs.append((i, found[0]))
+            points.append(found[1])
+            pixels.append(found[2])
+    return pairs, points, pixels
+
+
 def pose_image_agreement(seq: StereoSequence, T_file: np.ndarray, T_rect_raw: np.ndarray | None = None
                          ) -> PoseAgreement | None:
     """Score every reading of the matrices ``T_file`` ``(N, 4, 4)`` (one per frame of ``seq``,
     NaN where none) against the frames of ``seq`` (rectified; ``T_rect_raw``: the file's
     camera to the rectified one, for a rig rectified on the fly). None when the clip cannot
     tell (too few posed frames, features or motion)."""
-    ok = np.flatnonzero(np.isfinite(np.asarray(T_file).reshape(len(T_file), -1)).all(1))
-    if len(ok) < 2:
+    posed = np.flatnonzero(np.isfinite(np.asarray(T_file).reshape(len(T_file), -1)).all(1))
+    if len(posed) < 2:
         return None
-    stride = min(PAIR_STRIDE, len(ok) - 1)
-    starts = np.unique(np.linspace(0, len(ok) - 1 - stride, min(MAX_PAIRS, len(ok) - stride)).round().astype(int))
-    K = seq.rig.K_left
-    orb = cv2.ORB_create(nfeatures=2000, fastThreshold=10)
-    X, obs, pair_of, pairs = [], [], [], []
-    for s in starts:
-        i, j = int(ok[s]), int(ok[s + stride])
-        fi = seq.frame(i)
-        pts, desc = _stereo_points(_grey8(fi.left), _grey8(fi.right), K, seq.rig.baseline, orb)
-        idx, uv = _tracked(desc, _grey8(seq.frame(j).left), orb)
-        if len(idx) == 0:
-            continue
-        X.append(pts[idx])
-        obs.append(uv)
-        pair_of.append(np.full(len(idx), len(pairs)))
-        pairs.append((i, j))
-    if not pairs or sum(len(x) for x in X) < MIN_POINTS:
+    pairs, X, obs = _pair_points(seq, posed)
+    if sum(len(x) for x in X) < MIN_POINTS:
         return None
-    X, obs, pair_of = np.concatenate(X), np.concatenate(obs), np.concatenate(pair_of)
+    pair_of = np.concatenate([np.full(len(x), k) for k, x in enumerate(X)])
+    X, obs = np.concatenate(X), np.concatenate(obs)
     if len(X) > MAX_POINTS:  # evenly over the pairs' points: the scale search holds (scales x points x 3)
         keep = np.linspace(0, len(X) - 1, MAX_POINTS).round().astype(int)
         X, obs, pair_of = X[keep], obs[keep], pair_of[keep]
-    still = K @ X.T
-    if np.median(np.linalg.norm(obs - (still[:2] / still[2]).T, axis=1)) < MIN_MOTION_PX:
-        return None
+    K = seq.rig.K_left
     fix = np.eye(4) if T_rect_raw is None else np.linalg.inv(T_rect_raw)
+    unit = int(np.argmin(np.abs(np.log(SCALES))))
     error, best, scale = {}, {}, {}
     for reading in READINGS:
-        T = dict(zip(ok.tolist(), reread(np.asarray(T_file, np.float64)[ok], reading) @ fix))  # posed frames only
+        T = dict(zip(posed.tolist(), reread(np.asarray(T_file, np.float64)[posed], reading) @ fix))
         rel = np.stack([np.linalg.inv(T[j]) @ T[i] for i, j in pairs])[pair_of]  # (P, 4, 4): T_ji per point
         rotated = np.einsum("pab,pb->pa", rel[:, :3, :3], X)
         cam = rotated[None] + SCALES[:, None, None] * rel[None, :, :3, 3]  # (S, P, 3)
         proj = cam @ K.T
         with np.errstate(divide="ignore", invalid="ignore"):
             err = np.linalg.norm(proj[..., :2] / proj[..., 2:] - obs[None], axis=-1)
-        err = np.where((cam[..., 2] > 1e-6) & np.isfinite(err), err, 1e6)
-        med = np.median(err, axis=1)
-        k = int(np.argmin(med))
-        error[reading] = float(np.median(err[int(np.argmin(np.abs(np.log(SCALES))))]))
-        best[reading], scale[reading] = float(med[k]), float(SCALES[k])
-    return PoseAgreement(error, best, scale, len(X), len(pairs))
+        med = np.median(np.where((cam[..., 2] > 1e-6) & np.isfinite(err), err, 1e6), axis=1)
+        near_best = np.flatnonzero(med <= SCALE_FLAT * med.min())
+        k = int(near_best[np.argmin(np.abs(np.log(SCALES[near_best])))])
+        error[reading], best[reading], scale[reading] = float(med[unit]), float(med[k]), float(SCALES[k])
+    diagonal = float(np.hypot(seq.rig.width, seq.rig.height))
+    return PoseAgreement(error, best, scale, len(X), len(pairs), max(AGREE_MIN_PX, AGREE_SHARE * diagonal))
 
 
 def pose_file_verdict(agreement: PoseAgreement | None) -> tuple[str, bool] | None:
@@ -166,23 +203,26 @@ def pose_file_verdict(agreement: PoseAgreement | None) -> tuple[str, bool] | Non
     cannot tell."""
     if agreement is None:
         return None
-    own = agreement.error_px[READINGS[0]]
+    own, agree = agreement.error_px[READINGS[0]], agreement.agree_px
     best = min(agreement.best_px.values())
-    if own <= AGREE_PX or own <= MARGIN * best:
+    own_scale, own_best = agreement.best_scale[READINGS[0]], agreement.best_px[READINGS[0]]
+    scaled = not 1 / SCALE_OFF <= own_scale <= SCALE_OFF and own >= SCALE_GAIN * own_best and own_best <= agree
+    if (own <= agree or own <= MARGIN * best) and not scaled:
         return None
     shown = f"{own:.1f} px" if own < 1e4 else "above 10000 px: most points land behind the camera"
-    head = (f"its poses disagree with the images (median reprojection error {shown}, "
-            f"{agreement.points} stereo points in {agreement.pairs} frame pairs)")
-    if best > AGREE_PX:
-        return f"{head}, read any way (at best {best:.1f} px): are they this clip's, of its left camera?", False
-    fits = [r for r in READINGS if agreement.best_px[r] <= TIE * best]
+    pairs = f"{agreement.pairs} frame pair{'s' if agreement.pairs != 1 else ''}"
+    head = f"its poses disagree with the images (median reprojection error {shown}, {agreement.points} stereo points in {pairs})"
+    if best > agree and not scaled:
+        return (f"{head}, read any way (at best {best:.1f} px, where {agree:.1f} px agree at this size): are they "
+                "this clip's, of its left camera?", False)
+    fits = [r for r in READINGS if agreement.best_px[r] <= TIE * best] if not scaled or own > MARGIN * best else [READINGS[0]]
     scale = agreement.best_scale[fits[0]]
-    rescaled = not 1 / SCALE_TOL <= scale <= SCALE_TOL
     how, must = [], []
     if fits[0] != READINGS[0]:
         how.append("as " + " or ".join(fits))
         must.append("camera-to-world matrices in OpenCV camera axes (x right, y down, z forward)")
-    if rescaled:
+    if fits[0] == READINGS[0] or not 1 / SCALE_TOL <= scale <= SCALE_TOL:
         how.append(f"with their translations times {scale:.3g}")
-        must.append("translations in metres (not other units or a monocular tracker's scale)")
+        must.append("translations in metres (not other units or a monocular tracker's scale), or the rig's "
+                    "baseline is off")
     return f"{head}; {' and '.join(how)} they agree ({best:.1f} px): the file must hold {' and '.join(must)}", True
