@@ -144,7 +144,7 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
     info = ingest_info(run)
     n = len(seq)
     if cfg.backend in ("gt", "file"):
-        notes = []
+        doubt = None  # a pose file's doubtful fit to the images
         if cfg.backend == "gt":
             if seq.gt_poses is None:
                 raise InputError("the sequence has no ground-truth poses (poses.backend=gt); use a SLAM backend",
@@ -155,7 +155,6 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
             doubt = _check_pose_file(run, T, Path(cfg.file or ""), cfg.options.get("check", True))
             if doubt:
                 progress.warn(doubt)
-                notes.append(doubt)
             T, raw_note = _file_poses_of_the_rectified_camera(run, T)
             note += raw_note
         progress.advance(n)
@@ -164,7 +163,7 @@ def _pose_result(run: RunDir, cfg: PosesConfig, progress: Progress):
         # one world frame for the whole file: frames without a pose leave a gap, not a new map
         segments = [(int(posed[0]), int(posed[-1]))] if len(posed) else []
         return PoseResult(cfg.backend, T, ok, ["OK" if v else "NO_POSE" for v in ok], segments, {"total": 0.0},
-                          [note, *notes])
+                          [note] + ([doubt] if doubt else []))
     if n == 1:  # a single stereo pair: nothing moves, so no backend is needed
         progress.advance(1)
         return PoseResult(cfg.backend, np.eye(4)[None], np.ones(1, bool), ["OK"], [(0, 0)], {"total": 0.0},
