@@ -10,6 +10,10 @@ the processing size allows at best. docs/depth_ttt.md, session 19:
 
     python benchmarks/bench_depth_export.py --frames 12 --seed 4 --clip street --work W
     python benchmarks/diag_boundary_steps.py W street
+
+``--upsample KEY=VALUE`` (repeatable) exports with other settings of
+:func:`ecsv_recon.export.upsample.joint_bilateral_upsample` (``sigma_stereo``,
+``stereo_weight``, ``sigma_space``, ``radius``, ...; session 21's export sweep).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ecsv_recon.export.upsample import export_upsample
+from ecsv_recon.export.upsample import _unit_gray, joint_bilateral_upsample, stereo_inverse_depth
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.metrics.depth import BOUNDARY_MAX_DIST, BoundaryErrorSums, DepthErrorSums, depth_boundaries
 
@@ -32,7 +36,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("work", type=Path, help="a bench_depth_export.py --work folder")
     ap.add_argument("preset", choices=("room", "street"))
+    ap.add_argument("--upsample", action="append", default=[], metavar="KEY=VALUE",
+                    help="a joint_bilateral_upsample setting (default: the export's)")
     args = ap.parse_args()
+    settings = {k: float(v) if "." in v or "e" in v else int(v) for k, v in (a.split("=", 1) for a in args.upsample)}
     seq = open_sequence(args.work / args.preset)
     run = args.work / f"{args.preset}_run"
     print(f"{'depth':8s} {'AbsRel':>7s} {'compl.':>7s} {'acc.':>7s}  " +
@@ -47,7 +54,9 @@ def main() -> None:
                 inv = cv2.resize(np.where(g > 0, 1 / np.maximum(g, 1e-9), 0).astype(np.float32), d.shape[::-1],
                                  interpolation=cv2.INTER_AREA)
                 d = np.where(inv > 0, 1 / np.maximum(inv, 1e-9), 0).astype(np.float32)
-            up = export_upsample(d, fr.left, fr.right, seq.rig.focal, seq.rig.baseline)[0]
+            grey = _unit_gray(fr.left)  # as export_upsample, with the settings given
+            stereo = stereo_inverse_depth(grey, fr.right, seq.rig.focal, seq.rig.baseline, 1.0 / float(d[d > 0].min()))
+            up = joint_bilateral_upsample(d, grey, stereo=stereo, **settings)[0]
             errors.add(up, g)
             edges.add(up, g)
             eg, ep = depth_boundaries(g), depth_boundaries(up)
