@@ -146,9 +146,9 @@ def test_frames_without_a_pose_are_left_out(kitti):
     assert pose_image_agreement(kitti, T) is None  # one posed frame: nothing to compare
 
 
-def test_a_turning_camera_names_no_scale_and_sparse_files_are_checked(tmp_path):
+def test_a_turning_camera_names_no_scale(tmp_path):
     """Audit of session 21: a camera that only turns fits every translation factor alike (the
-    message named 'times 0.001'); a file posing every 4th frame gave no verdict."""
+    message named 'times 0.001')."""
     from ecsv_recon.synth import get_preset, render_sequence
 
     turning = open_sequence(render_sequence(tmp_path / "turn", get_preset("room", frames=8, width=320, height=240,
@@ -158,6 +158,8 @@ def test_a_turning_camera_names_no_scale_and_sparse_files_are_checked(tmp_path):
 
 
 def test_sparse_and_rescaled_files(room):
+    """Audit of session 21: a file posing every 4th frame gave no verdict (pairs were 3 posed rows
+    apart); half-length translations on a hand-held clip got a refusal with an empty reason."""
     T = room.gt_poses.copy()
     T[np.arange(len(T)) % 4 != 0] = np.nan  # keyframes only
     assert _message(pose_image_agreement(room, np.linalg.inv(T))) is not None

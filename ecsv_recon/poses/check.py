@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..io.images import to_gray
 from ..sequence import StereoSequence
 
 READINGS = ("camera-to-world", "world-to-camera", "camera-to-world in OpenGL axes", "world-to-camera in OpenGL axes")
@@ -86,13 +87,6 @@ def reread(T: np.ndarray, reading: str) -> np.ndarray:
     return out @ _GL_AXES if "OpenGL" in reading else out
 
 
-def _grey8(img: np.ndarray) -> np.ndarray:
-    """uint8 grey of an 8- or 16-bit grey / RGB image."""
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-
-
 def _stereo_points(left: np.ndarray, right: np.ndarray, K: np.ndarray, baseline: float, orb: cv2.ORB
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Left-camera points ``(M, 3)`` (metres) of ORB features matched along the rows of a
@@ -138,10 +132,10 @@ def _pair_points(seq: StereoSequence, posed: np.ndarray) -> tuple[list[tuple[int
     pairs, points, pixels = [], [], []
     for i in (int(firsts[k]) for k in picks):
         fi = seq.frame(i)
-        pts, desc = _stereo_points(_grey8(fi.left), _grey8(fi.right), K, seq.rig.baseline, orb)
+        pts, desc = _stereo_points(to_gray(fi.left), to_gray(fi.right), K, seq.rig.baseline, orb)
         found, first_count = None, None
         for j in (i + o for o in PAIR_OFFSETS if i + o in is_posed):
-            idx, uv = _tracked(desc, _grey8(seq.frame(j).left), orb)
+            idx, uv = _tracked(desc, to_gray(seq.frame(j).left), orb)
             first_count = first_count or len(idx)
             if len(idx) < max(MIN_PAIR_POINTS, first_count / 2):
                 break  # most are lost: farther views find fewer still
