@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ecsv_recon.export.upsample import _unit_gray, joint_bilateral_upsample, stereo_inverse_depth
+from ecsv_recon.export.upsample import export_upsample
 from ecsv_recon.io.readers import open_sequence
 from ecsv_recon.metrics.depth import BOUNDARY_MAX_DIST, BoundaryErrorSums, DepthErrorSums, depth_boundaries
 
@@ -54,9 +54,7 @@ def main() -> None:
                 inv = cv2.resize(np.where(g > 0, 1 / np.maximum(g, 1e-9), 0).astype(np.float32), d.shape[::-1],
                                  interpolation=cv2.INTER_AREA)
                 d = np.where(inv > 0, 1 / np.maximum(inv, 1e-9), 0).astype(np.float32)
-            grey = _unit_gray(fr.left)  # as export_upsample, with the settings given
-            stereo = stereo_inverse_depth(grey, fr.right, seq.rig.focal, seq.rig.baseline, 1.0 / float(d[d > 0].min()))
-            up = joint_bilateral_upsample(d, grey, stereo=stereo, **settings)[0]
+            up = export_upsample(d, fr.left, fr.right, seq.rig.focal, seq.rig.baseline, **settings)[0]
             errors.add(up, g)
             edges.add(up, g)
             eg, ep = depth_boundaries(g), depth_boundaries(up)

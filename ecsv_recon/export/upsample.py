@@ -83,17 +83,18 @@ def stereo_inverse_depth(left: np.ndarray, right: np.ndarray, focal_px: float, b
 
 
 def export_upsample(depth: np.ndarray, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_m: float,
-                    confidence: np.ndarray | None = None, stereo_guide: bool = True
+                    confidence: np.ndarray | None = None, stereo_guide: bool = True, **settings
                     ) -> tuple[np.ndarray, np.ndarray | None]:
     """The depth export's upsampling: processing-size ``depth`` ``(h, w)`` (metres, 0 = none)
     and its ``confidence`` onto the grid of the rectified source-size pair ``left``, ``right``
     (left camera focal ``focal_px``, baseline ``baseline_m``), :func:`joint_bilateral_upsample`
-    guided by the left image and, with ``stereo_guide``, by :func:`stereo_inverse_depth`."""
+    guided by the left image and, with ``stereo_guide``, by :func:`stereo_inverse_depth`
+    (``settings``: other arguments of :func:`joint_bilateral_upsample`, for benchmarks)."""
     grey = _unit_gray(left)  # once for both guides (a grey float image passes through _unit_gray as is)
     stereo = None
     if stereo_guide and np.any(depth > 0):
         stereo = stereo_inverse_depth(grey, right, focal_px, baseline_m, 1.0 / float(depth[depth > 0].min()))
-    return joint_bilateral_upsample(depth, grey, confidence=confidence, stereo=stereo)
+    return joint_bilateral_upsample(depth, grey, confidence=confidence, stereo=stereo, **settings)
 
 
 def _unit_gray(guide: np.ndarray) -> np.ndarray:
