@@ -117,8 +117,10 @@ def test_step_budget_cuts_the_steps(short_street, tmp_path):
 
 def test_default_epochs_give_short_clips_min_steps(short_street, tmp_path):
     """``epochs`` None: the paper's 20, raised on a short clip to ``min_steps`` optimiser steps
-    (the fit of a 12-frame room still improved from 20 to 60 epochs); a number is exact."""
-    assert TTTConfig().epoch_count(11) == 60 and TTTConfig().epoch_count(50) == 20  # 12 and 51 frames
+    (the fit of a 12-frame room still improved from 20 to 60 epochs, a street's from 60 to 120);
+    a number is exact."""
+    assert TTTConfig().epoch_count(11) == 120 and TTTConfig().epoch_count(50) == 27  # 12 and 51 frames
+    assert TTTConfig().epoch_count(66) == 20  # 67 frames
     assert TTTConfig(epochs=3).epoch_count(11) == 3 and TTTConfig(epochs=0).epoch_count(11) == 0
     assert TTTConfig(min_steps=0).epoch_count(4) == 20 and TTTConfig().epoch_count(0) == 20
     seq = _seq(short_street)  # 12 frames, 11 pairs, 2 per step: 6 steps per epoch

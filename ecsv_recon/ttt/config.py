@@ -62,10 +62,11 @@ class TTTConfig:
     to give ``min_steps`` optimiser steps in them (one step per temporal pair: fewer than
     ``min_steps / 20 + 1`` frames) to the fewest epochs that do (:meth:`epoch_count`). A
     number: exactly that many (the paper: 20)."""
-    min_steps: int = 660
-    """Optimiser steps a run with ``epochs`` None takes at least: 60 epochs of a 12-frame
-    clip. The fit still improves with every step, and on a short clip 20 epochs are few
-    (``docs/depth_ttt.md``, "More steps on short clips")."""
+    min_steps: int = 1320
+    """Optimiser steps a run with ``epochs`` None takes at least: 120 epochs of a 12-frame
+    clip, 27 of the 51-frame KITTI clip. The fit still improves with every step, and on a short
+    clip 20 epochs are few (``docs/depth_ttt.md``, "More steps on short clips"; 660 before
+    session 21, which found twice that better on every synthetic clip and on KITTI)."""
     lr: float = 1.28e-3
     """Adam learning rate. The paper's 4e-5 moves our compact net little; see
     ``docs/depth_ttt.md`` for the sweep (4e-5 .. 2.56e-3) on KITTI and synthetic GT."""
