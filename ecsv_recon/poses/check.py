@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..geometry import project, relative_pose
 from ..io.images import to_gray
 from ..sequence import StereoSequence
 
@@ -139,8 +140,7 @@ def _pair_points(seq: StereoSequence, posed: np.ndarray) -> tuple[list[tuple[int
             first_count = first_count or len(idx)
             if len(idx) < max(MIN_PAIR_POINTS, first_count / 2):
                 break  # most are lost: farther views find fewer still
-            still = K @ pts[idx].T
-            motion = float(np.median(np.linalg.norm(uv - (still[:2] / still[2]).T, axis=1)))
+            motion = float(np.median(np.linalg.norm(uv - project(pts[idx], K)[0], axis=1)))
             if motion >= MIN_MOTION_PX:
                 found = (j, pts[idx], uv)
             if motion >= target:
@@ -175,13 +175,11 @@ def pose_image_agreement(seq: StereoSequence, T_file: np.ndarray, T_rect_raw: np
     error, best, scale = {}, {}, {}
     for reading in READINGS:
         T = dict(zip(posed.tolist(), reread(np.asarray(T_file, np.float64)[posed], reading) @ fix))
-        rel = np.stack([np.linalg.inv(T[j]) @ T[i] for i, j in pairs])[pair_of]  # (P, 4, 4): T_ji per point
+        rel = np.stack([relative_pose(T[j], T[i]) for i, j in pairs])[pair_of]  # (P, 4, 4): T_ji per point
         rotated = np.einsum("pab,pb->pa", rel[:, :3, :3], X)
-        cam = rotated[None] + SCALES[:, None, None] * rel[None, :, :3, 3]  # (S, P, 3)
-        proj = cam @ K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err = np.linalg.norm(proj[..., :2] / proj[..., 2:] - obs[None], axis=-1)
-        med = np.median(np.where((cam[..., 2] > 1e-6) & np.isfinite(err), err, 1e6), axis=1)
+        uv, z = project(rotated[None] + SCALES[:, None, None] * rel[None, :, :3, 3], K)  # (S, P, 2), (S, P)
+        err = np.linalg.norm(uv - obs[None], axis=-1)
+        med = np.median(np.where((z > 1e-6) & np.isfinite(err), err, 1e6), axis=1)
         near_best = np.flatnonzero(med <= SCALE_FLAT * med.min())
         k = int(near_best[np.argmin(np.abs(np.log(SCALES[near_best])))])
         error[reading], best[reading], scale[reading] = float(med[unit]), float(med[k]), float(SCALES[k])
